@@ -1,0 +1,150 @@
+"""Two-view matching of points and lines as a Python API.
+
+>>> from gluestick_loc import Matcher
+>>> m = Matcher("weightfree")                 # or "gluestick" when the weights are present
+>>> res = m("a.jpg", "b.jpg")
+>>> res.matched_points[0].shape, res.matched_lines[0].shape   # (K, 2), (M, 2, 2)
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .config import load_config
+from .models import build_extractor, build_matcher
+from .utils.io import read_image
+
+ImageLike = "str | os.PathLike | np.ndarray"
+
+
+def _as_gray(image) -> np.ndarray:
+    if isinstance(image, (str, os.PathLike)):
+        return read_image(image, grayscale=True)
+    image = np.asarray(image)
+    if image.ndim == 3 and image.shape[2] in (3, 4):
+        import cv2
+
+        image = cv2.cvtColor(np.ascontiguousarray(image[..., :3]), cv2.COLOR_RGB2GRAY)
+    if image.ndim != 2 or image.dtype != np.uint8 or image.size == 0:
+        raise ValueError(f"Expected a non-empty uint8 (H, W) or (H, W, 3) image, got {image.dtype} {image.shape}")
+    return image
+
+
+def rotate_coords(xy: np.ndarray, k: int, size_wh: Sequence[int]) -> np.ndarray:
+    """Coordinates (..., 2) in an image of size (W, H) -> the same points after ``np.rot90(image, k)``.
+
+    Pixel centres at integer coordinates, so the mapping is exact on the pixel grid.
+    """
+    xy = np.asarray(xy, dtype=np.float64).copy()
+    w, h = size_wh
+    for _ in range(k % 4):
+        xy = np.stack([xy[..., 1], (w - 1) - xy[..., 0]], -1)
+        w, h = h, w
+    return xy
+
+
+def unrotate_features(feats: dict, k: int) -> dict:
+    """Features extracted on ``np.rot90(image, k)`` -> coordinates of the unrotated image."""
+    if k % 4 == 0:
+        return feats
+    w_rot, h_rot = (int(v) for v in feats["image_size"])
+    out = dict(feats)
+    for key in ("keypoints", "lines", "orig_lines"):
+        # undoing k quarter turns = (4 - k) more quarter turns of the rotated image
+        out[key] = rotate_coords(feats[key], 4 - k % 4, (w_rot, h_rot)).astype(np.float32)
+    out["image_size"] = np.array([w_rot, h_rot] if k % 2 == 0 else [h_rot, w_rot], dtype=np.int64)
+    return out
+
+
+@dataclass
+class TwoViewMatches:
+    """Features of both images (FeatureDicts, original-image pixels) and their MatchDict."""
+
+    features0: dict
+    features1: dict
+    matches: dict
+    rotation: int = 0  # quarter turns (counter-clockwise) applied to image 1 before matching
+    info: dict = field(default_factory=dict)
+
+    @property
+    def point_matches(self) -> np.ndarray:
+        """(K, 2) int64 node indices (i in image 0, j in image 1)."""
+        m = self.matches["matches0"]
+        i = np.nonzero(m >= 0)[0]
+        return np.stack([i, m[i]], -1)
+
+    @property
+    def line_matches(self) -> np.ndarray:
+        """(M, 2) int64 line indices."""
+        m = self.matches["line_matches0"]
+        i = np.nonzero(m >= 0)[0]
+        return np.stack([i, m[i]], -1)
+
+    @property
+    def matched_points(self) -> tuple[np.ndarray, np.ndarray]:
+        pm = self.point_matches
+        return self.features0["keypoints"][pm[:, 0]], self.features1["keypoints"][pm[:, 1]]
+
+    @property
+    def matched_lines(self) -> tuple[np.ndarray, np.ndarray]:
+        """Matched segments (M, 2, 2) in both images (junction-snapped, as the reference plots)."""
+        lm = self.line_matches
+        return self.features0["lines"][lm[:, 0]], self.features1["lines"][lm[:, 1]]
+
+    @property
+    def point_scores(self) -> np.ndarray:
+        return self.matches["matching_scores0"][self.point_matches[:, 0]]
+
+    @property
+    def line_scores(self) -> np.ndarray:
+        return self.matches["line_matching_scores0"][self.line_matches[:, 0]]
+
+    def save(self, path: str | Path) -> None:
+        """All features and matches as one .npz (keys suffixed 0/1)."""
+        arrays = {f"{k}0": v for k, v in self.features0.items()}
+        arrays.update({f"{k}1": v for k, v in self.features1.items()})
+        arrays.update(self.matches)
+        arrays["rotation"] = self.rotation
+        np.savez_compressed(path, **arrays)
+
+
+class Matcher:
+    """Extract and match points and lines of two images.
+
+    ``config`` names a file in ``configs/`` ("weightfree", "gluestick") or is a path or dict;
+    ``overrides`` are ``key=value`` strings. With ``rotations=4``, image 1 is also matched
+    rotated by 90, 180 and 270 degrees and the rotation with the most matches is kept
+    (GlueStick is trained for in-plane rotations below 45 degrees).
+    """
+
+    def __init__(self, config="weightfree", overrides: Sequence[str] = (), rotations: int | None = None):
+        self.conf = load_config(config, overrides)
+        self.extractor = build_extractor(self.conf.extractor)
+        self.matcher = build_matcher(self.conf.matcher)
+        self.rotations = int(rotations if rotations is not None else self.conf.get("rotations", 1))
+        if self.rotations not in (1, 4):
+            raise ValueError(f"rotations must be 1 or 4, got {self.rotations}")
+
+    def extract(self, image) -> dict:
+        return self.extractor(_as_gray(image))
+
+    def __call__(self, image0, image1) -> TwoViewMatches:
+        gray0, gray1 = _as_gray(image0), _as_gray(image1)
+        feats0 = self.extractor(gray0)
+        best = None
+        counts = {}
+        for k in range(self.rotations):
+            feats1 = self.extractor(np.ascontiguousarray(np.rot90(gray1, k)))
+            pred = self.matcher(feats0, feats1)
+            n = int((pred["matches0"] >= 0).sum() + (pred["line_matches0"] >= 0).sum())
+            counts[90 * k] = n
+            if best is None or n > best[0]:
+                best = (n, k, feats1, pred)
+        _, k, feats1, pred = best
+        return TwoViewMatches(feats0, unrotate_features(feats1, k), pred, rotation=k,
+                              info={"matches_per_rotation": counts})

@@ -1,0 +1,47 @@
+"""Configurations: OmegaConf YAML files from ``configs/`` with dotlist overrides."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Iterable
+
+from omegaconf import DictConfig, OmegaConf
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+def find_config(name_or_path: str | os.PathLike) -> Path:
+    """A path as given, else ``configs/<name>.yaml`` of the project."""
+    p = Path(name_or_path)
+    if p.is_file():
+        return p
+    for cand in (CONFIG_DIR / p, CONFIG_DIR / f"{p}.yaml"):
+        if cand.is_file():
+            return cand
+    known = sorted(str(q.relative_to(CONFIG_DIR).with_suffix("")) for q in CONFIG_DIR.rglob("*.yaml"))
+    raise FileNotFoundError(f"Config '{name_or_path}' not found (not a file, not in {CONFIG_DIR}). Known: {known}")
+
+
+def load_config(name_or_path: str | os.PathLike | DictConfig | dict | None = None,
+                overrides: Iterable[str] = (), base: dict | DictConfig | None = None) -> DictConfig:
+    """Load a YAML config (or take a dict), merge it over ``base``, apply ``key=value`` overrides."""
+    parts = [OmegaConf.create(base or {})]
+    if isinstance(name_or_path, (dict, DictConfig)):
+        parts.append(OmegaConf.create(name_or_path))
+    elif name_or_path is not None:
+        parts.append(OmegaConf.load(find_config(name_or_path)))
+    overrides = list(overrides)
+    bad = [o for o in overrides if "=" not in o]
+    if bad:
+        raise ValueError(f"Overrides must look like key=value, got {bad}")
+    parts.append(OmegaConf.from_dotlist(overrides))
+    return OmegaConf.merge(*parts)
+
+
+def to_dict(conf: DictConfig | dict | None) -> dict:
+    if conf is None:
+        return {}
+    if isinstance(conf, DictConfig):
+        return OmegaConf.to_container(conf, resolve=True)  # type: ignore[return-value]
+    return dict(conf)

@@ -1,0 +1,92 @@
+"""Stage 1: images -> features.h5 (points, lines and their wireframe), hloc's layout.
+
+    python -m gluestick_loc.extract --images DIR --export features.h5 \
+        [--config weightfree] [--list names.txt | --glob '**/*.jpg'] [key=value ...]
+
+One group per image, named by its path relative to the image root; see
+``gluestick_loc.features`` for the datasets. Resumable (images already in the file are
+skipped) and crash-safe (see ``gluestick_loc.utils.h5``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+from typing import Sequence
+
+from tqdm import tqdm
+
+from .config import load_config
+from .features import to_storage
+from .models import build_extractor
+from .utils.h5 import H5Store
+from .utils.io import read_image
+
+logger = logging.getLogger(__name__)
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".ppm", ".bmp", ".tif", ".tiff", ".webp")
+
+
+def list_images(root: Path, names: Sequence[str] | None = None, glob: str | None = None) -> list[str]:
+    """Image names relative to ``root``: the given list, a glob, or every image below root."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"Image directory not found: {root}")
+    if names is not None:
+        missing = [n for n in names if not (root / n).is_file()]
+        if missing:
+            raise FileNotFoundError(f"{len(missing)} listed images are not in {root}, e.g. {missing[:3]}")
+        return list(dict.fromkeys(names))
+    paths = root.glob(glob) if glob else root.rglob("*")
+    found = sorted(p.relative_to(root).as_posix() for p in paths
+                   if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+    if not found:
+        raise FileNotFoundError(f"No images found in {root}" + (f" matching '{glob}'" if glob else ""))
+    return found
+
+
+def main(conf, image_dir: str | Path, export_path: str | Path, image_list: Sequence[str] | None = None,
+         glob: str | None = None, overwrite: bool = False, extractor=None) -> Path:
+    """Extract features of the images below ``image_dir`` into ``export_path``.
+
+    ``conf`` is the full configuration (its ``extractor`` section is used). Returns the path.
+    """
+    conf = load_config(conf)
+    names = list_images(Path(image_dir), image_list, glob)
+    export_path = Path(export_path)
+    with H5Store(export_path, overwrite=overwrite) as store:
+        todo = [n for n in names if n not in store]
+        if not todo:
+            logger.info("All %d images already in %s.", len(names), export_path)
+            return export_path
+        extractor = extractor or build_extractor(conf.extractor)
+        for name in tqdm(todo, desc="extract", unit="img"):
+            image = read_image(Path(image_dir) / name)
+            store.write(name, to_storage(extractor(image)))
+    logger.info("Wrote features of %d images to %s.", len(todo), export_path)
+    return export_path
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--images", required=True, type=Path, help="image root")
+    p.add_argument("--export", required=True, type=Path, help="output features.h5")
+    p.add_argument("--config", default="weightfree", help="config name in configs/ or a YAML path")
+    p.add_argument("--list", type=Path, help="text file of image names relative to the root")
+    p.add_argument("--glob", help="glob below the root, e.g. '**/*.jpg'")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("overrides", nargs="*", help="config overrides key=value")
+    return p.parse_args(argv)
+
+
+def cli(argv=None) -> None:
+    logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s] %(message)s")
+    args = parse_args(argv)
+    names = None
+    if args.list:
+        names = [ln.strip() for ln in args.list.read_text().splitlines() if ln.strip()]
+    main(load_config(args.config, args.overrides), args.images, args.export, names, args.glob, args.overwrite)
+
+
+if __name__ == "__main__":
+    cli()

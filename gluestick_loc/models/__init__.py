@@ -1,0 +1,39 @@
+"""All models, built by name from a configuration.
+
+Extractors map a uint8 grayscale image (H, W) to a FeatureDict (see ``gluestick_loc.features``);
+matchers map two FeatureDicts to a MatchDict.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from ..config import to_dict
+
+EXTRACTORS = {
+    "superpoint_wireframe": ("gluestick_loc.models.wireframe", "SuperPointWireframe"),
+    "sift_wireframe": ("gluestick_loc.models.sift", "SIFTWireframe"),
+}
+MATCHERS = {
+    "gluestick": ("gluestick_loc.models.gluestick", "GlueStickMatcher"),
+    "nn_endpoints": ("gluestick_loc.models.nn_endpoints", "NNEndpointsMatcher"),
+}
+
+
+def _build(registry: dict, kind: str, conf):
+    conf = to_dict(conf)
+    name = conf.pop("name", None)
+    if name not in registry:
+        raise ValueError(f"Unknown {kind} '{name}'; choose one of {sorted(registry)}")
+    module, cls = registry[name]
+    return getattr(importlib.import_module(module), cls)(conf)
+
+
+def build_extractor(conf):
+    """``conf.name`` in EXTRACTORS; the other keys go to the extractor."""
+    return _build(EXTRACTORS, "extractor", conf)
+
+
+def build_matcher(conf):
+    """``conf.name`` in MATCHERS; the other keys go to the matcher."""
+    return _build(MATCHERS, "matcher", conf)
