@@ -1,0 +1,69 @@
+import h5py
+import numpy as np
+import pytest
+
+from gluestick_loc.utils.h5 import CorruptH5Error, H5Store, find_pair, list_entries, names_to_pair, open_h5
+
+
+def entry(i):
+    return {"keypoints": np.full((3, 2), i, np.float32), "scores": np.arange(3, dtype=np.float32)}
+
+
+def test_store_writes_nested_names_and_merges(tmp_path):
+    path = tmp_path / "f.h5"
+    with H5Store(path, flush_every=2) as store:
+        for i, name in enumerate(["a.jpg", "seq-01/frame-000000.color.png", "b/c/d.png"]):
+            store.write(name, entry(i))
+    assert not (tmp_path / "f.h5.parts").exists()
+    with open_h5(path) as h5:
+        assert sorted(list_entries(h5)) == ["a.jpg", "b/c/d.png", "seq-01/frame-000000.color.png"]
+        np.testing.assert_array_equal(h5["b/c/d.png/keypoints"][()], np.full((3, 2), 2))
+
+
+def test_store_resumes_from_parts_after_a_crash(tmp_path):
+    path = tmp_path / "f.h5"
+    store = H5Store(path, flush_every=1)
+    store.write("a", entry(0))
+    store.write("b", entry(1))
+    # simulate a kill: no close(); plus a half-written part that must be ignored
+    (tmp_path / "f.h5.parts" / "part-000009.h5.tmp").write_bytes(b"garbage")
+    assert not path.exists()
+    again = H5Store(path)
+    assert "a" in again and "b" in again and "c" not in again
+    again.write("c", entry(2))
+    again.close()
+    with open_h5(path) as h5:
+        assert sorted(list_entries(h5)) == ["a", "b", "c"]
+
+
+def test_store_appends_to_existing_file_without_touching_it_until_close(tmp_path):
+    path = tmp_path / "f.h5"
+    with H5Store(path) as s:
+        s.write("a", entry(0))
+    before = path.read_bytes()
+    s = H5Store(path, flush_every=1)
+    s.write("b", entry(1))
+    assert path.read_bytes() == before  # new entries live in a part until close
+    s.close()
+    with open_h5(path) as h5:
+        assert sorted(list_entries(h5)) == ["a", "b"]
+
+
+def test_truncated_file_gives_clear_error(tmp_path):
+    path = tmp_path / "f.h5"
+    with H5Store(path) as s:
+        s.write("a", entry(0))
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 3])
+    with pytest.raises(CorruptH5Error, match="f.h5"):
+        H5Store(path)
+
+
+def test_pair_names_in_both_schemes_and_orders(tmp_path):
+    assert names_to_pair("q/a.jpg", "db/b.jpg") == "q-a.jpg/db-b.jpg"
+    with h5py.File(tmp_path / "m.h5", "w") as h5:
+        h5.create_group("x.jpg_y.jpg").create_dataset("matches0", data=np.zeros(1))
+        assert find_pair(h5, "x.jpg", "y.jpg") == ("x.jpg_y.jpg", False)
+        assert find_pair(h5, "y.jpg", "x.jpg") == ("x.jpg_y.jpg", True)
+        with pytest.raises(KeyError, match="z.jpg"):
+            find_pair(h5, "x.jpg", "z.jpg")
