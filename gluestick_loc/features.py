@@ -65,12 +65,3 @@ def from_storage(group: dict[str, np.ndarray], name: str = "features") -> dict:
     feats["num_junctions"] = int(feats["num_junctions"])
     validate(feats, name)
     return feats
-
-
-def map_to_original(feats: dict, scale: np.ndarray) -> dict:
-    """Map coordinates found in a resized image back: (p + 0.5) * scale - 0.5."""
-    out = dict(feats)
-    s = np.asarray(scale, dtype=np.float64)
-    for k in ("keypoints", "lines", "orig_lines"):
-        out[k] = ((np.asarray(feats[k], dtype=np.float64) + 0.5) * s - 0.5).astype(np.float32)
-    return out
