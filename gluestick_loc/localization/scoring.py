@@ -1,0 +1,138 @@
+"""Vectorised reprojection errors and truncated MSAC scoring for point and line correspondences.
+
+All errors are squared and in pixels of an undistorted pinhole camera with intrinsics
+``(fx, fy, cx, cy)``; observations are passed as normalised image coordinates
+``((u - cx) / fx, (v - cy) / fy)`` so the pixel convention (COLMAP, centres at +0.5) only matters
+where those were computed. Hypotheses are world-to-camera: ``x_cam = R @ X + t``.
+
+* Point error: squared distance between the observed and the projected point.
+* Line error: sum over the two observed 2D endpoints of the squared perpendicular distance to the
+  projection of the infinite 3D line through the two 3D endpoints.
+
+A correspondence whose structure is behind the camera (a point with depth <= 0, a line with an
+endpoint at depth <= 0, or a line whose viewing plane through the camera centre is undefined)
+gets an infinite error, i.e. it is an outlier and costs the full truncation value.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .solvers import MIN_VIEWING_PLANE_SINE
+
+
+@dataclass
+class ScoringData:
+    """Observations and structure, precomputed once per query.
+
+    xn: (N,2) normalised point observations; X: (N,3) world points.
+    ln: (M,2,2) normalised 2D segment endpoints; L: (M,2,3) world 3D segment endpoints.
+    focal: (fx, fy) in pixels.
+    """
+
+    xn: np.ndarray
+    X: np.ndarray
+    ln: np.ndarray
+    L: np.ndarray
+    focal: tuple[float, float]
+
+    def __post_init__(self) -> None:
+        # Transposed, contiguous copies: one (H,3,3) @ (3,K) product transforms all points
+        # for all hypotheses, and per-coordinate rows are contiguous for the arithmetic.
+        self._XT = np.ascontiguousarray(self.X.T)
+        self._AT = np.ascontiguousarray(self.L[:, 0].T)
+        self._BT = np.ascontiguousarray(self.L[:, 1].T)
+        self._xu, self._xv = (np.ascontiguousarray(c) for c in self.xn.T)
+        self._q1 = tuple(np.ascontiguousarray(c) for c in self.ln[:, 0].T)
+        self._q2 = tuple(np.ascontiguousarray(c) for c in self.ln[:, 1].T)
+
+
+def point_errors(R: np.ndarray, t: np.ndarray, data: ScoringData) -> np.ndarray:
+    """Squared point reprojection errors in pixels, (H,N); inf behind the camera."""
+    if len(data.X) == 0:
+        return np.zeros((len(R), 0))
+    Y = R @ data._XT + t[:, :, None]  # (H,3,N) camera coordinates
+    z = Y[:, 2]
+    valid = z > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_z = 1.0 / z
+        fx, fy = data.focal
+        du = fx * (Y[:, 0] * inv_z - data._xu)
+        dv = fy * (Y[:, 1] * inv_z - data._xv)
+        err = du * du + dv * dv
+    err[~valid] = np.inf
+    return err
+
+
+def line_errors(R: np.ndarray, t: np.ndarray, data: ScoringData) -> np.ndarray:
+    """Summed squared endpoint-to-projected-line distances in pixels, (H,M); inf if invalid."""
+    if len(data.L) == 0:
+        return np.zeros((len(R), 0))
+    a = R @ data._AT + t[:, :, None]  # (H,3,M)
+    b = R @ data._BT + t[:, :, None]
+    ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
+    bx, by, bz = b[:, 0], b[:, 1], b[:, 2]
+    # Normal of the viewing plane in camera coordinates. It is the image line in calibrated
+    # coordinates; K^-T maps it to pixels, whose first two entries are (n0 / fx, n1 / fy).
+    nx = ay * bz - az * by
+    ny = az * bx - ax * bz
+    nz = ax * by - ay * bx
+    n2 = nx * nx + ny * ny + nz * nz
+    ab2 = (ax * ax + ay * ay + az * az) * (bx * bx + by * by + bz * bz)
+    valid = (az > 0) & (bz > 0) & (n2 > (MIN_VIEWING_PLANE_SINE**2) * ab2)
+    fx, fy = data.focal
+    s2 = (nx / fx) ** 2 + (ny / fy) ** 2
+    valid &= s2 > 0
+    (q1u, q1v), (q2u, q2v) = data._q1, data._q2
+    e1 = nx * q1u + ny * q1v + nz
+    e2 = nx * q2u + ny * q2v + nz
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = (e1 * e1 + e2 * e2) / s2
+    err[~valid] = np.inf
+    return err
+
+
+@dataclass(frozen=True)
+class MsacParams:
+    """Truncated MSAC settings: thresholds in pixels, per-type weights."""
+
+    point_threshold: float = 5.0
+    line_threshold: float = 5.0
+    point_weight: float = 1.0
+    line_weight: float = 1.0
+
+
+def msac_costs(
+    point_err: np.ndarray, line_err: np.ndarray, params: MsacParams
+) -> np.ndarray:
+    """Truncated MSAC cost per hypothesis (lower is better), (H,).
+
+    cost = w_p * sum_i min(e_i, tau_p^2) + w_l * sum_j min(e_j, tau_l^2), errors squared pixels.
+    """
+    tp2 = params.point_threshold**2
+    tl2 = params.line_threshold**2
+    cost = params.point_weight * np.minimum(point_err, tp2).sum(axis=1)
+    cost = cost + params.line_weight * np.minimum(line_err, tl2).sum(axis=1)
+    return cost
+
+
+def inlier_masks(
+    point_err: np.ndarray, line_err: np.ndarray, params: MsacParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """Inliers of one hypothesis: errors (N,), (M,) -> bool masks (N,), (M,)."""
+    return point_err <= params.point_threshold**2, line_err <= params.line_threshold**2
+
+
+def score_poses(
+    R: np.ndarray, t: np.ndarray, data: ScoringData, params: MsacParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Score H hypotheses at once.
+
+    Returns:
+        costs (H,), point errors (H,N), line errors (H,M) (squared pixels).
+    """
+    pe = point_errors(R, t, data)
+    le = line_errors(R, t, data)
+    return msac_costs(pe, le, params), pe, le

@@ -1,0 +1,177 @@
+"""Minimal absolute-pose solvers from points and lines (PoseLib) with cheirality filtering.
+
+Conventions
+-----------
+* Poses map world to camera: ``x_cam = R @ X_world + t``.
+* 2D points enter the solvers as unit bearing vectors in the camera frame (from normalised,
+  undistorted image coordinates).
+* 2D lines enter as normalised homogeneous lines in calibrated coordinates: the cross product of
+  the two homogeneous endpoints, scaled to unit norm.
+* 3D lines enter as a point ``X`` (the first endpoint) plus a unit direction ``V``; the second
+  endpoint is kept for the cheirality test.
+
+PoseLib's ``p3p`` already drops solutions behind the camera, its line solvers do not, so every
+solver here returns only the hypotheses that see all sampled structure in front of the camera.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import poselib
+
+# Below this sine of the angle between the rays to the two endpoints of a 3D line, the camera
+# centre lies (numerically) on the line: the viewing plane is undefined.
+MIN_VIEWING_PLANE_SINE = 1e-6
+
+
+@dataclass(frozen=True)
+class SolverSpec:
+    """A minimal solver: how many points and lines one sample needs."""
+
+    name: str
+    num_points: int
+    num_lines: int
+
+
+SOLVER_SPECS: dict[str, SolverSpec] = {
+    "p3p": SolverSpec("p3p", 3, 0),
+    "p2p1l": SolverSpec("p2p1l", 2, 1),
+    "p1p2l": SolverSpec("p1p2l", 1, 2),
+    "p3l": SolverSpec("p3l", 0, 3),
+}
+
+
+def bearings_from_normalized(xn: np.ndarray) -> np.ndarray:
+    """(N,2) normalised image coordinates -> (N,3) unit bearing vectors."""
+    xh = np.concatenate([xn, np.ones_like(xn[:, :1])], axis=1)
+    return xh / np.linalg.norm(xh, axis=1, keepdims=True)
+
+
+def homogeneous_lines_from_normalized(segments: np.ndarray) -> np.ndarray:
+    """(M,2,2) normalised segment endpoints -> (M,3) unit homogeneous lines l (l . [x, y, 1] = 0).
+
+    Degenerate segments (coincident endpoints) give a zero vector; callers drop those first.
+    """
+    p1 = np.concatenate([segments[:, 0], np.ones_like(segments[:, 0, :1])], axis=1)
+    p2 = np.concatenate([segments[:, 1], np.ones_like(segments[:, 1, :1])], axis=1)
+    lines = np.cross(p1, p2)
+    norm = np.linalg.norm(lines, axis=1, keepdims=True)
+    return lines / np.maximum(norm, 1e-300)
+
+
+def point_direction_from_endpoints(lines3d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M,2,3) 3D endpoints -> point X (M,3) = first endpoint, unit direction V (M,3)."""
+    d = lines3d[:, 1] - lines3d[:, 0]
+    return lines3d[:, 0].copy(), d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
+
+
+def poses_to_arrays(poses: list) -> tuple[np.ndarray, np.ndarray]:
+    """List of ``poselib.CameraPose`` -> R (H,3,3), t (H,3), dropping non-finite solutions."""
+    if not poses:
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
+    R = np.array([p.R for p in poses], dtype=np.float64)
+    t = np.array([p.t for p in poses], dtype=np.float64)
+    ok = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+    return R[ok], t[ok]
+
+
+def cheirality_mask(
+    R: np.ndarray,
+    t: np.ndarray,
+    points3d: np.ndarray | None = None,
+    lines3d: np.ndarray | None = None,
+) -> np.ndarray:
+    """Which hypotheses see the given structure in front of the camera.
+
+    Args:
+        R: (H,3,3), t: (H,3) world-to-camera hypotheses.
+        points3d: (P,3) world points that must have positive depth.
+        lines3d: (L,2,3) world segments whose two endpoints must have positive depth and whose
+            viewing plane (camera centre + line) must be well defined.
+    Returns:
+        (H,) bool.
+    """
+    ok = np.ones(len(R), dtype=bool)
+    if points3d is not None and len(points3d):
+        depth = R[:, 2] @ points3d.T + t[:, 2:3]  # (H,P)
+        ok &= (depth > 0).all(axis=1)
+    if lines3d is not None and len(lines3d):
+        a = R @ lines3d[:, 0].T + t[:, :, None]  # (H,3,L)
+        b = R @ lines3d[:, 1].T + t[:, :, None]
+        ok &= ((a[:, 2] > 0) & (b[:, 2] > 0)).all(axis=1)
+        n2 = (
+            (a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]) ** 2
+            + (a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]) ** 2
+            + (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) ** 2
+        )  # |a x b|^2 without np.cross's axis juggling (hot path)
+        ab2 = (a * a).sum(axis=1) * (b * b).sum(axis=1)
+        ok &= (n2 > MIN_VIEWING_PLANE_SINE**2 * ab2).all(axis=1)
+    return ok
+
+
+@dataclass
+class SolverInputs:
+    """Per-correspondence solver inputs, precomputed once per query.
+
+    bearings (N,3), points3d (N,3), lines2d_h (M,3) unit homogeneous lines in calibrated
+    coordinates, lines3d (M,2,3) endpoints, line_X (M,3), line_V (M,3).
+    """
+
+    bearings: np.ndarray
+    points3d: np.ndarray
+    lines2d_h: np.ndarray
+    lines3d: np.ndarray
+    line_X: np.ndarray
+    line_V: np.ndarray
+
+
+def _p3p(s: SolverInputs, ip: np.ndarray, il: np.ndarray) -> list:
+    return poselib.p3p(s.bearings[ip], s.points3d[ip])
+
+
+def _p2p1l(s: SolverInputs, ip: np.ndarray, il: np.ndarray) -> list:
+    return poselib.p2p1ll(s.bearings[ip], s.points3d[ip], s.lines2d_h[il], s.line_X[il], s.line_V[il])
+
+
+def _p1p2l(s: SolverInputs, ip: np.ndarray, il: np.ndarray) -> list:
+    return poselib.p1p2ll(s.bearings[ip], s.points3d[ip], s.lines2d_h[il], s.line_X[il], s.line_V[il])
+
+
+def _p3l(s: SolverInputs, ip: np.ndarray, il: np.ndarray) -> list:
+    return poselib.p3ll(s.lines2d_h[il], s.line_X[il], s.line_V[il])
+
+
+_SOLVER_FNS: dict[str, Callable[[SolverInputs, np.ndarray, np.ndarray], list]] = {
+    "p3p": _p3p,
+    "p2p1l": _p2p1l,
+    "p1p2l": _p1p2l,
+    "p3l": _p3l,
+}
+
+
+def solve_minimal(
+    name: str, inputs: SolverInputs, point_idx: np.ndarray, line_idx: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Run one minimal solver on a sample and keep the physically valid hypotheses.
+
+    Args:
+        name: one of ``SOLVER_SPECS``.
+        inputs: precomputed per-correspondence inputs.
+        point_idx: (k_p,) indices into the points; line_idx: (k_l,) indices into the lines.
+    Returns:
+        R (H,3,3), t (H,3) world-to-camera hypotheses, H <= 8, all passing the cheirality test
+        on the sampled points and lines.
+    """
+    R, t = poses_to_arrays(_SOLVER_FNS[name](inputs, point_idx, line_idx))
+    if len(R) == 0:
+        return R, t
+    ok = cheirality_mask(
+        R,
+        t,
+        inputs.points3d[point_idx] if len(point_idx) else None,
+        inputs.lines3d[line_idx] if len(line_idx) else None,
+    )
+    return R[ok], t[ok]
