@@ -1,0 +1,231 @@
+"""Hybrid point+line RANSAC on synthetic queries with a known world-to-camera pose."""
+
+import numpy as np
+import poselib
+import pytest
+
+from gluestick_loc.localization.benchmark import (
+    make_synthetic_query,
+    rotation_error_deg,
+    translation_error,
+)
+from gluestick_loc.localization.hybrid_ransac import (
+    Pose,
+    estimate_pose,
+    normalize_pixels,
+    parse_camera,
+)
+from gluestick_loc.localization.solvers import (
+    SolverInputs,
+    bearings_from_normalized,
+    cheirality_mask,
+    homogeneous_lines_from_normalized,
+    point_direction_from_endpoints,
+    poses_to_arrays,
+    solve_minimal,
+)
+
+EMPTY2, EMPTY3 = np.zeros((0, 2, 2)), np.zeros((0, 2, 3))
+
+
+def _errors(pose, q):
+    return rotation_error_deg(pose.R, q.R_gt), translation_error(pose.R, pose.t, q.R_gt, q.t_gt)
+
+
+def _assert_masks_match(est: np.ndarray, gt: np.ndarray, tol: float = 0.02):
+    assert est.shape == gt.shape and est.dtype == bool
+    assert np.mean(est != gt) <= tol, f"{np.sum(est != gt)} of {len(gt)} inlier labels wrong"
+
+
+def test_points_only_with_outliers():
+    q = make_synthetic_query(np.random.default_rng(1), num_points=500, num_lines=0, outlier_ratio=0.5)
+    pose, info = estimate_pose(q.points2D, q.points3D, None, None, q.camera)
+    assert info["success"], info["reason"]
+    rot, trans = _errors(pose, q)
+    assert rot < 0.5 and trans < 0.03
+    _assert_masks_match(info["inliers_points"], q.inlier_points)
+    assert info["inliers_lines"].shape == (0,)
+    assert info["solver_counts"]["p3p"] == info["iterations"] > 0
+    assert info["solver_counts"]["p3l"] == info["solver_counts"]["p2p1l"] == 0
+
+
+def test_lines_only_with_outliers():
+    q = make_synthetic_query(np.random.default_rng(2), num_points=0, num_lines=150, outlier_ratio=0.3)
+    pose, info = estimate_pose(None, None, q.lines2D, q.lines3D, q.camera)
+    assert info["success"], info["reason"]
+    rot, trans = _errors(pose, q)
+    assert rot < 0.5 and trans < 0.05
+    _assert_masks_match(info["inliers_lines"], q.inlier_lines)
+    assert info["solver_counts"]["p3l"] == info["iterations"]
+
+
+def test_mixed_half_outliers_uses_all_solvers():
+    q = make_synthetic_query(np.random.default_rng(3), num_points=400, num_lines=100, outlier_ratio=0.5)
+    pose, info = estimate_pose(q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera)
+    assert info["success"], info["reason"]
+    rot, trans = _errors(pose, q)
+    assert rot < 0.5 and trans < 0.03
+    _assert_masks_match(info["inliers_points"], q.inlier_points)
+    _assert_masks_match(info["inliers_lines"], q.inlier_lines)
+    assert info["num_inliers_points"] == info["inliers_points"].sum()
+    assert info["num_inliers_lines"] == info["inliers_lines"].sum()
+    assert all(info["solver_counts"][s] > 0 for s in ("p3p", "p2p1l", "p1p2l", "p3l"))
+    assert sum(info["solver_counts"].values()) == info["iterations"]
+    assert np.isfinite(info["score"]) and info["runtime_ms"] > 0
+    # The quaternion follows poselib's [qw, qx, qy, qz] convention.
+    np.testing.assert_allclose(pose.q, pose.to_poselib().q * np.sign(pose.to_poselib().q[0]), atol=1e-9)
+
+
+def test_solver_flags_restrict_sampling():
+    q = make_synthetic_query(np.random.default_rng(4), num_points=300, num_lines=100, outlier_ratio=0.3)
+    pose, info = estimate_pose(q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera, {"solvers": ["p3l"]})
+    assert info["success"]
+    assert info["solver_counts"]["p3l"] == info["iterations"]
+    # Points still count as support although no point solver is sampled.
+    _assert_masks_match(info["inliers_points"], q.inlier_points)
+    assert _errors(pose, q)[0] < 0.5
+
+
+def test_seed_reproducibility():
+    q = make_synthetic_query(np.random.default_rng(5), num_points=300, num_lines=60, outlier_ratio=0.5)
+    args = (q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera)
+    p1, i1 = estimate_pose(*args, {"seed": 7})
+    p2, i2 = estimate_pose(*args, {"seed": 7})
+    np.testing.assert_array_equal(p1.R, p2.R)
+    np.testing.assert_array_equal(p1.t, p2.t)
+    assert i1["solver_counts"] == i2["solver_counts"]
+    p3, i3 = estimate_pose(*args, {"seed": 8})
+    assert i3["success"] and _errors(p3, q)[0] < 0.5
+
+
+@pytest.mark.parametrize("kind", ["identical", "collinear"])
+def test_degenerate_points(kind):
+    rng = np.random.default_rng(6)
+    x = rng.uniform(0, 640, (50, 2))
+    if kind == "identical":
+        X = np.tile([0.3, -0.2, 5.0], (50, 1))
+    else:
+        X = np.array([0.0, 0.0, 5.0]) + np.linspace(-1, 1, 50)[:, None] * np.array([1.0, 0.5, 0.2])
+    pose, info = estimate_pose(x, X, None, None, {"model": "PINHOLE", "width": 640, "height": 480,
+                                                  "params": [500, 500, 320, 240]})
+    assert not info["success"]
+    assert "degenerate" in info["reason"]
+    assert info["inliers_points"].shape == (50,) and not info["inliers_points"].any()
+    assert isinstance(pose, Pose)
+
+
+def test_too_few_correspondences():
+    q = make_synthetic_query(np.random.default_rng(7), num_points=3, num_lines=2, outlier_ratio=0.0)
+    _, info = estimate_pose(q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera)
+    assert not info["success"] and "too few" in info["reason"]
+    # Points only, but only line solvers enabled.
+    q = make_synthetic_query(np.random.default_rng(7), num_points=50, num_lines=0, outlier_ratio=0.0)
+    _, info = estimate_pose(q.points2D, q.points3D, EMPTY2, EMPTY3, q.camera, {"solvers": ["p3l"]})
+    assert not info["success"] and "too few" in info["reason"]
+
+
+def test_invalid_inputs_raise_clear_errors():
+    q = make_synthetic_query(np.random.default_rng(8), num_points=20, num_lines=5)
+    with pytest.raises(ValueError, match="unsupported camera model"):
+        estimate_pose(q.points2D, q.points3D, q.lines2D, q.lines3D, {"model": "FOV", "params": [1, 2, 3, 4, 5]})
+    with pytest.raises(ValueError, match="differ in length"):
+        estimate_pose(q.points2D[:-1], q.points3D, q.lines2D, q.lines3D, q.camera)
+    with pytest.raises(ValueError, match="unknown solvers"):
+        estimate_pose(q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera, {"solvers": ["p4p"]})
+    with pytest.raises(ValueError, match="unknown hybrid RANSAC options"):
+        estimate_pose(q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera, {"treshold": 3})
+
+
+def test_non_finite_correspondences_are_ignored():
+    q = make_synthetic_query(np.random.default_rng(9), num_points=200, num_lines=40, outlier_ratio=0.2)
+    q.points3D[:5] = np.nan
+    q.lines2D[:3, 1] = q.lines2D[:3, 0]  # zero-length segments
+    pose, info = estimate_pose(q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera)
+    assert info["success"]
+    assert not info["inliers_points"][:5].any() and not info["inliers_lines"][:3].any()
+    assert _errors(pose, q)[0] < 0.5
+
+
+def test_distorted_camera_via_undistortion():
+    cam = {"model": "OPENCV", "width": 640, "height": 480,
+           "params": [500.0, 510.0, 320.5, 240.5, -0.2, 0.05, 1e-3, -5e-4]}
+    intr, dist = parse_camera(cam)
+    rng = np.random.default_rng(10)
+    xn = rng.uniform(-0.6, 0.6, (100, 2))
+    # Forward distortion of the normalised points, then pixels; normalize_pixels must invert it.
+    k1, k2, p1, p2 = dist
+    u, v = xn.T
+    r2 = u * u + v * v
+    radial = 1 + k1 * r2 + k2 * r2 * r2
+    ud = u * radial + 2 * p1 * u * v + p2 * (r2 + 2 * u * u)
+    vd = v * radial + p1 * (r2 + 2 * v * v) + 2 * p2 * u * v
+    pix = np.stack([ud * intr[0] + intr[2], vd * intr[1] + intr[3]], axis=1)
+    np.testing.assert_allclose(normalize_pixels(pix, intr, dist), xn, atol=1e-9)
+
+    # A pose from distorted observations of a synthetic pinhole scene.
+    q = make_synthetic_query(np.random.default_rng(11), num_points=300, num_lines=0, outlier_ratio=0.3,
+                             camera={"model": "PINHOLE", "width": 640, "height": 480,
+                                     "params": [500.0, 510.0, 320.5, 240.5]})
+    xq = normalize_pixels(q.points2D, (500.0, 510.0, 320.5, 240.5))
+    u, v = xq.T
+    r2 = u * u + v * v
+    radial = 1 + k1 * r2 + k2 * r2 * r2
+    ud = u * radial + 2 * p1 * u * v + p2 * (r2 + 2 * u * u)
+    vd = v * radial + p1 * (r2 + 2 * v * v) + 2 * p2 * u * v
+    pix = np.stack([ud * 500.0 + 320.5, vd * 510.0 + 240.5], axis=1)
+    pose, info = estimate_pose(pix, q.points3D, None, None, cam)
+    assert info["success"] and _errors(pose, q)[0] < 0.5
+    _assert_masks_match(info["inliers_points"], q.inlier_points)
+
+
+def _line_inputs(rng, R, t, num):
+    """Noise-free calibrated line observations of random 3D segments in front of (R, t)."""
+    A = np.c_[rng.uniform(-1.5, 1.5, (num, 2)), rng.uniform(4, 6, num)]
+    B = A + rng.normal(size=(num, 3))
+    seg2d = np.stack([A[:, :2] / A[:, 2:], B[:, :2] / B[:, 2:]], axis=1)
+    Lw = (np.stack([A, B], axis=1) - t) @ R  # camera -> world
+    X, V = point_direction_from_endpoints(Lw)
+    return SolverInputs(np.zeros((0, 3)), np.zeros((0, 3)), homogeneous_lines_from_normalized(seg2d), Lw, X, V)
+
+
+def test_line_solver_cheirality_rejects_solutions_behind_camera():
+    """poselib.p3ll returns poses that put a sampled line behind the camera; ours drops them."""
+    R, t = np.eye(3), np.zeros(3)
+    rng = np.random.default_rng(12)
+    found_behind = 0
+    for _ in range(50):
+        inputs = _line_inputs(rng, R, t, 3)
+        idx = np.arange(3)
+        raw_R, raw_t = poses_to_arrays(poselib.p3ll(inputs.lines2d_h, inputs.line_X, inputs.line_V))
+        raw_ok = cheirality_mask(raw_R, raw_t, None, inputs.lines3d)
+        found_behind += int((~raw_ok).sum())
+        Rs, ts = solve_minimal("p3l", inputs, np.zeros(0, dtype=int), idx)
+        assert len(Rs) == raw_ok.sum()
+        for Ri, ti in zip(Rs, ts):
+            depths = (inputs.lines3d @ Ri.T + ti)[..., 2]
+            assert (depths > 0).all()
+        # The true pose survives the filter.
+        assert any(np.abs(Ri - R).max() < 1e-6 and np.abs(ti - t).max() < 1e-6 for Ri, ti in zip(Rs, ts))
+    assert found_behind > 0, "test needs at least one raw solution behind the camera"
+
+
+def test_cheirality_mask_points_and_degenerate_viewing_plane():
+    R = np.stack([np.eye(3), np.diag([1.0, -1.0, -1.0])])  # the second looks backwards
+    t = np.zeros((2, 3))
+    X = np.array([[0.1, 0.2, 5.0], [-0.3, 0.1, 4.0]])
+    np.testing.assert_array_equal(cheirality_mask(R, t, X, None), [True, False])
+    # A 3D line through the camera centre has no viewing plane.
+    through_centre = np.array([[[0.0, 0.0, 2.0], [0.0, 0.0, 6.0]]])
+    np.testing.assert_array_equal(cheirality_mask(R[:1], t[:1], None, through_centre), [False])
+    ordinary = np.array([[[0.0, 0.0, 2.0], [1.0, 0.0, 6.0]]])
+    np.testing.assert_array_equal(cheirality_mask(R[:1], t[:1], None, ordinary), [True])
+
+
+def test_point_solver_bearings_round_trip():
+    rng = np.random.default_rng(13)
+    Xc = np.c_[rng.uniform(-1, 1, (3, 2)), rng.uniform(4, 6, 3)]
+    b = bearings_from_normalized(Xc[:, :2] / Xc[:, 2:])
+    np.testing.assert_allclose(np.linalg.norm(b, axis=1), 1.0)
+    inputs = SolverInputs(b, Xc, np.zeros((0, 3)), np.zeros((0, 2, 3)), np.zeros((0, 3)), np.zeros((0, 3)))
+    Rs, ts = solve_minimal("p3p", inputs, np.arange(3), np.zeros(0, dtype=int))
+    assert any(np.abs(Ri - np.eye(3)).max() < 1e-8 and np.abs(ti).max() < 1e-8 for Ri, ti in zip(Rs, ts))
