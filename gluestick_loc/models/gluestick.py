@@ -30,6 +30,7 @@ import pickle
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -128,9 +129,14 @@ def check_state_dict(model: nn.Module, state: dict[str, Any], source: str = "sta
         if items:
             more = f" (+{len(items) - 10} more)" if len(items) > 10 else ""
             lines.append(f"  {len(items)} {title}: {', '.join(items[:10])}{more}")
+    hint = ""
+    if isinstance(state.get("final_proj.weight"), Tensor):
+        n_layers = len({k.split(".")[2] for k in state if k.startswith("gnn.layers.")})
+        hint = (f" The checkpoint looks like descriptor_dim={state['final_proj.weight'].shape[0]} "
+                f"with {n_layers} GNN layers.")
     lines.append(
         "  Is the config right for these weights (descriptor_dim, input_dim, keypoint_encoder, "
-        "GNN_layers)? Is this a GlueStick matcher checkpoint at all?"
+        "GNN_layers)? Is this a GlueStick matcher checkpoint at all?" + hint
     )
     raise ValueError("\n".join(lines))
 
@@ -624,3 +630,98 @@ def merge_conf(defaults: dict[str, Any], conf: Any) -> dict[str, Any]:
             raise ValueError(f"Unknown GlueStick conf key {k!r}; known keys: {sorted(out)}")
         out[k] = merge_conf(out[k], v) if isinstance(out[k], dict) and v is not None else copy.deepcopy(v)
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Matcher protocol wrapper (numpy FeatureDict in, MatchDict out)
+# --------------------------------------------------------------------------------------------
+class GlueStickMatcher:
+    """``GlueStickMatcher(conf)(feats0, feats1) -> MatchDict`` for one image pair (batch 1).
+
+    conf: every GlueStick key plus ``device`` ('cpu' | 'cuda' | 'auto') and
+    ``allow_random_weights`` (False: ``weights: None`` means "find the released checkpoint"
+    via ``gluestick_loc.weights``; True: keep the random init, for tests and training).
+
+    FeatureDict fields used: keypoints (N,2), scores (N,), descriptors (D,N), image_size (W,H),
+    lines (L,2,2), line_scores (L,), lines_junc_idx (L,2) (the line fields may be absent: no lines).
+    Returns matches0/1, matching_scores0/1, line_matches0/1, line_matching_scores0/1 and
+    raw_line_scores (L0, L1). Unlike the network's early return, line_matching_scores1 always
+    has one entry per image-1 line.
+    """
+
+    default_conf: dict[str, Any] = {**DEFAULT_CONF, "device": "auto", "allow_random_weights": False}
+
+    def __init__(self, conf: dict[str, Any] | None = None):
+        conf = merge_conf(self.default_conf, conf)
+        device = conf.pop("device")
+        allow_random = conf.pop("allow_random_weights")
+        if conf["weights"] is None and not allow_random:
+            from gluestick_loc.weights import resolve_weights  # lazy: optional module
+
+            conf["weights"] = str(resolve_weights("gluestick_md", None))
+        if device == "auto":
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        self.conf = {**conf, "device": device, "allow_random_weights": allow_random}
+        self.device = torch.device(device)
+        self.model = GlueStick(conf).eval().to(self.device)
+
+    def _to_batch(self, feats: dict[str, Any], i: int) -> dict[str, Tensor]:
+        for key in ("keypoints", "scores", "descriptors", "image_size"):
+            if key not in feats:
+                raise KeyError(f"FeatureDict of image {i} lacks {key!r}")
+        kpts = np.asarray(feats["keypoints"], np.float32).reshape(-1, 2)
+        n = len(kpts)
+        desc = np.asarray(feats["descriptors"], np.float32)
+        dim = self.model.conf["input_dim"]
+        if desc.shape != (dim, n):
+            raise ValueError(f"FeatureDict of image {i}: descriptors must be (D={dim}, N={n}), got {desc.shape}")
+        lines = np.asarray(feats.get("lines", np.zeros((0, 2, 2))), np.float32).reshape(-1, 2, 2)
+        n_lines = len(lines)
+        junc = np.asarray(feats.get("lines_junc_idx", np.zeros((0, 2))), np.int64).reshape(-1, 2)
+        line_scores = np.asarray(feats.get("line_scores", np.zeros(0)), np.float32).reshape(-1)
+        if len(junc) != n_lines or len(line_scores) != n_lines:
+            raise ValueError(f"FeatureDict of image {i}: lines {lines.shape}, lines_junc_idx "
+                             f"{junc.shape} and line_scores {line_scores.shape} disagree")
+        if n_lines and (junc.min() < 0 or junc.max() >= min(n, 2 * n_lines)):
+            raise ValueError(f"FeatureDict of image {i}: lines_junc_idx must index the first "
+                             f"min(N, 2L) = {min(n, 2 * n_lines)} nodes (junctions first)")
+        size = np.asarray(feats["image_size"], np.float32).reshape(2)
+
+        def t(a):
+            return torch.from_numpy(np.ascontiguousarray(a))[None].to(self.device)
+
+        return {
+            f"keypoints{i}": t(kpts),
+            f"keypoint_scores{i}": t(np.asarray(feats["scores"], np.float32).reshape(n)),
+            f"descriptors{i}": t(desc),
+            f"lines{i}": t(lines),
+            f"lines_junc_idx{i}": t(junc),
+            f"line_scores{i}": t(line_scores),
+            f"image_size{i}": t(size),  # (W, H): a tensor is read as a size
+        }
+
+    def __call__(self, feats0: dict[str, Any], feats1: dict[str, Any]) -> dict[str, Any]:
+        data = {**self._to_batch(feats0, 0), **self._to_batch(feats1, 1)}
+        with torch.inference_mode():
+            pred = self.model(data)
+        n_lines0, n_lines1 = data["lines0"].shape[1], data["lines1"].shape[1]
+
+        def np_(key, dtype):
+            return pred[key][0].cpu().numpy().astype(dtype)
+
+        out = {
+            "matches0": np_("matches0", "int64"),
+            "matches1": np_("matches1", "int64"),
+            "matching_scores0": np_("match_scores0", "float32"),
+            "matching_scores1": np_("match_scores1", "float32"),
+            "line_matches0": np_("line_matches0", "int64"),
+            "line_matches1": np_("line_matches1", "int64"),
+            "line_matching_scores0": np_("line_match_scores0", "float32"),
+            "line_matching_scores1": np_("line_match_scores1", "float32"),
+        }
+        if "raw_line_scores" in pred:
+            out["raw_line_scores"] = np_("raw_line_scores", "float32")
+        else:  # early return (an image without nodes): no lines can match
+            out["raw_line_scores"] = np.zeros((n_lines0, n_lines1), np.float32)
+            out["line_matching_scores1"] = np.zeros(n_lines1, np.float32)
+        return out

@@ -1,0 +1,287 @@
+"""GlueStick matcher against the reference's golden outputs (tests/data/gluestick_small*.pt)."""
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from gluestick_loc.benchmark_matcher import random_pair, time_matcher
+from gluestick_loc.models.gluestick import (
+    GlueStick,
+    GlueStickMatcher,
+    load_checkpoint,
+    normalize_keypoints,
+)
+
+DATA = Path(__file__).parent / "data"
+CKPT = DATA / "gluestick_small.pt"
+IO = torch.load(DATA / "gluestick_small_io.pt")
+CASES = IO["cases"]
+SMALL_CONF = IO["conf"]  # the reference's full resolved conf, weights None
+
+
+def tolerance(key: str) -> dict:
+    if "scores" in key and "raw" not in key:
+        return {"atol": 1e-5, "rtol": 0.0}
+    return {"atol": 1e-4, "rtol": 1e-4}
+
+
+def assert_matches_golden(out: dict, expected: dict) -> None:
+    assert set(out) == set(expected)
+    for key, ref in expected.items():
+        got = out[key]
+        assert got.shape == ref.shape and got.dtype == ref.dtype, key
+        if ref.dtype == torch.int64:
+            assert torch.equal(got, ref), key
+        else:
+            torch.testing.assert_close(got, ref, **tolerance(key), msg=key)
+
+
+@pytest.fixture(scope="module")
+def small_model() -> GlueStick:
+    return GlueStick({**SMALL_CONF, "weights": str(CKPT)}).eval()
+
+
+# "fused": the inference path (both images concatenated, folded weights);
+# "plain": the module-by-module path used with gradients / in training.
+PATHS = {"fused": torch.inference_mode, "plain": torch.enable_grad}
+
+
+@pytest.mark.parametrize("path", PATHS)
+@pytest.mark.parametrize("case", list(CASES))
+def test_golden_outputs(small_model, case, path):
+    with PATHS[path]():
+        out = small_model(CASES[case]["inputs"])
+    assert_matches_golden({k: v.detach() for k, v in out.items()}, CASES[case]["outputs"])
+
+
+def test_edge_case_shapes(small_model):
+    with torch.inference_mode():
+        out = small_model(CASES["no_keypoints1"]["inputs"])
+    assert "raw_line_scores" not in out
+    assert out["log_assignment"].shape == (1, 30, 0)  # no dustbins
+    assert out["line_match_scores1"].shape == (1, 0)  # reference quirk: [B, N1]
+    with torch.inference_mode():
+        out = small_model(CASES["no_lines1"]["inputs"])
+    assert out["line_log_assignment"].shape == (1, 7, 0)
+    assert (out["line_matches0"] == -1).all()
+
+
+@pytest.mark.parametrize("case", ["ordinary", "batch2"])
+def test_intermediates(small_model, case):
+    inp, ref = CASES[case]["inputs"], CASES[case]["intermediates"]
+    m = small_model
+    tol = {"atol": 1e-4, "rtol": 1e-4}
+    kp, ln, enc = {}, {}, {}
+    with torch.no_grad():
+        for i in range(2):
+            size = inp[f"image_size{i}"]
+            kp[i] = normalize_keypoints(inp[f"keypoints{i}"], size)
+            b, n_lines = inp[f"lines{i}"].shape[:2]
+            ln[i] = normalize_keypoints(inp[f"lines{i}"].flatten(1, 2), size).reshape(b, n_lines, 2, 2)
+            torch.testing.assert_close(m.kenc(kp[i], inp[f"keypoint_scores{i}"]), ref[f"kenc{i}"], **tol)
+            enc[i] = m.lenc(ln[i], inp[f"line_scores{i}"])
+            torch.testing.assert_close(enc[i], ref[f"lenc{i}"], **tol)
+        junc = [inp[f"lines_junc_idx{i}"].flatten(1) for i in range(2)]
+        desc = [inp[f"descriptors{i}"] + ref[f"kenc{i}"] for i in range(2)]
+        out0, out1 = m.gnn(desc[0], desc[1], enc[0], enc[1], junc[0], junc[1])
+        torch.testing.assert_close(out0, ref["gnn_out0"], **tol)
+        torch.testing.assert_close(out1, ref["gnn_out1"], **tol)
+        torch.testing.assert_close(m.final_proj(out0), ref["final_proj0"], **tol)
+        # the fused GNN on the concatenated nodes gives the same descriptors
+        x = torch.cat(desc, 2).transpose(1, 2).contiguous()
+        lenc = torch.cat([enc[0], enc[1]], 2).transpose(1, 2)
+        fused = m._gnn_fused(x, desc[0].shape[2], lenc, junc[0], junc[1]).transpose(1, 2)
+        torch.testing.assert_close(fused, torch.cat([ref["gnn_out0"], ref["gnn_out1"]], 2), **tol)
+
+
+def test_endpoint_score_tiling_quirk(small_model):
+    """Endpoint k gets the score of line k mod L (tiled), not of line k // 2."""
+    lines = torch.rand(1, 3, 2, 2) - 0.5
+    scores = torch.tensor([[0.1, 0.5, 0.9]])
+    from gluestick_loc.models.gluestick import endpoint_inputs
+
+    inputs = endpoint_inputs(lines, scores)  # [1, 5, 6]
+    assert torch.equal(inputs[0, 4], torch.tensor([0.1, 0.5, 0.9, 0.1, 0.5, 0.9]))
+    assert torch.allclose(inputs[0, 2:4, 0], lines[0, 0, 1] - lines[0, 0, 0])
+    assert torch.allclose(inputs[0, 2:4, 1], lines[0, 0, 0] - lines[0, 0, 1])
+
+
+# ------------------------------------------------------------------------------------------
+# Checkpoints
+# ------------------------------------------------------------------------------------------
+def official_state() -> dict:
+    return {k[len("matcher."):]: v for k, v in torch.load(CKPT)["model"].items()}
+
+
+def run_ordinary(model: GlueStick) -> dict:
+    with torch.inference_mode():
+        return model(CASES["ordinary"]["inputs"])
+
+
+@pytest.mark.parametrize("layout", ["raw", "dataparallel"])
+def test_checkpoint_layouts(tmp_path, layout):
+    state = official_state()
+    if layout == "raw":  # a plain state dict
+        obj = state
+    else:  # training checkpoint with DataParallel prefixes and unrelated entries
+        obj = {
+            "model": {**{f"module.matcher.{k}": v for k, v in state.items()},
+                      "extractor.conv1.weight": torch.zeros(3)},
+            "epoch": 7,
+        }
+    path = tmp_path / f"{layout}.tar"
+    torch.save(obj, path)
+    loaded = load_checkpoint(path)
+    assert set(loaded) == set(state)
+    model = GlueStick({**SMALL_CONF, "weights": str(path)})
+    assert_matches_golden(run_ordinary(model), CASES["ordinary"]["outputs"])
+
+
+def test_checkpoint_with_objects_needs_explicit_flag(tmp_path):
+    path = tmp_path / "with_conf.tar"
+    torch.save({"model": torch.load(CKPT)["model"], "conf": argparse.Namespace(lr=1e-4)}, path)
+    with pytest.raises(ValueError, match="allow_pickle"):
+        load_checkpoint(path)
+    with pytest.raises(ValueError, match="weights_only"):
+        GlueStick({**SMALL_CONF, "weights": str(path)})
+    model = GlueStick({**SMALL_CONF, "weights": str(path), "allow_pickle": True})
+    assert_matches_golden(run_ordinary(model), CASES["ordinary"]["outputs"])
+
+
+def test_wrong_checkpoint_gives_clear_error(tmp_path):
+    # the small checkpoint into the default (256-d) model: shape mismatches and missing layers
+    with pytest.raises(ValueError) as err:
+        GlueStick({"weights": str(CKPT)})
+    msg = str(err.value)
+    assert CKPT.name in msg and "descriptor_dim" in msg
+    assert "missing keys" in msg and "kenc.encoder.7.weight" in msg
+    assert "looks like descriptor_dim=64 with 4 GNN layers" in msg
+    assert "shape mismatches" in msg and "kenc.encoder.0.weight: checkpoint (16, 3, 1) vs model (32, 3, 1)" in msg
+    # a SuperPoint state dict is no matcher checkpoint at all
+    with pytest.raises(ValueError) as err:
+        GlueStick({**SMALL_CONF, "weights": str(DATA / "superpoint_golden.pt")})
+    msg = str(err.value)
+    assert "superpoint_golden.pt" in msg and "unexpected keys" in msg and "missing keys" in msg
+    with pytest.raises(FileNotFoundError, match="nope.tar"):
+        GlueStick({**SMALL_CONF, "weights": str(tmp_path / "nope.tar")})
+
+
+def test_default_state_dict_matches_manifest():
+    expected = {}
+    section7 = False
+    for line in (DATA / "MANIFEST-gluestick.txt").read_text().splitlines():
+        if line.startswith("# 7."):
+            section7 = True
+        if section7 and line and not line.startswith("#"):
+            key, shape = line.split("\t")
+            expected[key] = tuple(int(s) for s in shape.strip("[]").split(",") if s.strip())
+    assert len(expected) == 453
+    model = GlueStick()
+    got = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    assert got == expected
+    assert list(got) == list(expected)  # registration order too
+    assert sum(p.numel() for p in model.parameters()) == 16_934_210
+    assert GlueStick({"input_dim": 128}).input_proj.weight.shape == (256, 128, 1)
+
+
+def test_unknown_conf_key():
+    with pytest.raises(ValueError, match="descriptor_dims"):
+        GlueStick({"descriptor_dims": 128})
+
+
+def test_fused_path_equals_plain_path_full_model():
+    torch.manual_seed(0)
+    model = GlueStick().eval()
+    with torch.no_grad():  # sharper similarities, as for the golden weights, so that matches pass 0.2
+        model.final_proj.weight.mul_(6)
+        model.final_line_proj.weight.mul_(6)
+    data = random_pair(300, 60)
+    # image 1 = a copy of image 0, so that even random weights give matches
+    for key in ("keypoints", "keypoint_scores", "descriptors", "lines", "lines_junc_idx", "line_scores"):
+        data[f"{key}1"] = data[f"{key}0"].clone()
+    with torch.inference_mode():
+        fused = model(data)
+    with torch.enable_grad():  # no parameter needs grad: the plain path without a graph
+        for p in model.parameters():
+            p.requires_grad_(False)
+        plain = model(data)
+    for key, ref in plain.items():
+        if ref.dtype == torch.int64:
+            assert torch.equal(fused[key], ref), key
+        else:
+            torch.testing.assert_close(fused[key], ref, **tolerance(key), msg=key)
+    assert (plain["matches0"] >= 0).sum() > 0 and (plain["line_matches0"] >= 0).sum() > 0
+
+
+# ------------------------------------------------------------------------------------------
+# Numpy Matcher wrapper
+# ------------------------------------------------------------------------------------------
+def feature_dict(inputs: dict, i: int) -> dict:
+    return {
+        "keypoints": inputs[f"keypoints{i}"][0].numpy(),
+        "scores": inputs[f"keypoint_scores{i}"][0].numpy(),
+        "descriptors": inputs[f"descriptors{i}"][0].numpy(),
+        "image_size": inputs[f"image_size{i}"][0].numpy(),
+        "lines": inputs[f"lines{i}"][0].numpy(),
+        "line_scores": inputs[f"line_scores{i}"][0].numpy(),
+        "lines_junc_idx": inputs[f"lines_junc_idx{i}"][0].numpy(),
+    }
+
+
+@pytest.fixture(scope="module")
+def matcher() -> GlueStickMatcher:
+    return GlueStickMatcher({**SMALL_CONF, "weights": str(CKPT), "device": "cpu"})
+
+
+def test_matcher_wrapper(matcher):
+    inputs, ref = CASES["ordinary"]["inputs"], CASES["ordinary"]["outputs"]
+    out = matcher(feature_dict(inputs, 0), feature_dict(inputs, 1))
+    pairs = {"matches0": "matches0", "matches1": "matches1", "matching_scores0": "match_scores0",
+             "matching_scores1": "match_scores1", "line_matches0": "line_matches0",
+             "line_matches1": "line_matches1", "line_matching_scores0": "line_match_scores0",
+             "line_matching_scores1": "line_match_scores1", "raw_line_scores": "raw_line_scores"}
+    assert set(out) == set(pairs)
+    for ours, theirs in pairs.items():
+        exp = ref[theirs][0].numpy()
+        assert out[ours].dtype == exp.dtype and out[ours].shape == exp.shape, ours
+        if exp.dtype == np.int64:
+            np.testing.assert_array_equal(out[ours], exp, err_msg=ours)
+        else:
+            np.testing.assert_allclose(out[ours], exp, **tolerance(theirs), err_msg=ours)
+    assert (out["matches0"] >= 0).sum() == 9 and (out["line_matches0"] >= 0).sum() == 6
+
+
+def test_matcher_wrapper_edge_cases(matcher):
+    inputs = CASES["no_keypoints1"]["inputs"]
+    f0, f1 = feature_dict(inputs, 0), feature_dict(inputs, 1)
+    out = matcher(f0, f1)
+    assert out["line_matching_scores1"].shape == (0,) and out["raw_line_scores"].shape == (7, 0)
+    assert (out["matches0"] == -1).all() and (out["line_matches0"] == -1).all()
+    # point-only features (no line fields): lines are simply absent
+    point_only = {k: f0[k] for k in ("keypoints", "scores", "descriptors", "image_size")}
+    out = matcher(point_only, f0)
+    assert out["line_matches0"].shape == (0,) and out["line_matches1"].shape == (7,)
+    with pytest.raises(ValueError, match="descriptors must be"):
+        matcher({**f0, "descriptors": f0["descriptors"].T}, f0)
+    with pytest.raises(ValueError, match="lines_junc_idx"):
+        matcher({**f0, "lines_junc_idx": f0["lines_junc_idx"] + 100}, f0)
+
+
+def test_matcher_without_weights(tmp_path, monkeypatch):
+    from gluestick_loc.weights import MissingWeightsError
+
+    monkeypatch.setenv("GLUESTICK_LOC_WEIGHTS", str(tmp_path))
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    with pytest.raises(MissingWeightsError):
+        GlueStickMatcher({**SMALL_CONF, "device": "cpu"})
+    m = GlueStickMatcher({**SMALL_CONF, "device": "cpu", "allow_random_weights": True})
+    assert m.conf["weights"] is None
+
+
+def test_time_matcher_smoke():
+    r = time_matcher(64, 16, repeats=2)
+    assert r["median_ms"] > 0 and len(r["times_ms"]) == 2
+    assert r["peak_mem_mb"] is None or r["peak_mem_mb"] > 0
