@@ -13,6 +13,8 @@ from __future__ import annotations
 import os
 from typing import Any, Mapping
 
+import cv2
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -36,28 +38,55 @@ _ENCODER = [("conv1a", 1, 64), ("conv1b", 64, 64), ("conv2a", 64, 64), ("conv2b"
             ("conv3a", 64, 128), ("conv3b", 128, 128), ("conv4a", 128, 128), ("conv4b", 128, 128)]
 
 
+def _max_pool_torch(x: torch.Tensor, radius: int) -> torch.Tensor:
+    # max_pool2d pads with -inf, so the padding never wins.
+    return F.max_pool2d(x, kernel_size=2 * radius + 1, stride=1, padding=radius)
+
+
+def _simple_nms_torch(scores: torch.Tensor, radius: int) -> torch.Tensor:
+    zeros = torch.zeros_like(scores)
+    max_mask = scores == _max_pool_torch(scores, radius)
+    for _ in range(2):
+        supp_mask = _max_pool_torch(max_mask.float(), radius) > 0
+        supp_scores = torch.where(supp_mask, zeros, scores)
+        new_max_mask = supp_scores == _max_pool_torch(supp_scores, radius)
+        max_mask = max_mask | (new_max_mask & ~supp_mask)
+    return torch.where(max_mask, scores, zeros)
+
+
+def _simple_nms_opencv(scores: np.ndarray, radius: int) -> np.ndarray:
+    # Same algorithm with cv2.dilate as the (exact) max filter: ~50x faster than
+    # max_pool2d on CPU. The -inf constant border plays the role of the pooling padding.
+    kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+
+    def max_filter(x: np.ndarray) -> np.ndarray:
+        return cv2.dilate(x, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=-np.inf)
+
+    max_mask = scores == max_filter(scores)
+    for _ in range(2):
+        supp_mask = cv2.dilate(max_mask.view(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT,
+                               borderValue=0) > 0
+        supp_scores = np.where(supp_mask, np.float32(0), scores)
+        new_max_mask = supp_scores == max_filter(supp_scores)
+        max_mask |= new_max_mask & ~supp_mask
+    return np.where(max_mask, scores, np.float32(0))
+
+
 def simple_nms(scores: torch.Tensor, radius: int) -> torch.Tensor:
     """Non-maximum suppression on a dense score map [B, H, W] (values >= 0).
 
-    A pixel survives if it is the maximum of its (2r+1)^2 window; two extra rounds
-    recover maxima that were only dominated by suppressed pixels. Ties are all kept.
-    Returns the scores with suppressed pixels set to 0.
+    A pixel survives if it equals the maximum of its (2r+1)^2 window; then twice: pixels
+    within r of a survivor are suppressed, and maxima of the remaining scores that are
+    not suppressed are added. Equal neighbouring maxima are all kept (no tie breaking).
+    Returns the scores with non-surviving pixels set to 0. CPU float32 maps go through
+    OpenCV (bit-identical result), other devices through torch max_pool2d.
     """
     if radius < 0:
         raise ValueError(f"nms_radius must be >= 0, got {radius}")
-
-    def max_pool(x: torch.Tensor) -> torch.Tensor:
-        # max_pool2d pads with -inf, so the padding never wins.
-        return F.max_pool2d(x, kernel_size=2 * radius + 1, stride=1, padding=radius)
-
-    zeros = torch.zeros_like(scores)
-    max_mask = scores == max_pool(scores)
-    for _ in range(2):
-        supp_mask = max_pool(max_mask.float()) > 0
-        supp_scores = torch.where(supp_mask, zeros, scores)
-        new_max_mask = supp_scores == max_pool(supp_scores)
-        max_mask = max_mask | (new_max_mask & ~supp_mask)
-    return torch.where(max_mask, scores, zeros)
+    if scores.device.type == "cpu" and scores.dtype == torch.float32 and scores.ndim == 3:
+        out = [_simple_nms_opencv(np.ascontiguousarray(s.detach().numpy()), radius) for s in scores]
+        return torch.from_numpy(np.stack(out)) if out else scores.clone()
+    return _simple_nms_torch(scores, radius)
 
 
 def sample_descriptors(keypoints: torch.Tensor, descriptors: torch.Tensor, s: int = 8) -> torch.Tensor:
@@ -128,6 +157,9 @@ class SuperPoint(nn.Module):
         if self.conf["has_descriptor"]:
             self.convDa = nn.Conv2d(c4, c5, kernel_size=3, stride=1, padding=1)
             self.convDb = nn.Conv2d(c5, self.conf["descriptor_dim"], kernel_size=1, stride=1, padding=0)
+        # channels_last halves the CPU time of the full-resolution convolutions (oneDNN);
+        # load_state_dict copies into these tensors and keeps their layout.
+        self.to(memory_format=torch.channels_last)
         if weights is not None:
             self.load_weights(weights)
         self.eval()
@@ -155,7 +187,7 @@ class SuperPoint(nn.Module):
 
     def encode(self, image: torch.Tensor) -> torch.Tensor:
         """Shared VGG-style encoder: [B, 1, H, W] -> [B, 128, H//8, W//8]."""
-        x = image
+        x = image.contiguous(memory_format=torch.channels_last)
         for i, (name, _, _) in enumerate(_ENCODER):
             x = self.relu(getattr(self, name)(x))
             if i in (1, 3, 5):

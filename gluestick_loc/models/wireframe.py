@@ -192,9 +192,10 @@ class SuperPointWireframe:
           force_num_keypoints, weights}; max_n_lines, min_length, merge_radius,
       removal_radius (None: sp.nms_radius, as the reference), lsd_scales, resize_max,
       device, seed (force_num_keypoints filling), allow_random_weights.
-    Weights: sp.weights (or the top-level alias ``weights``) else the cache lookup of
-    resolve_weights("superpoint_v1"); allow_random_weights keeps a random init when none
-    are found (benchmarks only).
+    Weights: sp.weights (or the top-level alias ``weights``) else the lookup of
+    resolve_weights("superpoint_v1") (MissingWeightsError when absent). With
+    allow_random_weights and no explicit path, no lookup is made and the network keeps a
+    random init seeded by ``seed`` (benchmarks and tests only).
     """
 
     default_conf: dict[str, Any] = {
@@ -221,9 +222,26 @@ class SuperPointWireframe:
     def __init__(self, conf: Mapping[str, Any] | Any | None = None):
         self.conf = merge_conf(self.default_conf, conf)
         sp_conf = self.conf["sp"]
+        if sp_conf["weights"] is not None and self.conf["weights"] is not None \
+                and os.fspath(sp_conf["weights"]) != os.fspath(self.conf["weights"]):
+            raise ValueError(f"Conflicting SuperPoint weights: sp.weights={sp_conf['weights']!r}, "
+                             f"weights={self.conf['weights']!r}")
         weights = sp_conf["weights"] if sp_conf["weights"] is not None else self.conf["weights"]
         self.device = torch.device(self.conf["device"])
-        self.superpoint = SuperPoint({
+        # A seeded init keeps allow_random_weights runs (benchmarks) reproducible.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(self.conf["seed"]))
+            self.superpoint = self._build_superpoint(sp_conf)
+        if weights is None and self.conf["allow_random_weights"]:
+            self.weights_path = None
+        else:
+            self.weights_path = resolve_weights("superpoint_v1", None if weights is None else os.fspath(weights))
+            self.superpoint.load_weights(self.weights_path)
+        self.superpoint.to(self.device).eval()
+
+    @staticmethod
+    def _build_superpoint(sp_conf: Mapping[str, Any]) -> SuperPoint:
+        return SuperPoint({
             "nms_radius": sp_conf["nms_radius"],
             "detection_threshold": sp_conf["detection_threshold"],
             "max_num_keypoints": sp_conf["max_num_keypoints"],
@@ -231,12 +249,6 @@ class SuperPointWireframe:
             "force_num_keypoints": sp_conf["force_num_keypoints"],
             "return_all": True,
         })
-        if weights is None and self.conf["allow_random_weights"]:
-            self.weights_path = None
-        else:
-            self.weights_path = resolve_weights("superpoint_v1", None if weights is None else os.fspath(weights))
-            self.superpoint.load_weights(self.weights_path)
-        self.superpoint.to(self.device).eval()
 
     @torch.no_grad()
     def __call__(self, image: np.ndarray) -> dict[str, Any]:

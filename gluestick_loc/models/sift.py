@@ -1,0 +1,154 @@
+"""Weight-free front-end: OpenCV SIFT keypoints with RootSIFT descriptors + the LSD wireframe.
+
+Same wireframe as the SuperPoint front-end (LSD lines, endpoint merging, keypoints near
+endpoints removed, junction nodes first), with SIFT in place of SuperPoint:
+
+* keypoints: cv2.SIFT with ``enable_precise_upscale``. OpenCV's default upscaling of the
+  first octave shifts every keypoint by +0.25 px in both axes with respect to pixel
+  centres at integers; the precise mode maps upsampled index 2x to x, so the keypoints
+  are already in the hloc convention (pixel centres at integers; checked on synthetic
+  blobs at known sub-pixel positions, see tests/test_sift.py).
+* descriptors: RootSIFT (L1-normalise, element-wise sqrt), so every column has L2 norm 1.
+* junction descriptors: cv2 SIFT ``compute`` at the junction positions with upright
+  KeyPoints (angle 0) of a fixed size: ``junction_size`` px, or by default the median
+  size of the image's SIFT keypoints (12 px when there are none). Upright because a
+  junction has no detected orientation of its own and localisation imagery is mostly
+  upright; set ``upright: True`` to make the plain keypoints upright as well.
+* scores: SIFT responses for keypoints, the wireframe's mean normalised line scores for
+  junctions.
+
+Output ordering is deterministic: keypoints are sorted by (-response, x, y, size, angle),
+independent of OpenCV's threading.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import cv2
+import numpy as np
+
+from ..utils.io import resize_max as _resize_max
+from .lsd import DEFAULT_SCALES, detect_lsd_lines
+from .wireframe import build_wireframe, check_image, merge_conf, rescale_features
+
+DEFAULT_JUNCTION_SIZE = 12.0
+
+
+def root_sift(descriptors: np.ndarray, eps: float = 1e-12) -> np.ndarray:
+    """SIFT (N, 128) -> RootSIFT (128, N) float32 with unit L2 norm per column.
+
+    An all-zero SIFT descriptor (no gradient at all) becomes the constant unit vector,
+    so that every node has a valid unit descriptor.
+    """
+    desc = np.asarray(descriptors, dtype=np.float32).reshape(-1, 128)
+    l1 = np.abs(desc).sum(axis=1, keepdims=True)
+    root = np.sqrt(np.abs(desc) / np.maximum(l1, eps))
+    root[l1[:, 0] <= eps] = 1.0 / np.sqrt(128.0)
+    return np.ascontiguousarray(root.T, dtype=np.float32)
+
+
+def _keypoints_to_arrays(kps: tuple[cv2.KeyPoint, ...]) -> dict[str, np.ndarray]:
+    # OpenCV's Python API only exposes KeyPoint attributes one object at a time.
+    attrs = np.array([(k.response, k.size, k.angle) for k in kps], dtype=np.float32).reshape(-1, 3)
+    return {
+        "pt": np.asarray(cv2.KeyPoint.convert(kps), dtype=np.float32).reshape(-1, 2),
+        "response": attrs[:, 0], "size": attrs[:, 1], "angle": attrs[:, 2],
+    }
+
+
+def _upright_keypoints(points: np.ndarray, sizes: np.ndarray, octaves: list[int] | None = None
+                       ) -> list[cv2.KeyPoint]:
+    # Angle 0 exactly: cv2.KeyPoint.convert would set angle -1, which SIFT reads as a 1 degree rotation.
+    if octaves is None:
+        octaves = [0] * len(points)
+    return [cv2.KeyPoint(float(x), float(y), float(s), 0.0, 0.0, int(o))
+            for (x, y), s, o in zip(points, sizes, octaves)]
+
+
+class SIFTWireframe:
+    """RootSIFT + LSD wireframe front-end (no learned weights).
+
+    ``extractor(image_u8)`` with a grayscale uint8 (H, W) image returns the project
+    FeatureDict (descriptors (128, N)). Conf keys (defaults in ``default_conf``):
+      max_num_keypoints (keep the strongest by response; <= 0: no limit),
+      n_octave_layers, contrast_threshold, edge_threshold, sigma (cv2.SIFT_create),
+      upright, junction_size (None: median keypoint size), max_n_lines, min_length,
+      merge_radius, removal_radius, lsd_scales, resize_max.
+    """
+
+    default_conf: dict[str, Any] = {
+        "max_num_keypoints": 2048,
+        "n_octave_layers": 3,
+        "contrast_threshold": 0.04,
+        "edge_threshold": 10.0,
+        "sigma": 1.6,
+        "upright": False,
+        "junction_size": None,
+        "max_n_lines": 300,
+        "min_length": 15,
+        "merge_radius": 3,
+        "removal_radius": 4,
+        "lsd_scales": list(DEFAULT_SCALES),
+        "resize_max": None,
+    }
+
+    def __init__(self, conf: Mapping[str, Any] | Any | None = None):
+        self.conf = merge_conf(self.default_conf, conf)
+        c = self.conf
+        self.sift = cv2.SIFT_create(0, int(c["n_octave_layers"]), float(c["contrast_threshold"]),
+                                    float(c["edge_threshold"]), float(c["sigma"]), cv2.CV_32F, True)
+
+    def detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """SIFT on a uint8 (H, W) image.
+
+        Returns keypoints (N, 2) float32 (x, y) (pixel centres at integers), responses (N,)
+        float32, RootSIFT descriptors (128, N) float32 and keypoint sizes (N,) float32,
+        sorted by descending response and cut to max_num_keypoints.
+        """
+        kps = self.sift.detect(image, None)
+        if len(kps) == 0:
+            return (np.zeros((0, 2), np.float32), np.zeros((0,), np.float32),
+                    np.zeros((128, 0), np.float32), np.zeros((0,), np.float32))
+        arr = _keypoints_to_arrays(kps)
+        # Deterministic order whatever OpenCV's thread scheduling: strongest first.
+        order = np.lexsort((arr["angle"], arr["size"], arr["pt"][:, 1], arr["pt"][:, 0], -arr["response"]))
+        if self.conf["upright"]:
+            # Keypoints with several orientations would give identical upright descriptors.
+            key = np.stack([arr["pt"][order, 0], arr["pt"][order, 1], arr["size"][order]], axis=1)
+            _, first = np.unique(key, axis=0, return_index=True)
+            order = order[np.sort(first)]
+        k = int(self.conf["max_num_keypoints"])
+        if k > 0:
+            order = order[:k]
+        kps = [kps[i] for i in order]
+        if self.conf["upright"]:
+            kps = _upright_keypoints(arr["pt"][order], arr["size"][order], [kp.octave for kp in kps])
+        kps_out, desc = self.sift.compute(image, kps)
+        if len(kps_out) != len(kps):  # compute keeps every provided keypoint; guard anyway
+            raise RuntimeError(f"OpenCV SIFT returned {len(kps_out)} descriptors for {len(kps)} keypoints")
+        return arr["pt"][order], arr["response"][order], root_sift(desc), arr["size"][order]
+
+    def junction_descriptors(self, image: np.ndarray, junctions: np.ndarray, size: float) -> np.ndarray:
+        """Upright RootSIFT (128, J) at sub-pixel junctions (J, 2) (x, y), fixed keypoint size."""
+        kps = _upright_keypoints(junctions, np.full(len(junctions), size, np.float32))
+        kps_out, desc = self.sift.compute(image, kps)
+        if len(kps_out) != len(kps):
+            raise RuntimeError(f"OpenCV SIFT returned {len(kps_out)} descriptors for {len(kps)} junctions")
+        return root_sift(desc)
+
+    def __call__(self, image: np.ndarray) -> dict[str, Any]:
+        image = check_image(image)
+        h, w = image.shape
+        image_small, scale = _resize_max(image, self.conf["resize_max"])
+        kpts, scores, desc, sizes = self.detect(image_small)
+        size = self.conf["junction_size"]
+        if size is None:
+            size = float(np.median(sizes)) if len(sizes) else DEFAULT_JUNCTION_SIZE
+        lines, raw_scores = detect_lsd_lines(image_small, self.conf["max_n_lines"], self.conf["min_length"],
+                                             tuple(self.conf["lsd_scales"]))
+        feats = build_wireframe(
+            kpts, scores, desc, lines, raw_scores,
+            lambda junctions: self.junction_descriptors(image_small, junctions, size), (w, h),
+            removal_radius=self.conf["removal_radius"], merge_radius=self.conf["merge_radius"])
+        return rescale_features(feats, scale, (w, h))
