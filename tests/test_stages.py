@@ -1,0 +1,129 @@
+"""The extract and match stages: hloc layout, resume, and survival of SIGKILL."""
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from gluestick_loc import extract, match
+from gluestick_loc.config import load_config
+from gluestick_loc.utils.h5 import list_entries, names_to_pair
+
+ROOT = Path(__file__).resolve().parent.parent
+CONF = ["extractor.resize_max=320"]
+
+
+@pytest.fixture(scope="module")
+def images(tmp_path_factory, data_dir):
+    """The ten landmark photos, twice, in nested folders (names with '/')."""
+    root = tmp_path_factory.mktemp("images")
+    for sub in ("a", "b/c"):
+        (root / sub).mkdir(parents=True)
+        for p in sorted((data_dir / "sacre_coeur").glob("*.jpg")):
+            shutil.copy(p, root / sub / p.name)
+    return root
+
+
+@pytest.fixture(scope="module")
+def features(images, tmp_path_factory):
+    path = tmp_path_factory.mktemp("feats") / "features.h5"
+    extract.main(load_config("weightfree", CONF), images, path)
+    return path
+
+
+def all_pairs(names):
+    return [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+
+
+def read_all(path):
+    with h5py.File(path, "r") as h5:
+        return {n: {k: h5[n][k][()] for k in h5[n]} for n in list_entries(h5)}
+
+
+def test_features_file_follows_hloc_layout(features, images):
+    with h5py.File(features, "r") as h5:
+        names = sorted(list_entries(h5))
+        assert names == extract.list_images(images)
+        g = h5[names[0]]
+        n, L = len(g["keypoints"]), len(g["lines"])
+        assert g["keypoints"].dtype == np.float32 and g["lines"].dtype == np.float32
+        assert g["descriptors"].shape == (128, n)
+        assert g["lines_junc_idx"].shape == (L, 2) and g["orig_lines"].shape == (L, 2, 2)
+        w, h = g["image_size"][()]
+        assert max(w, h) > 320  # original size although extraction ran at 320 px
+        assert g["keypoints"][()].max(0)[0] > 320  # coordinates mapped back to the original
+
+
+def test_match_stage_writes_pairs_and_dedupes_over_order(features, tmp_path):
+    with h5py.File(features, "r") as h5:
+        names = sorted(list_entries(h5))
+    pairs = [(names[0], names[10]), (names[10], names[0]), (names[0], names[1])]
+    pairs_file = tmp_path / "pairs.txt"
+    pairs_file.write_text("\n".join(f"{a} {b}" for a, b in pairs) + "\n")
+    out = match.main(load_config("weightfree"), pairs_file, features, tmp_path / "matches.h5")
+    with h5py.File(out, "r") as h5:
+        assert sorted(list_entries(h5)) == sorted([names_to_pair(names[0], names[10]), names_to_pair(names[0], names[1])])
+        fwd = match.read_matches(h5, names[0], names[10])
+        rev = match.read_matches(h5, names[10], names[0])
+    # a photo and its copy: most nodes match themselves, in both directions
+    m = fwd["matches0"]
+    assert (m == np.arange(len(m))).mean() > 0.9
+    assert (rev["line_matches0"] >= 0).sum() > 0.5 * len(rev["line_matches0"])
+
+
+def test_match_stage_rejects_unknown_images(features, tmp_path):
+    pairs_file = tmp_path / "pairs.txt"
+    pairs_file.write_text("a/02928139_3448003521.jpg missing/image.jpg\n")
+    with pytest.raises(KeyError, match="missing/image.jpg"):
+        match.main(load_config("weightfree"), pairs_file, features, tmp_path / "m.h5")
+
+
+def _kill_when_part_written(cmd, out: Path, timeout=120):
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    parts = out.with_name(out.name + ".parts")
+    t0 = time.time()
+    while time.time() - t0 < timeout and proc.poll() is None:
+        if parts.is_dir() and any(parts.glob("part-*.h5")):
+            proc.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.02)
+    proc.wait()
+    return proc.returncode
+
+
+@pytest.mark.slow
+def test_extract_and_match_survive_sigkill(images, features, tmp_path):
+    out = tmp_path / "features.h5"
+    cmd = [sys.executable, "-m", "gluestick_loc.extract", "--images", str(images), "--export", str(out), *CONF]
+    assert _kill_when_part_written(cmd, out) == -signal.SIGKILL
+    assert not out.exists()  # nothing half-written at the final name
+    subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True)
+    assert not out.with_name(out.name + ".parts").exists()
+    clean, resumed = read_all(features), read_all(out)
+    assert sorted(resumed) == sorted(clean)
+    for name in clean:
+        for k in clean[name]:
+            np.testing.assert_array_equal(resumed[name][k], clean[name][k], err_msg=f"{name}/{k}")
+
+    names = sorted(clean)
+    pairs_file = tmp_path / "pairs.txt"
+    pairs_file.write_text("".join(f"{a} {b}\n" for a, b in all_pairs(names)[:60]))
+    mout = tmp_path / "matches.h5"
+    mcmd = [sys.executable, "-m", "gluestick_loc.match", "--pairs", str(pairs_file), "--features", str(out),
+            "--export", str(mout)]
+    assert _kill_when_part_written(mcmd, mout) == -signal.SIGKILL
+    subprocess.run(mcmd, cwd=ROOT, check=True, capture_output=True)
+    reference = match.main(load_config("weightfree"), pairs_file, out, tmp_path / "clean_matches.h5")
+    a, b = read_all(mout), read_all(reference)
+    assert sorted(a) == sorted(b) and len(a) == 60
+    for name in b:
+        for k in b[name]:
+            np.testing.assert_array_equal(a[name][k], b[name][k])
