@@ -1,0 +1,107 @@
+"""LSD line detection against the reference detect_lsd_lines (demo pair and synthetic image)."""
+
+import hashlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import pytlsd
+import torch
+
+from gluestick_loc.models.lsd import DEFAULT_SCALES, detect_lsd_lines, run_lsd_multiscale
+from gluestick_loc.utils.io import read_image
+
+DATA = Path(__file__).parent / "data"
+
+
+@pytest.fixture(scope="module")
+def demo_golden():
+    return torch.load(DATA / "lsd_demo_pair_golden.pt", weights_only=True)
+
+
+@pytest.fixture(scope="module")
+def wireframe_golden():
+    return torch.load(DATA / "wireframe_golden_io.pt", weights_only=True)
+
+
+@pytest.mark.parametrize("name", ["img1.jpg", "img2.jpg"])
+def test_demo_pair_matches_reference(demo_golden, name):
+    entry = demo_golden["images"][name]
+    image = read_image(DATA / "gluestick_pair" / name)
+    # The decoder must be the one the golden data was made with, or the comparison is meaningless.
+    assert hashlib.sha256(image.tobytes()).hexdigest() == entry["gray_sha256"]
+    assert list(image.shape) == entry["shape"].tolist()
+    for run_name, run in entry["runs"].items():
+        max_n_lines = int(run_name.rsplit("_", 1)[1])
+        segs, scale = run_lsd_multiscale(image, max_n_lines)
+        assert [scale] == pytest.approx(run["lsd_scales_called"].tolist())
+        assert len(segs) == int(run["lsd_counts"][0])
+        lines, scores = detect_lsd_lines(image, max_n_lines)
+        assert lines.shape == (max_n_lines, 2, 2) and lines.dtype == np.float32
+        np.testing.assert_allclose(lines, run["lines"][0].numpy(), atol=1e-4, rtol=0)
+        np.testing.assert_allclose(scores, run["raw_line_scores"][0].numpy(), atol=1e-6, rtol=0)
+
+
+def test_raw_calls_and_multiscale_retry_on_synthetic_image(wireframe_golden):
+    image = wireframe_golden["image_uint8"].numpy()
+    for name, case in wireframe_golden["cases"].items():
+        calls = case["lsd_calls"]
+        for call in calls:  # the raw pytlsd output, scale by scale
+            np.testing.assert_array_equal(pytlsd.lsd(image, scale=call["scale"]), call["segments"].numpy())
+        max_n_lines = case["conf"]["max_n_lines"]
+        segs, scale = run_lsd_multiscale(image, max_n_lines)
+        # The retry stops at the last scale called by the reference.
+        assert scale == pytest.approx(calls[-1]["scale"]), name
+        np.testing.assert_array_equal(segs, calls[-1]["segments"].numpy())
+        lines, scores = detect_lsd_lines(image, max_n_lines, case["conf"]["min_length"])
+        np.testing.assert_allclose(lines, case["outputs"]["orig_lines"][0].numpy(), atol=1e-4, rtol=0)
+        np.testing.assert_allclose(scores / (scores.max() + 1e-8), case["outputs"]["line_scores"][0].numpy(),
+                                   atol=1e-6, rtol=0)
+    assert [c["scale"] for c in wireframe_golden["cases"]["runpy"]["lsd_calls"]] == list(DEFAULT_SCALES)
+
+
+def test_length_filter_score_and_order():
+    image = np.full((200, 300), 30, np.uint8)
+    cv2.rectangle(image, (40, 50), (250, 150), 220, -1)  # long edges
+    cv2.rectangle(image, (10, 10), (20, 30), 220, -1)  # short edges (10-20 px)
+    one_scale = (1.0,)  # a smaller budget would otherwise stop the retry at another scale
+    lines, scores = detect_lsd_lines(image, max_n_lines=250, min_length=15, scales=one_scale)
+    lengths = np.linalg.norm(lines[:, 1] - lines[:, 0], axis=1)
+    assert len(lines) > 0 and lengths.min() >= 15
+    np.testing.assert_allclose(scores, 0.125 * np.sqrt(lengths), rtol=1e-6)
+    assert np.all(np.diff(scores) <= 0)
+    top2, _ = detect_lsd_lines(image, max_n_lines=2, min_length=15, scales=one_scale)
+    np.testing.assert_array_equal(top2, lines[:2])
+    longer, _ = detect_lsd_lines(image, max_n_lines=250, min_length=25, scales=one_scale)
+    assert 0 < len(longer) < len(lines)
+
+
+def test_retry_stops_at_first_scale_with_enough_segments():
+    image = np.full((200, 300), 30, np.uint8)
+    for i in range(12):
+        cv2.line(image, (10 + 24 * i, 20), (30 + 20 * i, 180), 230, 3)
+    counts = [len(pytlsd.lsd(image, scale=s)) for s in DEFAULT_SCALES]
+    target = counts[0] + 1  # more than the first scale finds
+    _, scale = run_lsd_multiscale(image, target)
+    first_ok = next((s for s, c in zip(DEFAULT_SCALES, counts) if c >= target), DEFAULT_SCALES[-1])
+    assert scale == first_ok
+    assert scale != DEFAULT_SCALES[-1]
+    segs, scale = run_lsd_multiscale(image, max(counts) + 1)  # never reached: the LAST scale, not the best
+    assert scale == DEFAULT_SCALES[-1] and len(segs) == counts[-1]
+
+
+def test_no_lines_gives_empty_arrays(wireframe_golden):
+    for image in (np.full((64, 80), 128, np.uint8), wireframe_golden["no_lines"]["image_uint8"].numpy()):
+        lines, scores = detect_lsd_lines(image)
+        assert lines.shape == (0, 2, 2) and lines.dtype == np.float32
+        assert scores.shape == (0,) and scores.dtype == np.float32
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="uint8"):
+        detect_lsd_lines(np.zeros((32, 32), np.float32))
+    with pytest.raises(ValueError, match=r"\(H, W\)"):
+        detect_lsd_lines(np.zeros((32, 32, 3), np.uint8))
+    with pytest.raises(ValueError, match="empty"):
+        detect_lsd_lines(np.zeros((0, 32), np.uint8))
