@@ -284,7 +284,7 @@ def test_large_pair_is_fast():
         t = time.perf_counter()
         out = matcher(feats0, feats1)
         times.append(time.perf_counter() - t)
-    # generous bound for a shared 2-core machine; a typical run is a few tens of ms
-    assert min(times) < 0.3, times
+    # ~50 ms on 2 idle cores; the bound leaves room for a busy shared machine
+    assert min(times) < 2.0, times
     assert np.mean(out["matches0"] == gt_nodes0) > 0.99
     assert np.mean(out["line_matches0"] == gt_lines0) > 0.95

@@ -40,15 +40,19 @@ class NNEndpointsMatcher:
       node has no second neighbour and passes. ``None`` disables the test.
     * ``distance_threshold`` (None): optional maximum EUCLIDEAN distance ``d_1st`` between the
       unit-norm descriptors of a match (in [0, 2]; e.g. 0.7 is a cosine of 0.755).
-    * ``temperature`` (0.05): the raw line score is divided by it before
-      the dual-softmax (raw is in [-1, 1], so 0.05 spreads it over [-20, 20]).
+    * ``temperature`` (0.01): the raw line score is divided by it before the dual-softmax. Raw
+      scores live in [-1, 1] but the spread that matters is small: RootSIFT cosines of unrelated
+      descriptors are already ~0.6, so 0.05 flattens the softmax until almost nothing passes.
+      0.01 with ``line_threshold`` 0.5 gave the best count/precision trade-off on Sacre-Coeur
+      RootSIFT pairs (checked against the epipolar geometry of the point matches); SuperPoint's
+      wider similarity spread makes the assignment close to hard mutual nearest neighbours.
     * ``line_dustbin`` (None): without it (default) the dual-softmax has NO dustbin: it is the
       geometric mean of the row softmax and the column softmax of ``raw / temperature``, so a
       line with a single plausible partner scores near 1 whatever its absolute similarity. Set it
       to a raw-score value (e.g. 0.6) to append a dustbin row and column filled with it before the
       softmaxes, GlueStick-style: then a line whose best raw score is below it gets a low score.
-    * ``line_threshold`` (0.2): a mutual nearest neighbour line pair is kept when its
-      dual-softmax score is strictly greater than this (GlueStick's filter threshold is 0.2 too).
+    * ``line_threshold`` (0.5): a mutual nearest neighbour line pair is kept when its
+      dual-softmax score is strictly greater than this.
 
     Scores (all in [0, 1], and exactly 0 wherever the match is -1):
 
@@ -63,8 +67,8 @@ class NNEndpointsMatcher:
     default_conf: dict[str, Any] = {
         "ratio_threshold": 0.8,
         "distance_threshold": None,
-        "line_threshold": 0.2,
-        "temperature": 0.05,
+        "line_threshold": 0.5,
+        "temperature": 0.01,
         "line_dustbin": None,
     }
 
