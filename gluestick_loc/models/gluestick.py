@@ -372,6 +372,24 @@ def _w(conv: nn.Conv1d) -> Tensor:
     return conv.weight[..., 0]  # [out, in, 1] -> [out, in]
 
 
+def _conv_rows(conv: nn.Conv1d, x: Tensor) -> Tensor:
+    """A 1x1 Conv1d applied to rows: [B, N, C_in] -> [B, N, C_out]."""
+    return F.linear(x, _w(conv), conv.bias)
+
+
+def _mlp_rows(mlp: nn.Sequential, x: Tensor) -> Tensor:
+    """An eval-mode Conv1d/BatchNorm1d/ReLU MLP applied to rows [B, N, C_in] -> [B, N, C_out]."""
+    for layer in mlp:
+        if isinstance(layer, nn.Conv1d):
+            x = _conv_rows(layer, x)
+        elif isinstance(layer, nn.BatchNorm1d):
+            s, t = _bn_fold(layer)
+            x = torch.addcmul(t, x, s)
+        else:
+            x = layer(x)
+    return x
+
+
 def _head_major(dim: int, heads: int, device) -> Tensor:
     """perm such that new channel h * d + j is reference channel j * heads + h."""
     d = dim // heads
@@ -487,21 +505,21 @@ class GlueStick(nn.Module):
         if hasattr(self, "input_proj"):
             desc0, desc1 = self.input_proj(desc0), self.input_proj(desc1)
 
-        fused = not self.training and not torch.is_grad_enabled()
-        if fused:
-            # kenc / lenc once on both images' nodes (exact in eval: per-node MLPs). The endpoint
-            # inputs are built per image so the score tiling quirk stays per image.
-            enc = self.kenc(torch.cat([kpts0, kpts1], 1),
-                            torch.cat([data["keypoint_scores0"], data["keypoint_scores1"]], 1))
-            x = torch.cat([desc0, desc1], 2) + enc  # [B, D, N0+N1]
+        if not self.training and not torch.is_grad_enabled():
+            # Inference: both images' nodes as one [B, N0+N1, C] row matrix, so every per-node op
+            # (1x1 conv, eval BatchNorm) runs once. The endpoint inputs are built per image so the
+            # score tiling quirk stays per image.
+            desc = torch.cat([desc0, desc1], 2).transpose(1, 2)  # [B, N, D]
+            kin = torch.cat([torch.cat([kpts0, kpts1], 1),
+                             torch.cat([data["keypoint_scores0"], data["keypoint_scores1"]], 1)[..., None]], 2)
+            x = desc + _mlp_rows(self.kenc.encoder, kin)  # [B, N, D]
             lenc = None
             if with_lines:
-                lenc = self.lenc.encoder(torch.cat([endpoint_inputs(lines0, data["line_scores0"]),
-                                                    endpoint_inputs(lines1, data["line_scores1"])], 2))
-                lenc = lenc.transpose(1, 2)  # [B, 2L0+2L1, D]
-            x = self._gnn_fused(x.transpose(1, 2).contiguous(), n0, lenc, junc0, junc1)  # [B, N, D]
-            x = x.transpose(1, 2)
-            desc0, desc1 = x[:, :, :n0], x[:, :, n0:]
+                ein = torch.cat([endpoint_inputs(lines0, data["line_scores0"]),
+                                 endpoint_inputs(lines1, data["line_scores1"])], 2)  # [B, 5, E]
+                lenc = _mlp_rows(self.lenc.encoder, ein.transpose(1, 2))  # [B, E, D], E = 2L0 + 2L1
+            x = self._gnn_fused(x, n0, lenc, junc0, junc1)
+            rows0, rows1 = x[:, :n0], x[:, n0:]
         else:
             desc0 = desc0 + self.kenc(kpts0, data["keypoint_scores0"])
             desc1 = desc1 + self.kenc(kpts1, data["keypoint_scores1"])
@@ -513,13 +531,14 @@ class GlueStick(nn.Module):
                 line_enc0 = desc0.new_zeros(b, dim, 2 * n_lines0)
                 line_enc1 = desc1.new_zeros(b, dim, 2 * n_lines1)
             desc0, desc1 = self.gnn(desc0, desc1, line_enc0, line_enc1, junc0, junc1)
-        return self._match(desc0, desc1, junc0, junc1, with_lines)
+            rows0, rows1 = desc0.transpose(1, 2), desc1.transpose(1, 2)
+        return self._match(rows0, rows1, junc0, junc1, with_lines)
 
     # ---------------------------------------------------------------------------------------
-    def _fused_weights(self) -> dict[str, Any]:
+    def _fused_weights(self, dtype: torch.dtype) -> dict[str, Any]:
         """Inference weights derived from the parameters, cached until a parameter changes."""
         tensors = [*self.gnn.parameters(), *self.gnn.buffers()]
-        key = tuple((t.data_ptr(), t._version, t.dtype) for t in tensors)
+        key = (dtype, *((t.data_ptr(), t._version, t.dtype) for t in tensors))
         if self._fused is None or self._fused[0] != key:
             with torch.no_grad():
                 lines = [_fuse_line_layer(l) for l in self.gnn.line_layers]
@@ -530,67 +549,78 @@ class GlueStick(nn.Module):
                     "w_enc": torch.cat([f["w_enc"] for f in lines]) if lines else None,
                     "b_enc": torch.cat([f["b1"] for f in lines]) if lines else None,
                 }
+                cast = lambda t: t.to(dtype) if isinstance(t, Tensor) else t  # noqa: E731
+                fused = {k: [{kk: cast(vv) for kk, vv in d.items()} for d in v] if isinstance(v, list)
+                         else cast(v) for k, v in fused.items()}
             self._fused = (key, fused)
         return self._fused[1]
 
     def _gnn_fused(self, x: Tensor, n0: int, lenc: Tensor | None, junc0: Tensor,
                    junc1: Tensor) -> Tensor:
-        """x [B, N0+N1, D] (image 0 nodes, then image 1), lenc [B, 2L0+2L1, D] or None -> [B, N, D]."""
-        w = self._fused_weights()
+        """x [B, N0+N1, D] (image 0 nodes, then image 1), lenc [B, 2L0+2L1, D] or None -> [B, N, D].
+
+        With ``mixed_precision: bf16`` the GEMMs and attention run in bfloat16 while the residual
+        stream x stays float32.
+        """
+        dt = torch.bfloat16 if self.conf["mixed_precision"] == "bf16" else x.dtype
+        w = self._fused_weights(dt)
         b, n, dim = x.shape
         heads, d = NUM_HEADS, dim // NUM_HEADS
         if lenc is not None:
-            junc = torch.cat([junc0, junc1 + n0], 1)  # [B, E], E = 2L0 + 2L1 endpoints, joint node ids
+            junc = torch.cat([junc0, junc1 + n0], 1)  # [B, E] endpoint -> node in the joint node axis
+            pair = torch.stack([junc, junc.view(b, -1, 2).flip(-1).reshape(b, -1)], -1)  # [B, E, 2]
+            bidx = torch.arange(b, device=x.device)[:, None, None]
             idx = junc[..., None].expand(b, junc.shape[1], dim)
-            other = junc.view(b, -1, 2).flip(-1).reshape(b, -1, 1).expand_as(idx)  # line's other end
-            enc = F.linear(lenc, w["w_enc"], w["b_enc"]).chunk(len(w["lines"]), -1)  # per layer [B, E, 2D]
+            count = x.new_zeros(b, n).scatter_add_(1, junc, x.new_ones(junc.shape))
+            inv_count = count.gather(1, junc).reciprocal()[..., None]  # [B, E, 1]
+            enc = F.linear(lenc.to(dt), w["w_enc"], w["b_enc"])  # [B, E, n_line_layers * 2D]
+            enc = enc.reshape(-1, enc.shape[-1]).chunk(len(w["lines"]), -1)  # per layer [B*E, 2D]
         img0, img1 = slice(0, n0), slice(n0, n)
         for i, (layer, lw) in enumerate(zip(self.gnn.layers, w["layers"])):
-            y = F.linear(x, lw["w_in"], lw["b_in"])  # [B, N, 5D]
+            y = F.linear(x.to(dt), lw["w_in"], lw["b_in"])  # [B, N, 5D]
             q, k, v, x_part = y.split([dim, dim, dim, 2 * dim], -1)
             q, k, v = (t.view(b, n, heads, d).transpose(1, 2) for t in (q, k, v))  # [B, h, N, d]
             src0, src1 = (img1, img0) if layer.type == "cross" else (img0, img1)
-            msg = torch.cat([
-                F.scaled_dot_product_attention(q[:, :, img0], k[:, :, src0], v[:, :, src0]),
-                F.scaled_dot_product_attention(q[:, :, img1], k[:, :, src1], v[:, :, src1]),
-            ], 2).transpose(1, 2).reshape(b, n, dim)  # [B, N, D], head-major channels
-            hidden = torch.relu_(torch.addmm(x_part.reshape(-1, 2 * dim), msg.reshape(-1, dim),
-                                             lw["w_msg"].t()))  # [B*N, 2D]
+            msg0 = F.scaled_dot_product_attention(q[:, :, img0], k[:, :, src0], v[:, :, src0])
+            msg1 = F.scaled_dot_product_attention(q[:, :, img1], k[:, :, src1], v[:, :, src1])
+            msg = torch.cat([msg0.transpose(1, 2), msg1.transpose(1, 2)], 1)  # [B, N, h, d], head-major
+            hidden = torch.relu_(torch.addmm(x_part.reshape(b * n, 2 * dim), msg.view(b * n, dim),
+                                             lw["w_msg"].t()))  # [B*N, 2D]: BN(W1 [x ; merge(msg)])
             # both images' deltas come from the same x: the cross layer's "before update" rule holds
             x = x + F.linear(hidden, lw["w2"], lw["b2"]).view(b, n, dim)
             if layer.type == "self" and lenc is not None:
                 ll = w["lines"][i // 2]
                 for _ in range(self.conf["num_line_iterations"]):
-                    nodes = torch.cat([x.gather(1, idx), x.gather(1, other)], -1)  # [B, E, 2D]
-                    hidden = torch.relu_(torch.baddbmm(enc[i // 2], nodes, ll["w_nodes"].t().expand(b, -1, -1)))
-                    msg = F.linear(hidden, ll["w2"], ll["b2"])  # [B, E, D]
+                    nodes = x[bidx, pair].to(dt).view(-1, 2 * dim)  # [B*E, 2D]: [this ; other end]
+                    hidden = torch.relu_(torch.addmm(enc[i // 2], nodes, ll["w_nodes"].t()))
+                    msg = F.linear(hidden, ll["w2"], ll["b2"]).view(b, -1, dim)  # [B, E, D]
                     # mean over the endpoints pointing at each node; untouched nodes get 0
-                    x = x + torch.zeros_like(x).scatter_reduce_(1, idx, msg, "mean", include_self=False)
+                    x = x.scatter_add(1, idx, msg.to(x.dtype) * inv_count)
         return x
 
-    def _match(self, desc0: Tensor, desc1: Tensor, junc0: Tensor, junc1: Tensor,
+    def _match(self, rows0: Tensor, rows1: Tensor, junc0: Tensor, junc1: Tensor,
                with_lines: bool) -> dict[str, Tensor]:
-        """Final GNN descriptors [B, D, N_i] -> point and line assignments."""
+        """Final GNN descriptors as rows [B, N_i, D] -> point and line assignments."""
         dim, thr = self.conf["descriptor_dim"], self.conf["filter_threshold"]
-        b, n_lines0, n_lines1 = desc0.shape[0], junc0.shape[1] // 2, junc1.shape[1] // 2
-        m0, m1 = self.final_proj(desc0), self.final_proj(desc1)  # [B, D, N_i]
-        scores = torch.einsum("bdn,bdm->bnm", m0, m1) / dim**0.5
+        b, n_lines0, n_lines1 = rows0.shape[0], junc0.shape[1] // 2, junc1.shape[1] // 2
+        m0, m1 = _conv_rows(self.final_proj, rows0), _conv_rows(self.final_proj, rows1)
+        scores = m0 @ m1.transpose(1, 2) / dim**0.5  # [B, N0, N1]
         log_assignment = log_double_softmax(scores, self.bin_score)
         pred = {"log_assignment": log_assignment}
         pred["matches0"], pred["matches1"], pred["match_scores0"], pred["match_scores1"] = \
             mutual_matches(log_assignment, thr)
         if with_lines:
-            # a different projection, on the junction nodes only (columns 0 .. 2L_i - 1)
-            l0 = self.final_line_proj(desc0[:, :, : 2 * n_lines0])
-            l1 = self.final_line_proj(desc1[:, :, : 2 * n_lines1])
-            t = torch.einsum("bdn,bdm->bnm", l0, l1) / dim**0.5  # [B, 2L0, 2L1]
+            # a different projection, on the junction nodes only (rows 0 .. 2L_i - 1)
+            l0 = _conv_rows(self.final_line_proj, rows0[:, : 2 * n_lines0])
+            l1 = _conv_rows(self.final_line_proj, rows1[:, : 2 * n_lines1])
+            t = l0 @ l1.transpose(1, 2) / dim**0.5  # [B, 2L0, 2L1] node similarities
             raw = line_scores_from_nodes(t, junc0, junc1)
             line_log_assignment = log_double_softmax(raw, self.line_bin_score)
             lm0, lm1, ls0, ls1 = mutual_matches(line_log_assignment, thr)
         else:  # one image without lines: no dustbins, nothing matched
-            raw = line_log_assignment = desc0.new_zeros(b, n_lines0, n_lines1)
+            raw = line_log_assignment = rows0.new_zeros(b, n_lines0, n_lines1)
             lm0, lm1 = junc0.new_full((b, n_lines0), -1), junc0.new_full((b, n_lines1), -1)
-            ls0, ls1 = desc0.new_zeros(b, n_lines0), desc0.new_zeros(b, n_lines1)
+            ls0, ls1 = rows0.new_zeros(b, n_lines0), rows0.new_zeros(b, n_lines1)
         pred.update(line_log_assignment=line_log_assignment, line_matches0=lm0, line_matches1=lm1,
                     line_match_scores0=ls0, line_match_scores1=ls1, raw_line_scores=raw)
         return pred
