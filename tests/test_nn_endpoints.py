@@ -6,10 +6,9 @@ import time
 
 import numpy as np
 import pytest
+import torch
 
 from gluestick_loc.models.nn_endpoints import NNEndpointsMatcher, dual_softmax
-
-import torch
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
@@ -288,3 +287,13 @@ def test_large_pair_is_fast():
     assert min(times) < 2.0, times
     assert np.mean(out["matches0"] == gt_nodes0) > 0.99
     assert np.mean(out["line_matches0"] == gt_lines0) > 0.95
+
+
+def test_built_by_name_from_a_config():
+    from gluestick_loc.models import build_matcher
+
+    matcher = build_matcher({"name": "nn_endpoints", "ratio_threshold": 0.9})
+    assert isinstance(matcher, NNEndpointsMatcher)
+    assert matcher.conf["ratio_threshold"] == 0.9 and matcher.conf["temperature"] == 0.01
+    feats0, feats1, gt_nodes0, _ = make_pair(seed=11)
+    np.testing.assert_array_equal(matcher(feats0, feats1)["matches0"], gt_nodes0)

@@ -270,3 +270,11 @@ def test_where_lists_found_and_missing(tmp_path, monkeypatch):
     assert f"found: {env_dir / FILENAME}" in out
     assert str(tmp_path / "xdg" / "gluestick_loc" / "checkpoint_GlueStick_MD.tar") in out
     assert "download gluestick_md" in out
+
+
+def test_local_mirror_file_url(tmp_path):
+    mirror = tmp_path / "mirror" / "sp.pth"
+    mirror.parent.mkdir()
+    mirror.write_bytes(PAYLOAD)
+    path = download(KEY, tmp_path / "w", url=mirror.as_uri(), expected_sha256=PAYLOAD_SHA, progress=False)
+    assert path.read_bytes() == PAYLOAD
