@@ -113,6 +113,30 @@ class TwoViewMatches:
         np.savez_compressed(path, **arrays)
 
 
+def match_rotations(extractor, matcher, feats0: dict, gray1: np.ndarray, rotations: int = 4,
+                    upright1: dict | None = None) -> tuple[int, dict, dict]:
+    """Match ``feats0`` against image 1 turned by 0, 90, ... degrees; keep the most matches.
+
+    ``upright1`` are image 1's features at rotation 0 when already known. Returns the number
+    of quarter turns k (counter-clockwise, ``np.rot90``), image 1's features in the
+    coordinates of the unrotated image, and the MatchDict of that rotation (with
+    ``matches_per_rotation``).
+    """
+    best, counts = None, {}
+    for k in range(rotations):
+        if k == 0 and upright1 is not None:
+            feats1 = upright1
+        else:
+            feats1 = extractor(np.ascontiguousarray(np.rot90(gray1, k)))
+        pred = matcher(feats0, feats1)
+        n = int((pred["matches0"] >= 0).sum() + (pred["line_matches0"] >= 0).sum())
+        counts[90 * k] = n
+        if best is None or n > best[0]:
+            best = (n, k, feats1, pred)
+    _, k, feats1, pred = best
+    return k, unrotate_features(feats1, k), {**pred, "matches_per_rotation": counts}
+
+
 class Matcher:
     """Extract and match points and lines of two images.
 
@@ -136,15 +160,6 @@ class Matcher:
     def __call__(self, image0, image1) -> TwoViewMatches:
         gray0, gray1 = _as_gray(image0), _as_gray(image1)
         feats0 = self.extractor(gray0)
-        best = None
-        counts = {}
-        for k in range(self.rotations):
-            feats1 = self.extractor(np.ascontiguousarray(np.rot90(gray1, k)))
-            pred = self.matcher(feats0, feats1)
-            n = int((pred["matches0"] >= 0).sum() + (pred["line_matches0"] >= 0).sum())
-            counts[90 * k] = n
-            if best is None or n > best[0]:
-                best = (n, k, feats1, pred)
-        _, k, feats1, pred = best
-        return TwoViewMatches(feats0, unrotate_features(feats1, k), pred, rotation=k,
-                              info={"matches_per_rotation": counts})
+        k, feats1, pred = match_rotations(self.extractor, self.matcher, feats0, gray1, self.rotations)
+        counts = pred.pop("matches_per_rotation")
+        return TwoViewMatches(feats0, feats1, pred, rotation=k, info={"matches_per_rotation": counts})

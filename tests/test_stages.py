@@ -127,3 +127,33 @@ def test_extract_and_match_survive_sigkill(images, features, tmp_path):
     for name in b:
         for k in b[name]:
             np.testing.assert_array_equal(a[name][k], b[name][k])
+
+
+def test_match_stage_rotation_option_recovers_a_rotated_copy(tmp_path, data_dir):
+    import cv2
+
+    root = tmp_path / "imgs"
+    root.mkdir()
+    img = cv2.imread(str(data_dir / "sacre_coeur" / "03903474_1471484089.jpg"))
+    img = cv2.resize(img, (480, 309), interpolation=cv2.INTER_AREA)
+    cv2.imwrite(str(root / "upright.png"), img)
+    cv2.imwrite(str(root / "turned.png"), np.ascontiguousarray(np.rot90(img, 1)))  # 90 deg CCW
+    conf = load_config("weightfree", ["rotations=4"])
+    feats = extract.main(conf, root, tmp_path / "f.h5")
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("upright.png turned.png\n")
+    out = match.main(conf, pairs, feats, tmp_path / "m.h5", image_dir=root)
+    with h5py.File(out, "r") as h5:
+        m = match.read_matches(h5, "upright.png", "turned.png")
+        assert int(h5[names_to_pair("upright.png", "turned.png")]["rotation1"][()]) == 3  # turned back
+    with h5py.File(feats, "r") as fh:
+        kp0 = fh["upright.png"]["keypoints"][()]
+    valid = m["matches0"] >= 0
+    assert valid.sum() > 50
+    # matched keypoints, in unrotated coordinates of 'turned.png', sit where the rotation puts them
+    w = 480
+    expected = np.stack([kp0[valid, 1], (w - 1) - kp0[valid, 0]], -1)
+    err = np.linalg.norm(m["keypoints1"][m["matches0"][valid]] - expected, axis=1)
+    assert np.median(err) < 1.0
+    with pytest.raises(ValueError, match="image_dir"):
+        match.main(conf, pairs, feats, tmp_path / "m2.h5")
