@@ -1,0 +1,502 @@
+"""Synthetic RGB-D scenes with exact ground truth, written in the 7-Scenes or InLoc layout.
+
+Two scenes, built from textured planar quads and ray-cast by :mod:`.render`:
+
+* ``room``: a well textured 6 x 5 x 2.8 m room (posters, brick and plaster walls, tiled floor,
+  bookshelf, furniture boxes) where keypoints work well.
+* ``stairs``: a 4 x 8 x 5 m stairwell built to be hard for points the way 7-Scenes *Stairs* is:
+  large flat-colour walls with only mild shading and faint texture, a flight of identical
+  steps, railings, door frames and skirting boards -- many strong straight edges, few corners.
+
+World frame: metres, z up. Cameras use OpenCV axes and COLMAP pixel centres (+0.5).
+
+7-Scenes layout (``--layout 7scenes``), root ``{out}/{scene}``::
+
+    seq-01/frame-000000.color.png   640x480 RGB, mild per-frame gain/gamma/white balance + noise
+    seq-01/frame-000000.depth.png   uint16 z-depth in mm, registered to colour; 0 = no
+                                    measurement (random blobs, depth edges), 65535 = beyond range
+    seq-01/frame-000000.pose.txt    4x4 world_from_cam (camera-to-world), tab-separated
+    TrainSplit.txt / TestSplit.txt  ``sequence1`` ... lines (database / query sequences)
+    synthetic.json                  generator settings and the camera (PINHOLE f=525 c=(320,240))
+
+InLoc layout (``--layout inloc``), root ``{out}``::
+
+    database/cutouts/<floor>/<scan>/DUC_cutout_<scan>_<yaw>_<pitch>.jpg  perspective cutouts
+    database/cutouts/<floor>/<scan>/DUC_cutout_<scan>_<yaw>_<pitch>.jpg.mat  ``XYZcut`` (H,W,3)
+        float32 points in the SCAN frame, NaN = no return
+    database/alignments/<floor>/transformations/DUC_trans_<scan>.txt  P_before/P_after_GICP
+        (scan-to-world 4x4), P_after_GICP on lines 8-11
+    query/iphone7/IMG_XXXX.JPG      1008x756 queries, SIMPLE_PINHOLE f = 4032*28/36/4, c = centre
+    query_poses_gt.txt              ``name qw qx qy qz tx ty tz`` world-to-camera (hloc results format)
+    synthetic.json                  generator settings and cameras
+
+The floor is ``DUC1`` for ``room`` and ``DUC2`` for ``stairs``. Cutouts are taken from each scan
+position at yaw 0, 30, ..., 330 degrees (pitch 0), with a 60 degree horizontal field of view
+(:func:`gluestick_loc.datasets.inloc.cutout_camera`); in the scan frame the cutout at yaw ``a``
+looks along ``(cos a, sin a, 0)``.
+
+Everything is deterministic under ``seed``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import scipy.io
+
+from . import inloc, render
+from .render import Material, Scene, look_at
+
+SCENES = ("room", "stairs")
+LAYOUTS = ("7scenes", "inloc")
+
+SEVENSCENES_SIZE = (640, 480)
+SEVENSCENES_FOCAL = 525.0
+QUERY_SIZE_INLOC = (1008, 756)
+CUTOUT_SIZE_INLOC = (640, 480)  # the real cutouts are 1600x1200; smaller keeps the .mat files small
+MAX_DEPTH = {"room": 5.5, "stairs": 6.0}  # metres; farther depth pixels are written as 65535
+
+
+# ----------------------------------------------------------------------------- scenes
+
+
+@dataclass
+class SceneSpec:
+    """A built scene with the paths its cameras follow.
+
+    ``paths(kind, k, n)`` returns world_from_cam poses (n, 4, 4) of sequence ``k`` of the
+    ``kind`` "db" or "query"; ``scan_positions(n)`` returns (n, 3) InLoc scanner positions.
+    """
+
+    name: str
+    scene: Scene
+    paths: object
+    scan_positions: object
+
+
+def _mat(scene: Scene, image: np.ndarray, tile: bool) -> int:
+    return scene.add_material(Material.from_image(image, tile))
+
+
+def build_room(rng: np.random.Generator) -> SceneSpec:
+    """The textured room. Cameras stay in x in [2, 4], y in [1.8, 3.2], z in [1.2, 1.7]."""
+    W, D, H = 6.0, 5.0, 2.8
+    s = Scene(lights=np.array([[2.0, 2.5, 2.6], [4.2, 2.5, 2.6]]), ambient=0.5, light_gain=0.45)
+    floor = _mat(s, render.tiles(rng, n=4, tile_px=64), True)
+    brick = _mat(s, render.bricks(rng), True)
+    plaster = _mat(s, render.noise_texture(rng, contrast=0.3), True)
+    plaster2 = _mat(s, render.noise_texture(rng, contrast=0.3), True)
+    ceiling = _mat(s, render.flat(rng, (0.9, 0.9, 0.88), contrast=0.05), True)
+    X, Y, Z = np.eye(3)
+    s.add_quad((0, 0, 0), W * X, D * Y, floor, texels_per_metre=220)
+    s.add_quad((0, 0, H), W * X, D * Y, ceiling, texels_per_metre=100)
+    s.add_quad((0, 0, 0), W * X, H * Z, plaster, texels_per_metre=150)  # y = 0
+    s.add_quad((0, D, 0), W * X, H * Z, brick, texels_per_metre=200)  # y = D
+    s.add_quad((0, 0, 0), D * Y, H * Z, brick, texels_per_metre=200)  # x = 0
+    s.add_quad((W, 0, 0), D * Y, H * Z, plaster2, texels_per_metre=150)  # x = W
+
+    # Posters, 5 mm off the walls: (wall origin, along-wall axis, offset normal, position along).
+    walls = [((0, 0, 0), X, Y, W), ((0, D, 0), X, -Y, W), ((0, 0, 0), Y, X, D), ((W, 0, 0), Y, -X, D)]
+    for k in range(10):
+        origin, along, normal, length = walls[k % 4]
+        w = float(rng.uniform(0.5, 0.9))
+        h = w * float(rng.uniform(1.1, 1.45))
+        a = float(rng.uniform(0.3, length - w - 0.3))
+        z = float(rng.uniform(1.0, H - h - 0.1))
+        p = np.asarray(origin, float) + a * along + z * Z + 0.005 * normal + 0.001 * k * normal
+        img = render.poster(rng)
+        # Textures map (u, v) to (x right, y down) in the image: start at the top-left corner.
+        s.add_quad(p + h * Z, w * along, -h * Z, _mat(s, img, False))
+
+    wood1 = _mat(s, render.wood(rng), True)
+    wood2 = _mat(s, render.wood(rng), True)
+    fabric = _mat(s, render.noise_texture(rng, contrast=0.5), True)
+    books = _mat(s, render.bookshelf(rng), False)
+    s.add_box((0.05, 1.0, 0.0), (0.45, 2.6, 2.0), wood1, texels_per_metre=250)  # bookshelf
+    s.add_quad((0.452, 1.0, 2.0), 1.6 * Y, -2.0 * Z, books)
+    s.add_box((4.2, 0.3, 0.0), (5.6, 1.2, 0.75), wood2, texels_per_metre=250)  # table
+    s.add_box((5.3, 3.0, 0.0), (5.95, 4.5, 1.2), wood1, texels_per_metre=250)  # cabinet
+    s.add_box((1.5, 0.05, 0.0), (3.0, 0.8, 0.8), fabric, texels_per_metre=200)  # sofa
+    s.add_box((1.0, 4.3, 0.0), (1.6, 4.9, 0.6), wood2, texels_per_metre=250)  # crates
+    s.add_box((1.1, 4.35, 0.6), (1.5, 4.75, 0.95), fabric, texels_per_metre=200)
+    s.add_box((3.6, 4.4, 0.0), (4.6, 4.95, 0.9), wood1, texels_per_metre=250)
+
+    def paths(kind: str, k: int, n: int) -> np.ndarray:
+        # Database sequences circle the room centre at two radii and heights, queries at others,
+        # the camera looking outwards and turning a full circle: overlapping views, new positions.
+        params = {"db": [(0.5, 1.5, 0.0, 1), (0.9, 1.3, 0.3, -1), (0.7, 1.45, 0.6, 1)],
+                  "query": [(0.7, 1.6, 0.15, 1), (0.3, 1.35, -0.2, -1), (0.85, 1.5, 0.4, 1)]}[kind]
+        r, h, yaw0, sense = params[k % len(params)]
+        tau = (np.arange(n) + (0.5 if kind == "query" else 0.0)) / max(n, 1)
+        out = []
+        for t in tau:
+            ang = 2 * np.pi * t * sense + yaw0
+            c = np.array([3.0 + 1.0 * r * np.cos(ang + 1.0), 2.5 + 0.7 * r * np.sin(ang + 1.0),
+                          h + 0.08 * np.sin(4 * np.pi * t)])
+            yaw = ang + 0.2 * np.sin(6 * np.pi * t)
+            pitch = -0.12 + 0.1 * np.sin(2 * np.pi * 3 * t + k)
+            target = c + np.array([np.cos(yaw), np.sin(yaw), np.tan(pitch)])
+            out.append(look_at(c, target, roll=0.04 * np.sin(2 * np.pi * 2 * t + k)))
+        return np.stack(out)
+
+    def scan_positions(n: int) -> np.ndarray:
+        ang = 2 * np.pi * np.arange(n) / max(n, 1) + 0.4
+        r = 0.6 if n > 1 else 0.0
+        return np.stack([3.0 + r * np.cos(ang), 2.5 + 0.6 * r * np.sin(ang), np.full(n, 1.5)], 1)
+
+    return SceneSpec("room", s, paths, scan_positions)
+
+
+STEP_RISE, STEP_RUN, NUM_STEPS, STAIRS_Y0, STAIRS_X = 0.18, 0.30, 14, 2.0, (2.6, 4.0)
+
+
+def _stairs_height(y: np.ndarray) -> np.ndarray:
+    """Height of the tread surface at world y (0 on the floor before the stairs)."""
+    k = np.floor((np.asarray(y, float) - STAIRS_Y0) / STEP_RUN)
+    return np.clip(k + 1, 0, NUM_STEPS) * STEP_RISE
+
+
+def build_stairs(rng: np.random.Generator) -> SceneSpec:
+    """The stairwell. Cameras stay in x in [0.6, 2.0], y in [0.7, 5.8], z in [1.3, 1.8]."""
+    W, D, H = 4.0, 8.0, 5.0
+    s = Scene(lights=np.array([[1.2, 2.0, 4.6], [2.5, 6.5, 4.6]]), ambient=0.35, light_gain=0.9,
+              light_range=3.5)
+    X, Y, Z = np.eye(3)
+    wall_a = _mat(s, render.flat(rng, (0.86, 0.84, 0.78), contrast=0.02), True)
+    wall_b = _mat(s, render.flat(rng, (0.80, 0.82, 0.80), contrast=0.02), True)
+    ceiling = _mat(s, render.flat(rng, (0.92, 0.92, 0.9), contrast=0.01), True)
+    floor = _mat(s, render.tiles(rng, n=2, tile_px=64, contrast=0.12), True)
+    step = _mat(s, render.flat(rng, (0.72, 0.72, 0.70), contrast=0.015), True)
+    nosing = _mat(s, render.flat(rng, (0.30, 0.30, 0.32), contrast=0.01), True)
+    stringer = _mat(s, render.flat(rng, (0.65, 0.62, 0.58), contrast=0.015), True)
+    metal = _mat(s, render.flat(rng, (0.18, 0.18, 0.2), contrast=0.01), True)
+    door = _mat(s, render.flat(rng, (0.55, 0.45, 0.35), contrast=0.03), True)
+    frame = _mat(s, render.flat(rng, (0.95, 0.95, 0.95), contrast=0.01), True)
+    skirting = _mat(s, render.flat(rng, (0.35, 0.33, 0.3), contrast=0.01), True)
+
+    s.add_quad((0, 0, 0), W * X, D * Y, floor, texels_per_metre=110)
+    s.add_quad((0, 0, H), W * X, D * Y, ceiling, texels_per_metre=40)
+    s.add_quad((0, 0, 0), W * X, H * Z, wall_a, texels_per_metre=40)  # y = 0
+    s.add_quad((0, D, 0), W * X, H * Z, wall_b, texels_per_metre=40)  # y = D
+    s.add_quad((0, 0, 0), D * Y, H * Z, wall_b, texels_per_metre=40)  # x = 0
+    s.add_quad((W, 0, 0), D * Y, H * Z, wall_a, texels_per_metre=40)  # x = W
+
+    x0, x1 = STAIRS_X
+    width = x1 - x0
+    for k in range(NUM_STEPS):
+        y = STAIRS_Y0 + k * STEP_RUN
+        top = (k + 1) * STEP_RISE
+        s.add_quad((x0, y, top), width * X, STEP_RUN * Y, step, texels_per_metre=60)  # tread
+        s.add_quad((x0, y, top - STEP_RISE), width * X, STEP_RISE * Z, step, texels_per_metre=60)  # riser
+        s.add_quad((x0, y, top + 0.002), width * X, 0.04 * Y, nosing, texels_per_metre=60)
+        s.add_quad((x0, y, 0), STEP_RUN * Y, top * Z, stringer, texels_per_metre=40)  # open side
+        # Balusters on the open side, one per step.
+        yc = y + STEP_RUN / 2
+        s.add_box((x0 + 0.035, yc - 0.015, top), (x0 + 0.065, yc + 0.015, top + 0.9), metal)
+    y_land = STAIRS_Y0 + NUM_STEPS * STEP_RUN
+    z_land = NUM_STEPS * STEP_RISE
+    s.add_quad((x0, y_land, z_land), width * X, (D - y_land) * Y, step, texels_per_metre=60)
+    s.add_quad((x0, y_land, 0), (D - y_land) * Y, z_land * Z, stringer, texels_per_metre=40)
+    for yb in np.arange(y_land + 0.15, D - 0.05, 0.3):
+        s.add_box((x0 + 0.035, yb - 0.015, z_land), (x0 + 0.065, yb + 0.015, z_land + 0.9), metal)
+    s.add_oriented_box((x0 + 0.05, STAIRS_Y0, STEP_RISE + 0.93), (x0 + 0.05, y_land, z_land + 0.93),
+                       0.05, 0.04, metal)
+    s.add_oriented_box((x0 + 0.05, y_land, z_land + 0.93), (x0 + 0.05, D, z_land + 0.93), 0.05, 0.04, metal)
+
+    # Doors with frames: on x = 0 (facing +x), on y = 0 (facing +y), on the landing wall y = D.
+    s.add_quad((0.004, 3.0, 2.1), 0.9 * Y, -2.1 * Z, door)
+    s.add_box((0.0, 2.92, 0.0), (0.06, 3.0, 2.18), frame)
+    s.add_box((0.0, 3.9, 0.0), (0.06, 3.98, 2.18), frame)
+    s.add_box((0.0, 2.92, 2.1), (0.06, 3.98, 2.18), frame)
+    s.add_quad((1.0, 0.004, 2.1), 0.9 * X, -2.1 * Z, door)
+    s.add_box((0.92, 0.0, 0.0), (1.0, 0.06, 2.18), frame)
+    s.add_box((1.9, 0.0, 0.0), (1.98, 0.06, 2.18), frame)
+    s.add_box((0.92, 0.0, 2.1), (1.98, 0.06, 2.18), frame)
+    s.add_quad((2.9, D - 0.004, z_land + 2.1), 0.9 * X, -2.1 * Z, door)
+    s.add_box((2.82, D - 0.06, z_land), (2.9, D, z_land + 2.18), frame)
+    s.add_box((3.8, D - 0.06, z_land), (3.88, D, z_land + 2.18), frame)
+    s.add_box((2.82, D - 0.06, z_land + 2.1), (3.88, D, z_land + 2.18), frame)
+    # Skirting boards along the floor-level walls (long straight edges).
+    s.add_box((0.0, 0.06, 0.0), (0.012, 2.92, 0.1), skirting)
+    s.add_box((0.0, 3.98, 0.0), (0.012, D, 0.1), skirting)
+    s.add_box((0.06, 0.0, 0.0), (0.92, 0.012, 0.1), skirting)
+    s.add_box((1.98, 0.0, 0.0), (W, 0.012, 0.1), skirting)
+
+    def paths(kind: str, k: int, n: int) -> np.ndarray:
+        # Walk along the flight beside the railing, looking at the steps ahead, beside or behind.
+        params = {"db": [(1.1, 1.5, 0.0), (1.7, 1.7, 1.3), (0.8, 1.6, 2.1)],
+                  "query": [(1.4, 1.6, 0.7), (0.9, 1.45, 2.6), (1.6, 1.55, 1.9)]}[kind]
+        xk, hk, phase = params[k % len(params)]
+        tau = (np.arange(n) + (0.5 if kind == "query" else 0.0)) / max(n, 1)
+        out = []
+        for t in tau:
+            c = np.array([xk + 0.15 * np.sin(2 * np.pi * t + phase), 0.8 + 4.3 * t,
+                          hk + 0.05 * np.sin(6 * np.pi * t)])
+            ahead = 1.0 + 1.5 * np.sin(2 * np.pi * 1.5 * t + phase)
+            ty = float(np.clip(c[1] + ahead, 0.5, D - 0.3))
+            tx = 3.3 + 0.5 * np.sin(2 * np.pi * 2 * t + phase)
+            tz = 0.5 * float(_stairs_height(ty)) + 0.5 * c[2] * 0.8
+            out.append(look_at(c, (tx, ty, tz), roll=0.03 * np.sin(2 * np.pi * t + phase)))
+        return np.stack(out)
+
+    def scan_positions(n: int) -> np.ndarray:
+        y = np.linspace(1.0, 5.5, n) if n > 1 else np.array([3.0])
+        return np.stack([np.full(n, 1.3), y, np.full(n, 1.5)], 1)
+
+    return SceneSpec("stairs", s, paths, scan_positions)
+
+
+def build_scene(name: str, seed: int) -> SceneSpec:
+    """The named scene; textures and layout details are drawn from ``seed``."""
+    rng = np.random.default_rng([seed, SCENES.index(name) if name in SCENES else -1])
+    if name == "room":
+        return build_room(rng)
+    if name == "stairs":
+        return build_stairs(rng)
+    raise ValueError(f"Unknown synthetic scene {name!r}; choose from {SCENES}")
+
+
+# ----------------------------------------------------------------------------- sensor effects
+
+
+def photometric(rgb: np.ndarray, rng: np.random.Generator, blur_sigma: float = 0.6) -> np.ndarray:
+    """Camera effects on a linear (H, W, 3) render: optics blur, gain, white balance, gamma,
+    noise; returns uint8 RGB."""
+    img = cv2.GaussianBlur(rgb.astype(np.float32), (0, 0), blur_sigma) if blur_sigma > 0 else rgb
+    gain = rng.uniform(0.85, 1.15)
+    wb = rng.uniform(0.94, 1.06, 3).astype(np.float32)
+    gamma = rng.uniform(0.88, 1.12)
+    img = np.clip(img * gain * wb, 0, 1) ** gamma
+    img = img + rng.normal(0, 1.5 / 255, img.shape).astype(np.float32)
+    return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def _random_blobs(rng: np.random.Generator, h: int, w: int, count: int) -> np.ndarray:
+    """(H, W) bool mask of ``count`` random filled ellipses (sensor dropouts)."""
+    mask = np.zeros((h, w), np.uint8)
+    scale = w / 640
+    for _ in range(count):
+        ctr = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+        axes = (max(1, int(rng.uniform(4, 22) * scale)), max(1, int(rng.uniform(4, 22) * scale)))
+        cv2.ellipse(mask, ctr, axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
+    return mask.astype(bool)
+
+
+def depth_edges(depth: np.ndarray, rel: float = 0.06) -> np.ndarray:
+    """(H, W) bool mask of depth discontinuities: 3x3 max - min above ``rel`` times the depth."""
+    d = np.where(np.isfinite(depth), depth, 1e3).astype(np.float32)
+    k = np.ones((3, 3), np.uint8)
+    return (cv2.dilate(d, k) - cv2.erode(d, k)) > rel * d
+
+
+def depth_to_png16(depth: np.ndarray, rng: np.random.Generator, max_depth: float) -> np.ndarray:
+    """Kinect-like uint16 millimetre depth: 0 for blobs, depth edges and no hit, 65535 past range."""
+    h, w = depth.shape
+    mm = np.zeros((h, w), np.uint16)
+    finite = np.isfinite(depth)
+    mm[finite] = np.clip(np.round(depth[finite] * 1000), 1, 65534).astype(np.uint16)
+    mm[finite & (depth > max_depth)] = 65535
+    mm[depth_edges(depth) | _random_blobs(rng, h, w, int(rng.integers(3, 7)))] = 0
+    return mm
+
+
+# ----------------------------------------------------------------------------- writers
+
+
+def format_pose_7scenes(world_from_cam: np.ndarray) -> str:
+    """The 4x4 matrix as 7-Scenes writes it: rows of tab-separated ``%.7e`` values."""
+    return "".join("\t".join(f"{x:.7e}" for x in row) + "\t\n" for row in np.asarray(world_from_cam))
+
+
+def _frame_rng(seed: int, *ids: int) -> np.random.Generator:
+    return np.random.default_rng([seed, 7919, *ids])
+
+
+def _write_json(path: Path, data: dict) -> None:
+    path.write_text(json.dumps(data, indent=2) + "\n")
+
+
+def generate_7scenes(spec: SceneSpec, root: Path, seed: int, num_db: int, num_query: int,
+                     scale: float = 1.0) -> Path:
+    """Write ``root`` = ``{out}/{scene}`` in the 7-Scenes layout (see the module docstring)."""
+    w, h = int(round(SEVENSCENES_SIZE[0] * scale)), int(round(SEVENSCENES_SIZE[1] * scale))
+    f = SEVENSCENES_FOCAL * scale
+    cam = (w, h, f, f, w / 2, h / 2)
+    n_train_seq = 2 if num_db >= 2 else 1
+    n_test_seq = 2 if num_query >= 2 else 1
+    split = {"train": [], "test": []}
+    seq_id = 0
+    for kind, split_name, nseq, total in (("db", "train", n_train_seq, num_db),
+                                          ("query", "test", n_test_seq, num_query)):
+        counts = [total // nseq + (1 if i < total % nseq else 0) for i in range(nseq)]
+        for k, n in enumerate(counts):
+            seq_id += 1
+            split[split_name].append(seq_id)
+            seq_dir = root / f"seq-{seq_id:02d}"
+            seq_dir.mkdir(parents=True, exist_ok=True)
+            for i, T in enumerate(spec.paths(kind, k, n)):
+                rng = _frame_rng(seed, seq_id, i)
+                view = render.render_view(spec.scene, T, *cam)
+                stem = seq_dir / f"frame-{i:06d}"
+                rgb = photometric(view.rgb, rng, blur_sigma=0.6 * max(scale, 0.5))
+                cv2.imwrite(f"{stem}.color.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+                cv2.imwrite(f"{stem}.depth.png", depth_to_png16(view.depth, rng, MAX_DEPTH[spec.name]))
+                Path(f"{stem}.pose.txt").write_text(format_pose_7scenes(T))
+    (root / "TrainSplit.txt").write_text("".join(f"sequence{i}\n" for i in split["train"]))
+    (root / "TestSplit.txt").write_text("".join(f"sequence{i}\n" for i in split["test"]))
+    _write_json(root / "synthetic.json", {
+        "layout": "7scenes", "scene": spec.name, "seed": seed, "num_db": num_db, "num_query": num_query,
+        "camera": {"model": "PINHOLE", "width": w, "height": h, "params": [f, f, w / 2, h / 2]},
+        "depth": "uint16 mm z-depth registered to colour; 0 = invalid, 65535 = beyond max_depth",
+        "max_depth": MAX_DEPTH[spec.name],
+        "pose": "pose.txt holds world_from_cam (camera-to-world), metres, OpenCV camera axes",
+    })
+    return root
+
+
+def _random_rotation_z(rng: np.random.Generator) -> np.ndarray:
+    """4x4 rotation of a scan frame: a random angle about z and a small tilt."""
+    a = rng.uniform(-np.pi, np.pi)
+    tilt = rng.normal(0, 0.01, 2)
+    Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    Rx = cv2.Rodrigues(np.array([tilt[0], tilt[1], 0.0]))[0]
+    P = np.eye(4)
+    P[:3, :3] = Rz @ Rx
+    return P
+
+
+def format_inloc_transformation(P_before: np.ndarray, P_after: np.ndarray, scan_name: str) -> str:
+    """The InLoc alignment text file: a header line, the 4x4 P_before_GICP, a blank line, a header
+    line and the 4x4 P_after_GICP on lines 8-11 (space-separated)."""
+    def rows(P):
+        return "".join(" ".join(f"{x:.10f}" for x in r) + "\n" for r in P)
+    return f"{scan_name} P_before_GICP\n" + rows(P_before) + "\n" + "P_after_GICP\n" + rows(P_after)
+
+
+def _scan_from_cutout(yaw_deg: float, pitch_deg: float) -> np.ndarray:
+    """Cutout camera pose in the scan frame (z up): forward (cos yaw, sin yaw, 0) tilted by pitch."""
+    a, p = np.deg2rad(yaw_deg), np.deg2rad(pitch_deg)
+    fwd = np.array([np.cos(a) * np.cos(p), np.sin(a) * np.cos(p), np.sin(p)])
+    return look_at(np.zeros(3), fwd)
+
+
+def generate_inloc(spec: SceneSpec, root: Path, seed: int, num_db: int, num_query: int,
+                   scale: float = 1.0) -> Path:
+    """Write ``root`` = ``{out}`` in the InLoc layout (see the module docstring)."""
+    floor = {"room": "DUC1", "stairs": "DUC2"}[spec.name]
+    bldg = "DUC"
+    yaws = list(range(0, 360, 30))
+    num_scans = max(1, -(-num_db // len(yaws)))
+    cw, ch = int(round(CUTOUT_SIZE_INLOC[0] * scale)), int(round(CUTOUT_SIZE_INLOC[1] * scale))
+    cut_cam = inloc.cutout_camera(cw, ch)
+    cfx, cfy, ccx, ccy = cut_cam["params"]
+    layout_rng = np.random.default_rng([seed, 31])
+    written = 0
+    for s, pos in enumerate(spec.scan_positions(num_scans)):
+        scan = f"{s:03d}"
+        # The scanner centre is the scan-frame origin, so world = P @ scan maps 0 to `pos`.
+        P_after = _random_rotation_z(layout_rng)
+        P_after[:3, 3] = pos
+        P_before = P_after.copy()
+        P_before[:3, 3] += layout_rng.normal(0, 0.05, 3)
+        tdir = root / "database" / "alignments" / floor / "transformations"
+        tdir.mkdir(parents=True, exist_ok=True)
+        (tdir / f"{bldg}_trans_{scan}.txt").write_text(
+            format_inloc_transformation(P_before, P_after, f"{bldg}_scan_{scan}.ptx"))
+        cdir = root / "database" / "cutouts" / floor / scan
+        cdir.mkdir(parents=True, exist_ok=True)
+        scan_from_world = np.linalg.inv(P_after)
+        for yaw in yaws:
+            if written >= num_db:
+                break
+            pitch = 0
+            T = P_after @ _scan_from_cutout(yaw, pitch)  # world_from_cam
+            view = render.render_view(spec.scene, T, cw, ch, cfx, cfy, ccx, ccy)
+            rng = _frame_rng(seed, 1000 + s, yaw)
+            name = f"{bldg}_cutout_{scan}_{yaw}_{pitch}.jpg"
+            rgb = photometric(view.rgb, rng, blur_sigma=0.5 * max(scale, 0.5))
+            cv2.imwrite(str(cdir / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                        [cv2.IMWRITE_JPEG_QUALITY, 92])
+            pts = view.points.reshape(-1, 3)
+            xyz = pts @ scan_from_world[:3, :3].T + scan_from_world[:3, 3]
+            xyz = xyz.reshape(ch, cw, 3).astype(np.float32)
+            holes = _random_blobs(rng, ch, cw, int(rng.integers(2, 5))) | (view.depth > 15.0)
+            xyz[holes] = np.nan
+            scipy.io.savemat(cdir / f"{name}.mat", {"XYZcut": xyz}, do_compression=True)
+            written += 1
+
+    qw, qh = int(round(QUERY_SIZE_INLOC[0] * scale)), int(round(QUERY_SIZE_INLOC[1] * scale))
+    q_cam = inloc.query_camera(qw, qh)
+    qf, qcx, qcy = q_cam["params"]
+    qdir = root / "query" / "iphone7"
+    qdir.mkdir(parents=True, exist_ok=True)
+    n_seq = 2 if num_query >= 2 else 1
+    counts = [num_query // n_seq + (1 if i < num_query % n_seq else 0) for i in range(n_seq)]
+    gt = {}
+    idx = 0
+    for k, n in enumerate(counts):
+        for T in spec.paths("query", k, n):
+            name = f"IMG_{801 + idx:04d}.JPG"
+            view = render.render_view(spec.scene, T, qw, qh, qf, qf, qcx, qcy)
+            rgb = photometric(view.rgb, _frame_rng(seed, 5000, idx), blur_sigma=0.7 * max(scale, 0.5))
+            cv2.imwrite(str(qdir / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
+            gt[name] = np.linalg.inv(T)  # cam_from_world
+            idx += 1
+    inloc.write_poses(root / "query_poses_gt.txt", gt)
+    _write_json(root / "synthetic.json", {
+        "layout": "inloc", "scene": spec.name, "seed": seed, "num_db": num_db, "num_query": num_query,
+        "floor": floor, "cutout_camera": cut_cam, "query_camera": q_cam,
+        "query_poses": "query_poses_gt.txt: name qw qx qy qz tx ty tz, world-to-camera",
+        "cutouts": "yaw 0..330 step 30, pitch 0; XYZcut in the scan frame, world = P_after_GICP @ scan",
+    })
+    return root
+
+
+def generate(layout: str, scene: str, out_dir: str | Path, seed: int = 0, num_db: int = 40,
+             num_query: int = 20, *, scale: float = 1.0) -> Path:
+    """Generate one synthetic dataset and return its root.
+
+    Args:
+        layout: "7scenes" (root ``{out_dir}/{scene}``) or "inloc" (root ``{out_dir}``).
+        scene: "room" or "stairs".
+        num_db: database frames (7-Scenes: split over 2 training sequences) or cutouts (InLoc:
+            12 per scan position).
+        num_query: query frames (7-Scenes: split over 2 test sequences) or query images (InLoc).
+        scale: image size factor (1.0 = 640x480 7-Scenes frames); intrinsics scale with it.
+            Small values make miniature datasets for tests.
+    """
+    if layout not in LAYOUTS:
+        raise ValueError(f"Unknown layout {layout!r}; choose from {LAYOUTS}")
+    if num_db < 1 or num_query < 1:
+        raise ValueError(f"num_db and num_query must be >= 1, got {num_db}, {num_query}")
+    spec = build_scene(scene, seed)
+    out_dir = Path(out_dir)
+    if layout == "7scenes":
+        return generate_7scenes(spec, out_dir / scene, seed, num_db, num_query, scale)
+    return generate_inloc(spec, out_dir, seed, num_db, num_query, scale)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--layout", choices=LAYOUTS, required=True)
+    parser.add_argument("--scene", choices=SCENES, required=True)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--num-db", type=int, default=40)
+    parser.add_argument("--num-query", type=int, default=20)
+    parser.add_argument("--scale", type=float, default=1.0, help="image size factor")
+    args = parser.parse_args(argv)
+    start = time.time()
+    root = generate(args.layout, args.scene, args.out, args.seed, args.num_db, args.num_query,
+                    scale=args.scale)
+    print(f"Wrote {args.layout} scene {args.scene!r} to {root} in {time.time() - start:.1f} s")
+
+
+if __name__ == "__main__":
+    main()
