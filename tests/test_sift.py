@@ -1,0 +1,147 @@
+"""The weight-free RootSIFT + wireframe front-end."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from gluestick_loc.models.sift import SIFTWireframe, root_sift
+from gluestick_loc.utils.io import read_image, resize_max
+
+DATA = Path(__file__).parent / "data"
+
+
+def check_feature_dict(feats: dict, image_wh: tuple[int, int]) -> None:
+    n = len(feats["keypoints"])
+    nj = feats["num_junctions"]
+    n_lines = len(feats["lines"])
+    assert feats["keypoints"].shape == (n, 2) and feats["keypoints"].dtype == np.float32
+    assert feats["scores"].shape == (n,) and feats["scores"].dtype == np.float32
+    assert feats["descriptors"].shape == (128, n) and feats["descriptors"].dtype == np.float32
+    assert isinstance(nj, int) and 0 <= nj <= min(n, 2 * n_lines)
+    for key in ("lines", "orig_lines"):
+        assert feats[key].shape == (n_lines, 2, 2) and feats[key].dtype == np.float32
+    assert feats["line_scores"].shape == (n_lines,) and feats["line_scores"].dtype == np.float32
+    assert feats["lines_junc_idx"].shape == (n_lines, 2) and feats["lines_junc_idx"].dtype == np.int64
+    np.testing.assert_array_equal(feats["image_size"], image_wh)
+    if n:
+        np.testing.assert_allclose(np.linalg.norm(feats["descriptors"], axis=0), 1.0, atol=1e-5)
+    if n_lines:
+        assert feats["lines_junc_idx"].max() < nj
+        # Junctions first: the snapped lines are made of the first num_junctions nodes.
+        np.testing.assert_array_equal(feats["lines"], feats["keypoints"][:nj][feats["lines_junc_idx"]])
+        assert feats["line_scores"].max() == pytest.approx(1.0, abs=1e-6)
+
+
+@pytest.fixture(scope="module")
+def photo():
+    image = read_image(DATA / "gluestick_pair" / "img1.jpg")  # 1188 x 1600 (W x H)
+    return cv2.resize(image, (297, 400), interpolation=cv2.INTER_AREA)
+
+
+def test_photo_outputs(photo):
+    extractor = SIFTWireframe({"max_num_keypoints": 500, "max_n_lines": 150})
+    feats = extractor(photo)
+    check_feature_dict(feats, (297, 400))
+    nj = feats["num_junctions"]
+    assert nj > 20 and len(feats["lines"]) > 20 and len(feats["keypoints"]) - nj > 100
+    assert len(feats["keypoints"]) - nj <= 500
+    # Plain keypoints: strongest SIFT responses first, none strictly within 4 px of an original endpoint.
+    plain = feats["keypoints"][nj:]
+    assert np.all(np.diff(feats["scores"][nj:]) <= 0)
+    endpoints = feats["orig_lines"].reshape(-1, 2)
+    assert np.linalg.norm(plain[:, None] - endpoints[None], axis=-1).min() >= 4.0
+    # Deterministic.
+    again = extractor(photo)
+    for key, value in feats.items():
+        np.testing.assert_array_equal(np.asarray(value), np.asarray(again[key]), err_msg=key)
+
+
+def test_keypoints_in_hloc_convention():
+    """Blobs drawn with pixel centres at integers are found at their centres (no +0.25 shift)."""
+    h, w = 180, 240
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    rng = np.random.default_rng(0)
+    centres = np.array([(40 + 50 * i + rng.uniform(-0.5, 0.5), 40 + 50 * j + rng.uniform(-0.5, 0.5))
+                        for i in range(4) for j in range(3)])
+    image = np.full((h, w), 40.0)
+    for cx, cy in centres:
+        image += 180 * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * 4.0 ** 2))
+    image = np.clip(image, 0, 255).round().astype(np.uint8)
+    kpts, _, _, _ = SIFTWireframe().detect(image)
+    dist = np.linalg.norm(kpts[None] - centres[:, None], axis=-1)
+    nearest = kpts[dist.argmin(1)]
+    assert dist.min(1).max() < 1.0  # every blob found
+    offset = (nearest - centres).mean(0)
+    assert np.all(np.abs(offset) < 0.08), offset
+
+
+def test_resize_max_maps_back(photo):
+    conf = {"max_num_keypoints": 300, "max_n_lines": 80}
+    feats = SIFTWireframe({**conf, "resize_max": 200})(photo)
+    small, scale = resize_max(photo, 200)
+    assert small.shape == (200, 148)
+    direct = SIFTWireframe(conf)(small)
+    check_feature_dict(feats, (297, 400))
+    np.testing.assert_allclose(scale, [297 / 148, 400 / 200])
+    for key in ("keypoints", "lines", "orig_lines"):
+        np.testing.assert_allclose(feats[key], (direct[key] + 0.5) * scale - 0.5, atol=1e-4)
+
+
+def test_synthetic_polygons():
+    image = np.full((160, 200), 50, np.uint8)
+    cv2.rectangle(image, (30, 30), (120, 110), 200, -1)
+    cv2.fillPoly(image, [np.array([[130, 20], [190, 60], [150, 140]])], 120)
+    image = cv2.GaussianBlur(image, (3, 3), 0)
+    feats = SIFTWireframe()(image)
+    check_feature_dict(feats, (200, 160))
+    assert len(feats["lines"]) >= 6 and feats["num_junctions"] >= 4
+    # The rectangle's four LSD edges are merged at its corners: some junctions join two lines.
+    assert np.bincount(feats["lines_junc_idx"].reshape(-1)).max() >= 2
+
+
+def test_no_line_image():
+    rng = np.random.default_rng(0)
+    blobs = cv2.GaussianBlur(rng.uniform(0, 255, (96, 128)).astype(np.float32), (0, 0), 2.5)
+    image = np.clip((blobs - blobs.mean()) * 4 + 128, 0, 255).astype(np.uint8)
+    feats = SIFTWireframe({"min_length": 200})(image)  # no segment can be that long
+    check_feature_dict(feats, (128, 96))
+    assert feats["num_junctions"] == 0 and len(feats["lines"]) == 0 and len(feats["keypoints"]) > 0
+
+
+def test_flat_image_has_no_keypoints():
+    feats = SIFTWireframe()(np.full((64, 80), 100, np.uint8))
+    check_feature_dict(feats, (80, 64))
+    assert len(feats["keypoints"]) == 0 and len(feats["lines"]) == 0
+
+
+def test_only_lines_no_keypoints():
+    """Lines but no SIFT keypoints: nodes are the junctions only."""
+    image = np.full((120, 160), 60, np.uint8)
+    image[:, 80:] = 190  # one straight step edge; too clean for DoG extrema away from the border
+    extractor = SIFTWireframe({"contrast_threshold": 10.0})  # suppress every SIFT keypoint
+    feats = extractor(image)
+    check_feature_dict(feats, (160, 120))
+    assert len(feats["lines"]) >= 1 and len(feats["keypoints"]) == feats["num_junctions"]
+
+
+def test_root_sift():
+    desc = np.abs(np.random.default_rng(0).normal(size=(5, 128))).astype(np.float32)
+    desc[2] = 0
+    root = root_sift(desc)
+    assert root.shape == (128, 5)
+    np.testing.assert_allclose(np.linalg.norm(root, axis=0), 1.0, atol=1e-6)
+    np.testing.assert_allclose(root[:, 0] ** 2, desc[0] / desc[0].sum(), rtol=1e-5)
+
+
+def test_bad_input():
+    extractor = SIFTWireframe()
+    with pytest.raises(ValueError, match="uint8"):
+        extractor(np.zeros((40, 40), np.float64))
+    with pytest.raises(ValueError, match=r"\(H, W\)"):
+        extractor(np.zeros((40, 40, 3), np.uint8))
+    with pytest.raises(ValueError, match="empty"):
+        extractor(np.zeros((40, 0), np.uint8))
+    with pytest.raises(ValueError, match="Unknown key"):
+        SIFTWireframe({"max_keypoints": 3})
