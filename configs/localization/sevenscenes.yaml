@@ -1,0 +1,38 @@
+# 7-Scenes localization with points and lines (LIMAP's settings on hloc conventions).
+# Extractor + matcher come from the `features` config (configs/<name>.yaml); the weight-free
+# one runs without any download. Override anything on the command line: key=value.
+features: weightfree
+dataset:
+  scenes: null          # scene folders of --dataset; null: every folder with a TrainSplit.txt
+  camera: null          # {model, width, height, params}; null: synthetic.json's, else PINHOLE f=525 c=(320,240)
+  depth_dir: null       # hloc rendered depth, e.g. <data>/depth/7scenes_{scene} (train/depth/*.pose.depth.tiff)
+  sfm_model: null       # COLMAP pseudo-GT, e.g. <data>/7scenes_sfm_triangulated/{scene}/triangulated
+  test_list: null       # hloc query list, e.g. <data>/7scenes_sfm_triangulated/{scene}/list_test.txt
+retrieval:              # weight-free global descriptor, used when no --pairs is given
+  num_pairs: 10
+lifting: {}             # gluestick_loc.lifting.LineLiftConfig overrides
+localization:
+  num_db: 10            # top-k retrieved database images per query
+  min_matches: 10       # skip a database image with fewer usable correspondences
+  min_match_score: 0.0
+  dedup: best           # best: one 3D point / line per query feature; none: keep all
+  query_line_key: orig_lines
+  ransac:               # gluestick_loc.localization.hybrid_ransac options
+    point_threshold: 5.0
+    line_threshold: 5.0
+    min_inliers: 6
+    seed: 0
+variants:               # method variants, one output folder each
+  points_lines:
+    label: points+lines (hybrid RANSAC)
+    method: hybrid
+    use_points: true
+    use_lines: true
+  points_colmap:
+    label: points only (pycolmap)
+    method: pycolmap
+evaluation:
+  thresholds: [[0.05, 5.0]]   # (metres, degrees)
+figures:
+  num_queries: 2        # reprojection figures of the first N localized queries per variant
+  queries: []           # and of these query names

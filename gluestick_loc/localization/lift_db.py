@@ -1,0 +1,164 @@
+"""Stage: lift every database image's keypoints and lines to 3D world coordinates.
+
+    features.h5 + per-image geometry (depth + pose, or an XYZ map) -> lifted.h5
+
+One group per database image (the image name), datasets:
+
+=================  =================  =================================================
+points3D           float32 (N, 3)     world point per feature node, NaN where not lifted
+points_valid       bool (N,)
+lines3D            float32 (L, 2, 3)  world endpoints per line (endpoint k lifted from
+                                      the side of 2D endpoint k), NaN where not lifted
+lines_valid        bool (L,)
+line_stats         int64 (6,)         counts, in the order of ``LINE_STAT_KEYS``
+error              bytes              why nothing was lifted ('' when fine)
+=================  =================  =================================================
+
+Lines are lifted from the detector's sub-pixel segments (``orig_lines``). Geometry comes from a
+callable ``load_geometry(name) -> dict`` supplied by the dataset, returning either
+
+* ``{"depth": (H, W) metres, "K": (3, 3) COLMAP convention, "world_from_cam": (4, 4)}`` or
+* ``{"xyz": (H, W, 3), "T": (4, 4) world_from_xyz frame or None}`` (InLoc ``XYZcut``),
+
+plus optionally ``"source"``: the file it came from, named in messages. A database image whose
+geometry cannot be loaded or does not match the image size (missing or mis-sized depth, a
+``.mat`` without ``XYZcut``, a non-rigid pose) is logged with the file named, stored with nothing
+lifted, and the stage goes on. Resumable and crash-safe (:class:`~gluestick_loc.utils.h5.H5Store`).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from ..features import from_storage
+from ..lifting import lift_lines, lift_lines_xyz, lift_points, lift_points_xyz
+from ..utils.h5 import H5Store, open_h5, read_group
+
+logger = logging.getLogger(__name__)
+
+LINE_STAT_KEYS = ("num_lines", "num_lifted", "dropped_degenerate_2d", "dropped_few_valid_samples",
+                  "dropped_low_inlier_ratio", "dropped_degenerate_3d")
+LINE_KEY = "orig_lines"
+
+
+class GeometryError(ValueError):
+    """Depth / XYZ / pose of a database image that cannot be used."""
+
+
+def check_rigid(T: np.ndarray, source: str = "pose", tol: float = 1e-3) -> np.ndarray:
+    """A finite 4x4 rigid transform (R orthonormal with det +1, last row 0 0 0 1), else GeometryError."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise GeometryError(f"{source}: pose is not a finite 4x4 matrix")
+    R = T[:3, :3]
+    if (np.abs(R @ R.T - np.eye(3)).max() > tol or abs(np.linalg.det(R) - 1) > tol
+            or np.abs(T[3] - [0, 0, 0, 1]).max() > tol):
+        raise GeometryError(f"{source}: pose is not a rigid transform (rotation not orthonormal or last row "
+                            f"not 0 0 0 1)")
+    return T
+
+
+def lift_image(feats: Mapping[str, np.ndarray], geometry: Mapping, line_conf=None) -> dict[str, np.ndarray]:
+    """Lift one database image. ``feats`` a FeatureDict; ``geometry`` as in the module doc.
+
+    Returns the stored entry (see the module doc). Raises GeometryError for unusable geometry.
+    """
+    src = str(geometry.get("source", "geometry"))
+    W, H = (int(v) for v in np.asarray(feats["image_size"]).reshape(2))
+    kpts, lines = feats["keypoints"], feats[LINE_KEY]
+    if "depth" in geometry:
+        depth = np.asarray(geometry["depth"], dtype=np.float64)
+        if depth.ndim != 2 or depth.shape != (H, W):
+            raise GeometryError(f"{src}: depth map has shape {depth.shape}, the image is {H}x{W} (H x W)")
+        T = check_rigid(geometry["world_from_cam"], src)
+        P, pv = lift_points(kpts, depth, geometry["K"], T)
+        Lw, lv, stats = lift_lines(lines, depth, geometry["K"], T, line_conf)
+    elif "xyz" in geometry:
+        xyz = np.asarray(geometry["xyz"], dtype=np.float64)
+        if xyz.ndim != 3 or xyz.shape[:2] != (H, W) or xyz.shape[2] != 3:
+            raise GeometryError(f"{src}: XYZ map has shape {xyz.shape}, the image is {H}x{W}x3")
+        T = geometry.get("T")
+        T = None if T is None else check_rigid(T, src)
+        P, pv = lift_points_xyz(kpts, xyz, T)
+        Lw, lv, stats = lift_lines_xyz(lines, xyz, T, line_conf)
+    else:
+        raise GeometryError(f"{src}: geometry has neither 'depth' nor 'xyz'")
+    return {
+        "points3D": P.astype(np.float32), "points_valid": pv.astype(bool),
+        "lines3D": Lw.astype(np.float32), "lines_valid": lv.astype(bool),
+        "line_stats": np.array([int(stats.get(k, 0)) for k in LINE_STAT_KEYS], dtype=np.int64),
+        "error": np.bytes_(b""),
+    }
+
+
+def empty_entry(feats: Mapping[str, np.ndarray], error: str) -> dict[str, np.ndarray]:
+    """Entry of an image whose geometry was unusable: nothing lifted, the reason kept."""
+    n, L = len(feats["keypoints"]), len(feats[LINE_KEY])
+    return {
+        "points3D": np.full((n, 3), np.nan, np.float32), "points_valid": np.zeros(n, bool),
+        "lines3D": np.full((L, 2, 3), np.nan, np.float32), "lines_valid": np.zeros(L, bool),
+        "line_stats": np.array([L] + [0] * (len(LINE_STAT_KEYS) - 1), dtype=np.int64),
+        "error": np.bytes_(error.encode("utf-8", "replace")[:1000]),
+    }
+
+
+def main(features_path: str | Path, export_path: str | Path, names: Sequence[str],
+         load_geometry: Callable[[str], Mapping], line_conf=None, overwrite: bool = False) -> dict:
+    """Lift the database images ``names`` (all in ``features_path``) into ``export_path``.
+
+    Returns statistics over all ``names`` (also the ones lifted by an earlier run):
+    ``num_images``, ``num_failed_images``, ``points``/``points_lifted``, line counts by
+    ``LINE_STAT_KEYS`` and ``errors`` {name: message}.
+    """
+    export_path = Path(export_path)
+    with open_h5(features_path) as fh, H5Store(export_path, overwrite=overwrite) as store:
+        todo = [n for n in names if n not in store]
+        missing = [n for n in todo if n not in fh]
+        if missing:
+            raise KeyError(f"{len(missing)} database images are not in {features_path}, e.g. {missing[:3]}")
+        for name in tqdm(todo, desc="lift db", unit="img"):
+            feats = from_storage(read_group(fh, name, features_path), f"{features_path}:{name}")
+            try:
+                entry = lift_image(feats, load_geometry(name), line_conf)
+                if not entry["points_valid"].any() and not entry["lines_valid"].any():
+                    logger.warning("Database image %s: nothing lifted (all depth invalid?)", name)
+            except (GeometryError, FileNotFoundError, OSError, ValueError, KeyError) as err:
+                logger.warning("Database image %s is skipped for lifting: %s", name, err)
+                entry = empty_entry(feats, str(err))
+            store.write(name, entry)
+    stats = summarize(export_path, names)
+    logger.info("Lifted %d/%d points and %d/%d lines of %d database images (%d unusable) into %s.",
+                stats["points_lifted"], stats["points"], stats["num_lifted"], stats["num_lines"],
+                stats["num_images"], stats["num_failed_images"], export_path)
+    dropped = {k: stats[k] for k in LINE_STAT_KEYS if k.startswith("dropped")}
+    logger.info("Dropped lines: %s", dropped)
+    return stats
+
+
+def summarize(lifted_path: str | Path, names: Sequence[str]) -> dict:
+    """Dropped / lifted counts over the images ``names`` of a lifted file."""
+    stats = {"num_images": len(names), "num_failed_images": 0, "points": 0, "points_lifted": 0,
+             **{k: 0 for k in LINE_STAT_KEYS}, "errors": {}}
+    with open_h5(lifted_path) as h5:
+        for n in names:
+            g = h5[n]
+            err = g["error"][()].decode("utf-8", "replace") if "error" in g else ""
+            if err:
+                stats["num_failed_images"] += 1
+                stats["errors"][n] = err
+            pv = g["points_valid"][()]
+            stats["points"] += int(pv.size)
+            stats["points_lifted"] += int(pv.sum())
+            for k, v in zip(LINE_STAT_KEYS, g["line_stats"][()]):
+                stats[k] += int(v)
+    return stats
+
+
+def read_lifted(h5, name: str) -> dict[str, np.ndarray]:
+    """The lifted entry of ``name`` from an open lifted file."""
+    return read_group(h5, name, h5.filename)

@@ -1,0 +1,276 @@
+"""Localize one query from its point and line matches to lifted database images.
+
+For a query and its retrieved database images (best first), every point match
+``query node i -> db node j`` whose db node was lifted gives a 2D-3D point correspondence
+(query keypoint i, ``points3D[j]`` of that db image), and every line match
+``query line a -> db line b`` with a lifted db line a 2D-3D line correspondence (query segment
+a, ``lines3D[b]``). Only the top ``num_db`` database images are used, and one with fewer than
+``min_matches`` usable correspondences (points + lines) is skipped: its few matches are mostly
+wrong and only slow RANSAC down.
+
+Deduplication (``dedup``): the same query keypoint (or line) is usually matched in several
+database images, each giving its own 3D point (the same scene point seen in several depth
+maps, or different ones when the matches disagree).
+
+* ``"best"`` (default): keep one 3D point per query keypoint / one 3D line per query line,
+  the one with the highest matching score (ties go to the better-ranked database image).
+  RANSAC then scores distinct observations, so inlier counts are not inflated by repeats and it
+  runs on a few times fewer correspondences.
+* ``"none"``: keep them all (hloc's choice for points): a wrong match in one database image can
+  be outvoted by right ones in others, at the price of a longer RANSAC.
+
+2D coordinates handed to the estimators follow COLMAP (hloc keypoints + 0.5). Query lines use
+the detector's sub-pixel segments (``orig_lines``) by default.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, fields
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from .hybrid_ransac import estimate_pose
+from .results import CamPose
+
+DEDUP_MODES = ("best", "none")
+
+
+@dataclass
+class LocalizeConfig:
+    """Options of :func:`localize`; ``ransac`` goes to the hybrid RANSAC's ``estimate_pose``."""
+
+    num_db: int = 10  # top-k retrieved database images used per query
+    min_matches: int = 10  # skip a database image with fewer usable correspondences
+    min_match_score: float = 0.0  # drop matches scoring below
+    use_points: bool = True
+    use_lines: bool = True
+    dedup: str = "best"
+    query_line_key: str = "orig_lines"
+    ransac: dict = field(default_factory=dict)
+
+    @classmethod
+    def make(cls, conf: "LocalizeConfig | Mapping[str, Any] | None") -> "LocalizeConfig":
+        if conf is None:
+            return cls()
+        if isinstance(conf, cls):
+            return conf
+        conf = dict(conf)
+        names = {f.name for f in fields(cls)}
+        unknown = set(conf) - names
+        if unknown:
+            raise ValueError(f"Unknown localization options {sorted(unknown)}; valid: {sorted(names)}")
+        if "ransac" in conf:
+            conf["ransac"] = dict(conf["ransac"] or {})
+        out = cls(**conf)
+        if out.dedup not in DEDUP_MODES:
+            raise ValueError(f"dedup must be one of {DEDUP_MODES}, got {out.dedup!r}")
+        if not (out.use_points or out.use_lines):
+            raise ValueError("At least one of use_points / use_lines must be true")
+        return out
+
+    def ransac_conf(self) -> dict:
+        """RANSAC options with the solvers restricted to the enabled correspondence types."""
+        conf = dict(self.ransac)
+        solvers = list(conf.get("solvers", ["p3p", "p2p1l", "p1p2l", "p3l"]))
+        if not self.use_lines:
+            solvers = [s for s in solvers if s == "p3p"]
+        if not self.use_points:
+            solvers = [s for s in solvers if s == "p3l"]
+        conf["solvers"] = solvers
+        return conf
+
+
+@dataclass
+class Correspondences:
+    """2D-3D correspondences of one query, gathered over its database images.
+
+    points2D (N, 2) hloc pixels of the query keypoints; points3D (N, 3) world; point_query_idx
+    (N,) query node index; point_db (N,) index into ``db_names``; point_scores (N,).
+    lines2D (M, 2, 2) hloc pixels of query segments; lines3D (M, 2, 3) world endpoints, endpoint
+    k lifted from db endpoint k (matched lines may be flipped: the estimators treat lines as
+    infinite); line_query_idx, line_db, line_scores (M,). db_names: the images used;
+    db_counts {name: [points, lines]} for every retrieved image looked at.
+    """
+
+    points2D: np.ndarray
+    points3D: np.ndarray
+    point_query_idx: np.ndarray
+    point_db: np.ndarray
+    point_scores: np.ndarray
+    lines2D: np.ndarray
+    lines3D: np.ndarray
+    line_query_idx: np.ndarray
+    line_db: np.ndarray
+    line_scores: np.ndarray
+    db_names: list[str]
+    db_counts: dict[str, list[int]]
+
+    @property
+    def num_points(self) -> int:
+        return len(self.points3D)
+
+    @property
+    def num_lines(self) -> int:
+        return len(self.lines3D)
+
+
+def _usable(m0: np.ndarray, s0: np.ndarray, lifted_valid: np.ndarray, min_score: float) -> np.ndarray:
+    """Query indices whose match (index into the db features, -1 = none) scores at least
+    ``min_score`` and lands on a lifted db feature."""
+    if len(m0) == 0:
+        return np.zeros(0, np.int64)
+    i = np.flatnonzero((m0 >= 0) & (s0 >= min_score))
+    i = i[m0[i] < len(lifted_valid)]
+    return i[lifted_valid[m0[i]]]
+
+
+def _empty() -> Correspondences:
+    z = np.zeros(0, np.int64)
+    return Correspondences(np.zeros((0, 2)), np.zeros((0, 3)), z, z, np.zeros(0), np.zeros((0, 2, 2)),
+                           np.zeros((0, 2, 3)), z, z, np.zeros(0), [], {})
+
+
+def gather(query_feats: Mapping[str, np.ndarray], db_items: Sequence[tuple[str, Mapping, Mapping]],
+           conf: LocalizeConfig | Mapping | None = None) -> Correspondences:
+    """Collect correspondences of a query.
+
+    Args:
+        query_feats: FeatureDict of the query.
+        db_items: ``(db_name, matches, lifted)`` best retrieved first; ``matches`` a MatchDict
+            indexed by the query (``matches0`` into the db nodes, ``line_matches0`` into the db
+            lines), ``lifted`` a :mod:`.lift_db` entry of the db image.
+    """
+    conf = LocalizeConfig.make(conf)
+    kq = np.asarray(query_feats["keypoints"], np.float64)
+    lq = np.asarray(query_feats[conf.query_line_key], np.float64).reshape(-1, 2, 2)
+    P2, P3, Pq, Pd, Ps, L2, L3, Lq, Ld, Ls = ([] for _ in range(10))
+    used: list[str] = []
+    counts: dict[str, list[int]] = {}
+    for name, m, lifted in db_items[: conf.num_db]:
+        m0 = np.asarray(m["matches0"], np.int64)
+        s0 = np.asarray(m["matching_scores0"], np.float64)
+        if len(m0) != len(kq):
+            raise ValueError(f"Matches with {name} have {len(m0)} query entries, the query has {len(kq)} nodes")
+        ip = _usable(m0, s0, np.asarray(lifted["points_valid"], bool), conf.min_match_score)
+        lm0 = np.asarray(m.get("line_matches0", np.zeros(0)), np.int64)
+        ls0 = np.asarray(m.get("line_matching_scores0", np.zeros(0)), np.float64)
+        if len(lm0) and len(lm0) != len(lq):
+            raise ValueError(f"Line matches with {name} have {len(lm0)} query entries, the query has {len(lq)} lines")
+        il = _usable(lm0, ls0, np.asarray(lifted["lines_valid"], bool), conf.min_match_score)
+        counts[name] = [int(len(ip)), int(len(il))]
+        # The database images are chosen on all usable matches whatever the variant uses, so
+        # points-only, lines-only and points+lines runs see the same images and point matches.
+        if len(ip) + len(il) < conf.min_matches:
+            continue
+        if not conf.use_points:
+            ip = ip[:0]
+        if not conf.use_lines:
+            il = il[:0]
+        k = len(used)
+        used.append(name)
+        P2.append(kq[ip]); P3.append(np.asarray(lifted["points3D"], np.float64)[m0[ip]])
+        Pq.append(ip); Pd.append(np.full(len(ip), k)); Ps.append(s0[ip])
+        L2.append(lq[il]); L3.append(np.asarray(lifted["lines3D"], np.float64)[lm0[il]])
+        Lq.append(il); Ld.append(np.full(len(il), k)); Ls.append(ls0[il])
+    if not used:
+        c = _empty()
+        c.db_counts = counts
+        return c
+    corr = Correspondences(
+        np.concatenate(P2).reshape(-1, 2), np.concatenate(P3).reshape(-1, 3), np.concatenate(Pq).astype(np.int64),
+        np.concatenate(Pd).astype(np.int64), np.concatenate(Ps),
+        np.concatenate(L2).reshape(-1, 2, 2), np.concatenate(L3).reshape(-1, 2, 3), np.concatenate(Lq).astype(np.int64),
+        np.concatenate(Ld).astype(np.int64), np.concatenate(Ls), used, counts)
+    return deduplicate(corr, conf.dedup)
+
+
+def _keep_best(query_idx: np.ndarray, db_rank: np.ndarray, scores: np.ndarray) -> np.ndarray:
+    """Indices keeping, per query index, the highest score (then the best db rank)."""
+    if len(query_idx) == 0:
+        return np.zeros(0, np.int64)
+    order = np.lexsort((db_rank, -scores, query_idx))
+    q = query_idx[order]
+    first = np.r_[True, q[1:] != q[:-1]]
+    return np.sort(order[first])
+
+
+def deduplicate(corr: Correspondences, mode: str = "best") -> Correspondences:
+    """Apply a ``dedup`` mode (see the module doc) to gathered correspondences."""
+    if mode == "none":
+        return corr
+    if mode != "best":
+        raise ValueError(f"dedup must be one of {DEDUP_MODES}, got {mode!r}")
+    kp = _keep_best(corr.point_query_idx, corr.point_db, corr.point_scores)
+    kl = _keep_best(corr.line_query_idx, corr.line_db, corr.line_scores)
+    return Correspondences(
+        corr.points2D[kp], corr.points3D[kp], corr.point_query_idx[kp], corr.point_db[kp], corr.point_scores[kp],
+        corr.lines2D[kl], corr.lines3D[kl], corr.line_query_idx[kl], corr.line_db[kl], corr.line_scores[kl],
+        corr.db_names, corr.db_counts)
+
+
+def estimate(corr: Correspondences, camera: Mapping, conf: LocalizeConfig | Mapping | None = None
+             ) -> tuple[CamPose | None, dict]:
+    """Hybrid RANSAC on gathered correspondences. Returns (pose or None on failure, info)."""
+    conf = LocalizeConfig.make(conf)
+    pts = corr.points2D + 0.5 if conf.use_points else np.zeros((0, 2))
+    P3 = corr.points3D if conf.use_points else np.zeros((0, 3))
+    lns = corr.lines2D + 0.5 if conf.use_lines else np.zeros((0, 2, 2))
+    L3 = corr.lines3D if conf.use_lines else np.zeros((0, 2, 3))
+    if len(P3) + len(L3) == 0:
+        return None, {"success": False, "reason": "no correspondences", "num_inliers_points": 0,
+                      "num_inliers_lines": 0, "iterations": 0, "solver_counts": {},
+                      "inliers_points": np.zeros(0, bool), "inliers_lines": np.zeros(0, bool)}
+    pose, info = estimate_pose(pts, P3, lns, L3, dict(camera), conf.ransac_conf())
+    return (CamPose.from_any(pose) if info.get("success") else None), info
+
+
+def localize(query_name: str, query_feats: Mapping[str, np.ndarray], camera: Mapping,
+             db_items: Sequence[tuple[str, Mapping, Mapping]], conf: LocalizeConfig | Mapping | None = None
+             ) -> tuple[CamPose | None, dict, Correspondences, dict]:
+    """Localize one query (see the module doc).
+
+    Returns:
+        pose: world-to-camera :class:`CamPose`, None when localization failed.
+        log: JSON-ready dict: ``name``, ``success``, ``reason``, ``num_db_retrieved``,
+            ``num_db_used``, ``db_counts``, correspondences and inliers by type
+            (``num_points``, ``num_lines``, ``num_inliers_points``, ``num_inliers_lines``),
+            ``solver_counts``, ``iterations``, ``time_gather_ms``, ``time_ransac_ms``, and when
+            successful ``qvec``/``tvec`` (world-to-camera).
+        corr: the correspondences used.
+        info: the RANSAC info (inlier masks over ``corr``).
+    """
+    conf = LocalizeConfig.make(conf)
+    t0 = time.perf_counter()
+    corr = gather(query_feats, db_items, conf)
+    t1 = time.perf_counter()
+    pose, info = estimate(corr, camera, conf)
+    t2 = time.perf_counter()
+    log = {
+        "name": query_name,
+        "success": pose is not None,
+        "reason": str(info.get("reason", "")) if pose is None else "",
+        "num_db_retrieved": len(db_items),
+        "num_db_used": len(corr.db_names),
+        "db_counts": corr.db_counts,
+        "num_points": corr.num_points if conf.use_points else 0,
+        "num_lines": corr.num_lines if conf.use_lines else 0,
+        "num_inliers_points": int(info.get("num_inliers_points", 0)),
+        "num_inliers_lines": int(info.get("num_inliers_lines", 0)),
+        "solver_counts": {k: int(v) for k, v in dict(info.get("solver_counts", {})).items()},
+        "iterations": int(info.get("iterations", 0)),
+        "time_gather_ms": 1e3 * (t1 - t0),
+        "time_ransac_ms": 1e3 * (t2 - t1),
+    }
+    if pose is not None:
+        log["qvec"] = [float(v) for v in pose.q]
+        log["tvec"] = [float(v) for v in pose.t]
+    return pose, log, corr, info
+
+
+def pose_from_log(log: Mapping) -> CamPose | None:
+    """The pose stored in a per-query log entry (None for a failure)."""
+    if not log.get("success") or "qvec" not in log:
+        return None
+    return CamPose.from_qt(log["qvec"], log["tvec"])

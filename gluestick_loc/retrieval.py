@@ -1,0 +1,152 @@
+"""Weight-free image retrieval: a global descriptor and hloc pairs files from it.
+
+Used when no retrieval pairs file (DenseVLAD / NetVLAD) is given. The descriptor of an image
+looks only at its pixels (never at any pose, so query ground truth cannot leak in):
+
+1. the grayscale image is resized to ``size`` (W, H) with area averaging;
+2. *tiny image*: a further 4x downsampled copy, blurred, zero mean and unit norm (global gain
+   and offset changes between frames cancel);
+3. *gradient histogram*: Sobel gradients binned into ``orientation_bins`` unsigned orientations,
+   magnitude weighted, over a ``grid`` of cells; each cell L1-normalised then square-rooted
+   (the Hellinger kernel, as in RootSIFT), so a few strong edges do not dominate;
+4. both parts are L2-normalised, weighted by ``tiny_weight`` / ``1 - tiny_weight`` and the
+   result L2-normalised again. Similarity is the dot product.
+
+Pairs are written best first (``query db`` lines), the order localization relies on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from .datasets.pairs import write_pairs
+from .utils.h5 import H5Store, open_h5
+from .utils.io import read_image
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RetrievalConfig:
+    size: tuple[int, int] = (64, 48)  # (W, H) the image is reduced to
+    grid: tuple[int, int] = (4, 4)  # (cols, rows) of gradient-histogram cells
+    orientation_bins: int = 8
+    tiny_weight: float = 0.5  # share of the tiny image in the descriptor
+
+    @classmethod
+    def make(cls, conf=None) -> "RetrievalConfig":
+        if conf is None:
+            return cls()
+        if isinstance(conf, cls):
+            return conf
+        # Sequences (lists, OmegaConf ListConfig) become tuples so the config stays hashable.
+        conf = {k: v if isinstance(v, (str, int, float)) else tuple(v) for k, v in dict(conf).items()}
+        unknown = set(conf) - set(asdict(cls()))
+        if unknown:
+            raise ValueError(f"Unknown retrieval options {sorted(unknown)}; valid: {sorted(asdict(cls()))}")
+        return cls(**conf)
+
+
+def _l2(v: np.ndarray) -> np.ndarray:
+    return v / max(float(np.linalg.norm(v)), 1e-12)
+
+
+def global_descriptor(image: np.ndarray, conf: RetrievalConfig | None = None) -> np.ndarray:
+    """Descriptor (D,) float32, unit norm, of a uint8 grayscale (H, W) image."""
+    conf = RetrievalConfig.make(conf)
+    W, H = conf.size
+    img = cv2.resize(image, (W, H), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+
+    tiny = cv2.resize(cv2.GaussianBlur(img, (0, 0), 1.0), (W // 4, H // 4), interpolation=cv2.INTER_AREA)
+    tiny = _l2((tiny - tiny.mean()).ravel())
+
+    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)
+    mag = np.hypot(gx, gy)
+    ori = np.mod(np.arctan2(gy, gx), np.pi)  # unsigned: contrast polarity flips with lighting
+    nb = conf.orientation_bins
+    b = np.minimum((ori / np.pi * nb).astype(np.int64), nb - 1)
+    cols, rows = conf.grid
+    cx = np.minimum(np.arange(W) * cols // W, cols - 1)
+    cy = np.minimum(np.arange(H) * rows // H, rows - 1)
+    cell = cy[:, None] * cols + cx[None, :]
+    hist = np.bincount((cell * nb + b).ravel(), weights=mag.ravel(), minlength=rows * cols * nb)
+    hist = hist.reshape(rows * cols, nb)
+    hist = np.sqrt(hist / np.maximum(hist.sum(axis=1, keepdims=True), 1e-12))
+    grad = _l2(hist.ravel())
+
+    w = float(conf.tiny_weight)
+    return _l2(np.concatenate([w * tiny, (1.0 - w) * grad])).astype(np.float32)
+
+
+def compute_descriptors(image_dir: str | Path, names: Sequence[str], conf=None,
+                        cache_path: str | Path | None = None) -> np.ndarray:
+    """(N, D) descriptors of the images ``names`` below ``image_dir``.
+
+    With ``cache_path`` the descriptors are kept in an HDF5 file (one group per image, dataset
+    ``global_descriptor``) and reused on reruns.
+    """
+    conf = RetrievalConfig.make(conf)
+    image_dir = Path(image_dir)
+    if cache_path is None:
+        return np.stack([global_descriptor(read_image(image_dir / n), conf)
+                         for n in tqdm(names, desc="retrieval", unit="img")]) if names else np.zeros((0, 0), np.float32)
+    with H5Store(cache_path) as store:
+        for n in tqdm([n for n in names if n not in store], desc="retrieval", unit="img"):
+            store.write(n, {"global_descriptor": global_descriptor(read_image(image_dir / n), conf)})
+    with open_h5(cache_path) as h5:
+        return np.stack([h5[n]["global_descriptor"][()] for n in names]) if names else np.zeros((0, 0), np.float32)
+
+
+def top_k(query_desc: np.ndarray, db_desc: np.ndarray, k: int) -> np.ndarray:
+    """(Q, min(k, N)) indices of the most similar database descriptors, best first."""
+    sim = query_desc @ db_desc.T
+    k = min(int(k), db_desc.shape[0])
+    idx = np.argpartition(-sim, k - 1, axis=1)[:, :k]
+    order = np.argsort(-np.take_along_axis(sim, idx, axis=1), axis=1, kind="stable")
+    return np.take_along_axis(idx, order, axis=1)
+
+
+def main(image_dir: str | Path, query_names: Sequence[str], db_names: Sequence[str], export_path: str | Path,
+         k: int = 10, conf=None, cache_path: str | Path | None = None, overwrite: bool = False) -> Path:
+    """Write the pairs file ``export_path``: each query with its top-``k`` database images.
+
+    Skipped when the file exists (unless ``overwrite``)."""
+    export_path = Path(export_path)
+    if export_path.exists() and not overwrite:
+        logger.info("Retrieval pairs %s exist; skipping.", export_path)
+        return export_path
+    if not db_names:
+        raise ValueError("Retrieval needs at least one database image")
+    q = compute_descriptors(image_dir, list(query_names), conf, cache_path)
+    d = compute_descriptors(image_dir, list(db_names), conf, cache_path)
+    idx = top_k(q, d, k)
+    pairs = [(qn, db_names[j]) for qn, row in zip(query_names, idx) for j in row]
+    write_pairs(export_path, pairs)
+    logger.info("Wrote %d retrieval pairs (top %d) to %s.", len(pairs), idx.shape[1], export_path)
+    return export_path
+
+
+def cli(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--images", type=Path, required=True)
+    p.add_argument("--queries", type=Path, required=True, help="text file of query names")
+    p.add_argument("--db", type=Path, required=True, help="text file of database names")
+    p.add_argument("--export", type=Path, required=True)
+    p.add_argument("--k", type=int, default=10)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s] %(message)s")
+    read = lambda f: [s.strip() for s in f.read_text().splitlines() if s.strip()]  # noqa: E731
+    main(args.images, read(args.queries), read(args.db), args.export, args.k)
+
+
+if __name__ == "__main__":
+    cli()
