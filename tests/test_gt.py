@@ -450,3 +450,30 @@ def test_segment_distance_is_to_the_segment_not_the_infinite_line():
     pts = np.array([[5.0, 3.0], [13.0, 4.0], [-6.0, 0.0]])
     expected = np.array([[3.0, 2.0], [5.0, np.hypot(8, 1)], [6.0, np.hypot(11, 5)]])
     np.testing.assert_allclose(segment_distances(pts, seg), expected, atol=1e-12)
+
+
+def test_blocked_closeness_equals_single_block(monkeypatch):
+    import gluestick_loc.gt as gt_module
+
+    rng = np.random.default_rng(6)
+    segs = wall_lines(rng.uniform([-1.7, -1.3], [1.7, 1.3], (80, 2, 2)))
+    lines0 = project(segs)
+    lines1 = project(to_cam1(segs)) + rng.normal(0, 0.5, (80, 2, 2))
+    whole = line_gt_depth(lines0, lines1, DEPTH, DEPTH, K, K, T_10, num_samples=20)
+    monkeypatch.setattr(gt_module, "_BLOCK", 500)  # forces many small blocks
+    blocked = line_gt_depth(lines0, lines1, DEPTH, DEPTH, K, K, T_10, num_samples=20)
+    np.testing.assert_array_equal(whole[0], blocked[0])
+    np.testing.assert_array_equal(whole[1], blocked[1])
+    assert (whole[0] >= 0).sum() > 40
+
+
+def test_non_finite_and_degenerate_segments_do_not_crash():
+    lines0 = project(WALL_SEGMENTS)
+    lines1 = project(to_cam1(WALL_SEGMENTS))
+    lines0[1, 0, 0] = np.nan
+    lines1[2] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        gt0, gt1 = line_gt_depth(lines0, lines1, DEPTH, DEPTH, K, K, T_10)
+    assert gt0[1] == IGNORE and gt1[2] == IGNORE
+    np.testing.assert_array_equal(gt0[[0, 3, 4]], [0, 3, 4])
