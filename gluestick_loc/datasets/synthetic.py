@@ -254,7 +254,9 @@ def build_stairs(rng: np.random.Generator) -> SceneSpec:
 
 def build_scene(name: str, seed: int) -> SceneSpec:
     """The named scene; textures and layout details are drawn from ``seed``."""
-    rng = np.random.default_rng([seed, SCENES.index(name) if name in SCENES else -1])
+    if name not in SCENES:
+        raise ValueError(f"Unknown synthetic scene {name!r}; choose from {SCENES}")
+    rng = np.random.default_rng([seed, SCENES.index(name)])
     if name == "room":
         return build_room(rng)
     if name == "stairs":
