@@ -66,6 +66,7 @@ def label_masks(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     labels = np.asarray(labels)
     return labels >= MATCHED, labels == UNMATCHED, labels == IGNORE
 
+
 # Bound on the number of float64 entries of one (samples x segments) distance block.
 _BLOCK = 1 << 22
 
@@ -309,7 +310,9 @@ def segment_distances(points: np.ndarray, segments: np.ndarray) -> np.ndarray:
     return np.sqrt(segment_sq_distances(points, segments))
 
 
-def _closeness(samples: np.ndarray, ok: np.ndarray, segments: np.ndarray, t_dist: float) -> np.ndarray:
+def _closeness(
+    samples: np.ndarray, ok: np.ndarray, segments: np.ndarray, t_dist: float
+) -> np.ndarray:
     """C (La, Lb): per segment of A, the number of valid reprojected samples (La, K, 2)
     closer than ``t_dist`` to each segment of B. Computed in blocks of segments of A."""
     La, K = ok.shape
@@ -358,7 +361,8 @@ def _assign_lines(
     # Forbidden pairs cost 0 instead of inf: every partial assignment over allowed pairs extends
     # to a full one at no cost, so the optimum is the same and scipy never sees an infeasible
     # matrix; zero-cost assignments are dropped below.
-    cost = np.where(sub, -(C_B[np.ix_(rows, cols)] * C_A.T[np.ix_(rows, cols)]).astype(np.float64), 0.0)
+    product = (C_B[np.ix_(rows, cols)] * C_A.T[np.ix_(rows, cols)]).astype(np.float64)
+    cost = np.where(sub, -product, 0.0)
     r, c = linear_sum_assignment(cost)
     keep = sub[r, c]
     i, j = rows[r[keep]], cols[c[keep]]
@@ -389,7 +393,8 @@ def line_gt_depth(
         K0, K1: (3, 3) intrinsics (COLMAP convention unless ``k_convention="hloc"``).
         T_1_from_0: (4, 4) camera-0 to camera-1 transform.
         num_samples: K samples per segment, endpoints included.
-        t_occlusion: relative depth tolerance of the occlusion test.
+        t_occlusion: relative depth tolerance of the occlusion test; None skips the test and
+            the requirement of depth at the reprojection.
         t_dist: pixel distance of a reprojected sample to a segment of the other image.
         t_overlap: minimum closeness count as a fraction of K (both directions).
     Returns:

@@ -511,7 +511,8 @@ def lift_lines_xyz(
     Args:
         lines: (L, 2, 2) hloc pixel endpoints.
         xyz: (H, W, 3) points per pixel, NaN = missing.
-        T: (4, 4) transform applied to the fitted endpoints (e.g. world_from_scan); identity if None.
+        T: (4, 4) transform applied to the fitted endpoints (e.g. world_from_scan);
+           identity if None.
     Returns:
         lines3D (L, 2, 3), valid (L,), stats — as :func:`lift_lines`.
     """

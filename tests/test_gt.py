@@ -141,7 +141,9 @@ def test_colmap_principal_point_is_converted():
     gt0, _ = point_gt_depth(kp0, kp1, DEPTH, DEPTH, K, K1, T_10, radius=0.3)
     np.testing.assert_array_equal(gt0, [0, 1, 2])
     # Treating COLMAP intrinsics as if they used integer pixel centres breaks the matches.
-    gt0_wrong, _ = point_gt_depth(kp0, kp1, DEPTH, DEPTH, K, K1, T_10, radius=0.3, k_convention="hloc")
+    gt0_wrong, _ = point_gt_depth(
+        kp0, kp1, DEPTH, DEPTH, K, K1, T_10, radius=0.3, k_convention="hloc"
+    )
     assert (gt0_wrong == UNMATCHED).all()
 
 
@@ -399,7 +401,8 @@ def test_line_gt_homography():
     gt0, gt1 = line_gt_homography(lines0, lines1, shift, (W, H), (W, H))
     assert (gt0 == IGNORE).all() and (gt1 == IGNORE).all()
     # Degenerate homographies.
-    for bad in (np.zeros((3, 3)), np.full((3, 3), np.nan), np.array([[1.0, 2, 3], [2, 4, 6], [0, 0, 1]])):
+    rank2 = np.array([[1.0, 2, 3], [2, 4, 6], [0, 0, 1]])
+    for bad in (np.zeros((3, 3)), np.full((3, 3), np.nan), rank2):
         gt0, gt1 = line_gt_homography(lines0, lines1, bad, (W, H), (W, H))
         assert (gt0 == IGNORE).all() and (gt1 == IGNORE).all()
 
@@ -429,7 +432,7 @@ def test_many_lines_are_fast():
 
 def test_draw_line_gt_writes_a_side_by_side_png(tmp_path):
     image = np.full((H, W), 128, np.uint8)
-    lines0 = np.array([[[10.0, 10.0], [100.0, 10.0]], [[10.0, 50.0], [100.0, 50.0]], [[10.0, 90.0], [100.0, 90.0]]])
+    lines0 = np.array([[[10.0, y], [100.0, y]] for y in (10.0, 50.0, 90.0)])
     gt0 = np.array([0, UNMATCHED, IGNORE])
     gt1 = np.array([0, IGNORE])
     path = tmp_path / "fig" / "gt.png"

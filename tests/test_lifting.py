@@ -126,7 +126,8 @@ def test_holes_and_invalid_depth_drop_keypoints():
 
 
 def test_keypoints_at_the_image_border():
-    depth = np.full((H, W), 2.0)
+    u, v = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
+    depth = 2.0 + 0.01 * u + 0.02 * v
     kp = np.array(
         [
             [0.0, 0.0],
@@ -140,9 +141,12 @@ def test_keypoints_at_the_image_border():
     )
     points, valid = lift_points(kp, depth, K, np.eye(4))
     np.testing.assert_array_equal(valid, [True, True, True, True, False, False, False])
-    expected = (np.array([[0.0, 0.0], [-0.5, -0.5], [W - 1.0, H - 1.0], [W - 0.5, H - 0.5]]) + 0.5 - K[:2, 2]) / F * 2.0
-    # Half-pixel border points take the depth of the outermost pixel centre (constant extension).
-    np.testing.assert_allclose(points[:4, :2], expected, atol=1e-12)
+    # In the outer half-pixel border the depth of the outermost pixel centre is used.
+    z_last = 2.0 + 0.01 * (W - 1) + 0.02 * (H - 1)
+    z = np.array([2.0, 2.0, z_last, z_last])
+    np.testing.assert_allclose(points[:4, 2], z, atol=1e-12)
+    rays = (kp[:4] + 0.5 - K[:2, 2]) / F
+    np.testing.assert_allclose(points[:4, :2], rays * z[:, None], atol=1e-12)
 
 
 def test_all_invalid_depth_gives_all_invalid_results_silently():
@@ -220,7 +224,9 @@ def on_plane(n, d, xy_cam_dirs) -> np.ndarray:
 
 def test_lines_on_a_plane_lift_to_the_true_3d_segments():
     n, d, depth = slanted_plane()
-    rays = np.array([[-0.5, -0.3], [0.4, 0.2], [-0.2, 0.35], [0.5, -0.35], [0.1, -0.1], [0.12, 0.3]])
+    rays = np.array(
+        [[-0.5, -0.3], [0.4, 0.2], [-0.2, 0.35], [0.5, -0.35], [0.1, -0.1], [0.12, 0.3]]
+    )
     X = on_plane(n, d, rays).reshape(3, 2, 3)  # three segments at about 2-3 m
     lines2d = project(X)
     lines3d, valid, stats = lift_lines(lines2d, depth, K, WORLD_FROM_CAM)
@@ -290,7 +296,8 @@ def test_holes_shorten_lines_and_lines_in_holes_are_dropped_with_stats():
     # The lifted part ends at the last sample with four valid depth neighbours (u < 149).
     u_end = lines3d[0, 1, 0] / 2.0 * F + K[0, 2] - 0.5
     assert 147.0 <= u_end <= 149.0
-    np.testing.assert_allclose(lines3d[0, 0], [(20.5 - K[0, 2]) / F * 2, (50.5 - K[1, 2]) / F * 2, 2.0])
+    start = [(20.5 - K[0, 2]) / F * 2, (50.5 - K[1, 2]) / F * 2, 2.0]
+    np.testing.assert_allclose(lines3d[0, 0], start)
 
 
 def test_noisy_depth_with_outliers_is_robust_and_deterministic():
@@ -325,7 +332,8 @@ def test_lift_lines_xyz_matches_depth_lifting():
     xyz = pixel_rays() * depth[..., None]
     xyz[:, 200:210] = np.nan
     T = pose(rot("x", 15), [5.0, 0.0, -1.0])
-    X = on_plane(n, d, np.array([[-0.5, -0.3], [0.4, 0.2], [0.1, 0.3], [0.6, 0.3]])).reshape(2, 2, 3)
+    dirs = np.array([[-0.5, -0.3], [0.4, 0.2], [0.1, 0.3], [0.6, 0.3]])
+    X = on_plane(n, d, dirs).reshape(2, 2, 3)
     lines2d = project(X)
     ref, ref_valid, _ = lift_lines(lines2d, depth, K, T)
     auto, auto_valid, _ = lift_lines_xyz(lines2d, xyz, T)
