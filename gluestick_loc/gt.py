@@ -58,6 +58,7 @@ __all__ = [
     "segment_distances",
     "segment_sq_distances",
     "label_masks",
+    "pair_gt_depth",
 ]
 
 
@@ -464,3 +465,45 @@ def line_gt_homography(
     C_B = _closeness(p01, ok0, lines1, t_dist)
     C_A = _closeness(p10, ok1, lines0, t_dist)
     return _assign_lines(ok0, ok1, C_B, C_A, K, t_overlap)
+
+
+# ----------------------------------------------------------------------------------------------
+# FeatureDict pairs
+# ----------------------------------------------------------------------------------------------
+
+
+def pair_gt_depth(
+    features0: dict,
+    features1: dict,
+    depth0: np.ndarray,
+    depth1: np.ndarray,
+    K0: np.ndarray,
+    K1: np.ndarray,
+    T_1_from_0: np.ndarray,
+    radius: float = 3.0,
+    num_samples: int = 10,
+    t_occlusion: float = 0.1,
+    t_dist: float = 5.0,
+    t_overlap: float = 0.2,
+    k_convention: str = "colmap",
+) -> dict[str, np.ndarray]:
+    """Point and line GT for two FeatureDicts (``keypoints`` (N, 2), ``lines`` (L, 2, 2)).
+
+    Returns ``gt_matches0`` (N0,), ``gt_matches1`` (N1,), ``gt_line_matches0`` (L0,),
+    ``gt_line_matches1`` (L1,), all int64 labels. Missing ``lines`` count as no lines.
+    """
+    gt0, gt1 = point_gt_depth(
+        features0["keypoints"], features1["keypoints"], depth0, depth1, K0, K1, T_1_from_0,
+        radius=radius, k_convention=k_convention,
+    )
+    lgt0, lgt1 = line_gt_depth(
+        features0.get("lines", np.zeros((0, 2, 2))), features1.get("lines", np.zeros((0, 2, 2))),
+        depth0, depth1, K0, K1, T_1_from_0, num_samples=num_samples, t_occlusion=t_occlusion,
+        t_dist=t_dist, t_overlap=t_overlap, k_convention=k_convention,
+    )
+    return {
+        "gt_matches0": gt0,
+        "gt_matches1": gt1,
+        "gt_line_matches0": lgt0,
+        "gt_line_matches1": lgt1,
+    }

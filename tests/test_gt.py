@@ -14,6 +14,7 @@ from gluestick_loc.gt import (
     label_masks,
     line_gt_depth,
     line_gt_homography,
+    pair_gt_depth,
     point_gt_depth,
     point_gt_homography,
     segment_distances,
@@ -480,3 +481,14 @@ def test_non_finite_and_degenerate_segments_do_not_crash():
         gt0, gt1 = line_gt_depth(lines0, lines1, DEPTH, DEPTH, K, K, T_10)
     assert gt0[1] == IGNORE and gt1[2] == IGNORE
     np.testing.assert_array_equal(gt0[[0, 3, 4]], [0, 3, 4])
+
+
+def test_pair_gt_depth_labels_feature_dicts():
+    X = wall_points([[0.1, 0.05], [-0.4, 0.3], [0.6, -0.2]])
+    feats0 = {"keypoints": project(X).astype(np.float32), "lines": project(WALL_SEGMENTS)}
+    feats1 = {"keypoints": project(to_cam1(X))[::-1].astype(np.float32)}
+    gt = pair_gt_depth(feats0, feats1, DEPTH, DEPTH, K, K, T_10)
+    np.testing.assert_array_equal(gt["gt_matches0"], [2, 1, 0])
+    np.testing.assert_array_equal(gt["gt_matches1"], [2, 1, 0])
+    assert gt["gt_line_matches0"].shape == (5,) and gt["gt_line_matches1"].shape == (0,)
+    assert (gt["gt_line_matches0"] == UNMATCHED).all()
