@@ -285,3 +285,26 @@ def test_time_matcher_smoke():
     r = time_matcher(64, 16, repeats=2)
     assert r["median_ms"] > 0 and len(r["times_ms"]) == 2
     assert r["peak_mem_mb"] is None or r["peak_mem_mb"] > 0
+
+
+def test_bf16_mode_agrees_with_golden_matches():
+    model = GlueStick({**SMALL_CONF, "weights": str(CKPT), "mixed_precision": "bf16"})
+    for case in ("ordinary", "batch2"):
+        ref = CASES[case]["outputs"]
+        with torch.inference_mode():
+            out = model(CASES[case]["inputs"])
+        assert out["log_assignment"].dtype == torch.float32
+        torch.testing.assert_close(out["log_assignment"], ref["log_assignment"], atol=0.1, rtol=0.0)
+        for key in ("matches0", "line_matches0"):
+            matched = ref[key] >= 0
+            agree = (out[key] == ref[key])[matched].float().mean()
+            assert agree >= 0.9, (case, key, agree)
+
+
+def test_fused_weight_cache_follows_parameter_updates():
+    model = GlueStick(SMALL_CONF)  # random weights
+    before = run_ordinary(model)["log_assignment"]
+    model.load_state_dict(official_state())  # in-place copies: the folded weights must be rebuilt
+    after = run_ordinary(model)
+    assert not torch.allclose(before, after["log_assignment"], atol=1e-3)
+    assert_matches_golden(after, CASES["ordinary"]["outputs"])
