@@ -119,9 +119,11 @@ def list_scenes(dataset: Path) -> list[str]:
 
 def run(dataset: Path, outputs: Path, scenes: Sequence[str] | None = None, pairs: str | None = None,
         config: str | Path = DEFAULT_CONFIG, overrides: Sequence[str] = (), variants: Sequence[str] | None = None,
-        summary: bool = True) -> dict[str, dict]:
-    """Run the pipeline on the scenes; returns ``{task name: {variant: metrics}}``."""
-    conf = common.load_pipeline_config(config, overrides)
+        summary: bool = True, conf=None) -> dict[str, dict]:
+    """Run the pipeline on the scenes; returns ``{task name: {variant: metrics}}``.
+
+    ``conf``: an already loaded pipeline config (``config`` and ``overrides`` are then unused)."""
+    conf = conf if conf is not None else common.load_pipeline_config(config, overrides)
     scenes = list(scenes or conf.dataset.get("scenes") or list_scenes(dataset))
     results = {}
     for scene in scenes:

@@ -28,8 +28,11 @@ def pose_error(est, gt) -> tuple[float, float]:
     """(translation error in metres, rotation error in degrees) of two world-to-camera poses."""
     e, g = CamPose.from_any(est), CamPose.from_any(gt)
     dt = float(np.linalg.norm(e.center - g.center))
-    cos = (np.trace(e.R @ g.R.T) - 1.0) / 2.0
-    dr = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    dR = e.R @ g.R.T
+    # atan2 of sine and cosine: accurate for small angles too, unlike arccos of the trace.
+    cos = (np.trace(dR) - 1.0) / 2.0
+    sin = np.linalg.norm([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]]) / 2.0
+    dr = float(np.degrees(np.arctan2(sin, cos)))
     return dt, dr
 
 

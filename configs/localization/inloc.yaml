@@ -1,0 +1,32 @@
+# InLoc localization with points and lines (LIMAP's settings on hloc conventions).
+# 3D from the cutouts' XYZcut; thresholds 12 px for points and lines.
+features: weightfree
+dataset: {}
+retrieval:              # weight-free global descriptor, used when no --pairs is given
+  num_pairs: 40
+lifting: {}             # gluestick_loc.lifting.LineLiftConfig overrides
+localization:
+  num_db: 40            # top-k retrieved cutouts per query (hloc: netvlad40)
+  min_matches: 15       # hloc skips cutouts with fewer matches
+  min_match_score: 0.0
+  dedup: best
+  query_line_key: orig_lines
+  ransac:
+    point_threshold: 12.0
+    line_threshold: 12.0
+    min_inliers: 6
+    seed: 0
+variants:
+  points_lines:
+    label: points+lines (hybrid RANSAC)
+    method: hybrid
+    use_points: true
+    use_lines: true
+  points_colmap:
+    label: points only (pycolmap)
+    method: pycolmap
+evaluation:
+  thresholds: [[0.25, 10.0], [0.5, 10.0], [1.0, 10.0]]   # (metres, degrees)
+figures:
+  num_queries: 2
+  queries: []

@@ -1,0 +1,89 @@
+"""Config-driven batch over datasets, scenes and method variants.
+
+    python -m pipelines.run --config configs/batch.yaml [key=value ...]
+
+The batch config lists ``datasets`` (each: ``type`` sevenscenes | inloc, ``path``, optional
+``generate`` to create a synthetic dataset there when it is absent, ``scenes``, ``pairs``,
+``gt``, ``config``, ``overrides``) and ``variants`` (method variants applied to every dataset,
+replacing the dataset config's own; e.g. points+lines, points-only, lines-only, the pycolmap
+baseline). Every step is resumable, so rerunning a batch only computes what is missing. The
+summary table (one row per dataset / scene / variant) is printed and written to
+``{outputs}/summary.md`` and ``{outputs}/summary.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from gluestick_loc.config import load_config, to_dict
+
+from . import common, inloc, sevenscenes
+
+logger = logging.getLogger("pipelines.run")
+
+
+def ensure_dataset(entry) -> Path:
+    """The dataset root of a batch entry, generated first when absent and ``generate`` is set."""
+    from gluestick_loc.datasets import synthetic
+
+    path = Path(entry.path)
+    gen = entry.get("generate")
+    if gen:
+        layout = gen.get("layout", "7scenes" if entry.type == "sevenscenes" else "inloc")
+        scenes = list(gen.get("scenes") or [gen.get("scene", "room")])
+        kw = {k: gen[k] for k in ("seed", "num_db", "num_query", "scale") if gen.get(k) is not None}
+        for scene in scenes:
+            target = path / scene if layout == "7scenes" else path
+            if not target.exists():
+                logger.info("Generating synthetic %s scene %s in %s", layout, scene, target)
+                synthetic.generate(layout, scene, path, **kw)
+    if not path.exists():
+        raise FileNotFoundError(f"Dataset {entry.get('name', '')} not found: {path}")
+    return path
+
+
+def run_batch(batch_conf, outputs: Path | None = None) -> dict:
+    """Run every dataset entry; returns ``{task name: {variant: metrics}}``."""
+    outputs = Path(outputs or batch_conf.get("outputs") or "outputs/batch")
+    all_results: dict = {}
+    variants = batch_conf.get("variants")
+    t0 = time.time()
+    for entry in batch_conf.datasets:
+        name = entry.get("name") or entry.type
+        root = ensure_dataset(entry)
+        default = sevenscenes.DEFAULT_CONFIG if entry.type == "sevenscenes" else inloc.DEFAULT_CONFIG
+        conf = common.load_pipeline_config(entry.get("config") or default, list(entry.get("overrides") or []))
+        if variants:
+            conf.variants = OmegaConf.create(to_dict(variants))
+        out = outputs / name
+        if entry.type == "sevenscenes":
+            res = sevenscenes.run(root, out, entry.get("scenes"), entry.get("pairs"), summary=False, conf=conf)
+        elif entry.type == "inloc":
+            pairs = Path(entry.pairs) if entry.get("pairs") else None
+            gt = Path(entry.gt) if entry.get("gt") else None
+            res = inloc.run(root, out, pairs, gt, summary=False, conf=conf)
+        else:
+            raise ValueError(f"Batch entry {name}: unknown type {entry.type!r} (sevenscenes or inloc)")
+        all_results.update({f"{name}/{k.split('/')[-1]}" if k != name else name: v for k, v in res.items()})
+    common.write_summary(outputs, all_results, to_dict(variants) if variants else None)
+    logger.info("Batch done in %.1f s; summary in %s", time.time() - t0, outputs / "summary.md")
+    return all_results
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="batch", help="batch config name or YAML path")
+    p.add_argument("--outputs", type=Path, help="overrides the config's outputs")
+    p.add_argument("overrides", nargs="*", help="batch config overrides key=value")
+    a = p.parse_args(argv)
+    common.setup_logging()
+    run_batch(load_config(a.config, a.overrides), a.outputs)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,78 @@
+"""hloc results files: round trip, fallback poses for failed queries, bad lines."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from gluestick_loc.localization.results import (
+    CamPose, ResultsFormatError, fill_fallback, qvec_to_rotmat, read_results, rotmat_to_qvec, write_results)
+
+
+def random_pose(seed: int) -> CamPose:
+    rng = np.random.default_rng(seed)
+    return CamPose(Rotation.random(random_state=seed).as_matrix(), rng.normal(size=3))
+
+
+def test_quaternion_round_trip_matches_scipy():
+    for seed in range(50):
+        R = Rotation.random(random_state=seed).as_matrix()
+        q = rotmat_to_qvec(R)
+        assert q[0] >= 0
+        np.testing.assert_allclose(qvec_to_rotmat(q), R, atol=1e-12)
+        x, y, z, w = Rotation.from_matrix(R).as_quat()
+        np.testing.assert_allclose(q, np.sign(w) * np.array([w, x, y, z]), atol=1e-9)
+
+
+def test_write_read_round_trip_keeps_order_and_world_to_camera(tmp_path):
+    poses = {f"seq-0{i}/frame-00000{i}.color.png": random_pose(i) for i in range(1, 5)}
+    order = list(poses)[::-1]
+    path = write_results(tmp_path / "results.txt", poses, order)
+    lines = path.read_text().splitlines()
+    assert [ln.split()[0] for ln in lines] == order
+    back = read_results(path)
+    assert list(back) == order
+    for n, p in poses.items():
+        np.testing.assert_allclose(back[n].R, p.R, atol=1e-12)
+        np.testing.assert_allclose(back[n].t, p.t, atol=1e-12)
+    # The line holds the world-to-camera translation, not the camera centre.
+    first = poses[order[0]]
+    np.testing.assert_allclose([float(v) for v in lines[0].split()[5:]], first.t)
+
+
+def test_cam_pose_conversions():
+    p = random_pose(3)
+    np.testing.assert_allclose(CamPose.from_world_from_cam(np.linalg.inv(p.matrix())).t, p.t, atol=1e-12)
+    np.testing.assert_allclose(p.center, -p.R.T @ p.t)
+    assert np.allclose(CamPose.from_any((p.R, p.t)).matrix(), p.matrix())
+
+
+def test_failed_queries_get_the_top1_database_pose(tmp_path):
+    db = {"db/a.png": random_pose(1), "db/b.png": random_pose(2)}
+    est = {"q1": random_pose(5), "q2": None}
+    poses, fallbacks = fill_fallback(est, ["q1", "q2", "q3"], {"q1": "db/a.png", "q2": "db/b.png"}, db)
+    assert fallbacks == ["q2", "q3"]
+    np.testing.assert_allclose(poses["q2"].matrix(), db["db/b.png"].matrix())
+    np.testing.assert_allclose(poses["q3"].matrix(), np.eye(4))  # no retrieval at all: identity
+    np.testing.assert_allclose(poses["q1"].matrix(), est["q1"].matrix())
+
+
+@pytest.mark.parametrize("line, what", [
+    ("q.png 1 0 0 0 1 2", "expected"),
+    ("q.png 1 0 0 0 1 2 x", "could not convert"),
+    ("q.png 0 0 0 0 1 2 3", "zero quaternion"),
+    ("q.png nan 0 0 0 1 2 3", "non-finite"),
+])
+def test_bad_lines_name_file_and_line(tmp_path, line, what):
+    path = tmp_path / "results.txt"
+    path.write_text("good.png 1 0 0 0 0 0 0\n" + line + "\n")
+    with pytest.raises(ResultsFormatError, match=rf"results.txt:2: .*{what}"):
+        read_results(path)
+
+
+def test_missing_pose_and_whitespace_names_are_rejected(tmp_path):
+    with pytest.raises(KeyError, match="No pose"):
+        write_results(tmp_path / "r.txt", {"a": random_pose(0)}, ["a", "b"])
+    with pytest.raises(ValueError, match="whitespace"):
+        write_results(tmp_path / "r.txt", {"a b": random_pose(0)})
+    with pytest.raises(FileNotFoundError):
+        read_results(tmp_path / "nope.txt")
