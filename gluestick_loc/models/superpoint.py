@@ -189,9 +189,11 @@ class SuperPoint(nn.Module):
         """Shared VGG-style encoder: [B, 1, H, W] -> [B, 128, H//8, W//8]."""
         x = image.contiguous(memory_format=torch.channels_last)
         for i, (name, _, _) in enumerate(_ENCODER):
-            x = self.relu(getattr(self, name)(x))
+            x = getattr(self, name)(x)
             if i in (1, 3, 5):
+                # relu and max-pool commute exactly; pooling first runs relu on 4x fewer values.
                 x = self.pool(x)
+            x = self.relu(x)
         return x
 
     def dense_scores(self, features: torch.Tensor) -> torch.Tensor:
