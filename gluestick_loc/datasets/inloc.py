@@ -39,6 +39,7 @@ ALIGNMENT_DIR = "database/alignments"
 QUERY_FULL_WIDTH = 4032
 QUERY_FOCAL_FULL = 4032.0 * 28.0 / 36.0
 CUTOUT_SIZE = (1600, 1200)
+GT_POSES_FILE = "query_poses_gt.txt"  # written by the synthetic generator (the real GT is not public)
 CUTOUT_HFOV_DEG = 60.0
 
 _CUTOUT_RE = re.compile(r"^(?P<bldg>[A-Za-z]+)_cutout_(?P<scan>[^_]+)_(?P<yaw>-?\d+)_(?P<pitch>-?\d+)\.jpg$")

@@ -316,8 +316,9 @@ def format_pose_7scenes(world_from_cam: np.ndarray) -> str:
     return "".join("\t".join(f"{x:.7e}" for x in row) + "\t\n" for row in np.asarray(world_from_cam))
 
 
-def _frame_rng(seed: int, *ids: int) -> np.random.Generator:
-    return np.random.default_rng([seed, 7919, *ids])
+def _frame_rng(seed: int, scene: str, *ids: int) -> np.random.Generator:
+    """Per-frame noise, holes and photometric changes: distinct for every scene, frame and seed."""
+    return np.random.default_rng([seed, 7919, SCENES.index(scene), *ids])
 
 
 def _write_json(path: Path, data: dict) -> None:
@@ -343,7 +344,7 @@ def generate_7scenes(spec: SceneSpec, root: Path, seed: int, num_db: int, num_qu
             seq_dir = root / f"seq-{seq_id:02d}"
             seq_dir.mkdir(parents=True, exist_ok=True)
             for i, T in enumerate(spec.paths(kind, k, n)):
-                rng = _frame_rng(seed, seq_id, i)
+                rng = _frame_rng(seed, spec.name, seq_id, i)
                 view = render.render_view(spec.scene, T, *cam)
                 stem = seq_dir / f"frame-{i:06d}"
                 rgb = photometric(view.rgb, rng, blur_sigma=0.6 * max(scale, 0.5))
@@ -420,7 +421,7 @@ def generate_inloc(spec: SceneSpec, root: Path, seed: int, num_db: int, num_quer
             pitch = 0
             T = P_after @ _scan_from_cutout(yaw, pitch)  # world_from_cam
             view = render.render_view(spec.scene, T, cw, ch, cfx, cfy, ccx, ccy)
-            rng = _frame_rng(seed, 1000 + s, yaw)
+            rng = _frame_rng(seed, spec.name, 1000 + s, yaw)
             name = f"{bldg}_cutout_{scan}_{yaw}_{pitch}.jpg"
             rgb = photometric(view.rgb, rng, blur_sigma=0.5 * max(scale, 0.5))
             cv2.imwrite(str(cdir / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
@@ -446,11 +447,11 @@ def generate_inloc(spec: SceneSpec, root: Path, seed: int, num_db: int, num_quer
         for T in spec.paths("query", k, n):
             name = f"IMG_{801 + idx:04d}.JPG"
             view = render.render_view(spec.scene, T, qw, qh, qf, qf, qcx, qcy)
-            rgb = photometric(view.rgb, _frame_rng(seed, 5000, idx), blur_sigma=0.7 * max(scale, 0.5))
+            rgb = photometric(view.rgb, _frame_rng(seed, spec.name, 5000, idx), blur_sigma=0.7 * max(scale, 0.5))
             cv2.imwrite(str(qdir / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
             gt[name] = np.linalg.inv(T)  # cam_from_world
             idx += 1
-    inloc.write_poses(root / "query_poses_gt.txt", gt)
+    inloc.write_poses(root / inloc.GT_POSES_FILE, gt)
     _write_json(root / "synthetic.json", {
         "layout": "inloc", "scene": spec.name, "seed": seed, "num_db": num_db, "num_query": num_query,
         "floor": floor, "cutout_camera": cut_cam, "query_camera": q_cam,
@@ -458,6 +459,14 @@ def generate_inloc(spec: SceneSpec, root: Path, seed: int, num_db: int, num_quer
         "cutouts": "yaw 0..330 step 30, pitch 0; XYZcut in the scan frame, world = P_after_GICP @ scan",
     })
     return root
+
+
+def read_metadata(root: str | Path) -> dict:
+    """The ``synthetic.json`` of a generated dataset root (cameras, seed, counts)."""
+    path = Path(root) / "synthetic.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"No synthetic dataset metadata: {path}")
+    return json.loads(path.read_text())
 
 
 def generate(layout: str, scene: str, out_dir: str | Path, seed: int = 0, num_db: int = 40,
