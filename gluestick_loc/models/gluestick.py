@@ -12,15 +12,18 @@ Conventions
 * Descriptors are ``[B, D, N]`` at the interface (reference layout). Inside the fast inference
   path the network works on ``[B, N, D]`` rows so every 1x1 convolution is one GEMM.
 
-Two execution paths compute the same function:
-* ``_forward_plain``: the reference layout, module by module, one image at a time. Used whenever
-  gradients are on or the model is in training mode (BatchNorm batch statistics are per image,
-  so the two images cannot share a BatchNorm call there).
-* ``_forward_fused``: inference only (eval mode and no grad). The nodes of both images are
-  concatenated along the node axis (exact: eval BatchNorm and 1x1 convs are per node), BatchNorm
-  is folded into the preceding convolution, the attention ``merge`` conv is folded into the first
-  layer of the update MLP, the q/k/v projections and the node half of the MLP are one GEMM, and
-  the interleaved heads are re-laid out by permuting weight rows once.
+Two execution paths compute the same function (``forward`` picks one):
+* plain: the reference layout, module by module (``AttentionalGNN.forward``), one image at a
+  time. Used whenever gradients are enabled or the model is in training mode (BatchNorm batch
+  statistics are per image there, so the two images cannot share a BatchNorm call).
+* fused (``GlueStick._gnn_fused``): inference only (eval mode and grad disabled, e.g. under
+  ``torch.inference_mode()``). The nodes of both images are concatenated along the node axis
+  (exact: eval BatchNorm and 1x1 convs act per node), BatchNorm is folded into the preceding
+  convolution, the attention ``merge`` conv is folded into the first layer of the update MLP,
+  q/k/v and the node half of that MLP are one GEMM, attention runs through
+  ``scaled_dot_product_attention``, and the interleaved heads become contiguous by permuting
+  weight rows once. Folded weights are cached and rebuilt when a parameter changes. Outputs
+  agree with the plain path to float32 rounding (~1e-6 on log assignments).
 """
 
 from __future__ import annotations
@@ -439,7 +442,11 @@ class GlueStick(nn.Module):
     line_scores{i} [B,L_i], image_size{i} [B,2] (w,h) tensor or image{i}.
     Outputs: log_assignment [B,N0+1,N1+1], matches0/1, match_scores0/1, line_log_assignment
     [B,L0+1,L1+1], line_matches0/1, line_match_scores0/1, raw_line_scores [B,L0,L1]
-    (edge cases: see ``_empty_prediction`` and ``forward``).
+    (edge cases: see ``_empty_prediction`` and ``_match``).
+
+    ``conf`` (dict or OmegaConf) is merged over ``default_conf``; ``weights`` (a path) loads a
+    checkpoint at construction, ``weights: None`` keeps the random init. The model is returned
+    in eval mode (BatchNorm running statistics); call ``.train()`` to train it.
     """
 
     default_conf = DEFAULT_CONF
