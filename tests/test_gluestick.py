@@ -11,6 +11,7 @@ from gluestick_loc.benchmark_matcher import random_pair, time_matcher
 from gluestick_loc.models.gluestick import (
     GlueStick,
     GlueStickMatcher,
+    endpoint_inputs,
     load_checkpoint,
     normalize_keypoints,
 )
@@ -97,12 +98,10 @@ def test_intermediates(small_model, case):
         torch.testing.assert_close(fused, torch.cat([ref["gnn_out0"], ref["gnn_out1"]], 2), **tol)
 
 
-def test_endpoint_score_tiling_quirk(small_model):
+def test_endpoint_score_tiling_quirk():
     """Endpoint k gets the score of line k mod L (tiled), not of line k // 2."""
     lines = torch.rand(1, 3, 2, 2) - 0.5
     scores = torch.tensor([[0.1, 0.5, 0.9]])
-    from gluestick_loc.models.gluestick import endpoint_inputs
-
     inputs = endpoint_inputs(lines, scores)  # [1, 5, 6]
     assert torch.equal(inputs[0, 4], torch.tensor([0.1, 0.5, 0.9, 0.1, 0.5, 0.9]))
     assert torch.allclose(inputs[0, 2:4, 0], lines[0, 0, 1] - lines[0, 0, 0])
