@@ -414,7 +414,16 @@ def _color(rng: np.random.Generator, lo: float = 0.1, hi: float = 0.95) -> tuple
 
 
 def smooth_noise(rng: np.random.Generator, h: int, w: int, cell: int) -> np.ndarray:
-    """(H, W) float32 value noise in about [-1, 1]: a random grid of ``cell``-px cells, bicubic."""
+    """(H, W) float32 value noise in about [-1, 1]: a random grid of ``cell``-px cells, bicubic.
+
+    Periodic (tiles without seams) when ``cell`` divides H and W: the grid is interpolated
+    from a 3x3 tiling of itself and the centre copy is kept.
+    """
+    if h % cell == 0 and w % cell == 0:
+        gh, gw = h // cell, w // cell
+        grid = rng.uniform(-1, 1, (gh, gw)).astype(np.float32)
+        big = cv2.resize(np.tile(grid, (3, 3)), (3 * w, 3 * h), interpolation=cv2.INTER_CUBIC)
+        return np.ascontiguousarray(big[h:2 * h, w:2 * w])
     gh, gw = max(2, h // cell + 2), max(2, w // cell + 2)
     grid = rng.uniform(-1, 1, (gh, gw)).astype(np.float32)
     big = cv2.resize(grid, (gw * cell, gh * cell), interpolation=cv2.INTER_CUBIC)
@@ -452,7 +461,7 @@ def bricks(rng: np.random.Generator, h: int = 256, w: int = 256, rows: int = 8, 
             y0 = r * bh
             xs = np.arange(x0 + gap, x0 + bw) % w
             img[np.ix_(np.arange(y0 + gap, y0 + bh), xs)] = col
-    n = smooth_noise(rng, h, w, 6) * 0.08
+    n = smooth_noise(rng, h, w, 8) * 0.08
     return np.clip(img * (1 + n[..., None]), 0, 1)
 
 
@@ -481,7 +490,8 @@ def wood(rng: np.random.Generator, h: int = 256, w: int = 256) -> np.ndarray:
     """Wood grain: warped sinusoidal stripes along x plus plank seams."""
     base = np.asarray([rng.uniform(0.45, 0.65), rng.uniform(0.3, 0.42), rng.uniform(0.15, 0.25)], np.float32)
     yy = np.arange(h, dtype=np.float32)[:, None] + 12 * smooth_noise(rng, h, w, 64)
-    grain = 0.5 + 0.5 * np.sin(yy * rng.uniform(0.3, 0.6))
+    # A whole number of stripes per texture height keeps the grain periodic.
+    grain = 0.5 + 0.5 * np.sin(yy * (2 * np.pi * int(rng.integers(12, 25)) / h))
     img = base * (0.8 + 0.3 * grain[..., None])
     plank = h // 4
     for k in range(4):
