@@ -126,9 +126,12 @@ def translation_error(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_
     return float(np.linalg.norm(R_est.T @ t_est - R_gt.T @ t_gt))
 
 
-def run_poselib(q: SyntheticQuery, threshold: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """PoseLib's PnPL RANSAC (uniform sampling over the union) with its default options."""
-    t0 = time.perf_counter()
+def run_poselib(q: SyntheticQuery, threshold: float) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """PoseLib's PnPL RANSAC (uniform sampling over the union) with its default options.
+
+    Returns R, t, wall-clock ms, process CPU ms.
+    """
+    t0, c0 = time.perf_counter(), time.process_time()
     pose, _ = poselib.estimate_absolute_pose_pnpl(
         q.points2D, q.points3D,
         q.lines2D[:, 0], q.lines2D[:, 1], q.lines3D[:, 0], q.lines3D[:, 1],
@@ -136,30 +139,34 @@ def run_poselib(q: SyntheticQuery, threshold: float) -> tuple[np.ndarray, np.nda
         {"max_reproj_error": threshold, "max_epipolar_error": threshold},
         {},
     )
-    return np.asarray(pose.R), np.asarray(pose.t), (time.perf_counter() - t0) * 1e3
+    return np.asarray(pose.R), np.asarray(pose.t), (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
 
 
-def run_ours(q: SyntheticQuery, threshold: float, seed: int) -> tuple[np.ndarray, np.ndarray, float, dict]:
-    t0 = time.perf_counter()
+def run_ours(q: SyntheticQuery, threshold: float, seed: int) -> tuple[np.ndarray, np.ndarray, float, float, dict]:
+    """Our hybrid RANSAC; returns R, t, wall-clock ms, process CPU ms, info."""
+    t0, c0 = time.perf_counter(), time.process_time()
     pose, info = estimate_pose(
         q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera,
         {"point_threshold": threshold, "line_threshold": threshold, "seed": seed},
     )
-    return pose.R, pose.t, (time.perf_counter() - t0) * 1e3, info
+    return pose.R, pose.t, (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3, info
 
 
 def benchmark(trials: int = 10, seed: int = 0, threshold: float = 5.0, num_points: int = 1000,
               num_lines: int = 200, outlier_ratio: float = 0.5, noise_px: float = 1.0) -> dict:
     """Run both estimators on the same synthetic queries; returns per-method medians."""
     rng = np.random.default_rng(seed)
-    rows: dict[str, dict[str, list]] = {m: {"ms": [], "rot_deg": [], "trans_m": []} for m in ("hybrid", "poselib")}
+    rows: dict[str, dict[str, list]] = {
+        m: {"ms": [], "cpu_ms": [], "rot_deg": [], "trans_m": []} for m in ("hybrid", "poselib")
+    }
     iters = []
     for i in range(trials):
         q = make_synthetic_query(rng, num_points, num_lines, outlier_ratio, noise_px)
-        R, t, ms, info = run_ours(q, threshold, seed + i)
+        R, t, ms, cpu, info = run_ours(q, threshold, seed + i)
         iters.append(info["iterations"])
-        for name, (Re, te, mse) in (("hybrid", (R, t, ms)), ("poselib", run_poselib(q, threshold))):
+        for name, (Re, te, mse, cpue) in (("hybrid", (R, t, ms, cpu)), ("poselib", run_poselib(q, threshold))):
             rows[name]["ms"].append(mse)
+            rows[name]["cpu_ms"].append(cpue)
             rows[name]["rot_deg"].append(rotation_error_deg(Re, q.R_gt))
             rows[name]["trans_m"].append(translation_error(Re, te, q.R_gt, q.t_gt))
     summary = {
@@ -177,12 +184,16 @@ def benchmark(trials: int = 10, seed: int = 0, threshold: float = 5.0, num_point
 
 def to_markdown(result: dict) -> str:
     lines = [
-        "| method | median ms / query | median rot. err. (deg) | median transl. err. (m) |",
-        "| --- | ---: | ---: | ---: |",
+        "| method | median ms / query (wall) | median CPU ms / query | median rot. err. (deg) "
+        "| median transl. err. (m) |",
+        "| --- | ---: | ---: | ---: | ---: |",
     ]
     for name, label in (("hybrid", "hybrid RANSAC (ours)"), ("poselib", "poselib.estimate_absolute_pose_pnpl")):
         r = result["results"][name]
-        lines.append(f"| {label} | {r['median_ms']:.1f} | {r['median_rot_deg']:.4f} | {r['median_trans_m']:.4f} |")
+        lines.append(
+            f"| {label} | {r['median_ms']:.1f} | {r['median_cpu_ms']:.1f} | {r['median_rot_deg']:.4f} "
+            f"| {r['median_trans_m']:.4f} |"
+        )
     return "\n".join(lines)
 
 

@@ -72,10 +72,9 @@ def poses_to_arrays(poses: list) -> tuple[np.ndarray, np.ndarray]:
     """List of ``poselib.CameraPose`` -> R (H,3,3), t (H,3), dropping non-finite solutions."""
     if not poses:
         return np.zeros((0, 3, 3)), np.zeros((0, 3))
-    R = np.array([p.R for p in poses], dtype=np.float64)
-    t = np.array([p.t for p in poses], dtype=np.float64)
-    ok = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
-    return R[ok], t[ok]
+    Rt = np.array([p.Rt for p in poses], dtype=np.float64)  # (H,3,4): one binding call per pose
+    Rt = Rt[np.isfinite(Rt).all(axis=(1, 2))]
+    return Rt[:, :, :3], Rt[:, :, 3]
 
 
 def cheirality_mask(
@@ -166,8 +165,8 @@ def solve_minimal(
         on the sampled points and lines.
     """
     R, t = poses_to_arrays(_SOLVER_FNS[name](inputs, point_idx, line_idx))
-    if len(R) == 0:
-        return R, t
+    if len(R) == 0 or name == "p3p":
+        return R, t  # PoseLib's P3P only returns solutions with positive depths already
     ok = cheirality_mask(
         R,
         t,
