@@ -186,6 +186,19 @@ def test_generation_is_deterministic(tmp_path):
     assert any(k.endswith(".color.png") for k in differing)
 
 
+def test_inloc_generation_is_deterministic(tmp_path):
+    def digest(root: Path) -> dict:
+        return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    a = synthetic.generate("inloc", "room", tmp_path / "a", seed=1, num_db=2, num_query=1, scale=0.15)
+    b = synthetic.generate("inloc", "room", tmp_path / "b", seed=1, num_db=2, num_query=1, scale=0.15)
+    da = digest(a)
+    assert len(da) == 2 * 2 + 1 + 1 + 1 + 1  # cutouts + mats, alignment, query, GT poses, metadata
+    assert da == digest(b)
+    # No creation time in the .mat header (it would differ between runs).
+    mat = a / "database/cutouts/DUC1/000/DUC_cutout_000_0_0.jpg.mat"
+    assert b"Created on" not in mat.read_bytes()[:116]
+
+
 def test_bad_arguments():
     with pytest.raises(ValueError, match="scene"):
         synthetic.build_scene("kitchen", 0)

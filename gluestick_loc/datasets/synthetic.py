@@ -382,6 +382,15 @@ def format_inloc_transformation(P_before: np.ndarray, P_after: np.ndarray, scan_
     return f"{scan_name} P_before_GICP\n" + rows(P_before) + "\n" + "P_after_GICP\n" + rows(P_after)
 
 
+def _savemat(path: Path, data: dict) -> None:
+    """scipy.io.savemat (MATLAB 5, compressed) with a fixed header text: scipy writes the
+    creation time into the 116-byte header, which would make repeated runs differ."""
+    scipy.io.savemat(path, data, do_compression=True)
+    text = b"MATLAB 5.0 MAT-file, written by gluestick_loc.datasets.synthetic"
+    with open(path, "r+b") as f:
+        f.write(text.ljust(116, b" "))
+
+
 def _scan_from_cutout(yaw_deg: float, pitch_deg: float) -> np.ndarray:
     """Cutout camera pose in the scan frame (z up): forward (cos yaw, sin yaw, 0) tilted by pitch."""
     a, p = np.deg2rad(yaw_deg), np.deg2rad(pitch_deg)
@@ -431,7 +440,7 @@ def generate_inloc(spec: SceneSpec, root: Path, seed: int, num_db: int, num_quer
             xyz = xyz.reshape(ch, cw, 3).astype(np.float32)
             holes = _random_blobs(rng, ch, cw, int(rng.integers(2, 5))) | (view.depth > 15.0)
             xyz[holes] = np.nan
-            scipy.io.savemat(cdir / f"{name}.mat", {"XYZcut": xyz}, do_compression=True)
+            _savemat(cdir / f"{name}.mat", {"XYZcut": xyz})
             written += 1
 
     qw, qh = int(round(QUERY_SIZE_INLOC[0] * scale)), int(round(QUERY_SIZE_INLOC[1] * scale))
