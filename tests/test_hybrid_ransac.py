@@ -229,3 +229,35 @@ def test_point_solver_bearings_round_trip():
     inputs = SolverInputs(b, Xc, np.zeros((0, 3)), np.zeros((0, 2, 3)), np.zeros((0, 3)), np.zeros((0, 3)))
     Rs, ts = solve_minimal("p3p", inputs, np.arange(3), np.zeros(0, dtype=int))
     assert any(np.abs(Ri - np.eye(3)).max() < 1e-8 and np.abs(ti).max() < 1e-8 for Ri, ti in zip(Rs, ts))
+
+
+@pytest.mark.parametrize(
+    "model,params,expected",
+    [
+        ("SIMPLE_PINHOLE", [500, 320, 240], ((500, 500, 320, 240), (0, 0, 0, 0))),
+        ("PINHOLE", [500, 510, 320, 240], ((500, 510, 320, 240), (0, 0, 0, 0))),
+        ("SIMPLE_RADIAL", [500, 320, 240, 0.1], ((500, 500, 320, 240), (0.1, 0, 0, 0))),
+        ("RADIAL", [500, 320, 240, 0.1, -0.01], ((500, 500, 320, 240), (0.1, -0.01, 0, 0))),
+        ("OPENCV", [500, 510, 320, 240, 0.1, -0.01, 1e-3, 2e-3], ((500, 510, 320, 240), (0.1, -0.01, 1e-3, 2e-3))),
+    ],
+)
+def test_parse_camera_colmap_parameter_orders(model, params, expected):
+    intr, dist = parse_camera({"model": model, "width": 640, "height": 480, "params": params})
+    np.testing.assert_allclose(intr, expected[0])
+    np.testing.assert_allclose(dist, expected[1])
+
+
+def test_parse_camera_rejects_wrong_parameter_count():
+    with pytest.raises(ValueError, match="takes 4 params"):
+        parse_camera({"model": "PINHOLE", "width": 640, "height": 480, "params": [500, 320, 240]})
+
+
+def test_inloc_style_thresholds_and_weights():
+    q = make_synthetic_query(np.random.default_rng(14), num_points=300, num_lines=80, outlier_ratio=0.5,
+                             noise_px=3.0)
+    pose, info = estimate_pose(q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera,
+                               {"point_threshold": 12.0, "line_threshold": 12.0, "line_weight": 0.5})
+    assert info["success"]
+    rot, trans = _errors(pose, q)
+    assert rot < 1.0 and trans < 0.1
+    _assert_masks_match(info["inliers_points"], q.inlier_points, tol=0.05)

@@ -4,6 +4,7 @@ import numpy as np
 
 from gluestick_loc.localization.benchmark import random_rotation
 from gluestick_loc.localization.scoring import (
+    best_hypothesis,
     MsacParams,
     ScoringData,
     inlier_masks,
@@ -98,3 +99,26 @@ def test_score_many_hypotheses_matches_one_by_one():
         Xc = X @ Rs[h].T + ts[h]
         ref = ((_proj(Xc) - (data.xn * [FX, FY] + [CX, CY])) ** 2).sum(axis=1)
         np.testing.assert_allclose(pe[h], np.where(Xc[:, 2] > 0, ref, np.inf), rtol=1e-9)
+
+
+def test_best_hypothesis_early_exit_agrees_with_full_scoring():
+    rng = np.random.default_rng(2)
+    for num_points, num_lines in ((300, 20), (10, 200)):  # points first, then lines first
+        X = np.c_[rng.uniform(-1, 1, (num_points, 2)), rng.uniform(3, 6, num_points)]
+        A = np.c_[rng.uniform(-1, 1, (num_lines, 2)), rng.uniform(3, 6, num_lines)]
+        L = np.stack([A, A + rng.normal(scale=0.5, size=A.shape)], axis=1)
+        R_true = np.eye(3)
+        obs_p = _proj(X) + rng.normal(size=(num_points, 2))
+        obs_l = _proj(L) + rng.normal(size=(num_lines, 2, 2))
+        data = ScoringData(_norm(obs_p), X, _norm(obs_l), L, (FX, FY))
+        Rs = np.stack([R_true] + [random_rotation(rng) for _ in range(5)])
+        ts = np.r_[np.zeros((1, 3)), rng.normal(scale=0.1, size=(5, 3))]
+        params = MsacParams(point_weight=1.0, line_weight=2.0)
+        costs, pe, le = score_poses(Rs, ts, data, params)
+        j, cost, pe_j, le_j = best_hypothesis(Rs, ts, data, params)
+        assert j == int(np.argmin(costs)) == 0
+        np.testing.assert_allclose(cost, costs.min())
+        np.testing.assert_array_equal(pe_j, pe[j])
+        np.testing.assert_array_equal(le_j, le[j])
+        assert best_hypothesis(Rs, ts, data, params, bound=costs.min()) is None
+        assert best_hypothesis(Rs[1:], ts[1:], data, params, bound=costs.min()) is None

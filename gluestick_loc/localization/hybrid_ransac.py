@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .refine import RefineParams, pinhole_camera_dict, refine_pose, num_constraints
-from .scoring import MsacParams, ScoringData, inlier_masks, msac_costs, score_poses
+from .scoring import MsacParams, ScoringData, best_hypothesis, inlier_masks, msac_costs, score_poses
 from .solvers import (
     SOLVER_SPECS,
     SolverInputs,
@@ -439,23 +439,22 @@ def estimate_pose(
         iterations += 1
 
         R, t = solve_minimal(s, inputs, ip, il)
-        if len(R):
-            costs, pe, le = score_poses(R, t, data, msac)
-            j = int(np.argmin(costs))
-            if costs[j] < best_cost:
-                best_cost, best_R, best_t, best_pe, best_le = float(costs[j]), R[j], t[j], pe[j], le[j]
-                if cfg["local_optimization"]:
-                    for _ in range(3):  # re-estimate on the grown inlier set while it helps
-                        inl_p, inl_l = inlier_masks(best_pe, best_le, msac)
-                        R_lo, t_lo = refine(best_R, best_t, inl_p, inl_l, int(cfg["lo_max_iterations"]))
-                        c_lo, pe_lo, le_lo = evaluate(R_lo, t_lo)
-                        if not c_lo < best_cost:
-                            break
-                        best_cost, best_R, best_t, best_pe, best_le = c_lo, R_lo, t_lo, pe_lo, le_lo
-                inl_p, inl_l = inlier_masks(best_pe, best_le, msac)
-                ratio_p = inl_p.sum() / n_p if n_p else 0.0
-                ratio_l = inl_l.sum() / n_l if n_l else 0.0
-                required = {name: _required_iterations(p_good(name), log_fail) for name in solvers}
+        hit = best_hypothesis(R, t, data, msac, best_cost) if len(R) else None
+        if hit is not None:
+            j, best_cost, best_pe, best_le = hit
+            best_R, best_t = R[j], t[j]
+            if cfg["local_optimization"]:
+                for _ in range(3):  # re-estimate on the grown inlier set while it helps
+                    inl_p, inl_l = inlier_masks(best_pe, best_le, msac)
+                    R_lo, t_lo = refine(best_R, best_t, inl_p, inl_l, int(cfg["lo_max_iterations"]))
+                    c_lo, pe_lo, le_lo = evaluate(R_lo, t_lo)
+                    if not c_lo < best_cost:
+                        break
+                    best_cost, best_R, best_t, best_pe, best_le = c_lo, R_lo, t_lo, pe_lo, le_lo
+            inl_p, inl_l = inlier_masks(best_pe, best_le, msac)
+            ratio_p = inl_p.sum() / n_p if n_p else 0.0
+            ratio_l = inl_l.sum() / n_l if n_l else 0.0
+            required = {name: _required_iterations(p_good(name), log_fail) for name in solvers}
         if iterations >= min_iters and any(counts[name] >= required[name] for name in solvers):
             break
 

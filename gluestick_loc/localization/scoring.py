@@ -118,6 +118,37 @@ def msac_costs(
     return cost
 
 
+def best_hypothesis(
+    R: np.ndarray, t: np.ndarray, data: ScoringData, params: MsacParams, bound: float = np.inf
+) -> tuple[int, float, np.ndarray, np.ndarray] | None:
+    """The lowest-cost hypothesis if it beats ``bound``, else None.
+
+    Exact early exit: both per-type MSAC terms are non-negative, so hypotheses whose first
+    term alone reaches ``bound`` cannot win and skip the second. The type that can contribute
+    more (weight * count * threshold^2) goes first since it prunes more.
+
+    Returns:
+        (index into R, cost, point errors (N,), line errors (M,)) or None.
+    """
+    tp2, tl2 = params.point_threshold**2, params.line_threshold**2
+    points_first = params.point_weight * len(data.X) * tp2 >= params.line_weight * len(data.L) * tl2
+    first, second = (point_errors, line_errors) if points_first else (line_errors, point_errors)
+    (w1, th1), (w2, th2) = ((params.point_weight, tp2), (params.line_weight, tl2))[:: 1 if points_first else -1]
+    e1 = first(R, t, data)
+    c1 = w1 * np.minimum(e1, th1).sum(axis=1)
+    keep = np.flatnonzero(c1 < bound)
+    if len(keep) == 0:
+        return None
+    e2 = second(R[keep], t[keep], data)
+    cost = c1[keep] + w2 * np.minimum(e2, th2).sum(axis=1)
+    j = int(np.argmin(cost))
+    if not cost[j] < bound:
+        return None
+    e1j, e2j = e1[keep[j]], e2[j]
+    pe, le = (e1j, e2j) if points_first else (e2j, e1j)
+    return int(keep[j]), float(cost[j]), pe, le
+
+
 def inlier_masks(
     point_err: np.ndarray, line_err: np.ndarray, params: MsacParams
 ) -> tuple[np.ndarray, np.ndarray]:
