@@ -16,10 +16,11 @@ Coordinate conventions:
   the image), principal point at the image centre ``(W/2, H/2)`` (COLMAP convention, pixel centres
   at +0.5), as hloc uses it.
 * Database cutout camera: the real cutouts are 1600x1200 perspective views rendered from the
-  panoramic scans with a 60 degree horizontal field of view (InLoc paper), i.e.
-  f = 800 / tan(30 deg) ~ 1385.6 px, c = (800, 600). Localization does not need it (the 3D points
-  come from ``XYZcut``); :func:`cutout_camera` gives it for any size at that field of view, which
-  is also how the synthetic generator renders its cutouts.
+  panoramic scans; we take a 60 degree horizontal field of view (as described for InLoc; the data
+  files do not store it and it was not checked against them), i.e. f = 800 / tan(30 deg)
+  ~ 1385.6 px, c = (800, 600). Localization does not need it (the 3D points come from
+  ``XYZcut``); :func:`cutout_camera` gives it for any size at that field of view, which is exactly
+  how the synthetic generator renders its cutouts.
 * Pose files (ground truth and results): ``name qw qx qy qz tx ty tz`` per line, world-to-camera
   (``x_cam = R(q) @ X_world + t``), names are query basenames (``IMG_0801.JPG``), as in hloc.
 """

@@ -273,7 +273,7 @@ def read_depth(path_or_name: str | Path, scene_root: str | Path | None = None,
             raise ValueError(f"Frame name {path_or_name!r} needs scene_root or depth_root to find its depth")
     if not p.is_file():
         raise FileNotFoundError(f"Depth file not found: {p}")
-    raw = cv2.imread(str(p), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_UNCHANGED)
+    raw = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise SevenScenesFormatError(f"Cannot decode depth image {p}")
     if raw.ndim != 2:
