@@ -118,8 +118,7 @@ def test_7scenes_layout_files(room7):
 def test_7scenes_depth_matches_direct_raycast(room7):
     """Depth back-projected with the pose lies on the scene surface seen through that pixel."""
     spec = synthetic.build_scene("room", 3)
-    cam = json.loads((room7 / "synthetic.json").read_text())["camera"]
-    f, _, cx, cy = cam["params"]
+    cam = synthetic.read_metadata(room7)["camera"]
     name = "seq-01/frame-000002.color.png"
     depth = sevenscenes.read_depth(name, scene_root=room7)
     T = sevenscenes.read_pose(sevenscenes.pose_path(room7, name))
