@@ -261,3 +261,21 @@ def test_inloc_style_thresholds_and_weights():
     rot, trans = _errors(pose, q)
     assert rot < 1.0 and trans < 0.1
     _assert_masks_match(info["inliers_points"], q.inlier_points, tol=0.05)
+
+
+def test_pure_outliers_fail_with_reason():
+    q = make_synthetic_query(np.random.default_rng(15), num_points=200, num_lines=40, outlier_ratio=1.0)
+    _, info = estimate_pose(q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera, {"max_iterations": 2000})
+    assert not info["success"]
+    assert "inliers" in info["reason"]
+    assert info["iterations"] <= 2000
+
+
+def test_outlier_free_input_keeps_sampling_until_min_iterations():
+    # With P_s close to 1 the selection weights P (1 - P)^(k - 1) vanish after a few dozen
+    # iterations per solver; the loop must still run min_iterations.
+    q = make_synthetic_query(np.random.default_rng(16), num_points=100, num_lines=30, outlier_ratio=0.0,
+                             noise_px=0.1)
+    pose, info = estimate_pose(q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera, {"min_iterations": 300})
+    assert info["success"] and info["iterations"] == 300
+    assert info["num_inliers_points"] == 100 and info["num_inliers_lines"] == 30

@@ -53,7 +53,7 @@ DEFAULT_CONF: dict = {
     "success_prob": 0.9999,
     "initial_inlier_ratio": 0.1,  # used for solver selection / stopping until a model exists
     "seed": 0,
-    "min_inliers": 6,  # points + lines supporting the final pose
+    "min_inliers": 10,  # points + lines supporting the final pose (pure outliers reach ~7)
     "local_optimization": True,
     "lo_max_iterations": 25,
     "final_refinement": True,
@@ -398,8 +398,6 @@ def estimate_pose(
     rng = np.random.default_rng(cfg["seed"])
     log_fail = math.log1p(-float(cfg["success_prob"]))
     log_priors = {s: _log_comb(n_p, SOLVER_SPECS[s].num_points) + _log_comb(n_l, SOLVER_SPECS[s].num_lines) for s in solvers}
-    max_lp = max(log_priors.values())
-    priors = {s: math.exp(v - max_lp) for s, v in log_priors.items()}  # relative, avoids overflow
     r0 = float(cfg["initial_inlier_ratio"])
     ratio_p, ratio_l = r0, r0
     counts = {s: 0 for s in SOLVER_SPECS}
@@ -417,13 +415,17 @@ def estimate_pose(
 
     while iterations < max_iters:
         # Adaptive solver choice: P_s (1 - P_s)^(k_s - 1) prior_s.
-        weights = []
+        # In log space: (1 - P_s)^(k_s - 1) underflows within a few dozen iterations when
+        # P_s is close to 1.
+        log_w = []
         for s in solvers:
-            p = min(max(p_good(s), 0.0), 1.0 - 1e-12)
-            weights.append(p * (1.0 - p) ** (counts[s] - 1) * priors[s])
-        total = sum(weights)
-        if not total > 0.0:
+            p = min(p_good(s), 1.0 - 1e-9)
+            log_w.append(math.log(p) + (counts[s] - 1) * math.log1p(-p) + log_priors[s] if p > 0 else -math.inf)
+        top = max(log_w)
+        if top == -math.inf:
             break  # no solver can draw an all-inlier sample under the current ratios
+        weights = [math.exp(v - top) for v in log_w]
+        total = sum(weights)
         u = rng.random() * total
         s = solvers[-1]
         acc = 0.0
