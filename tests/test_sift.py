@@ -145,3 +145,12 @@ def test_bad_input():
         extractor(np.zeros((40, 0), np.uint8))
     with pytest.raises(ValueError, match="Unknown key"):
         SIFTWireframe({"max_keypoints": 3})
+
+
+def test_junction_size_only_changes_junction_descriptors(photo):
+    a = SIFTWireframe({"max_num_keypoints": 200, "max_n_lines": 50})(photo)
+    b = SIFTWireframe({"max_num_keypoints": 200, "max_n_lines": 50, "junction_size": 12.0})(photo)
+    nj = a["num_junctions"]
+    np.testing.assert_array_equal(a["keypoints"], b["keypoints"])
+    np.testing.assert_array_equal(a["descriptors"][:, nj:], b["descriptors"][:, nj:])
+    assert np.abs(a["descriptors"][:, :nj] - b["descriptors"][:, :nj]).max() > 0.1

@@ -10,8 +10,11 @@ endpoints removed, junction nodes first), with SIFT in place of SuperPoint:
   blobs at known sub-pixel positions, see tests/test_sift.py).
 * descriptors: RootSIFT (L1-normalise, element-wise sqrt), so every column has L2 norm 1.
 * junction descriptors: cv2 SIFT ``compute`` at the junction positions with upright
-  KeyPoints (angle 0) of a fixed size: ``junction_size`` px, or by default the median
-  size of the image's SIFT keypoints (12 px when there are none). Upright because a
+  KeyPoints (angle 0) of a fixed size ``junction_size`` (default 5 px, the KeyPoint
+  diameter in pixels of the processed image; None: the median size of the image's SIFT
+  keypoints). 5 px gave the most correct mutual junction matches among 4-12 px on a
+  photo warped by homographies (scale 0.6-1.25, rotation up to 10 degrees); larger
+  windows blur the junction's surroundings across scale changes. Upright because a
   junction has no detected orientation of its own and localisation imagery is mostly
   upright; set ``upright: True`` to make the plain keypoints upright as well.
 * scores: SIFT responses for keypoints, the wireframe's mean normalised line scores for
@@ -32,7 +35,7 @@ from ..utils.io import resize_max as _resize_max
 from .lsd import DEFAULT_SCALES, detect_lsd_lines
 from .wireframe import build_wireframe, check_image, merge_conf, rescale_features
 
-DEFAULT_JUNCTION_SIZE = 12.0
+DEFAULT_JUNCTION_SIZE = 5.0  # px, see the module docstring
 
 
 def root_sift(descriptors: np.ndarray, eps: float = 1e-12) -> np.ndarray:
@@ -73,7 +76,7 @@ class SIFTWireframe:
     FeatureDict (descriptors (128, N)). Conf keys (defaults in ``default_conf``):
       max_num_keypoints (keep the strongest by response; <= 0: no limit),
       n_octave_layers, contrast_threshold, edge_threshold, sigma (cv2.SIFT_create),
-      upright, junction_size (None: median keypoint size), max_n_lines, min_length,
+      upright, junction_size (px; None: median keypoint size), max_n_lines, min_length,
       merge_radius, removal_radius, lsd_scales, resize_max.
     """
 
@@ -84,7 +87,7 @@ class SIFTWireframe:
         "edge_threshold": 10.0,
         "sigma": 1.6,
         "upright": False,
-        "junction_size": None,
+        "junction_size": DEFAULT_JUNCTION_SIZE,
         "max_n_lines": 300,
         "min_length": 15,
         "merge_radius": 3,
