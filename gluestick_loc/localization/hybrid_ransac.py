@@ -16,8 +16,11 @@ Each iteration picks one of the enabled minimal solvers (P3P, P2P1L, P1P2L, P3L)
 probability proportional to ``P_s (1 - P_s)^(k_s - 1) prior_s``, where ``P_s`` is the chance
 of an all-inlier sample (product of the current point / line inlier ratios to the sample sizes),
 ``k_s`` the iterations solver ``s`` has run so far and ``prior_s = C(n_p, k_p) C(n_l, k_l)`` the
-number of distinct samples it can draw. Hypotheses are scored all at once with truncated MSAC
-(separate point / line thresholds and weights). Every new best model is locally optimised by a
+number of distinct samples it can draw. The hypotheses of a sample are scored together with
+truncated MSAC (separate point / line thresholds and weights; a line's error is the sum of the
+squared distances of its two observed endpoints to the projected infinite 3D line, compared with
+``line_threshold**2``), skipping the second correspondence type for hypotheses whose first-type
+cost already exceeds the best (an exact bound). Every new best model is locally optimised by a
 non-linear refinement on its inliers; the loop stops once any solver has run as many
 iterations as its own ``P_s`` requires for ``success_prob`` (after ``min_iterations``), or at
 ``max_iterations``. The winner gets a final joint point+line refinement on its inliers.
