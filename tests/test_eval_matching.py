@@ -17,6 +17,7 @@ from gluestick_loc.evaluation.matching import (
     error_auc,
     pr_curve,
     precision_recall,
+    ransac_iterations,
 )
 from gluestick_loc.gt import IGNORE, UNMATCHED
 
@@ -184,3 +185,20 @@ def test_matching_eval_quick_end_to_end(tmp_path):
     assert "| weightfree |" in md and "`gluestick`: skipped" in md
     data = json.loads((tmp_path / "results.json").read_text())
     assert data["results"]["weightfree"]["rotation"]["num_pairs"] == 2
+
+
+def test_evaluate_pair_with_empty_line_sets():
+    empty = np.zeros((0, 2, 2))
+    res = _two_view(empty, empty, np.zeros(0, np.int64))
+    d = _plane_depth()
+    rec_l, rec_p = MatchRecord(), MatchRecord()
+    info = depth_pairs.evaluate_pair(res, d, d, K, K, np.eye(4), 1.0, rec_l, rec_p)
+    assert info["lines"] == {"precision": 0.0, "recall": 0.0, "num_correct": 0, "num_pred": 0, "num_gt": 0}
+    assert rec_l.splits()["length/long"]["ap"] == 0.0
+
+
+def test_ransac_iterations_bounds():
+    assert ransac_iterations(0.0, 2, 0.999, 500) == 500
+    assert ransac_iterations(1.0, 4, 0.999, 500) == 0
+    # 50 % inliers, pairs: log(0.001) / log(0.75) = 24.01 -> 25
+    assert ransac_iterations(0.5, 2, 0.999, 500) == 25

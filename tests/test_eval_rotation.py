@@ -88,3 +88,10 @@ def test_evaluate_end_to_end_on_one_rendered_pair():
     assert r["variants"]["points"]["median_error"] < 1.0
     assert r["variants"]["points+lines"]["median_error"] < 1.0
     assert r["points"]["precision"] > 0.5 and r["lines"]["num_gt"] > 0
+
+
+def test_ransac_rotation_on_pure_outliers_does_not_crash():
+    rng = np.random.default_rng(5)
+    f0, f1 = _unit(rng.normal(size=(20, 3))), _unit(rng.normal(size=(20, 3)))
+    R, inl = rot.ransac_rotation(f0, f1, np.zeros((0, 2, 3)), np.zeros((0, 2, 3)), threshold=1e-6, max_iters=50)
+    assert R is None and not inl.any()

@@ -45,7 +45,7 @@ import cv2
 import numpy as np
 
 from .. import gt as gtlib
-from .matching import MatchRecord, error_auc, line_lengths, precision_recall
+from .matching import MatchRecord, error_auc, line_lengths, precision_recall, ransac_iterations
 
 AUC_THRESHOLDS = (3.0, 5.0, 10.0)
 VARIANTS = ("points", "lines", "points+lines", "points (OpenCV)")
@@ -265,7 +265,7 @@ def ransac_homography(p0: np.ndarray, p1: np.ndarray, l0: np.ndarray | None = No
         if cost[k] < best_cost:
             best_cost, best_H, best_inl = cost[k], Hs[k], res[k] < threshold
             w = best_inl.mean()
-            needed = int(np.ceil(np.log(1 - confidence) / np.log(max(1e-12, 1 - w**4)))) if w < 1 else 0
+            needed = ransac_iterations(w, 4, confidence, max_iters)
         it += b
     if best_H is None or best_inl.sum() < 4:
         return None, np.zeros(n, bool)

@@ -302,3 +302,13 @@ def draw_pr_curves(curves: Sequence[tuple[str, np.ndarray, np.ndarray]], path=No
         if not cv2.imwrite(str(path), canvas):
             raise OSError(f"Could not write figure {path}")
     return canvas
+
+
+def ransac_iterations(inlier_ratio: float, sample_size: int, confidence: float, max_iters: int) -> int:
+    """Iterations for ``confidence`` of drawing one all-inlier sample; ``max_iters`` at zero inliers."""
+    p_good = float(inlier_ratio) ** sample_size
+    if p_good <= 0.0:
+        return int(max_iters)
+    if p_good >= 1.0:
+        return 0
+    return int(min(max_iters, np.ceil(np.log(1.0 - confidence) / np.log(1.0 - p_good))))

@@ -35,7 +35,7 @@ import numpy as np
 
 from .. import gt as gtlib
 from ..lifting import hloc_intrinsics
-from .matching import MatchRecord, error_auc, line_lengths, precision_recall
+from .matching import MatchRecord, error_auc, line_lengths, precision_recall, ransac_iterations
 
 AUC_THRESHOLDS = (0.25, 0.5, 1.0, 2.0, 5.0, 10.0)
 VARIANTS = ("points", "lines", "points+lines")
@@ -178,7 +178,7 @@ def ransac_rotation(f0: np.ndarray, f1: np.ndarray, e0: np.ndarray, e1: np.ndarr
         if cost[k] < best_cost:
             best_cost, best_R, best_inl = cost[k], Rs[k], res[k] < threshold
             w = best_inl.mean()
-            needed = int(np.ceil(np.log(1 - confidence) / np.log(max(1e-12, 1 - w**2)))) if w < 1 else 0
+            needed = ransac_iterations(w, 2, confidence, max_iters)
         it += bsz
     if best_R is None or best_inl.sum() < 2:
         return None, np.zeros(n, bool)
