@@ -275,14 +275,23 @@ def _figure(task: Task, q: str, pose, corr, info, fig_dir: Path) -> None:
 def finish_variant(task: Task, vdir: Path, logs: Mapping[str, dict], retrieved: Mapping[str, list[str]]) -> dict:
     """results.txt (with fallbacks) and metrics.json of a variant from its logs."""
     estimates = {q: pose_from_log(logs[q]) if q in logs else None for q in task.query_names}
-    top1 = {q: retrieved[q][0] for q in task.query_names if retrieved.get(q)}
+    # Fallback of a failed query: the pose of its best-ranked database image with a usable pose.
+    top1: dict[str, str] = {}
     db_poses: dict[str, CamPose] = {}
-    for q, db in top1.items():
-        if estimates[q] is None and db not in db_poses:
-            try:
-                db_poses[db] = CamPose.from_any(task.db_pose(db))
-            except (OSError, ValueError, KeyError) as err:
-                logger.warning("No fallback pose for %s from %s: %s", q, db, err)
+    bad_db: set[str] = set()
+    for q in task.query_names:
+        if estimates[q] is not None:
+            continue
+        for db in retrieved.get(q, []):
+            if db not in db_poses and db not in bad_db:
+                try:
+                    db_poses[db] = CamPose.from_any(task.db_pose(db))
+                except (OSError, ValueError, KeyError) as err:
+                    bad_db.add(db)
+                    logger.warning("Database image %s gives no fallback pose: %s", db, err)
+            if db in db_poses:
+                top1[q] = db
+                break
     poses, fallbacks = fill_fallback(estimates, task.query_names, top1, db_poses)
     named = {task.result_name(q): p for q, p in poses.items()}
     write_results(vdir / "results.txt", named, [task.result_name(q) for q in task.query_names])
@@ -296,8 +305,8 @@ def finish_variant(task: Task, vdir: Path, logs: Mapping[str, dict], retrieved: 
                                "mean_inliers_lines": float(np.mean([e.get("num_inliers_lines", 0) for e in logs_list] or [0]))}
     if task.gt:
         m = evaluate(named, task.gt, failures, task.thresholds)
-        metrics.update({k: v for k, v in m.items() if k != "num_failed"})
-        metrics["num_failed"] = len(failures)
+        metrics.update({k: v for k, v in m.items() if k not in ("num_failed", "num_queries")})
+        metrics["num_evaluated"] = m["num_queries"]  # queries with usable ground truth
         metrics["gt_errors"] = task.gt_errors
         logger.info("%s %s: %s", task.name, vdir.name, format_metrics(m))
     write_metrics(vdir / "metrics.json", metrics)
@@ -317,8 +326,7 @@ def run_task(task: Task, conf: DictConfig, out: Path, pairs_path: Path | None = 
     features = step_extract(task, conf, out)
     pairs = step_pairs(task, conf, out, pairs_path)
     matches = step_match(conf, pairs, features, out)
-    used_db = sorted({r for _, r in parse_pairs(pairs)})
-    step_lift(task, conf, features, out, used_db)
+    step_lift(task, conf, features, out, task.db_names)
     all_variants = to_dict(conf.variants)
     names = list(variants) if variants else list(all_variants)
     unknown = [v for v in names if v not in all_variants]

@@ -1,0 +1,144 @@
+"""End-to-end runs of the localization pipelines on generated miniature datasets.
+
+Each dataset is tiny (half-size frames, a few queries) so that extraction, matching, lifting
+and localization of all tests take well under two minutes on two cores.
+"""
+
+import json
+import logging
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from gluestick_loc.datasets import synthetic
+from gluestick_loc.datasets.pairs import parse_pairs, write_pairs
+from gluestick_loc.localization.results import read_results
+from pipelines import inloc as inloc_pipeline
+from pipelines import run as batch
+from pipelines import sevenscenes
+
+pytestmark = pytest.mark.slow
+FAST = ["retrieval.num_pairs=4", "figures.num_queries=1"]
+
+
+@pytest.fixture(scope="module")
+def mini7(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("data7")
+    synthetic.generate("7scenes", "room", root, seed=0, num_db=30, num_query=4, scale=0.5)
+    return root
+
+
+@pytest.fixture(scope="module")
+def run7(mini7, tmp_path_factory) -> Path:
+    """One run of the 7-Scenes entry point, through its command line."""
+    out = tmp_path_factory.mktemp("batch") / "mini7"
+    sevenscenes.main(["--dataset", str(mini7), "--outputs", str(out), *FAST])
+    return out
+
+
+def test_sevenscenes_writes_hloc_results_logs_metrics_and_figures(mini7, run7):
+    scene = run7 / "room"
+    queries = [f"seq-0{s}/frame-00000{i}.color.png" for s in (3, 4) for i in (0, 1)]
+    for variant in ("points_lines", "points_colmap"):
+        results = read_results(scene / variant / "results.txt")
+        assert list(results) == queries  # complete, hloc names, query order
+        logs = [json.loads(ln) for ln in (scene / variant / "logs.jsonl").read_text().splitlines()]
+        assert [e["name"] for e in logs] == queries
+        metrics = json.loads((scene / variant / "metrics.json").read_text())
+        assert metrics["num_queries"] == 4 and "5cm_5deg" in metrics["recall"]
+    hybrid = json.loads((scene / "points_lines" / "metrics.json").read_text())
+    assert hybrid["recall"]["5cm_5deg"] >= 0.5
+    assert hybrid["mean_inliers_lines"] > 0
+    assert len(list((scene / "points_lines" / "figures").glob("*.png"))) == 1
+    assert "| 7scenes/room | points+lines" in (run7 / "summary.md").read_text()
+    stats = json.loads((scene / "lift_stats.json").read_text())
+    assert stats["points_lifted"] > 0 and stats["num_failed_images"] == 0
+
+
+def test_rerun_skips_finished_work(mini7, run7):
+    scene = run7 / "room"
+    files = [scene / n for n in ("features.h5", "matches.h5", "lifted.h5", "pairs.txt", "points_lines/logs.jsonl")]
+    before = [f.stat().st_mtime_ns for f in files]
+    sevenscenes.run(mini7, run7, overrides=FAST)
+    assert [f.stat().st_mtime_ns for f in files] == before
+
+
+def test_bad_input_is_reported_and_the_run_goes_on(mini7, run7, tmp_path, caplog):
+    data = tmp_path / "data"
+    shutil.copytree(mini7, data)
+    room = data / "room"
+    (room / "seq-01/frame-000001.depth.png").unlink()  # missing depth
+    small = np.zeros((10, 10), np.uint16) + 1000
+    cv2.imwrite(str(room / "seq-01/frame-000002.depth.png"), small)  # mis-sized depth
+    cv2.imwrite(str(room / "seq-01/frame-000003.depth.png"), np.zeros((240, 320), np.uint16))  # all invalid
+    (room / "seq-01/frame-000004.pose.txt").write_text("nan 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n")
+    (room / "seq-01/frame-000005.pose.txt").write_text("2 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n")  # not rigid
+    blank = "seq-03/frame-000000.color.png"
+    cv2.imwrite(str(room / blank), np.full((240, 320, 3), 127, np.uint8))  # a query without matches
+    (room / "seq-04/frame-000001.pose.txt").write_text("nan\n")  # query ground truth unusable
+    pairs = parse_pairs(run7 / "room" / "pairs.txt") + [("seq-04/frame-000000.color.png", "seq-09/frame-000000.color.png")]
+    pairs_file = write_pairs(tmp_path / "pairs.txt", pairs)
+
+    with caplog.at_level(logging.WARNING):
+        out = tmp_path / "out"
+        res = sevenscenes.run(data, out, pairs=str(pairs_file), overrides=FAST, variants=["points_lines"])
+    text = caplog.text
+    for needle in ("frame-000001.depth.png", "frame-000002.depth.png", "frame-000003.depth.png",
+                   "frame-000004.pose.txt", "frame-000005.pose.txt", "seq-09/frame-000000.color.png",
+                   "seq-04/frame-000001.pose.txt"):
+        assert needle in text, needle
+    metrics = res["7scenes/room"]["points_lines"]
+    assert blank in metrics["failures"]
+    assert metrics["num_queries"] == 4
+    assert metrics["per_query"][blank] == [float("inf")] * 2
+    assert "seq-04/frame-000001.color.png" not in metrics["per_query"]  # no usable ground truth
+    assert len(read_results(out / "room" / "points_lines" / "results.txt")) == 4  # fallback keeps it complete
+    log = {json.loads(ln)["name"]: json.loads(ln) for ln in (out / "room/points_lines/logs.jsonl").read_text().splitlines()}
+    assert not log[blank]["success"] and log[blank]["reason"]
+    stats = json.loads((out / "room" / "lift_stats.json").read_text())
+    assert stats["num_failed_images"] >= 4
+
+
+def test_batch_runs_variants_and_writes_the_summary(mini7, run7, tmp_path):
+    """The batch reuses the 7-Scenes run's features and matches (same output folder)."""
+    conf = tmp_path / "batch.yaml"
+    conf.write_text(f"""
+outputs: {run7.parent}
+variants:
+  points_lines: {{label: points+lines, method: hybrid}}
+  points: {{label: points only, method: hybrid, use_lines: false}}
+  lines: {{label: lines only, method: hybrid, use_points: false}}
+datasets:
+  - name: {run7.name}
+    type: sevenscenes
+    path: {mini7}
+    scenes: [room]
+    overrides: [{", ".join(FAST)}]
+""")
+    batch.main(["--config", str(conf)])
+    summary = json.loads((run7.parent / "summary.json").read_text())
+    assert [(r["task"], r["variant"]) for r in summary] == [
+        (f"{run7.name}/room", v) for v in ("points_lines", "points", "lines")]
+    lines_only = [json.loads(ln) for ln in (run7 / "room/lines/logs.jsonl").read_text().splitlines()]
+    assert all(e["num_points"] == 0 for e in lines_only)
+    assert "lines only" in (run7.parent / "summary.md").read_text()
+
+
+def test_inloc_pipeline_with_given_pairs(tmp_path, caplog):
+    root = synthetic.generate("inloc", "room", tmp_path / "inloc", seed=0, num_db=12, num_query=3, scale=0.5)
+    queries = sorted(p.relative_to(root).as_posix() for p in (root / "query/iphone7").glob("*.JPG"))
+    cutouts = sorted(p.relative_to(root).as_posix() for p in (root / "database/cutouts").rglob("*.jpg"))
+    pairs = [(q, c) for q in queries for c in cutouts[::2]] + [(queries[0], "database/cutouts/DUC1/009/DUC_cutout_009_0_0.jpg")]
+    pairs_file = write_pairs(tmp_path / "pairs-query-netvlad.txt", pairs)
+    with caplog.at_level(logging.WARNING):
+        inloc_pipeline.main(["--dataset", str(root), "--outputs", str(tmp_path / "out"), "--pairs", str(pairs_file),
+                             "--variants", "points_lines", "figures.num_queries=0"])
+    assert "DUC_cutout_009_0_0.jpg" in caplog.text
+    results = read_results(tmp_path / "out/points_lines/results.txt")
+    assert list(results) == [Path(q).name for q in queries]  # hloc's InLoc names: basenames
+    metrics = json.loads((tmp_path / "out/points_lines/metrics.json").read_text())
+    assert set(metrics["recall"]) == {"0.25m_10deg", "0.5m_10deg", "1m_10deg"}
+    assert metrics["recall"]["1m_10deg"] >= 1 / 3
