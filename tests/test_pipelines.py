@@ -12,8 +12,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import scipy.io
 
-from gluestick_loc.datasets import synthetic
+from gluestick_loc.datasets import inloc, synthetic
 from gluestick_loc.datasets.pairs import parse_pairs, write_pairs
 from gluestick_loc.localization.results import read_results
 from pipelines import inloc as inloc_pipeline
@@ -133,12 +134,23 @@ def test_inloc_pipeline_with_given_pairs(tmp_path, caplog):
     cutouts = sorted(p.relative_to(root).as_posix() for p in (root / "database/cutouts").rglob("*.jpg"))
     pairs = [(q, c) for q in queries for c in cutouts[::2]] + [(queries[0], "database/cutouts/DUC1/009/DUC_cutout_009_0_0.jpg")]
     pairs_file = write_pairs(tmp_path / "pairs-query-netvlad.txt", pairs)
+    broken = cutouts[2]
+    scipy.io.savemat(root / f"{broken}.mat", {"XYZ": np.zeros((2, 2, 3))})  # a .mat without XYZcut
     with caplog.at_level(logging.WARNING):
         inloc_pipeline.main(["--dataset", str(root), "--outputs", str(tmp_path / "out"), "--pairs", str(pairs_file),
                              "--variants", "points_lines", "figures.num_queries=0"])
     assert "DUC_cutout_009_0_0.jpg" in caplog.text
+    assert f"{broken}.mat has no 'XYZcut'" in caplog.text
     results = read_results(tmp_path / "out/points_lines/results.txt")
     assert list(results) == [Path(q).name for q in queries]  # hloc's InLoc names: basenames
     metrics = json.loads((tmp_path / "out/points_lines/metrics.json").read_text())
     assert set(metrics["recall"]) == {"0.25m_10deg", "0.5m_10deg", "1m_10deg"}
     assert metrics["recall"]["1m_10deg"] >= 1 / 3
+
+
+def test_inloc_fallback_pose_of_a_cutout_comes_from_its_xyzcut(tmp_path):
+    root = synthetic.generate("inloc", "room", tmp_path, seed=1, num_db=2, num_query=1, scale=0.25)
+    cutout = sorted(p.relative_to(root).as_posix() for p in (root / "database/cutouts").rglob("*.jpg"))[0]
+    P = inloc.read_alignment(inloc.alignment_path(root, cutout))
+    pose = inloc_pipeline.cutout_pose(root, cutout)
+    np.testing.assert_allclose(pose.center, P[:3, 3], atol=1e-3)  # the scanner sits at the scan origin
