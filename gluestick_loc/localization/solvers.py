@@ -93,14 +93,15 @@ def cheirality_mask(
     Returns:
         (H,) bool.
     """
-    ok = np.ones(len(R), dtype=bool)
-    if points3d is not None and len(points3d):
-        depth = R[:, 2] @ points3d.T + t[:, 2:3]  # (H,P)
-        ok &= (depth > 0).all(axis=1)
-    if lines3d is not None and len(lines3d):
-        a = R @ lines3d[:, 0].T + t[:, :, None]  # (H,3,L)
-        b = R @ lines3d[:, 1].T + t[:, :, None]
-        ok &= ((a[:, 2] > 0) & (b[:, 2] > 0)).all(axis=1)
+    P = 0 if points3d is None else len(points3d)
+    L = 0 if lines3d is None else len(lines3d)
+    if P + L == 0:
+        return np.ones(len(R), dtype=bool)
+    parts = ([points3d] if P else []) + ([lines3d[:, 0], lines3d[:, 1]] if L else [])
+    Y = R @ np.concatenate(parts).T + t[:, :, None]  # (H,3,P+2L), one product for all
+    ok = (Y[:, 2] > 0).all(axis=1)
+    if L:
+        a, b = Y[:, :, P : P + L], Y[:, :, P + L :]
         n2 = (
             (a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]) ** 2
             + (a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]) ** 2
