@@ -193,10 +193,16 @@ def test_resize_max_maps_coordinates_back(golden):
 
 
 def test_conf_from_omegaconf_and_unknown_keys():
-    conf = OmegaConf.create({"sp": {"weights": WEIGHTS, "max_num_keypoints": 10}, "max_n_lines": 5})
+    conf = OmegaConf.create({"name": "superpoint_wireframe", "sp": {"weights": WEIGHTS, "max_num_keypoints": 10},
+                             "max_n_lines": 5, "lsd_scales": [0.5, 1.0]})
     extractor = SuperPointWireframe(conf)
     assert extractor.conf["sp"]["max_num_keypoints"] == 10 and extractor.conf["sp"]["nms_radius"] == 4
     assert extractor.conf["merge_radius"] == 3 and extractor.conf["max_n_lines"] == 5
+    image = np.full((64, 96), 40, np.uint8)
+    image[16:48, 24:72] = 200
+    feats = extractor(image)
+    check_feature_dict(feats, 256)
+    assert 0 < len(feats["lines"]) <= 5 and len(feats["keypoints"]) - feats["num_junctions"] <= 10
     with pytest.raises(ValueError, match="max_n_line"):
         SuperPointWireframe({"max_n_line": 5, "sp": {"weights": WEIGHTS}})
 

@@ -174,6 +174,8 @@ def merge_conf(default: Mapping[str, Any], conf: Any, where: str = "conf") -> di
             raise ValueError(f"{where} must be a mapping, got {type(conf).__name__}") from err
     out = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in default.items()}
     for key, value in dict(conf).items():
+        if key == "name" and where == "conf":  # the registry name (gluestick_loc.models)
+            continue
         if key not in default:
             raise ValueError(f"Unknown key '{key}' in {where}; known: {sorted(default)}")
         if isinstance(default[key], Mapping):
