@@ -1,0 +1,513 @@
+"""GlueStick training loop: pools of cached pairs, Adam, validation, crash-safe checkpoints.
+
+One run = one configuration (``configs/train/*.yaml``), one output folder::
+
+    <output_dir>/last.pt          training state (model, optimizer, step, conf), rewritten atomically
+    <output_dir>/best.pt          the same for the best validation score so far
+    <output_dir>/metrics.jsonl    one JSON object per line: {"type": "train" | "val" | "baseline", "step", ...}
+    <output_dir>/model.pt         the best model in the official layout {'model': {'matcher.<key>': tensor}}
+    <output_dir>/model_conf.json  its GlueStick conf (input_dim, descriptor_dim, keypoint_encoder, GNN_layers, ...)
+
+Resume. A run whose output folder holds ``last.pt`` continues from it. The state of step ``s``
+is a pure function of (conf, seed, s): the pair of step ``s`` and its image swap are drawn from
+``default_rng([seed, 99, s])``, model init from ``torch.manual_seed(seed)``, and the checkpoint
+holds everything that changes (weights, BatchNorm statistics, Adam moments). So a run killed at
+any point and resumed reaches the same weights as an uninterrupted one. Files are written to a
+temporary name, fsynced and renamed, so a SIGKILL never leaves a half-written checkpoint. Metrics
+logged after the last checkpoint are dropped on resume (they are logged again).
+
+Curriculum (homography pre-training): pool pairs are sorted by difficulty; step ``s`` of ``S``
+draws from the first ``n * min(1, f0 + (1 - f0) * s / (r * S))`` pairs (``curriculum: [f0, r]``).
+
+Validation every ``val.every`` steps on held-out pools: point precision / recall (pooled over
+pairs, matches = mutual nearest neighbours above ``filter_threshold``), line AP (pooled PR curve
+ordered by line match score, :class:`gluestick_loc.evaluation.matching.MatchRecord`), validation
+loss; the heuristic :class:`gluestick_loc.models.nn_endpoints.NNEndpointsMatcher` is scored once on
+the same pairs (``type: baseline``) for reference.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..config import to_dict
+from ..evaluation.matching import MatchRecord, line_lengths
+from ..models.gluestick import GlueStick, check_state_dict, load_checkpoint, merge_conf
+from ..models.sift import SIFTWireframe
+from . import data as tdata
+from .cache import build_cache, fingerprint, pack_pair, unpack_pair
+from .loss import gluestick_loss
+
+MODEL_SIZE_KEYS = ("input_dim", "descriptor_dim", "keypoint_encoder", "GNN_layers", "num_line_iterations",
+                   "line_attention", "bottleneck_dim")
+
+
+class ResumeError(ValueError):
+    """The checkpoint in the output folder does not belong to this configuration."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Files
+# ----------------------------------------------------------------------------------------------
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(str(path), os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_torch_save(obj: Any, path: Path) -> None:
+    """torch.save to ``<path>.tmp``, fsync, rename over ``path``."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        torch.save(obj, fh)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def export_model(state_dict: Mapping[str, torch.Tensor], model_conf: Mapping[str, Any], path: Path,
+                 half: bool = False) -> None:
+    """Write ``{'model': {'matcher.<key>': tensor}}`` (loadable with weights_only=True) and its conf JSON.
+
+    ``half`` stores float tensors as float16 (half the file; they load into a float32 model).
+    """
+    model = {}
+    for k, v in state_dict.items():
+        v = v.detach().cpu().clone()
+        if half and v.is_floating_point():
+            v = v.half()
+        model[f"matcher.{k}"] = v
+    atomic_torch_save({"model": model}, Path(path))
+    conf = {k: model_conf[k] for k in (*MODEL_SIZE_KEYS, "filter_threshold")}
+    atomic_write_text(Path(path).with_name(Path(path).stem + "_conf.json"), json.dumps(conf, indent=2) + "\n")
+
+
+def model_size(conf: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: conf[k] for k in MODEL_SIZE_KEYS}
+
+
+# ----------------------------------------------------------------------------------------------
+# Pools
+# ----------------------------------------------------------------------------------------------
+
+
+def _extractor_conf(conf: Mapping[str, Any]) -> dict[str, Any]:
+    c = dict(conf.get("extractor") or {})
+    c.pop("name", None)
+    return c
+
+
+class _HomographyFn:
+    """Picklable ``make_fn`` for :func:`build_cache`: builds the extractor and the photos once."""
+
+    def __init__(self, pool: Mapping[str, Any], extractor_conf: Mapping[str, Any], max_nodes: int, seed: int):
+        self.pool, self.ext, self.max_nodes, self.seed = dict(pool), dict(extractor_conf), max_nodes, seed
+
+    def __call__(self):
+        ext = SIFTWireframe(self.ext)
+        photos = tdata.load_photos(self.pool["images"], int(self.pool.get("max_size", 640))) \
+            if self.pool.get("images") else []
+        select = self.pool.get("select")
+        if select is not None:
+            photos = photos[int(select[0]):int(select[1])]
+        num = int(self.pool["num_pairs"])
+
+        def fn(i: int) -> dict:
+            s = tdata.homography_sample(i, num, self.pool, photos, self.seed)
+            f0 = tdata.cap_features(ext(s["image0"]), self.max_nodes)
+            f1 = tdata.cap_features(ext(s["image1"]), self.max_nodes)
+            return pack_pair(f0, f1, tdata.homography_labels(f0, f1, s["H"]), {"difficulty": s["difficulty"]})
+        return fn
+
+
+class _DepthFn:
+    def __init__(self, pairs: list, extractor_conf: Mapping[str, Any], max_nodes: int):
+        self.pairs, self.ext, self.max_nodes = [(str(r), a, b, o) for r, a, b, o in pairs], dict(extractor_conf), \
+            max_nodes
+
+    def __call__(self):
+        ext = SIFTWireframe(self.ext)
+
+        def fn(i: int) -> dict:
+            root, a, b, o = self.pairs[i]
+            s = tdata.depth_sample(Path(root), a, b)
+            f0 = tdata.cap_features(ext(s["image0"]), self.max_nodes)
+            f1 = tdata.cap_features(ext(s["image1"]), self.max_nodes)
+            return pack_pair(f0, f1, tdata.depth_labels(f0, f1, s), {"overlap": o})
+        return fn
+
+
+def check_pool_conf(name: str, pool: Mapping[str, Any]) -> None:
+    """Fail early (before any extraction or training) on a missing data folder."""
+    kind = pool.get("kind")
+    if kind == "homography":
+        if pool.get("images"):
+            tdata.list_images(pool["images"])
+        elif float(pool.get("procedural_fraction", 0.3)) < 1.0:
+            raise tdata.MissingDataError(f"pool {name!r}: no 'images' folder and procedural_fraction < 1")
+    elif kind == "depth":
+        if not pool.get("generate", True) and not Path(pool["data_dir"]).is_dir():
+            raise tdata.MissingDataError(f"pool {name!r}: RGB-D data folder not found: {pool['data_dir']} "
+                                         f"(set generate: true to generate the synthetic scenes)")
+    else:
+        raise ValueError(f"pool {name!r}: kind must be 'homography' or 'depth', got {kind!r}")
+
+
+def load_pool(name: str, pool: Mapping[str, Any], conf: Mapping[str, Any]) -> list[dict]:
+    """Build (or read) the cached entries of one pool."""
+    ext_conf = _extractor_conf(conf)
+    max_nodes = int(conf.get("max_nodes", 512))
+    seed = int(pool.get("seed", conf.get("seed", 0)))
+    workers = int(conf.get("workers", 1))
+    cache_dir = Path(conf["cache_dir"])
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    pool_key = {k: v for k, v in pool.items() if k != "weight"}  # the sampling weight does not change features
+    if pool["kind"] == "homography":
+        settings = {"pool": pool_key, "extractor": ext_conf, "max_nodes": max_nodes, "seed": seed}
+        path = cache_dir / f"{name}-{fingerprint(settings)}.h5"
+        return build_cache(path, int(pool["num_pairs"]), _HomographyFn(pool, ext_conf, max_nodes, seed),
+                           workers, desc=name)
+    pairs = tdata.prepare_depth_scenes(pool)
+    if not pairs:
+        raise tdata.MissingDataError(f"pool {name!r}: no RGB-D pair in {pool['data_dir']} passes the overlap range")
+    settings = {"pool": pool_key, "pairs": [(str(p[0].name), p[1], p[2]) for p in pairs], "extractor": ext_conf,
+                "max_nodes": max_nodes}
+    path = cache_dir / f"{name}-{fingerprint(settings)}.h5"
+    return build_cache(path, len(pairs), _DepthFn(pairs, ext_conf, max_nodes), workers, desc=name)
+
+
+def to_batch(f0: Mapping, f1: Mapping, labels: Mapping, device: torch.device) -> tuple[dict, dict]:
+    """Cached pair -> GlueStick input dict (batch of 1) and label tensors."""
+    data = {}
+    for i, f in enumerate((f0, f1)):
+        def t(a, dtype=torch.float32):
+            return torch.as_tensor(np.ascontiguousarray(a), dtype=dtype, device=device)[None]
+        data[f"keypoints{i}"] = t(f["keypoints"])
+        data[f"keypoint_scores{i}"] = t(f["scores"])
+        data[f"descriptors{i}"] = t(f["descriptors"])
+        data[f"lines{i}"] = t(np.asarray(f["lines"]).reshape(-1, 2, 2))
+        data[f"lines_junc_idx{i}"] = t(np.asarray(f["lines_junc_idx"]).reshape(-1, 2), torch.int64)
+        data[f"line_scores{i}"] = t(f["line_scores"])
+        data[f"image_size{i}"] = t(f["image_size"])
+    gt = {k: torch.as_tensor(np.asarray(v), dtype=torch.int64, device=device) for k, v in labels.items()}
+    return data, gt
+
+
+def swap_pair(f0: dict, f1: dict, labels: Mapping) -> tuple[dict, dict, dict]:
+    """Image 1 becomes image 0 (labels swap with them)."""
+    return f1, f0, {"gt_matches0": labels["gt_matches1"], "gt_matches1": labels["gt_matches0"],
+                    "gt_line_matches0": labels["gt_line_matches1"], "gt_line_matches1": labels["gt_line_matches0"]}
+
+
+# ----------------------------------------------------------------------------------------------
+# Metrics
+# ----------------------------------------------------------------------------------------------
+
+
+class PairScores:
+    """Pooled point precision / recall and line AP over validation pairs."""
+
+    def __init__(self):
+        self.tp = self.npred = self.ngt = 0
+        self.lines = MatchRecord()
+        self.losses: list[float] = []
+
+    def add(self, matches0, gt0, gt1, line_matches0, line_scores0, lgt0, lgt1, lines0) -> None:
+        from ..evaluation.matching import classify_matches
+
+        _, correct, valid = classify_matches(np.asarray(matches0, np.int64), gt0, gt1)
+        self.tp += int(correct.sum())
+        self.npred += int(valid.sum())
+        self.ngt += int((np.asarray(gt0) >= 0).sum())
+        self.lines.add(np.asarray(line_matches0, np.int64), np.asarray(line_scores0, np.float64), lgt0, lgt1,
+                       lengths0=line_lengths(lines0))
+
+    def summary(self) -> dict[str, float]:
+        s = self.lines.summary()
+        out = {"point_precision": self.tp / self.npred if self.npred else 0.0,
+               "point_recall": self.tp / self.ngt if self.ngt else 0.0,
+               "line_ap": s["ap"], "line_precision": s["precision"], "line_recall": s["recall"]}
+        if self.losses:
+            out["loss"] = float(np.mean(self.losses))
+        return out
+
+
+def validation_score(metrics: Mapping[str, Mapping[str, float]]) -> float:
+    """One number to rank checkpoints: mean over validation pools of line AP + point precision."""
+    vals = [m["line_ap"] + m["point_precision"] for m in metrics.values()]
+    return float(np.mean(vals)) if vals else -math.inf
+
+
+# ----------------------------------------------------------------------------------------------
+# Trainer
+# ----------------------------------------------------------------------------------------------
+
+
+DEFAULT_TRAIN = {
+    "steps": 1000,
+    "lr": 1e-4,
+    "clip_grad": 1.0,
+    "curriculum": None,  # [f0, r]: see the module docstring
+    "loss_balancing": None,
+    "swap_prob": 0.5,
+    "log_every": 25,
+    "checkpoint_every": 100,
+    "max_minutes": None,  # stop (and save) after this wall-clock time; None: run all steps
+}
+
+
+class Trainer:
+    """``Trainer(conf).run()`` trains one configuration (module docstring for the layout)."""
+
+    def __init__(self, conf: Mapping[str, Any] | Any, progress: bool = True):
+        self.conf = conf = to_dict(conf) if not isinstance(conf, dict) else dict(conf)
+        for key in ("output_dir", "cache_dir", "data"):
+            if key not in conf:
+                raise ValueError(f"training configuration lacks {key!r}")
+        self.train_conf = {**DEFAULT_TRAIN, **(conf.get("train") or {})}
+        unknown = set(conf.get("train") or {}) - set(DEFAULT_TRAIN)
+        if unknown:
+            raise ValueError(f"unknown train keys {sorted(unknown)}; known: {sorted(DEFAULT_TRAIN)}")
+        self.seed = int(conf.get("seed", 0))
+        self.progress = progress
+        self.out = Path(conf["output_dir"])
+        self.model_conf = merge_conf(GlueStick.default_conf, conf.get("model") or {})
+        self.model_conf["weights"] = None
+        dev = conf.get("device", "auto")
+        self.device = torch.device("cuda" if dev == "auto" and torch.cuda.is_available() else
+                                   ("cpu" if dev == "auto" else dev))
+        if conf.get("threads"):
+            torch.set_num_threads(int(conf["threads"]))
+        # Cheap checks first: nothing is extracted or trained with a configuration that cannot finish.
+        self.resume_state = self._read_resume()
+        for name, pool in {**conf["data"], **(conf.get("val") or {}).get("pools", {})}.items():
+            check_pool_conf(name, pool)
+        init = conf.get("init_from")
+        if init and self.resume_state is None and not Path(init).is_file():
+            raise FileNotFoundError(f"init_from checkpoint not found: {init}")
+
+    # -------------------------------------------------------------------------------------------
+    def _read_resume(self) -> dict | None:
+        path = self.out / "last.pt"
+        if not path.is_file():
+            return None
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as err:  # noqa: BLE001 - any unreadable file gets the same advice
+            raise ResumeError(f"Cannot read checkpoint {path} to resume ({err}). Delete it or choose another "
+                              f"output_dir.") from err
+        saved = state.get("model_size")
+        if saved != model_size(self.model_conf):
+            raise ResumeError(
+                f"Cannot resume {path}: it holds a model of size {saved}, the configuration asks for "
+                f"{model_size(self.model_conf)}. Use another output_dir for a different model, or restore "
+                f"the model settings of that run.")
+        return state
+
+    def _log(self, record: dict) -> None:
+        with open(self.out / "metrics.jsonl", "a") as fh:
+            fh.write(json.dumps(record) + "\n")
+
+    def _truncate_log(self, step: int) -> None:
+        path = self.out / "metrics.jsonl"
+        if not path.is_file():
+            return
+        keep = []
+        for line in path.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut by a kill
+            if rec.get("step", 0) <= step:
+                keep.append(line)
+        atomic_write_text(path, "".join(k + "\n" for k in keep))
+
+    # -------------------------------------------------------------------------------------------
+    def _checkpoint(self, path: Path, step: int, best: float, elapsed: float) -> None:
+        atomic_torch_save({
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "step": step,
+            "best_score": best,
+            "elapsed_s": elapsed,
+            "model_size": model_size(self.model_conf),
+            "model_conf": json.dumps({k: self.model_conf[k] for k in (*MODEL_SIZE_KEYS, "filter_threshold")}),
+            "conf": json.dumps(self.conf, default=str),
+        }, path)
+
+    def _pool_prefix(self, pool_len: int, step: int, total: int) -> int:
+        cur = self.train_conf["curriculum"]
+        if not cur:
+            return pool_len
+        f0, r = float(cur[0]), float(cur[1])
+        frac = min(1.0, f0 + (1 - f0) * step / max(1.0, r * total))
+        return max(1, min(pool_len, int(math.ceil(pool_len * frac))))
+
+    def _sample(self, step: int, total: int) -> tuple[dict, dict, dict]:
+        rng = np.random.default_rng([self.seed, 99, step])
+        names = list(self.pools)
+        w = np.array([float(self.conf["data"][n].get("weight", 1.0)) for n in names])
+        name = names[int(rng.choice(len(names), p=w / w.sum()))]
+        pool = self.pools[name]
+        idx = int(rng.integers(0, self._pool_prefix(len(pool), step, total)))
+        f0, f1, labels = unpack_pair(pool[idx])
+        if rng.uniform() < float(self.train_conf["swap_prob"]):
+            f0, f1, labels = swap_pair(f0, f1, labels)
+        return f0, f1, labels
+
+    # -------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def validate(self) -> dict[str, dict[str, float]]:
+        self.model.eval()
+        out = {}
+        for name, entries in self.val_pools.items():
+            scores = PairScores()
+            for e in entries:
+                f0, f1, lab = unpack_pair(e)
+                if len(f0["keypoints"]) == 0 or len(f1["keypoints"]) == 0:
+                    continue
+                data, gt = to_batch(f0, f1, lab, self.device)
+                pred = self.model(data)
+                scores.losses.append(float(gluestick_loss(pred, gt, self.train_conf["loss_balancing"])["total"]))
+                scores.add(pred["matches0"][0].cpu().numpy(), lab["gt_matches0"], lab["gt_matches1"],
+                           pred["line_matches0"][0].cpu().numpy(), pred["line_match_scores0"][0].cpu().numpy(),
+                           lab["gt_line_matches0"], lab["gt_line_matches1"], f0["lines"])
+            out[name] = scores.summary()
+        self.model.train()
+        return out
+
+    def baseline(self) -> dict[str, dict[str, float]]:
+        """The heuristic matcher on the validation pools (same metrics)."""
+        from ..models.nn_endpoints import NNEndpointsMatcher
+
+        matcher = NNEndpointsMatcher()
+        out = {}
+        for name, entries in self.val_pools.items():
+            scores = PairScores()
+            for e in entries:
+                f0, f1, lab = unpack_pair(e)
+                m = matcher(f0, f1)
+                scores.add(m["matches0"], lab["gt_matches0"], lab["gt_matches1"], m["line_matches0"],
+                           m["line_matching_scores0"], lab["gt_line_matches0"], lab["gt_line_matches1"], f0["lines"])
+            out[name] = scores.summary()
+        return out
+
+    # -------------------------------------------------------------------------------------------
+    def setup(self) -> None:
+        torch.manual_seed(self.seed)
+        self.model = GlueStick(self.model_conf).to(self.device)
+        init = self.conf.get("init_from")
+        if init and self.resume_state is None:
+            state = load_checkpoint(init)
+            check_state_dict(self.model, state, source=f"init_from checkpoint {init}")
+            self.model.load_state_dict({k: v.float() for k, v in state.items()})
+        self.model.train()
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=float(self.train_conf["lr"]))
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.pools = {name: load_pool(name, pool, self.conf) for name, pool in self.conf["data"].items()}
+        for name, pool in self.pools.items():
+            if not pool:
+                raise tdata.MissingDataError(f"training pool {name!r} is empty")
+        vconf = self.conf.get("val") or {}
+        self.val_pools = {name: load_pool(name, pool, self.conf) for name, pool in vconf.get("pools", {}).items()}
+
+    def run(self) -> dict[str, Any]:
+        """Train to ``train.steps`` (or ``max_minutes``); returns the last validation metrics."""
+        self.setup()
+        tc = self.train_conf
+        total = int(tc["steps"])
+        step, best, elapsed0 = 0, -math.inf, 0.0
+        if self.resume_state is not None:
+            st = self.resume_state
+            self.model.load_state_dict(st["model"])
+            self.optimizer.load_state_dict(st["optimizer"])
+            step, best, elapsed0 = int(st["step"]), float(st["best_score"]), float(st.get("elapsed_s", 0.0))
+            self._truncate_log(step)
+        else:
+            (self.out / "metrics.jsonl").unlink(missing_ok=True)
+            if self.val_pools:
+                self._log({"type": "baseline", "step": 0, "matcher": "nn_endpoints", **self.baseline()})
+        atomic_write_text(self.out / "config.json", json.dumps(self.conf, indent=2, default=str) + "\n")
+        val_every = int((self.conf.get("val") or {}).get("every", 0) or 0)
+        t_start = time.time() - elapsed0
+        max_s = float(tc["max_minutes"]) * 60 if tc["max_minutes"] else math.inf
+        acc: dict[str, list[float]] = {"loss": [], "points": [], "lines": []}
+        last_val: dict = {}
+        bar = tqdm(total=total, initial=step, desc="train", unit="step", dynamic_ncols=True, disable=not self.progress)
+        if step == 0 and val_every and self.val_pools:
+            last_val = self.validate()
+            self._log({"type": "val", "step": 0, "time_s": 0.0, **last_val})
+        while step < total:
+            f0, f1, labels = self._sample(step, total)
+            step += 1
+            if len(f0["keypoints"]) and len(f1["keypoints"]):
+                data, gt = to_batch(f0, f1, labels, self.device)
+                pred = self.model(data)
+                loss = gluestick_loss(pred, gt, tc["loss_balancing"])
+                self.optimizer.zero_grad(set_to_none=True)
+                if loss["total"].requires_grad and torch.isfinite(loss["total"]):
+                    loss["total"].backward()
+                    if tc["clip_grad"]:
+                        torch.nn.utils.clip_grad_norm_(self.model.parameters(), float(tc["clip_grad"]))
+                    self.optimizer.step()
+                acc["loss"].append(float(loss["total"].detach()))
+                acc["points"].append(float(loss["points"]))
+                acc["lines"].append(float(loss["lines"]))
+            bar.update()
+            elapsed = time.time() - t_start
+            out_of_time = elapsed > max_s
+            if step % int(tc["log_every"]) == 0 and acc["loss"]:
+                rec = {k: float(np.nanmean(v)) if np.isfinite(v).any() else None for k, v in acc.items()}
+                self._log({"type": "train", "step": step, "time_s": elapsed, "lr": float(tc["lr"]), **rec})
+                bar.set_postfix(loss=f"{rec['loss']:.3f}")
+                acc = {k: [] for k in acc}
+            if val_every and self.val_pools and (step % val_every == 0 or step == total or out_of_time):
+                last_val = self.validate()
+                self._log({"type": "val", "step": step, "time_s": elapsed, **last_val})
+                score = validation_score(last_val)
+                if score > best:
+                    best = score
+                    self._checkpoint(self.out / "best.pt", step, best, elapsed)
+            if step % int(tc["checkpoint_every"]) == 0 or step == total or out_of_time:
+                self._checkpoint(self.out / "last.pt", step, best, elapsed)
+            if out_of_time:
+                break
+        bar.close()
+        self.export()
+        return {"step": step, "val": last_val, "best_score": best}
+
+    def export(self) -> Path:
+        """``model.pt`` + ``model_conf.json`` from best.pt (or last.pt without validation)."""
+        src = self.out / ("best.pt" if (self.out / "best.pt").is_file() else "last.pt")
+        state = torch.load(src, map_location="cpu", weights_only=True)["model"]
+        path = self.out / "model.pt"
+        export_model(state, self.model_conf, path, half=bool(self.conf.get("export_half", False)))
+        return path

@@ -1,0 +1,34 @@
+"""Train GlueStick on cached SIFT + wireframe features.
+
+    python -m pipelines.train --config configs/train/homography.yaml [key=value ...]
+    python -m pipelines.train --config configs/train/finetune_depth.yaml init_from=outputs/train/homography/model.pt
+
+Rerunning the same command after an interruption (even SIGKILL) resumes from
+``<output_dir>/last.pt``. See :mod:`gluestick_loc.training.trainer` for the output layout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from gluestick_loc.config import load_config, to_dict
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", required=True, help="training YAML (e.g. configs/train/homography.yaml)")
+    parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    parser.add_argument("overrides", nargs="*", help="key=value overrides (OmegaConf dotlist)")
+    args = parser.parse_args(argv)
+    from gluestick_loc.training.trainer import Trainer
+
+    conf = to_dict(load_config(args.config, args.overrides))
+    result = Trainer(conf, progress=not args.no_progress).run()
+    print(json.dumps({"step": result["step"], "best_score": result["best_score"], "val": result["val"]}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,255 @@
+"""Training: the NLL loss, the training pairs, the cache, the loop, resume after SIGKILL, bad input.
+
+The loop tests use a tiny GlueStick on tiny procedural homography pairs so that the whole file
+runs in well under a minute on two cores.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from gluestick_loc.gt import IGNORE, UNMATCHED
+from gluestick_loc.models.gluestick import GlueStick, GlueStickMatcher, load_checkpoint
+from gluestick_loc.models.sift import SIFTWireframe
+from gluestick_loc.training import data as tdata
+from gluestick_loc.training.cache import CorruptCacheError, build_cache, pack_pair, read_cache
+from gluestick_loc.training.loss import gluestick_loss, nll, nll_terms
+from gluestick_loc.training.trainer import ResumeError, Trainer, to_batch
+
+REPO = Path(__file__).resolve().parent.parent
+DATA = Path(__file__).resolve().parent / "data"
+
+TINY_MODEL = {"input_dim": 128, "descriptor_dim": 32, "keypoint_encoder": [16, 32], "GNN_layers": ["self", "cross"]}
+
+
+def tiny_conf(tmp: Path, steps: int = 40, model: dict | None = None) -> dict:
+    pool = {"kind": "homography", "images": None, "procedural_fraction": 1.0, "num_pairs": 6,
+            "crop_size": [160, 120], "difficulty": [0.0, 0.6]}
+    return {
+        "seed": 3, "threads": 1, "workers": 1, "device": "cpu",
+        "output_dir": str(tmp / "run"), "cache_dir": str(tmp / "cache"),
+        "max_nodes": 128, "extractor": {"max_num_keypoints": 96, "max_n_lines": 32},
+        "model": model or TINY_MODEL,
+        "data": {"hom": pool},
+        "val": {"every": 20, "pools": {"hom_val": {**pool, "num_pairs": 2, "seed": 11}}},
+        "train": {"steps": steps, "lr": 1e-3, "log_every": 5, "checkpoint_every": 5, "curriculum": [0.5, 0.5]},
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# Loss
+# ----------------------------------------------------------------------------------------------
+
+
+def test_nll_on_a_hand_made_assignment():
+    # M = 2 rows, N = 3 columns, dustbins last. Row 0 <-> column 1, row 1 unmatched,
+    # column 0 ignored, column 2 unmatched.
+    p = torch.tensor([[0.1, 0.5, 0.2, 0.2],
+                      [0.3, 0.1, 0.1, 0.5],
+                      [0.2, 0.6, 0.125, 1.0]])
+    la = p.log()
+    gt0 = torch.tensor([1, UNMATCHED])
+    gt1 = torch.tensor([IGNORE, 0, UNMATCHED])
+    matched, dustbin = nll_terms(la, gt0, gt1)
+    assert torch.allclose(matched, torch.tensor([math.log(2.0)]))
+    assert torch.allclose(dustbin, torch.tensor([math.log(2.0), math.log(8.0)]))  # -log A[1, N], -log A[M, 2]
+    # mean over the three terms
+    assert nll(la, gt0, gt1).item() == pytest.approx((math.log(2) + math.log(2) + math.log(8)) / 3)
+    # balanced: 0.5 * matched mean + 0.5 * dustbin mean
+    assert nll(la, gt0, gt1, balancing=0.5).item() == pytest.approx(
+        0.5 * math.log(2) + 0.5 * (math.log(2) + math.log(8)) / 2)
+
+
+def test_total_loss_is_the_mean_of_the_point_and_line_terms():
+    la = torch.log(torch.tensor([[[0.25, 0.75], [0.5, 1.0]]]))  # 1 x 1 nodes, matched
+    lla = torch.log(torch.tensor([[[0.5, 0.5], [0.125, 1.0]]]))  # 1 x 1 lines, both unmatched
+    gt = {"gt_matches0": torch.tensor([0]), "gt_matches1": torch.tensor([0]),
+          "gt_line_matches0": torch.tensor([UNMATCHED]), "gt_line_matches1": torch.tensor([UNMATCHED])}
+    out = gluestick_loss({"log_assignment": la, "line_log_assignment": lla}, gt)
+    points, lines = math.log(4), (math.log(2) + math.log(8)) / 2
+    assert out["points"].item() == pytest.approx(points)
+    assert out["lines"].item() == pytest.approx(lines)
+    assert out["total"].item() == pytest.approx((points + lines) / 2)
+    # without lines (no dustbins in the line assignment): points alone
+    out = gluestick_loss({"log_assignment": la, "line_log_assignment": torch.zeros(1, 0, 3)},
+                         {**gt, "gt_line_matches0": torch.zeros(0, dtype=torch.int64),
+                          "gt_line_matches1": torch.full((3,), UNMATCHED)})
+    assert out["total"].item() == pytest.approx(points) and math.isnan(out["lines"].item())
+
+
+def test_ignored_features_do_not_touch_the_loss_or_its_gradient():
+    torch.manual_seed(0)
+    scores = torch.randn(5, 6, requires_grad=True)  # M = 4, N = 5
+    la = torch.log_softmax(scores.flatten(), 0).view(5, 6)
+    gt0 = torch.tensor([2, IGNORE, UNMATCHED, IGNORE])
+    gt1 = torch.tensor([IGNORE, UNMATCHED, 0, IGNORE, IGNORE])
+    loss = nll(la, gt0, gt1)
+    loss.backward()
+    # only three terms: A[0, 2], A[2, N], A[M, 1]; the ignored rows and columns never appear
+    expected = -(la[0, 2] + la[2, 5] + la[4, 1]) / 3
+    assert loss.item() == pytest.approx(expected.item())
+    la2 = la.detach().clone()
+    la2[1, :] = -50.0  # an ignored row
+    la2[:4, 3] = -50.0  # an ignored column (not the dustbin row)
+    assert nll(la2, gt0, gt1).item() == pytest.approx(loss.item())
+    # the gradient reaches the ignored rows only through the shared softmax normaliser
+    la3 = la.detach().clone().requires_grad_(True)
+    nll(la3, gt0, gt1).backward()
+    assert torch.all(la3.grad[1] == 0) and torch.all(la3.grad[3] == 0)
+    with pytest.raises(ValueError, match="do not fit"):
+        nll(la.detach(), gt0[:3], gt1)
+
+
+# ----------------------------------------------------------------------------------------------
+# Data and cache
+# ----------------------------------------------------------------------------------------------
+
+
+def test_homography_pairs_are_deterministic_and_labelled():
+    conf = {"procedural_fraction": 1.0, "crop_size": [200, 150], "difficulty": [0.0, 1.0]}
+    a = tdata.homography_sample(3, 10, conf, [], seed=5)
+    b = tdata.homography_sample(3, 10, conf, [], seed=5)
+    c = tdata.homography_sample(4, 10, conf, [], seed=5)
+    assert np.array_equal(a["image0"], b["image0"]) and np.allclose(a["H"], b["H"])
+    assert not np.array_equal(a["image0"], c["image0"])
+    assert c["difficulty"] > a["difficulty"]
+    ext = SIFTWireframe({"max_num_keypoints": 200, "max_n_lines": 40})
+    f0, f1 = ext(a["image0"]), ext(a["image1"])
+    lab = tdata.homography_labels(f0, f1, a["H"])
+    m = np.flatnonzero(lab["gt_matches0"] >= 0)
+    assert m.size > 10
+    # matched keypoints really are related by H (within the 3 px radius)
+    p = np.c_[f0["keypoints"][m], np.ones(m.size)] @ a["H"].T
+    err = np.linalg.norm(p[:, :2] / p[:, 2:] - f1["keypoints"][lab["gt_matches0"][m]], axis=1)
+    assert err.max() < 3.0
+    assert (lab["gt_line_matches0"] >= 0).sum() > 3
+
+
+def test_cap_features_keeps_junctions_and_lines():
+    img = tdata.procedural_image(np.random.default_rng(0), (240, 180))
+    f = SIFTWireframe({"max_num_keypoints": 300, "max_n_lines": 30})(img)
+    nj = int(f["num_junctions"])
+    capped = tdata.cap_features(f, nj + 5)
+    assert len(capped["keypoints"]) == min(len(f["keypoints"]), nj + 5)
+    assert capped["descriptors"].shape == (128, len(capped["keypoints"]))
+    assert np.array_equal(capped["keypoints"][:nj], f["keypoints"][:nj])
+    assert capped["lines_junc_idx"].max() < nj
+
+
+def test_feature_cache_round_trip_and_corrupt_file(tmp_path):
+    ext = SIFTWireframe({"max_num_keypoints": 64, "max_n_lines": 16})
+    conf = {"procedural_fraction": 1.0, "crop_size": [160, 120]}
+
+    def make():
+        def fn(i):
+            s = tdata.homography_sample(i, 2, conf, [], seed=0)
+            f0, f1 = ext(s["image0"]), ext(s["image1"])
+            return pack_pair(f0, f1, tdata.homography_labels(f0, f1, s["H"]))
+        return fn
+
+    path = tmp_path / "pool.h5"
+    entries = build_cache(path, 2, make)
+    again = read_cache(path, ["000000", "000001"])
+    assert np.array_equal(entries[1]["1_keypoints"], again[1]["1_keypoints"])
+    assert again[0]["0_descriptors"].dtype == np.float16
+    path.write_bytes(b"not an hdf5 file at all")
+    with pytest.raises(CorruptCacheError, match="pool.h5"):
+        build_cache(path, 2, make)
+
+
+# ----------------------------------------------------------------------------------------------
+# Loop
+# ----------------------------------------------------------------------------------------------
+
+
+def test_a_few_steps_reduce_the_loss_on_a_fixed_pair():
+    torch.manual_seed(0)
+    s = tdata.homography_sample(0, 1, {"procedural_fraction": 1.0, "crop_size": [200, 150]}, [], seed=1)
+    ext = SIFTWireframe({"max_num_keypoints": 128, "max_n_lines": 32})
+    f0, f1 = ext(s["image0"]), ext(s["image1"])
+    data, gt = to_batch(f0, f1, tdata.homography_labels(f0, f1, s["H"]), torch.device("cpu"))
+    model = GlueStick(TINY_MODEL).train()
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(25):
+        loss = gluestick_loss(model(data), gt)["total"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert np.mean(losses[-3:]) < 0.7 * np.mean(losses[:3])
+
+
+def _run_train(conf_path: Path, wait: bool = True) -> subprocess.Popen:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    p = subprocess.Popen([sys.executable, "-m", "pipelines.train", "--config", str(conf_path), "--no-progress"],
+                         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    if wait:
+        out, _ = p.communicate(timeout=120)
+        assert p.returncode == 0, out.decode()[-2000:]
+    return p
+
+
+def test_resume_after_sigkill_matches_an_uninterrupted_run(tmp_path):
+    conf = tiny_conf(tmp_path, steps=60)
+    conf["model"] = {**TINY_MODEL, "descriptor_dim": 64, "GNN_layers": ["self", "cross"] * 2}
+    full = tmp_path / "full.yaml"
+    full.write_text(yaml.safe_dump({**conf, "output_dir": str(tmp_path / "full")}))
+    _run_train(full)  # also builds the shared cache
+    ref = torch.load(tmp_path / "full" / "last.pt", weights_only=True)
+    assert ref["step"] == 60
+
+    killed = tmp_path / "killed.yaml"
+    killed.write_text(yaml.safe_dump({**conf, "output_dir": str(tmp_path / "killed")}))
+    p = _run_train(killed, wait=False)
+    log = tmp_path / "killed" / "metrics.jsonl"
+    deadline = time.time() + 90
+    while time.time() < deadline and p.poll() is None:
+        if log.is_file() and '"step": 15' in log.read_text():
+            break
+        time.sleep(0.01)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    mid = torch.load(tmp_path / "killed" / "last.pt", weights_only=True)
+    assert 0 < mid["step"] < 60, "the run was not interrupted mid-way"
+    _run_train(killed)
+    res = torch.load(tmp_path / "killed" / "last.pt", weights_only=True)
+    assert res["step"] == 60
+    for k, v in ref["model"].items():
+        assert torch.allclose(v.float(), res["model"][k].float(), atol=1e-6), k
+    steps = [json.loads(line)["step"] for line in log.read_text().splitlines()
+             if json.loads(line)["type"] == "train"]
+    assert steps == sorted(set(steps)) and steps[-1] == 60  # no duplicated records after resume
+    # the exported model is in the official layout and loads into the numpy matcher
+    raw = torch.load(tmp_path / "killed" / "model.pt", weights_only=True)
+    assert all(k.startswith("matcher.") for k in raw["model"])
+    mconf = json.loads((tmp_path / "killed" / "model_conf.json").read_text())
+    matcher = GlueStickMatcher({**mconf, "weights": str(tmp_path / "killed" / "model.pt"), "device": "cpu"})
+    assert set(load_checkpoint(tmp_path / "killed" / "model.pt")) == set(matcher.model.state_dict())
+
+
+def test_bad_inputs_fail_before_any_work(tmp_path):
+    conf = tiny_conf(tmp_path, steps=5)
+    bad = {**conf, "data": {"hom": {**conf["data"]["hom"], "images": str(tmp_path / "nowhere")}}}
+    with pytest.raises(tdata.MissingDataError, match="nowhere"):
+        Trainer(bad, progress=False)
+    bad_depth = {**conf, "data": {"d": {"kind": "depth", "data_dir": str(tmp_path / "no_rgbd"), "generate": False,
+                                        "scenes": [{"name": "room", "seed": 1}]}}}
+    with pytest.raises(tdata.MissingDataError, match="no_rgbd"):
+        Trainer(bad_depth, progress=False)
+    Trainer(conf, progress=False).run()
+    bigger = {**conf, "model": {**TINY_MODEL, "descriptor_dim": 64}}
+    with pytest.raises(ResumeError, match="descriptor_dim"):
+        Trainer(bigger, progress=False)
