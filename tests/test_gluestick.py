@@ -307,3 +307,11 @@ def test_fused_weight_cache_follows_parameter_updates():
     after = run_ordinary(model)
     assert not torch.allclose(before, after["log_assignment"], atol=1e-3)
     assert_matches_golden(after, CASES["ordinary"]["outputs"])
+
+
+def test_junction_indices_must_point_at_junction_nodes(small_model):
+    inputs = dict(CASES["ordinary"]["inputs"])
+    inputs["lines_junc_idx1"] = inputs["lines_junc_idx1"].clone()
+    inputs["lines_junc_idx1"][0, 0, 0] = 20  # 10 lines: junctions are nodes 0..19
+    with torch.inference_mode(), pytest.raises(ValueError, match="lines_junc_idx1"):
+        small_model(inputs)

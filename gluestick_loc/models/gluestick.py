@@ -492,11 +492,11 @@ class GlueStick(nn.Module):
         n_lines0, n_lines1 = data["lines0"].shape[1], data["lines1"].shape[1]
         if n0 == 0 or n1 == 0:
             return self._empty_prediction(b, n0, n1, n_lines0, n_lines1, kpts0.device)
-        for i, n_lines in ((0, n_lines0), (1, n_lines1)):
-            junc = data[f"lines_junc_idx{i}"]
-            if n_lines and (junc.min() < 0 or junc.max() >= 2 * n_lines):
-                raise ValueError(f"lines_junc_idx{i} must lie in [0, 2 * num_lines) = [0, {2 * n_lines}):"
-                                 " junction nodes come first")
+        for i, (n, n_lines) in enumerate(((n0, n_lines0), (n1, n_lines1))):
+            junc, top = data[f"lines_junc_idx{i}"], min(n, 2 * n_lines)
+            if n_lines and (junc.min() < 0 or junc.max() >= top):
+                raise ValueError(f"lines_junc_idx{i} must lie in [0, min(num_nodes, 2 * num_lines)) = "
+                                 f"[0, {top}): the junction nodes come first")
 
         size0 = image_size_wh(data, 0, kpts0)
         size1 = image_size_wh(data, 1, kpts1)
