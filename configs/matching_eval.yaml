@@ -8,7 +8,7 @@ depth:
   scene: room          # synthetic scene (room | stairs)
   num_frames: 36       # frames generated (2/3 database sequences, 1/3 query sequences)
   scale: 1.0           # 1.0 = 640x480
-  num_pairs: 18        # pairs kept, balanced over the overlap bins small/medium/large
+  num_pairs: 24        # pairs kept, balanced over the overlap bins small/medium/large
   min_overlap: 0.1
   max_overlap: 0.9
 
@@ -17,14 +17,14 @@ homography:
   images: tests/data/sacre_coeur   # folder of .jpg, relative to the repository root
   num_images: null                 # null = all photos (sorted by name)
   max_size: 512                    # photos downscaled to this longer side
-  num_warps: 1                     # upright warps per photo
+  num_warps: 2                     # upright warps per photo
   rotated: true                    # also one rotated warp per photo (90/180/270 deg), rotations 1 and 4
   threshold: 3.0                   # RANSAC inlier threshold (px)
 
 # Evaluation 3: pure rotations from perspective crops of one synthetic scene.
 rotation:
   scene: room
-  num_pairs: 12
+  num_pairs: 20
   width: 640
   height: 480
   fov_deg: 80

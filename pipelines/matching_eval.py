@@ -10,7 +10,15 @@ rotation-robust option ``rotations=4``), ``rotation`` (pure rotations). Sizes co
 ``configs/matching_eval.yaml`` (``--set depth.num_pairs=6`` changes one; ``--quick`` applies its
 ``quick`` block). ``--override gluestick:matcher.weights=PATH`` passes a configuration override to
 one configuration (``all:KEY=VALUE`` to every one). A configuration whose weights are missing is
-skipped with a note in the table.
+skipped with a note in the table. The GlueStick code path can be exercised without the authors'
+weights (numbers then meaningless, no matches pass the threshold)::
+
+    python -m pipelines.matching_eval --quick --configs gluestick \
+        --override gluestick:extractor.weights=tests/data/superpoint_golden.pt \
+                   gluestick:matcher.allow_random_weights=true
+
+(the small golden GlueStick checkpoint ``tests/data/gluestick_small.pt`` expects 64-d descriptors
+and does not fit SuperPoint's 256-d ones.)
 
 Outputs in ``--out`` (default ``outputs/matching_eval``): ``results.md`` (printed too),
 ``results.json`` (all numbers, per pair), ``pr_depth_<config>.png`` (line PR curves overall, per
