@@ -82,6 +82,17 @@ def load_pipeline_config(config: str | Path, overrides: Sequence[str] = ()) -> D
     return OmegaConf.merge(base, loc)
 
 
+def split_overrides(args):
+    """Move ``key=value`` items that a greedy list option (``--scenes a b``) swallowed to
+    ``args.overrides`` (scene and variant names never contain '=')."""
+    for opt in ("scenes", "variants"):
+        items = getattr(args, opt, None)
+        if items:
+            setattr(args, opt, [x for x in items if "=" not in x] or None)
+            args.overrides = [x for x in items if "=" in x] + list(args.overrides)
+    return args
+
+
 def setup_logging(level: int = logging.INFO) -> None:
     logging.basicConfig(level=level, format="[%(asctime)s %(name)s %(levelname)s] %(message)s", datefmt="%H:%M:%S")
 
@@ -89,9 +100,25 @@ def setup_logging(level: int = logging.INFO) -> None:
 # ---------------------------------------------------------------------------------- steps
 
 
+def settings_changed(out: Path, step: str, settings: Mapping) -> bool:
+    """Record the settings a step's output was made with in ``out/settings.json``; True when an
+    earlier run made that output with different settings (it must then be recomputed, since
+    the stages themselves only skip by name)."""
+    path = out / "settings.json"
+    record = json.loads(path.read_text()) if path.exists() else {}
+    settings = json.loads(json.dumps(settings, default=str))
+    changed = step in record and record[step] != settings
+    if changed:
+        logger.info("Settings of step '%s' changed since the last run in %s; recomputing it.", step, out)
+    record[step] = settings
+    path.write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
+    return changed
+
+
 def step_extract(task: Task, conf: DictConfig, out: Path) -> Path:
     names = list(dict.fromkeys(task.db_names + task.query_names))
-    return extract.main(conf, task.image_root, out / "features.h5", image_list=names)
+    redo = settings_changed(out, "extract", to_dict(conf.extractor))
+    return extract.main(conf, task.image_root, out / "features.h5", image_list=names, overwrite=redo)
 
 
 def check_pairs(pairs: list[tuple[str, str]], task: Task, source: str) -> list[tuple[str, str]]:
@@ -123,6 +150,8 @@ def step_pairs(task: Task, conf: DictConfig, out: Path, pairs_path: Path | None)
     """``out/pairs.txt``: the checked given pairs, or weight-free retrieval pairs."""
     path = out / "pairs.txt"
     k = int(conf.retrieval.num_pairs)
+    if settings_changed(out, "pairs", {"given": str(pairs_path), **to_dict(conf.retrieval)}):
+        path.unlink(missing_ok=True)
     if pairs_path is not None:
         pairs = check_pairs(parse_pairs(pairs_path), task, str(pairs_path))
         write_pairs(path, pairs)
@@ -135,13 +164,18 @@ def step_pairs(task: Task, conf: DictConfig, out: Path, pairs_path: Path | None)
                           cache_path=out / "global-descriptors.h5")
 
 
-def step_match(conf: DictConfig, pairs: Path, features: Path, out: Path) -> Path:
-    return match.main(conf, pairs, features, out / "matches.h5")
+def step_match(conf: DictConfig, pairs: Path, features: Path, out: Path, redo: bool = False) -> Path:
+    # Matches index the features: new features invalidate them too.
+    redo = settings_changed(out, "match", {"matcher": to_dict(conf.matcher), "extractor": to_dict(conf.extractor)}) or redo
+    return match.main(conf, pairs, features, out / "matches.h5", overwrite=redo)
 
 
 def step_lift(task: Task, conf: DictConfig, features: Path, out: Path, db_names: Sequence[str]) -> dict:
+    fill = int((conf.get("lift_db") or {}).get("line_fill_px", 0) or 0)
+    lifting = to_dict(conf.get("lifting")) or None
+    redo = settings_changed(out, "lift", {"lifting": lifting, "line_fill_px": fill, "dataset": to_dict(conf.get("dataset"))})
     stats = lift_db.main(features, out / "lifted.h5", list(db_names), task.db_geometry,
-                         to_dict(conf.get("lifting")) or None)
+                         lifting, overwrite=redo, line_fill_px=fill)
     (out / "lift_stats.json").write_text(json.dumps(stats, indent=2) + "\n")
     return stats
 
@@ -190,6 +224,11 @@ def step_localize(task: Task, conf: DictConfig, vname: str, variant: Mapping, ou
     vdir = out / vname
     vdir.mkdir(parents=True, exist_ok=True)
     log_path = vdir / "logs.jsonl"
+    recorded = json.loads((out / "settings.json").read_text()) if (out / "settings.json").exists() else {}
+    upstream = {k: recorded.get(k) for k in ("extract", "pairs", "match", "lift")}
+    if settings_changed(out, f"localize/{vname}", {"variant": dict(variant), "upstream": upstream,
+                                                   "localization": to_dict(conf.localization)}):
+        overwrite = True
     if overwrite:
         log_path.unlink(missing_ok=True)
     logs = read_logs(log_path)

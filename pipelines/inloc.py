@@ -1,7 +1,7 @@
 """InLoc localization with points and lines (the paper's Sec. 4.4, LIMAP-style on hloc).
 
     python -m pipelines.inloc --dataset DIR --outputs DIR [--pairs FILE] [--gt FILE]
-        [--config FILE] [--variants points_lines,points_colmap] [key=value ...]
+        [--config FILE] [--variants points_lines ...] [key=value ...]
 
 ``--dataset`` is the InLoc root (``database/cutouts/...jpg`` + ``.jpg.mat`` with ``XYZcut``,
 ``database/alignments/<floor>/transformations/*_trans_<scan>.txt`` with ``P_after_GICP``,
@@ -121,10 +121,9 @@ def parse_args(argv=None):
     p.add_argument("--pairs", type=Path, help="hloc pairs file, e.g. pairs-query-netvlad40.txt")
     p.add_argument("--gt", type=Path, help="ground-truth query poses (name qw qx qy qz tx ty tz)")
     p.add_argument("--config", default=DEFAULT_CONFIG, help="localization config name or YAML path")
-    p.add_argument("--variants", type=lambda v: [x for x in v.split(",") if x],
-                   help="comma-separated method variants of the config to run (default: all)")
+    p.add_argument("--variants", nargs="+", help="method variants of the config to run (default: all)")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
-    return p.parse_args(argv)
+    return common.split_overrides(p.parse_args(argv))
 
 
 def main(argv=None) -> None:

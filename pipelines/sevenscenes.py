@@ -1,7 +1,7 @@
 """7-Scenes localization with points and lines (the paper's Sec. 4.4, LIMAP-style on hloc).
 
     python -m pipelines.sevenscenes --dataset DIR --outputs DIR [--scenes chess stairs ...]
-        [--pairs FILE] [--config FILE] [--variants points_lines,points_colmap] [key=value ...]
+        [--pairs FILE] [--config FILE] [--variants points_lines ...] [key=value ...]
 
 ``--dataset`` holds one folder per scene (``{scene}/seq-XX/frame-XXXXXX.color.png`` ...,
 ``TrainSplit.txt`` / ``TestSplit.txt``); by default every folder with a ``TrainSplit.txt`` is
@@ -142,10 +142,9 @@ def parse_args(argv=None):
     p.add_argument("--scenes", nargs="+", help="scene folder names (default: all)")
     p.add_argument("--pairs", help="hloc pairs file; '{scene}' is replaced by the scene name")
     p.add_argument("--config", default=DEFAULT_CONFIG, help="localization config name or YAML path")
-    p.add_argument("--variants", type=lambda v: [x for x in v.split(",") if x],
-                   help="comma-separated method variants of the config to run (default: all)")
+    p.add_argument("--variants", nargs="+", help="method variants of the config to run (default: all)")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
-    return p.parse_args(argv)
+    return common.split_overrides(p.parse_args(argv))
 
 
 def main(argv=None) -> None:

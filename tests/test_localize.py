@@ -223,3 +223,27 @@ def test_lift_stage_continues_past_bad_geometry_and_resumes(tmp_path, caplog):
     calls.clear()
     again = lift_db.main(features, tmp_path / "lifted.h5", ["a.png", "b.png", "c.png"], geometry)
     assert calls == [] and again["points_lifted"] == 3  # resumed: nothing recomputed
+
+
+def test_depth_holes_are_filled_with_the_foreground_depth_for_lines():
+    depth = np.full((20, 20), 3.0)
+    depth[:, 10:] = 1.0  # an occluder on the right
+    depth[:, 9:11] = np.nan  # no depth along its edge
+    depth[0, 0] = 0.0
+    filled = lift_db.fill_depth_holes(depth, 2)
+    np.testing.assert_array_equal(filled[:, 9:11], 1.0)  # the smallest depth nearby: the occluder
+    assert filled[0, 0] == 3.0
+    np.testing.assert_array_equal(filled[:, :9][1:], depth[:, :9][1:])  # valid depth untouched
+    far = np.full((20, 20), np.nan)
+    far[0, 0] = 2.0
+    assert np.isnan(lift_db.fill_depth_holes(far, 2)[10, 10])  # only holes near valid depth
+    # A line along the edge: dropped with the raw depth, lifted with filled depth.
+    Kd = np.array([[20.0, 0, 10], [0, 20, 10], [0, 0, 1]])
+    feats = dict(db_feats(20, 20), orig_lines=np.array([[[9.5, 1.0], [9.5, 18.0]]], np.float32),
+                 lines=np.array([[[9.5, 1.0], [9.5, 18.0]]], np.float32), line_scores=np.ones(1, np.float32),
+                 lines_junc_idx=np.zeros((1, 2), np.int64))
+    geo = {"depth": depth, "K": Kd, "world_from_cam": np.eye(4)}
+    assert not lift_db.lift_image(feats, geo)["lines_valid"][0]
+    entry = lift_db.lift_image(feats, geo, line_fill_px=2)
+    assert entry["lines_valid"][0]
+    np.testing.assert_allclose(entry["lines3D"][0, :, 2], 1.0, atol=1e-5)

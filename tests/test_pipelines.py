@@ -65,6 +65,11 @@ def test_rerun_skips_finished_work(mini7, run7):
     before = [f.stat().st_mtime_ns for f in files]
     sevenscenes.run(mini7, run7, overrides=FAST)
     assert [f.stat().st_mtime_ns for f in files] == before
+    # Changed lifting settings: lifting and localization are redone, extraction and matching kept.
+    sevenscenes.run(mini7, run7, overrides=FAST + ["lift_db.line_fill_px=0"], variants=["points_lines"])
+    after = [f.stat().st_mtime_ns for f in files]
+    assert after[:2] == before[:2] and after[2] != before[2] and after[4] != before[4]
+    sevenscenes.run(mini7, run7, overrides=FAST)  # back to the settings the other tests expect
 
 
 def test_bad_input_is_reported_and_the_run_goes_on(mini7, run7, tmp_path, caplog):

@@ -11,6 +11,8 @@ dataset:
 retrieval:              # weight-free global descriptor, used when no --pairs is given
   num_pairs: 10
 lifting: {}             # gluestick_loc.lifting.LineLiftConfig overrides
+lift_db:
+  line_fill_px: 2       # lines only: fill depth holes this close to valid depth with the foreground depth
 localization:
   num_db: 10            # top-k retrieved database images per query
   min_matches: 10       # skip a database image with fewer usable correspondences

@@ -14,7 +14,11 @@ line_stats         int64 (6,)         counts, in the order of ``LINE_STAT_KEYS``
 error              bytes              why nothing was lifted ('' when fine)
 =================  =================  =================================================
 
-Lines are lifted from the detector's sub-pixel segments (``orig_lines``). Geometry comes from a
+Lines are lifted from the detector's sub-pixel segments (``orig_lines``). With ``line_fill_px``
+> 0, depth holes within that many pixels of valid depth are filled with the nearest foreground
+depth for the lines (never for the points): sensor-style depth is invalid exactly along occlusion
+edges, where most strong lines lie (on the synthetic stairs this lifts ~95 % of the lines
+instead of ~40 %). Geometry comes from a
 callable ``load_geometry(name) -> dict`` supplied by the dataset, returning either
 
 * ``{"depth": (H, W) metres, "K": (3, 3) COLMAP convention, "world_from_cam": (4, 4)}`` or
@@ -32,6 +36,7 @@ import logging
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
+import cv2
 import numpy as np
 from tqdm import tqdm
 
@@ -63,8 +68,26 @@ def check_rigid(T: np.ndarray, source: str = "pose", tol: float = 1e-3) -> np.nd
     return T
 
 
-def lift_image(feats: Mapping[str, np.ndarray], geometry: Mapping, line_conf=None) -> dict[str, np.ndarray]:
+def fill_depth_holes(depth: np.ndarray, radius: int) -> np.ndarray:
+    """(H, W) depth whose invalid pixels within ``radius`` px of valid ones take the smallest
+    (foreground) valid depth of their (2r+1)^2 neighbourhood; other pixels unchanged."""
+    valid = np.isfinite(depth) & (depth > 0)
+    if radius <= 0 or valid.all():
+        return depth
+    d = np.where(valid, depth, np.inf).astype(np.float32)
+    k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    near = cv2.erode(d, k, borderType=cv2.BORDER_REPLICATE)  # grey erosion = min filter
+    return np.where(valid, depth, np.where(np.isfinite(near), near, np.nan))
+
+
+def lift_image(feats: Mapping[str, np.ndarray], geometry: Mapping, line_conf=None,
+               line_fill_px: int = 0) -> dict[str, np.ndarray]:
     """Lift one database image. ``feats`` a FeatureDict; ``geometry`` as in the module doc.
+
+    ``line_fill_px``: for lines only, depth holes up to this many pixels from valid depth are
+    filled with the nearest foreground depth (:func:`fill_depth_holes`). Sensor depth is
+    missing exactly along occlusion edges, where the strongest lines lie; the filled depth
+    belongs to the occluding surface the edge bounds. Points always use the raw depth.
 
     Returns the stored entry (see the module doc). Raises GeometryError for unusable geometry.
     """
@@ -77,7 +100,7 @@ def lift_image(feats: Mapping[str, np.ndarray], geometry: Mapping, line_conf=Non
             raise GeometryError(f"{src}: depth map has shape {depth.shape}, the image is {H}x{W} (H x W)")
         T = check_rigid(geometry["world_from_cam"], src)
         P, pv = lift_points(kpts, depth, geometry["K"], T)
-        Lw, lv, stats = lift_lines(lines, depth, geometry["K"], T, line_conf)
+        Lw, lv, stats = lift_lines(lines, fill_depth_holes(depth, int(line_fill_px)), geometry["K"], T, line_conf)
     elif "xyz" in geometry:
         xyz = np.asarray(geometry["xyz"], dtype=np.float64)
         if xyz.ndim != 3 or xyz.shape[:2] != (H, W) or xyz.shape[2] != 3:
@@ -108,7 +131,8 @@ def empty_entry(feats: Mapping[str, np.ndarray], error: str) -> dict[str, np.nda
 
 
 def main(features_path: str | Path, export_path: str | Path, names: Sequence[str],
-         load_geometry: Callable[[str], Mapping], line_conf=None, overwrite: bool = False) -> dict:
+         load_geometry: Callable[[str], Mapping], line_conf=None, overwrite: bool = False,
+         line_fill_px: int = 0) -> dict:
     """Lift the database images ``names`` (all in ``features_path``) into ``export_path``.
 
     Returns statistics over all ``names`` (also the ones lifted by an earlier run):
@@ -124,7 +148,7 @@ def main(features_path: str | Path, export_path: str | Path, names: Sequence[str
         for name in tqdm(todo, desc="lift db", unit="img"):
             feats = from_storage(read_group(fh, name, features_path), f"{features_path}:{name}")
             try:
-                entry = lift_image(feats, load_geometry(name), line_conf)
+                entry = lift_image(feats, load_geometry(name), line_conf, line_fill_px)
                 if not entry["points_valid"].any() and not entry["lines_valid"].any():
                     logger.warning("Database image %s: nothing lifted (all depth invalid?)", name)
             except (GeometryError, FileNotFoundError, OSError, ValueError, KeyError) as err:
