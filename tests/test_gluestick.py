@@ -315,3 +315,14 @@ def test_junction_indices_must_point_at_junction_nodes(small_model):
     inputs["lines_junc_idx1"][0, 0, 0] = 20  # 10 lines: junctions are nodes 0..19
     with torch.inference_mode(), pytest.raises(ValueError, match="lines_junc_idx1"):
         small_model(inputs)
+
+
+def test_image_tensors_instead_of_sizes(small_model):
+    """image{i} tensors are read as a shape: their last two dims are (h, w)."""
+    inputs = dict(CASES["ordinary"]["inputs"])
+    for i in range(2):
+        w, h = (int(v) for v in inputs.pop(f"image_size{i}")[0])
+        inputs[f"image{i}"] = torch.zeros(1, 1, h, w)
+    with torch.inference_mode():
+        out = small_model(inputs)
+    assert_matches_golden(out, CASES["ordinary"]["outputs"])
