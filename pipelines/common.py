@@ -250,7 +250,7 @@ def step_localize(task: Task, conf: DictConfig, vname: str, variant: Mapping, ou
             lifted_cache = _LRU(lambda n: read_group(lh, n, lifted))
             for q in tqdm(todo, desc=f"localize {vname}", unit="query"):
                 entry, pose, corr, info = _localize_one(task, q, retrieved.get(q, []), fh, mh, lh, features,
-                                                        lifted_cache, lconf, method, conf)
+                                                        lifted_cache, lconf, method)
                 logs[q] = entry
                 flog.write(json.dumps(entry) + "\n")
                 flog.flush()
@@ -261,7 +261,10 @@ def step_localize(task: Task, conf: DictConfig, vname: str, variant: Mapping, ou
     return finish_variant(task, vdir, logs, retrieved)
 
 
-def _localize_one(task, q, dbs, fh, mh, lh, features, lifted_cache, lconf, method, conf):
+def _localize_one(task: Task, q: str, dbs: list[str], fh, mh, lh, features: Path, lifted_cache,
+                  lconf: LocalizeConfig, method: str):
+    """Localize query ``q`` against its retrieved ``dbs`` (open features / matches / lifted files).
+    Returns (log entry, pose or None, correspondences or None, estimator info)."""
     t0 = time.perf_counter()
     base = {"name": q, "success": False, "num_db_retrieved": len(dbs), "num_db_used": 0,
             "num_points": 0, "num_lines": 0, "num_inliers_points": 0, "num_inliers_lines": 0}

@@ -159,3 +159,42 @@ def test_inloc_fallback_pose_of_a_cutout_comes_from_its_xyzcut(tmp_path):
     P = inloc.read_alignment(inloc.alignment_path(root, cutout))
     pose = inloc_pipeline.cutout_pose(root, cutout)
     np.testing.assert_allclose(pose.center, P[:3, 3], atol=1e-3)  # the scanner sits at the scan origin
+
+
+def test_sevenscenes_with_rendered_depth_sfm_poses_and_a_query_list(mini7, run7, tmp_path):
+    """The real 7-Scenes setup of hloc/LIMAP: depth from a rendered-depth folder, poses from a
+    COLMAP model, queries from list_test.txt; the frames' own depth and pose files are gone."""
+    data = tmp_path / "data"
+    shutil.copytree(mini7, data)
+    room = data / "room"
+    from gluestick_loc.datasets import sevenscenes as ss
+    from gluestick_loc.localization.results import CamPose
+
+    frames = ss.list_frames(room)
+    images, depth_dir = [], tmp_path / "depth" / "7scenes_room"
+    for i, name in enumerate(frames):
+        p = CamPose.from_world_from_cam(ss.read_pose(ss.pose_path(room, name)))
+        images.append(f"{i + 1} {' '.join(f'{v:.17g}' for v in (*p.q, *p.t))} 1 {name}\n\n")
+        if name.startswith(("seq-01", "seq-02")):
+            target = ss.rendered_depth_path(depth_dir, name)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(target), cv2.imread(str(ss.depth_path(room, name)), cv2.IMREAD_ANYDEPTH))
+        ss.depth_path(room, name).unlink()
+        ss.pose_path(room, name).unlink()
+    model = tmp_path / "sfm" / "room" / "triangulated"
+    model.mkdir(parents=True)
+    (model / "cameras.txt").write_text("1 PINHOLE 320 240 262.5 262.5 160 120\n")
+    (model / "images.txt").write_text("".join(images))
+    (model / "points3D.txt").write_text("")
+    (tmp_path / "sfm" / "room" / "list_test.txt").write_text("seq-03/frame-000000.color.png\nseq-04/frame-000001.color.png\n")
+    out = tmp_path / "out"
+    shutil.copytree(run7 / "room", out / "room")  # features and matches of the same images
+    overrides = FAST + [f"dataset.depth_dir={tmp_path}/depth/7scenes_{{scene}}",
+                        f"dataset.sfm_model={tmp_path}/sfm/{{scene}}/triangulated",
+                        f"dataset.test_list={tmp_path}/sfm/{{scene}}/list_test.txt"]
+    res = sevenscenes.run(data, out, overrides=overrides, variants=["points_lines"])
+    metrics = res["7scenes/room"]["points_lines"]
+    assert metrics["num_queries"] == 2 and metrics["num_evaluated"] == 2
+    assert metrics["recall"]["5cm_5deg"] >= 0.5
+    stats = json.loads((out / "room" / "lift_stats.json").read_text())
+    assert stats["num_failed_images"] == 0 and stats["points_lifted"] > 0
