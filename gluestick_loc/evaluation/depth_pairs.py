@@ -33,7 +33,7 @@ import numpy as np
 from .. import gt as gtlib
 from ..datasets import sevenscenes
 from ..lifting import hloc_intrinsics
-from .matching import OVERLAP_BINS, MatchRecord, line_lengths, precision_recall
+from .matching import OVERLAP_BINS, MatchRecord, line_lengths
 
 GRID_STEP = 16  # px, overlap grid
 
