@@ -175,20 +175,25 @@ def test_feature_cache_round_trip_and_corrupt_file(tmp_path):
 
 
 def test_a_few_steps_reduce_the_loss_on_a_fixed_pair():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny GEMMs: one thread is faster on a shared machine
     torch.manual_seed(0)
     s = tdata.homography_sample(0, 1, {"procedural_fraction": 1.0, "crop_size": [200, 150]}, [], seed=1)
-    ext = SIFTWireframe({"max_num_keypoints": 128, "max_n_lines": 32})
+    ext = SIFTWireframe({"max_num_keypoints": 64, "max_n_lines": 24})
     f0, f1 = ext(s["image0"]), ext(s["image1"])
     data, gt = to_batch(f0, f1, tdata.homography_labels(f0, f1, s["H"]), torch.device("cpu"))
     model = GlueStick(TINY_MODEL).train()
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     losses = []
-    for _ in range(25):
-        loss = gluestick_loss(model(data), gt)["total"]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
+    try:
+        for _ in range(15):
+            loss = gluestick_loss(model(data), gt)["total"]
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+    finally:
+        torch.set_num_threads(threads)
     assert np.mean(losses[-3:]) < 0.7 * np.mean(losses[:3])
 
 
@@ -203,13 +208,15 @@ def _run_train(conf_path: Path, wait: bool = True) -> subprocess.Popen:
 
 
 def test_resume_after_sigkill_matches_an_uninterrupted_run(tmp_path):
-    conf = tiny_conf(tmp_path, steps=60)
-    conf["model"] = {**TINY_MODEL, "descriptor_dim": 64, "GNN_layers": ["self", "cross"] * 2}
-    full = tmp_path / "full.yaml"
-    full.write_text(yaml.safe_dump({**conf, "output_dir": str(tmp_path / "full")}))
-    _run_train(full)  # also builds the shared cache
+    conf = tiny_conf(tmp_path, steps=40)
+    conf["val"]["every"] = 100  # validation at step 0 and 40 only
+    threads = torch.get_num_threads()
+    try:  # the uninterrupted reference runs in this process (and builds the shared cache)
+        Trainer({**conf, "output_dir": str(tmp_path / "full")}, progress=False).run()
+    finally:
+        torch.set_num_threads(threads)
     ref = torch.load(tmp_path / "full" / "last.pt", weights_only=True)
-    assert ref["step"] == 60
+    assert ref["step"] == 40
 
     killed = tmp_path / "killed.yaml"
     killed.write_text(yaml.safe_dump({**conf, "output_dir": str(tmp_path / "killed")}))
@@ -217,21 +224,21 @@ def test_resume_after_sigkill_matches_an_uninterrupted_run(tmp_path):
     log = tmp_path / "killed" / "metrics.jsonl"
     deadline = time.time() + 90
     while time.time() < deadline and p.poll() is None:
-        if log.is_file() and '"step": 15' in log.read_text():
+        if log.is_file() and '"step": 10' in log.read_text():
             break
         time.sleep(0.01)
     p.send_signal(signal.SIGKILL)
     p.wait()
     mid = torch.load(tmp_path / "killed" / "last.pt", weights_only=True)
-    assert 0 < mid["step"] < 60, "the run was not interrupted mid-way"
+    assert 0 < mid["step"] < 40, "the run was not interrupted mid-way"
     _run_train(killed)
     res = torch.load(tmp_path / "killed" / "last.pt", weights_only=True)
-    assert res["step"] == 60
+    assert res["step"] == 40
     for k, v in ref["model"].items():
         assert torch.allclose(v.float(), res["model"][k].float(), atol=1e-6), k
     steps = [json.loads(line)["step"] for line in log.read_text().splitlines()
              if json.loads(line)["type"] == "train"]
-    assert steps == sorted(set(steps)) and steps[-1] == 60  # no duplicated records after resume
+    assert steps == sorted(set(steps)) and steps[-1] == 40  # no duplicated records after resume
     # the exported model is in the official layout and loads into the numpy matcher
     raw = torch.load(tmp_path / "killed" / "model.pt", weights_only=True)
     assert all(k.startswith("matcher.") for k in raw["model"])

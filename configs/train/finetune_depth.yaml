@@ -3,7 +3,7 @@
 # Starts from the homography model; model settings must match it.
 seed: 0
 device: auto
-threads: null
+threads: 1
 workers: 2
 output_dir: outputs/train/finetune_depth
 cache_dir: outputs/train/cache
@@ -15,7 +15,7 @@ model:
   input_dim: 128
   descriptor_dim: 64
   keypoint_encoder: [32, 64]
-  GNN_layers: [self, cross, self, cross, self, cross, self, cross, self, cross]
+  GNN_layers: [self, cross, self, cross, self, cross, self, cross]
   filter_threshold: 0.2
 init_from: outputs/train/homography/model.pt
 data:

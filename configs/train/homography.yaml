@@ -4,7 +4,7 @@
 # Sized for a few CPU cores (about 0.3-0.5 s per step on 2 cores); see docs/model_card.md.
 seed: 0
 device: auto                 # cuda when present, else cpu
-threads: null                # torch CPU threads (null: torch default)
+threads: 1                   # torch CPU threads (1 is fastest on a shared CPU; null: torch default)
 workers: 2                   # feature-extraction processes
 output_dir: outputs/train/homography
 cache_dir: outputs/train/cache
@@ -16,7 +16,7 @@ model:                       # GlueStick conf: any width / depth
   input_dim: 128             # RootSIFT
   descriptor_dim: 64
   keypoint_encoder: [32, 64]
-  GNN_layers: [self, cross, self, cross, self, cross, self, cross, self, cross]
+  GNN_layers: [self, cross, self, cross, self, cross, self, cross]
   filter_threshold: 0.2
 init_from: null
 data:
