@@ -69,7 +69,8 @@ def run_batch(batch_conf, outputs: Path | None = None) -> dict:
             res = inloc.run(root, out, pairs, gt, summary=False, conf=conf)
         else:
             raise ValueError(f"Batch entry {name}: unknown type {entry.type!r} (sevenscenes or inloc)")
-        all_results.update({f"{name}/{k.split('/')[-1]}" if k != name else name: v for k, v in res.items()})
+        # Tasks are named '<entry>/<scene>' (7-Scenes) or '<entry>' (InLoc: one scene).
+        all_results.update({f"{name}/{k.split('/', 1)[1]}" if "/" in k else name: v for k, v in res.items()})
     common.write_summary(outputs, all_results, to_dict(variants) if variants else None)
     logger.info("Batch done in %.1f s; summary in %s", time.time() - t0, outputs / "summary.md")
     return all_results
