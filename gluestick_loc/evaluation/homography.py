@@ -27,7 +27,8 @@ gives the two usual rows and a line correspondence gives two point-on-line rows 
 of the image-0 segment must map onto the infinite image-1 line, ``l1^T H x0 = 0``), so any 4
 features (points or lines) form a minimal sample. Residuals: forward transfer distance (points)
 and the larger distance of the two mapped endpoints to the image-1 line (lines); the final model
-is the least-squares DLT over the inliers, re-estimated twice.
+is the least-squares DLT over the inliers, re-estimated twice. Segments enter with their sub-pixel
+LSD endpoints (``orig_lines``, :func:`~.matching.matched_segments`).
 
 Metrics. Mean distance between the four image-0 corners mapped by the estimate and by the GT
 (inf on failure), AUC of its cumulative curve at 3/5/10 px (:func:`~.matching.error_auc`);
@@ -45,7 +46,8 @@ import cv2
 import numpy as np
 
 from .. import gt as gtlib
-from .matching import MatchRecord, error_auc, line_lengths, precision_recall, ransac_iterations
+from .matching import (MatchRecord, error_auc, line_lengths, matched_segments, precision_recall,
+                       ransac_iterations)
 
 AUC_THRESHOLDS = (3.0, 5.0, 10.0)
 VARIANTS = ("points", "lines", "points+lines", "points (OpenCV)")
@@ -307,7 +309,7 @@ def corner_error(H_est: np.ndarray | None, H_gt: np.ndarray, size0_wh) -> float:
 def estimate_all_variants(res, threshold: float = 3.0, seed: int = 0) -> dict[str, np.ndarray | None]:
     """Homographies from a :class:`~gluestick_loc.api.TwoViewMatches` for every variant."""
     k0, k1 = res.matched_points
-    s0, s1 = res.matched_lines
+    s0, s1 = matched_segments(res)
     return {
         "points": ransac_homography(k0, k1, None, None, threshold, seed=seed)[0],
         "lines": ransac_homography(np.zeros((0, 2)), np.zeros((0, 2)), s0, s1, threshold, seed=seed)[0],

@@ -312,3 +312,16 @@ def ransac_iterations(inlier_ratio: float, sample_size: int, confidence: float, 
     if p_good >= 1.0:
         return 0
     return int(min(max_iters, np.ceil(np.log(1.0 - confidence) / np.log(1.0 - p_good))))
+
+
+def matched_segments(res, key: str = "orig_lines") -> tuple[np.ndarray, np.ndarray]:
+    """Matched segments (M, 2, 2) of a TwoViewMatches in both images for geometry.
+
+    Geometric estimation uses the sub-pixel LSD endpoints ``orig_lines`` by default: snapping to
+    junctions (``lines``) moves endpoints by up to a few pixels off the detected edge. Falls back
+    to ``lines`` when a FeatureDict has no ``key``.
+    """
+    lm = res.line_matches
+    f0, f1 = res.features0, res.features1
+    k = key if key in f0 and key in f1 else "lines"
+    return np.asarray(f0[k])[lm[:, 0]].reshape(-1, 2, 2), np.asarray(f1[k])[lm[:, 1]].reshape(-1, 2, 2)

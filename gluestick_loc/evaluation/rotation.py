@@ -20,6 +20,8 @@ R = R_cam1_from_cam0, so only the 3-DoF rotation is sought:
   2-sample MSAC (:func:`ransac_rotation`) scores hypotheses by the angular residual of points
   (angle between R f0 and f1) and lines (largest angle of the two image-1 endpoint bearings to
   the plane R n0), threshold ``threshold_px / f``, and refits a weighted Kabsch on the inliers.
+* segments enter with their sub-pixel LSD endpoints (``orig_lines``,
+  :func:`~.matching.matched_segments`).
 
 Metrics: rotation error angle(R_est R_gt^T) in degrees (180 for a failure), average and median,
 and the AUC of its cumulative curve at 0.25/0.5/1/2/5/10 deg; point and line precision/recall
@@ -35,7 +37,8 @@ import numpy as np
 
 from .. import gt as gtlib
 from ..lifting import hloc_intrinsics
-from .matching import MatchRecord, error_auc, line_lengths, precision_recall, ransac_iterations
+from .matching import (MatchRecord, error_auc, line_lengths, matched_segments, precision_recall,
+                       ransac_iterations)
 
 AUC_THRESHOLDS = (0.25, 0.5, 1.0, 2.0, 5.0, 10.0)
 VARIANTS = ("points", "lines", "points+lines")
@@ -205,7 +208,7 @@ def rotation_error_deg(R_est: np.ndarray | None, R_gt: np.ndarray) -> float:
 def estimate_all_variants(res, K_hloc: np.ndarray, threshold_px: float = 2.0, seed: int = 0) -> dict:
     """Rotations from a TwoViewMatches for every variant."""
     k0, k1 = res.matched_points
-    s0, s1 = res.matched_lines
+    s0, s1 = matched_segments(res)
     f0, f1 = bearings(k0, K_hloc), bearings(k1, K_hloc)
     e0, e1 = bearings(s0, K_hloc), bearings(s1, K_hloc)
     thr = threshold_px / K_hloc[0, 0]
