@@ -93,6 +93,23 @@ def split_overrides(args):
     return args
 
 
+def cli_errors(fn):
+    """Run an entry point's main; bad input (missing files, malformed files or options) ends the
+    run with its message and exit status 1 instead of a traceback."""
+    import functools
+    import sys
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except (FileNotFoundError, ValueError, KeyError, OSError) as err:
+            logger.error("%s: %s", type(err).__name__, err)
+            sys.exit(1)
+
+    return wrapper
+
+
 def setup_logging(level: int = logging.INFO) -> None:
     logging.basicConfig(level=level, format="[%(asctime)s %(name)s %(levelname)s] %(message)s", datefmt="%H:%M:%S")
 

@@ -126,6 +126,7 @@ def parse_args(argv=None):
     return common.split_overrides(p.parse_args(argv))
 
 
+@common.cli_errors
 def main(argv=None) -> None:
     common.setup_logging()
     a = parse_args(argv)

@@ -76,6 +76,7 @@ def run_batch(batch_conf, outputs: Path | None = None) -> dict:
     return all_results
 
 
+@common.cli_errors
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="batch", help="batch config name or YAML path")
