@@ -359,6 +359,7 @@ def finish_variant(task: Task, vdir: Path, logs: Mapping[str, dict], retrieved: 
     timing = [e.get("time_ransac_ms", 0.0) for e in logs_list]
     metrics: dict[str, Any] = {"task": task.name, "variant": vdir.name, "num_queries": len(task.query_names),
                                "num_failed": len(failures), "failures": failures,
+                               "fallback_from": {task.result_name(q): top1.get(q) for q in fallbacks},
                                "mean_ransac_ms": float(np.mean(timing)) if timing else 0.0,
                                "mean_inliers_points": float(np.mean([e.get("num_inliers_points", 0) for e in logs_list] or [0])),
                                "mean_inliers_lines": float(np.mean([e.get("num_inliers_lines", 0) for e in logs_list] or [0]))}
@@ -382,10 +383,18 @@ def run_task(task: Task, conf: DictConfig, out: Path, pairs_path: Path | None = 
     out.mkdir(parents=True, exist_ok=True)
     OmegaConf.save(conf, out / "config.yaml")
     t0 = time.time()
-    features = step_extract(task, conf, out)
-    pairs = step_pairs(task, conf, out, pairs_path)
-    matches = step_match(conf, pairs, features, out)
-    step_lift(task, conf, features, out, task.db_names)
+    timing: dict[str, float] = {}
+
+    def timed(step: str, fn, *args):
+        t = time.time()
+        value = fn(*args)
+        timing[step] = round(time.time() - t, 2)
+        return value
+
+    features = timed("extract", step_extract, task, conf, out)
+    pairs = timed("pairs", step_pairs, task, conf, out, pairs_path)
+    matches = timed("match", step_match, conf, pairs, features, out)
+    timed("lift", step_lift, task, conf, features, out, task.db_names)
     all_variants = to_dict(conf.variants)
     names = list(variants) if variants else list(all_variants)
     unknown = [v for v in names if v not in all_variants]
@@ -393,8 +402,12 @@ def run_task(task: Task, conf: DictConfig, out: Path, pairs_path: Path | None = 
         raise KeyError(f"Unknown variants {unknown}; the config defines {list(all_variants)}")
     results = {}
     for v in names:
-        results[v] = step_localize(task, conf, v, all_variants[v], out, features, matches, out / "lifted.h5", pairs)
-    logger.info("%s done in %.1f s.", task.name, time.time() - t0)
+        results[v] = timed(f"localize/{v}", step_localize, task, conf, v, all_variants[v], out, features, matches,
+                           out / "lifted.h5", pairs)
+    timing["total"] = round(time.time() - t0, 2)
+    # Seconds of this run per step (a resumed step only counts what it had left to do).
+    (out / "timing.json").write_text(json.dumps(timing, indent=2) + "\n")
+    logger.info("%s done in %.1f s: %s", task.name, time.time() - t0, timing)
     return results
 
 
