@@ -14,7 +14,7 @@ from typing import Mapping
 import cv2
 import numpy as np
 
-from .localization.results import CamPose
+from .utils.geometry import Pose
 
 GREEN = (40, 200, 40)  # BGR
 RED = (40, 40, 230)
@@ -32,7 +32,7 @@ def pinhole_K(camera: Mapping) -> np.ndarray:
     return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
 
 
-def project(X: np.ndarray, pose: CamPose, camera: Mapping) -> tuple[np.ndarray, np.ndarray]:
+def project(X: np.ndarray, pose: Pose, camera: Mapping) -> tuple[np.ndarray, np.ndarray]:
     """(..., 3) world points -> (..., 2) hloc pixels and (...,) bool in front of the camera."""
     Xc = np.asarray(X, np.float64) @ pose.R.T + pose.t
     z = Xc[..., 2]
@@ -47,7 +47,7 @@ def _pt(p) -> tuple[int, int]:
     return int(round(p[0] * (1 << _SHIFT))), int(round(p[1] * (1 << _SHIFT)))
 
 
-def draw_reprojection(image: np.ndarray, pose: CamPose, camera: Mapping,
+def draw_reprojection(image: np.ndarray, pose: Pose, camera: Mapping,
                       points2D: np.ndarray, points3D: np.ndarray,
                       lines2D: np.ndarray, lines3D: np.ndarray, title: str = "") -> np.ndarray:
     """BGR uint8 figure. ``points2D`` (N, 2) / ``lines2D`` (M, 2, 2) hloc pixels of the detected
@@ -77,7 +77,7 @@ def draw_reprojection(image: np.ndarray, pose: CamPose, camera: Mapping,
     return canvas
 
 
-def save_reprojection(path: str | Path, image: np.ndarray, pose: CamPose, camera: Mapping,
+def save_reprojection(path: str | Path, image: np.ndarray, pose: Pose, camera: Mapping,
                       corr, info: Mapping, title: str | None = None) -> Path:
     """Draw the inlier correspondences of a localized query (``corr`` from
     :func:`gluestick_loc.localization.localize.gather`, ``info`` with ``inliers_points`` /

@@ -39,7 +39,8 @@ from gluestick_loc.evaluation.localization import evaluate, format_metrics, writ
 from gluestick_loc.features import from_storage
 from gluestick_loc.localization import baseline, lift_db
 from gluestick_loc.localization.localize import LocalizeConfig, gather, localize, pose_from_log
-from gluestick_loc.localization.results import CamPose, fill_fallback, write_results
+from gluestick_loc.utils.geometry import Pose
+from gluestick_loc.localization.results import fill_fallback, write_results
 from gluestick_loc.utils.h5 import open_h5, read_group
 from gluestick_loc.utils.io import read_image
 
@@ -65,7 +66,7 @@ class Task:
     query_camera: Callable[[str], dict]
     db_pose: Callable[[str], Any]
     db_geometry: Callable[[str], Mapping]
-    gt: dict[str, CamPose] | None
+    gt: dict[str, Pose] | None
     thresholds: Sequence[Sequence[float]]
     result_name: Callable[[str], str] = lambda n: n
     gt_errors: list[str] = field(default_factory=list)
@@ -336,7 +337,7 @@ def finish_variant(task: Task, vdir: Path, logs: Mapping[str, dict], retrieved: 
     estimates = {q: pose_from_log(logs[q]) if q in logs else None for q in task.query_names}
     # Fallback of a failed query: the pose of its best-ranked database image with a usable pose.
     top1: dict[str, str] = {}
-    db_poses: dict[str, CamPose] = {}
+    db_poses: dict[str, Pose] = {}
     bad_db: set[str] = set()
     for q in task.query_names:
         if estimates[q] is not None:
@@ -344,7 +345,7 @@ def finish_variant(task: Task, vdir: Path, logs: Mapping[str, dict], retrieved: 
         for db in retrieved.get(q, []):
             if db not in db_poses and db not in bad_db:
                 try:
-                    db_poses[db] = CamPose.from_any(task.db_pose(db))
+                    db_poses[db] = Pose.from_any(task.db_pose(db))
                 except (OSError, ValueError, KeyError) as err:
                     bad_db.add(db)
                     logger.warning("Database image %s gives no fallback pose: %s", db, err)

@@ -32,7 +32,8 @@ from gluestick_loc.datasets import inloc
 from gluestick_loc.datasets.pairs import parse_pairs
 from gluestick_loc.evaluation.localization import INLOC_THRESHOLDS
 from gluestick_loc.localization.baseline import estimate_points_only
-from gluestick_loc.localization.results import CamPose, read_results
+from gluestick_loc.utils.geometry import Pose
+from gluestick_loc.localization.results import read_results
 
 from . import common
 
@@ -40,7 +41,7 @@ logger = logging.getLogger("pipelines.inloc")
 DEFAULT_CONFIG = "localization/inloc"
 
 
-def cutout_pose(root: Path, name: str, grid: int = 24) -> CamPose:
+def cutout_pose(root: Path, name: str, grid: int = 24) -> Pose:
     """World-to-camera pose of a cutout from its own XYZcut: PnP of a pixel grid with the cutout
     camera (:func:`gluestick_loc.datasets.inloc.cutout_camera`)."""
     xyz = inloc.cutout_world_points(root, name)

@@ -34,7 +34,7 @@ import numpy as np
 
 from gluestick_loc.datasets import sevenscenes as ss
 from gluestick_loc.evaluation.localization import SEVENSCENES_THRESHOLDS
-from gluestick_loc.localization.results import CamPose
+from gluestick_loc.utils.geometry import Pose
 
 from . import common
 
@@ -97,13 +97,13 @@ def build_task(dataset: Path, scene: str, conf) -> common.Task:
     gt, gt_errors = {}, []
     for q in queries:
         try:
-            gt[q] = CamPose.from_world_from_cam(world_from_cam(q))
+            gt[q] = Pose.from_world_from_cam(world_from_cam(q))
         except (OSError, ValueError, KeyError) as err:
             gt_errors.append(str(err))
             logger.warning("Query %s has no usable ground truth and is left out of the evaluation: %s", q, err)
     return common.Task(
         name=f"7scenes/{scene}", image_root=root, db_names=db_names, query_names=queries,
-        query_camera=lambda _n: dict(cam), db_pose=lambda n: CamPose.from_world_from_cam(world_from_cam(n)),
+        query_camera=lambda _n: dict(cam), db_pose=lambda n: Pose.from_world_from_cam(world_from_cam(n)),
         db_geometry=db_geometry, gt=gt, thresholds=[tuple(t) for t in conf.evaluation.thresholds]
         or SEVENSCENES_THRESHOLDS, gt_errors=gt_errors)
 

@@ -9,10 +9,10 @@ from scipy.spatial.transform import Rotation
 
 from gluestick_loc.evaluation.localization import (
     INLOC_THRESHOLDS, evaluate, pose_error, threshold_key, write_metrics)
-from gluestick_loc.localization.results import CamPose
+from gluestick_loc.utils.geometry import Pose
 
 
-def perturbed(gt: CamPose, dt_m: float, dr_deg: float, seed: int = 0) -> CamPose:
+def perturbed(gt: Pose, dt_m: float, dr_deg: float, seed: int = 0) -> Pose:
     """A pose whose centre is dt_m away and whose rotation differs by dr_deg."""
     rng = np.random.default_rng(seed)
     axis = rng.normal(size=3)
@@ -20,10 +20,10 @@ def perturbed(gt: CamPose, dt_m: float, dr_deg: float, seed: int = 0) -> CamPose
     d = rng.normal(size=3)
     c = gt.center + dt_m * d / np.linalg.norm(d)
     R = dR @ gt.R
-    return CamPose(R, -R @ c)
+    return Pose(R, -R @ c)
 
 
-GT = CamPose(Rotation.from_euler("xyz", [10, 20, 30], degrees=True).as_matrix(), np.array([0.5, -1.0, 2.0]))
+GT = Pose(Rotation.from_euler("xyz", [10, 20, 30], degrees=True).as_matrix(), np.array([0.5, -1.0, 2.0]))
 
 
 def test_pose_error_measures_centre_distance_and_rotation_angle():

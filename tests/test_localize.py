@@ -10,12 +10,12 @@ from scipy.spatial.transform import Rotation
 from gluestick_loc.evaluation.localization import pose_error
 from gluestick_loc.localization import baseline, lift_db
 from gluestick_loc.localization.localize import LocalizeConfig, deduplicate, gather, localize
-from gluestick_loc.localization.results import CamPose
+from gluestick_loc.utils.geometry import Pose
 from gluestick_loc.utils.h5 import H5Store, open_h5
 
 CAMERA = {"model": "PINHOLE", "width": 640, "height": 480, "params": [500.0, 500.0, 320.0, 240.0]}
 K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
-GT = CamPose(Rotation.from_euler("xyz", [5, -10, 3], degrees=True).as_matrix(), np.array([0.1, -0.2, 0.3]))
+GT = Pose(Rotation.from_euler("xyz", [5, -10, 3], degrees=True).as_matrix(), np.array([0.1, -0.2, 0.3]))
 
 
 def project_hloc(X):
@@ -122,7 +122,7 @@ def test_localize_recovers_the_pose_with_outliers(scene, use_points, use_lines):
     used = {s for s, c in log["solver_counts"].items() if c}
     assert used <= ({"p3p", "p2p1l", "p1p2l", "p3l"} if use_points and use_lines else
                     {"p3p"} if use_points else {"p3l"})
-    np.testing.assert_allclose(CamPose.from_qt(log["qvec"], log["tvec"]).matrix(), pose.matrix(), atol=1e-9)
+    np.testing.assert_allclose(Pose.from_qt(log["qvec"], log["tvec"]).matrix(), pose.matrix(), atol=1e-9)
     assert log["time_ransac_ms"] > 0 and log["num_db_used"] == 2
 
 

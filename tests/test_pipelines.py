@@ -168,12 +168,12 @@ def test_sevenscenes_with_rendered_depth_sfm_poses_and_a_query_list(mini7, run7,
     shutil.copytree(mini7, data)
     room = data / "room"
     from gluestick_loc.datasets import sevenscenes as ss
-    from gluestick_loc.localization.results import CamPose
+    from gluestick_loc.utils.geometry import Pose
 
     frames = ss.list_frames(room)
     images, depth_dir = [], tmp_path / "depth" / "7scenes_room"
     for i, name in enumerate(frames):
-        p = CamPose.from_world_from_cam(ss.read_pose(ss.pose_path(room, name)))
+        p = Pose.from_world_from_cam(ss.read_pose(ss.pose_path(room, name)))
         images.append(f"{i + 1} {' '.join(f'{v:.17g}' for v in (*p.q, *p.t))} 1 {name}\n\n")
         if name.startswith(("seq-01", "seq-02")):
             target = ss.rendered_depth_path(depth_dir, name)

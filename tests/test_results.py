@@ -5,12 +5,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from gluestick_loc.localization.results import (
-    CamPose, ResultsFormatError, fill_fallback, qvec_to_rotmat, read_results, rotmat_to_qvec, write_results)
+    Pose, ResultsFormatError, fill_fallback, qvec_to_rotmat, read_results, rotmat_to_qvec, write_results)
 
 
-def random_pose(seed: int) -> CamPose:
+def random_pose(seed: int) -> Pose:
     rng = np.random.default_rng(seed)
-    return CamPose(Rotation.random(random_state=seed).as_matrix(), rng.normal(size=3))
+    return Pose(Rotation.random(random_state=seed).as_matrix(), rng.normal(size=3))
 
 
 def test_quaternion_round_trip_matches_scipy():
@@ -41,9 +41,9 @@ def test_write_read_round_trip_keeps_order_and_world_to_camera(tmp_path):
 
 def test_cam_pose_conversions():
     p = random_pose(3)
-    np.testing.assert_allclose(CamPose.from_world_from_cam(np.linalg.inv(p.matrix())).t, p.t, atol=1e-12)
+    np.testing.assert_allclose(Pose.from_world_from_cam(np.linalg.inv(p.matrix())).t, p.t, atol=1e-12)
     np.testing.assert_allclose(p.center, -p.R.T @ p.t)
-    assert np.allclose(CamPose.from_any((p.R, p.t)).matrix(), p.matrix())
+    assert np.allclose(Pose.from_any((p.R, p.t)).matrix(), p.matrix())
 
 
 def test_failed_queries_get_the_top1_database_pose(tmp_path):

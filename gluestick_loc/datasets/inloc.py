@@ -34,6 +34,8 @@ from pathlib import Path
 import numpy as np
 import scipy.io
 
+from ..utils.geometry import qvec_to_rotmat, rotmat_to_qvec  # noqa: F401  (re-exported)
+
 QUERY_DIR = "query/iphone7"
 CUTOUT_DIR = "database/cutouts"
 ALIGNMENT_DIR = "database/alignments"
@@ -192,32 +194,6 @@ def cutout_camera(width: int = CUTOUT_SIZE[0], height: int = CUTOUT_SIZE[1],
 
 
 # ----------------------------------------------------------------------------- poses
-
-
-def qvec_to_rotmat(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a quaternion ``(qw, qx, qy, qz)`` (normalised first)."""
-    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
-    """Quaternion ``(qw, qx, qy, qz)`` with qw >= 0 of a rotation matrix."""
-    R = np.asarray(R, np.float64)
-    # Largest-eigenvector form: robust near 180 degrees, unlike the trace formula.
-    K = np.array([
-        [R[0, 0] - R[1, 1] - R[2, 2], 0, 0, 0],
-        [R[1, 0] + R[0, 1], R[1, 1] - R[0, 0] - R[2, 2], 0, 0],
-        [R[2, 0] + R[0, 2], R[2, 1] + R[1, 2], R[2, 2] - R[0, 0] - R[1, 1], 0],
-        [R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1], R[0, 0] + R[1, 1] + R[2, 2]],
-    ]) / 3.0
-    vals, vecs = np.linalg.eigh(K)
-    x, y, z, w = vecs[:, np.argmax(vals)]
-    q = np.array([w, x, y, z])
-    return q if q[0] >= 0 else -q
 
 
 def read_poses(path: str | Path) -> dict[str, np.ndarray]:

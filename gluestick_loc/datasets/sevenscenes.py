@@ -32,6 +32,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..utils.geometry import invert_pose  # noqa: F401  (re-exported)
+
 DEFAULT_CAMERA = {"model": "PINHOLE", "width": 640, "height": 480, "params": [525.0, 525.0, 320.0, 240.0]}
 INVALID_DEPTH_VALUES = (0, 65535)
 
@@ -213,15 +215,6 @@ def read_pose(path: str | Path) -> np.ndarray:
 def read_poses(scene_root: str | Path, names: Iterable[str]) -> dict[str, np.ndarray]:
     """``{name: world_from_cam}`` from the frames' pose.txt files."""
     return {n: read_pose(pose_path(scene_root, n)) for n in names}
-
-
-def invert_pose(T: np.ndarray) -> np.ndarray:
-    """Inverse of a 4x4 rigid transform (world_from_cam <-> cam_from_world)."""
-    T = np.asarray(T, np.float64)
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
 
 
 def read_colmap_poses(model_path: str | Path) -> dict[str, np.ndarray]:

@@ -18,7 +18,7 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
-from ..localization.results import CamPose
+from ..utils.geometry import Pose
 
 SEVENSCENES_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.05, 5.0),)
 INLOC_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.25, 10.0), (0.5, 10.0), (1.0, 10.0))
@@ -26,7 +26,7 @@ INLOC_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.25, 10.0), (0.5, 10.0), 
 
 def pose_error(est, gt) -> tuple[float, float]:
     """(translation error in metres, rotation error in degrees) of two world-to-camera poses."""
-    e, g = CamPose.from_any(est), CamPose.from_any(gt)
+    e, g = Pose.from_any(est), Pose.from_any(gt)
     dt = float(np.linalg.norm(e.center - g.center))
     dR = e.R @ g.R.T
     # atan2 of sine and cosine: accurate for small angles too, unlike arccos of the trace.

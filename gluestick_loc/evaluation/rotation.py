@@ -36,6 +36,7 @@ from typing import Callable
 import numpy as np
 
 from .. import gt as gtlib
+from ..utils import geometry
 from ..lifting import hloc_intrinsics
 from .matching import (MatchRecord, error_auc, line_lengths, matched_segments, precision_recall,
                        ransac_iterations)
@@ -199,10 +200,7 @@ def rotation_error_deg(R_est: np.ndarray | None, R_gt: np.ndarray) -> float:
     """Angle of R_est R_gt^T in degrees; :data:`FAILURE_DEG` for a missing estimate."""
     if R_est is None or not np.all(np.isfinite(R_est)):
         return FAILURE_DEG
-    E = np.asarray(R_est, np.float64) @ np.asarray(R_gt, np.float64).T
-    # atan2 of (2 sin, 2 cos) stays accurate near 0 and 180 deg, unlike arccos of the trace.
-    s = np.linalg.norm([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
-    return float(np.rad2deg(np.arctan2(s, np.trace(E) - 1)))
+    return geometry.rotation_error_deg(R_est, R_gt)
 
 
 def estimate_all_variants(res, K_hloc: np.ndarray, threshold_px: float = 2.0, seed: int = 0) -> dict:

@@ -17,7 +17,7 @@ import numpy as np
 import pycolmap
 
 from .localize import Correspondences
-from .results import CamPose
+from ..utils.geometry import Pose
 
 
 def pycolmap_camera(camera: Mapping) -> pycolmap.Camera:
@@ -28,7 +28,7 @@ def pycolmap_camera(camera: Mapping) -> pycolmap.Camera:
 
 def estimate_points_only(points2D: np.ndarray, points3D: np.ndarray, camera: Mapping,
                          max_error: float = 5.0, min_inliers: int = 6, seed: int = 0
-                         ) -> tuple[CamPose | None, dict]:
+                         ) -> tuple[Pose | None, dict]:
     """Absolute pose from 2D-3D points with pycolmap.
 
     Args:
@@ -64,10 +64,10 @@ def estimate_points_only(points2D: np.ndarray, points3D: np.ndarray, camera: Map
         info["reason"] = f"only {info['num_inliers_points']} inliers (< {min_inliers})"
         return None, info
     info["success"] = True
-    return CamPose(T[:3, :3].copy(), T[:3, 3].copy()), info
+    return Pose(T[:3, :3].copy(), T[:3, 3].copy()), info
 
 
 def estimate(corr: Correspondences, camera: Mapping, max_error: float = 5.0, min_inliers: int = 6,
-             seed: int = 0) -> tuple[CamPose | None, dict]:
+             seed: int = 0) -> tuple[Pose | None, dict]:
     """:func:`estimate_points_only` on the point part of gathered correspondences."""
     return estimate_points_only(corr.points2D + 0.5, corr.points3D, camera, max_error, min_inliers, seed)

@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import poselib
 
+from ..utils.geometry import rotation_error_deg
+
 from .hybrid_ransac import estimate_pose
 
 CAMERA = {"model": "PINHOLE", "width": 640, "height": 480, "params": [500.0, 500.0, 320.5, 240.5]}
@@ -113,12 +115,6 @@ def make_synthetic_query(
     Pw = (Pc - t) @ R
     Lw = (Lc - t) @ R
     return SyntheticQuery(x, Pw, l2d, Lw, R, t, ~out_p, ~out_l, camera)
-
-
-def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
-    """Geodesic angle between two rotations, degrees."""
-    c = (np.trace(R_est.T @ R_gt) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
 def translation_error(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray) -> float:

@@ -34,6 +34,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..utils.geometry import Pose
+
 from .refine import RefineParams, pinhole_camera_dict, refine_pose, num_constraints
 from .scoring import MsacParams, ScoringData, best_hypothesis, inlier_masks, msac_costs, score_poses
 from .solvers import (
@@ -64,53 +66,6 @@ DEFAULT_CONF: dict = {
     "refine_loss": "CAUCHY",
     "refine_loss_scale": 0.5,  # times the type's threshold, in pixels
 }
-
-
-@dataclass
-class Pose:
-    """World-to-camera pose: ``x_cam = R @ X_world + t``."""
-
-    R: np.ndarray = field(default_factory=lambda: np.eye(3))
-    t: np.ndarray = field(default_factory=lambda: np.zeros(3))
-
-    @property
-    def q(self) -> np.ndarray:
-        """Unit quaternion [qw, qx, qy, qz] of R (qw >= 0)."""
-        return rotmat_to_qvec(self.R)
-
-    @property
-    def center(self) -> np.ndarray:
-        """Camera centre in world coordinates, (3,)."""
-        return -self.R.T @ self.t
-
-    def to_poselib(self):
-        """As ``poselib.CameraPose``."""
-        from .refine import to_camera_pose
-
-        return to_camera_pose(self.R, self.t)
-
-
-def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
-    """(3,3) rotation -> [qw, qx, qy, qz], qw >= 0 (robust branch selection)."""
-    m = np.asarray(R, dtype=np.float64)
-    tr = np.trace(m)
-    cands = np.array([tr, m[0, 0], m[1, 1], m[2, 2]])
-    i = int(np.argmax(cands))
-    if i == 0:
-        s = 2.0 * math.sqrt(max(1.0 + tr, 1e-300))
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    elif i == 1:
-        s = 2.0 * math.sqrt(max(1.0 + m[0, 0] - m[1, 1] - m[2, 2], 1e-300))
-        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-    elif i == 2:
-        s = 2.0 * math.sqrt(max(1.0 + m[1, 1] - m[0, 0] - m[2, 2], 1e-300))
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-    else:
-        s = 2.0 * math.sqrt(max(1.0 + m[2, 2] - m[0, 0] - m[1, 1], 1e-300))
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return -q if q[0] < 0 else q
 
 
 # ----------------------------------------------------------------------------------------------

@@ -32,7 +32,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from .hybrid_ransac import estimate_pose
-from .results import CamPose
+from ..utils.geometry import Pose
 
 DEDUP_MODES = ("best", "none")
 
@@ -211,7 +211,7 @@ def deduplicate(corr: Correspondences, mode: str = "best") -> Correspondences:
 
 
 def estimate(corr: Correspondences, camera: Mapping, conf: LocalizeConfig | Mapping | None = None
-             ) -> tuple[CamPose | None, dict]:
+             ) -> tuple[Pose | None, dict]:
     """Hybrid RANSAC on gathered correspondences. Returns (pose or None on failure, info)."""
     conf = LocalizeConfig.make(conf)
     pts = corr.points2D + 0.5 if conf.use_points else np.zeros((0, 2))
@@ -223,16 +223,16 @@ def estimate(corr: Correspondences, camera: Mapping, conf: LocalizeConfig | Mapp
                       "num_inliers_lines": 0, "iterations": 0, "solver_counts": {},
                       "inliers_points": np.zeros(0, bool), "inliers_lines": np.zeros(0, bool)}
     pose, info = estimate_pose(pts, P3, lns, L3, dict(camera), conf.ransac_conf())
-    return (CamPose.from_any(pose) if info.get("success") else None), info
+    return (Pose.from_any(pose) if info.get("success") else None), info
 
 
 def localize(query_name: str, query_feats: Mapping[str, np.ndarray], camera: Mapping,
              db_items: Sequence[tuple[str, Mapping, Mapping]], conf: LocalizeConfig | Mapping | None = None
-             ) -> tuple[CamPose | None, dict, Correspondences, dict]:
+             ) -> tuple[Pose | None, dict, Correspondences, dict]:
     """Localize one query (see the module doc).
 
     Returns:
-        pose: world-to-camera :class:`CamPose`, None when localization failed.
+        pose: world-to-camera :class:`Pose`, None when localization failed.
         log: JSON-ready dict: ``name``, ``success``, ``reason``, ``num_db_retrieved``,
             ``num_db_used``, ``db_counts``, correspondences and inliers by type
             (``num_points``, ``num_lines``, ``num_inliers_points``, ``num_inliers_lines``),
@@ -269,8 +269,8 @@ def localize(query_name: str, query_feats: Mapping[str, np.ndarray], camera: Map
     return pose, log, corr, info
 
 
-def pose_from_log(log: Mapping) -> CamPose | None:
+def pose_from_log(log: Mapping) -> Pose | None:
     """The pose stored in a per-query log entry (None for a failure)."""
     if not log.get("success") or "qvec" not in log:
         return None
-    return CamPose.from_qt(log["qvec"], log["tvec"])
+    return Pose.from_qt(log["qvec"], log["tvec"])
