@@ -7,8 +7,8 @@
 extractor:
   name: sift_wireframe
   resize_max: null
-  max_num_keypoints: 1024
-  max_n_lines: 250
+  max_num_keypoints: 512        # the caps the model was trained with (more nodes lower its scores)
+  max_n_lines: 128
 matcher:
   name: gluestick
   weights: gluestick_loc/assets/gluestick_sift_small.pt

@@ -90,6 +90,9 @@ def _panel(canvas, box, title, series, baselines, x_max, y_range=None):
         for p in pts if len(pts) < 40 else []:
             cv2.circle(canvas, p, 2, colour, -1, cv2.LINE_AA)
         cv2.putText(canvas, label, (x0 + 6, y0 + 14 + 14 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.38, colour, 1, cv2.LINE_AA)
+    cv2.putText(canvas, "step 0", (x0, y0 + h + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (60, 60, 60), 1, cv2.LINE_AA)
+    cv2.putText(canvas, f"step {x_max}", (x0 + w - 70, y0 + h + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (60, 60, 60), 1,
+                cv2.LINE_AA)
     if baselines:
         cv2.putText(canvas, "grey dashed: nn_endpoints heuristic", (x0 + 6, y0 + h - 6), cv2.FONT_HERSHEY_SIMPLEX,
                     0.35, (120, 120, 120), 1, cv2.LINE_AA)
@@ -101,6 +104,7 @@ def draw_curves(records: list[dict], path: str | Path | None = None, run_ends: S
     vals = val_table(records)
     base = next((r for r in records if r.get("type") == "baseline"), {})
     pools = sorted({k.split("/")[0] for row in vals for k in row if "/" in k})
+    pools = [p for p in pools if p.startswith("depth")] + [p for p in pools if not p.startswith("depth")]
     x_max = max([r["gstep"] for r in records] + [1])
     panels = 1 + 2 * len(pools)
     cols = 2 if panels > 1 else 1
