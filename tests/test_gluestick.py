@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from gluestick_loc.benchmark_matcher import random_pair, time_matcher
+from gluestick_loc.benchmark import random_pair, time_matcher
 from gluestick_loc.models.gluestick import (
     GlueStick,
     GlueStickMatcher,

@@ -225,7 +225,7 @@ def test_bad_images_raise_value_error():
 
 
 def test_time_frontend_reports_time_and_memory():
-    from gluestick_loc.benchmark_frontend import synthetic_image, time_frontend
+    from gluestick_loc.benchmark import synthetic_image, time_frontend
 
     image = synthetic_image(160, 120)
     assert image.shape == (120, 160) and image.dtype == np.uint8

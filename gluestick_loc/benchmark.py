@@ -1,0 +1,205 @@
+"""Speed of the matcher network and of the front-end, on synthetic but realistic inputs.
+
+    python -m gluestick_loc.benchmark [--repeats 5] [--threads 2] [--bf16] [--plain] [--json FILE]
+
+Prints median milliseconds and peak resident memory for
+
+* GlueStick, the full default model (256-d, 9 self + 9 cross layers, random weights: the run
+  time does not depend on the values), at 512/128, 1000/250 and 2000/500 nodes/lines per image
+  (nodes inside a 640x480 image, junction nodes first, every junction index < 2L);
+  ``--plain`` also times the module-by-module path of the reference layout, ``--bf16`` the
+  bfloat16 mode;
+* the SuperPoint + LSD + wireframe front-end on a deterministic 640x480 image (random
+  SuperPoint weights: with them SuperPoint fills its keypoint budget, the slowest case);
+
+and torch's thread count. Peak memory is the process's peak resident set (VmHWM, reset before
+the timed runs where Linux allows it), so it includes the ~300 MB of torch itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from .models.gluestick import GlueStick
+from .models.wireframe import SuperPointWireframe
+
+IMAGE_WH = (640, 480)
+MATCHER_SIZES = ((512, 128), (1000, 250), (2000, 500))
+
+
+def random_pair(num_nodes: int, num_lines: int, dim: int = 256, seed: int = 0) -> dict[str, torch.Tensor]:
+    """Inputs of ``GlueStick.forward`` for one synthetic pair (B = 1), see module doc."""
+    if num_lines and 2 * num_lines > num_nodes:
+        raise ValueError(f"{num_lines} lines need 2 * {num_lines} junction nodes, got {num_nodes} nodes")
+    g = torch.Generator().manual_seed(seed)
+    w, h = IMAGE_WH
+    data: dict[str, torch.Tensor] = {}
+    for i in range(2):
+        kpts = torch.rand(1, num_nodes, 2, generator=g) * torch.tensor([w - 1.0, h - 1.0])
+        desc = torch.nn.functional.normalize(torch.randn(1, dim, num_nodes, generator=g), dim=1)
+        # each line joins two distinct junction nodes among the first 2L
+        a = torch.randint(0, max(2 * num_lines, 1), (1, num_lines), generator=g)
+        off = torch.randint(1, max(2 * num_lines, 2), (1, num_lines), generator=g)
+        junc = torch.stack([a, (a + off) % max(2 * num_lines, 1)], -1)  # [1, L, 2]
+        data.update({
+            f"keypoints{i}": kpts,
+            f"keypoint_scores{i}": torch.rand(1, num_nodes, generator=g),
+            f"descriptors{i}": desc,
+            f"lines{i}": kpts[0][junc],  # [1, L, 2, 2], endpoints on their junction nodes
+            f"lines_junc_idx{i}": junc,
+            f"line_scores{i}": torch.rand(1, num_lines, generator=g),
+            f"image_size{i}": torch.tensor([[float(w), float(h)]]),
+        })
+    return data
+
+
+def _rss_mb(field: str = "VmRSS") -> float | None:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
+
+
+def _reset_peak_rss() -> bool:
+    try:  # Linux: writing 5 resets the peak resident set size (VmHWM) of this process
+        Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
+
+
+def time_matcher(num_nodes: int, num_lines: int, repeats: int = 5, conf: dict | None = None,
+                 plain: bool = False) -> dict:
+    """Median wall time of one forward pass of the default GlueStick model (random weights).
+
+    ``plain`` runs the module-by-module path of the reference layout (parameters frozen and
+    autograd on, which is what selects it) instead of the fused inference path. Returns
+    ``median_ms``, ``times_ms`` (every repeat, after one warm-up run), ``peak_mem_mb`` (None
+    where /proc is missing), ``base_mem_mb`` and ``threads``.
+    """
+    torch.manual_seed(0)
+    model = GlueStick(conf).eval()
+    data = random_pair(num_nodes, num_lines, model.conf["input_dim"])
+    if plain:
+        model.requires_grad_(False)
+    context = torch.enable_grad if plain else torch.inference_mode
+    with context():
+        model(data)  # warm-up: allocator, fused-weight cache, kernel selection
+        base = _rss_mb("VmRSS")
+        peak_ok = _reset_peak_rss()
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            model(data)
+            times.append((time.perf_counter() - t0) * 1e3)
+    return {
+        "median_ms": statistics.median(times),
+        "times_ms": times,
+        "peak_mem_mb": _rss_mb("VmHWM") if peak_ok else None,
+        "base_mem_mb": base,
+        "threads": torch.get_num_threads(),
+    }
+
+
+def synthetic_image(width: int = 640, height: int = 480, seed: int = 0) -> np.ndarray:
+    """Deterministic grayscale uint8 (H, W) test scene: textured background, polygons, bars."""
+    rng = np.random.default_rng(seed)
+    # Smooth texture: low-resolution noise upsampled, plus fine noise.
+    coarse = rng.uniform(60, 190, size=(height // 16 + 1, width // 16 + 1)).astype(np.float32)
+    image = cv2.resize(coarse, (width, height), interpolation=cv2.INTER_CUBIC)
+    for _ in range(40):
+        centre = rng.uniform([0, 0], [width, height])
+        n = int(rng.integers(3, 7))
+        angles = np.sort(rng.uniform(0, 2 * np.pi, n))
+        radii = rng.uniform(15, 70, n)
+        poly = centre + np.stack([np.cos(angles), np.sin(angles)], 1) * radii[:, None]
+        cv2.fillPoly(image, [np.round(poly * 16).astype(np.int32)], float(rng.uniform(0, 255)),
+                     lineType=cv2.LINE_AA, shift=4)
+    for _ in range(25):
+        p, q = rng.uniform([0, 0], [width, height], size=(2, 2))
+        cv2.line(image, tuple(np.round(p * 16).astype(int)), tuple(np.round(q * 16).astype(int)),
+                 float(rng.uniform(0, 255)), int(rng.integers(2, 6)), lineType=cv2.LINE_AA, shift=4)
+    image += rng.normal(0, 3, size=image.shape).astype(np.float32)
+    return np.clip(np.round(image), 0, 255).astype(np.uint8)
+
+
+def time_frontend(repeats: int = 5, image: np.ndarray | None = None, num_threads: int | None = 2,
+                  warmup: int = 1) -> dict[str, float]:
+    """Time SuperPointWireframe (random SuperPoint weights) on ``image`` (default: the
+    deterministic 640x480 synthetic_image()).
+
+    Returns median_ms (median wall time of one call over ``repeats`` calls after
+    ``warmup`` untimed calls), min_ms, and peak_mem_mb: the peak resident memory of the
+    process during the timed calls (VmHWM after resetting it; the whole-process peak
+    where the kernel does not allow the reset). ``num_threads`` sets torch's intra-op
+    threads for the run (restored afterwards); None leaves it unchanged.
+    """
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    image = synthetic_image() if image is None else image
+    previous_threads = torch.get_num_threads()
+    if num_threads is not None:
+        torch.set_num_threads(num_threads)
+    try:
+        extractor = SuperPointWireframe({"allow_random_weights": True})
+        for _ in range(warmup):
+            extractor(image)
+        _reset_peak_rss()
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            feats = extractor(image)
+            times.append(time.perf_counter() - start)
+        peak = _rss_mb("VmHWM")
+    finally:
+        torch.set_num_threads(previous_threads)
+    return {
+        "median_ms": float(np.median(times) * 1e3),
+        "min_ms": float(np.min(times) * 1e3),
+        "peak_mem_mb": float(peak) if peak is not None else float("nan"),
+        "num_nodes": int(len(feats["keypoints"])),
+        "num_lines": int(len(feats["lines"])),
+    }
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--bf16", action="store_true", help="also time mixed_precision=bf16")
+    p.add_argument("--plain", action="store_true", help="also time the module-by-module reference layout")
+    p.add_argument("--json", type=Path, help="write the results here")
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    results: dict = {"threads": torch.get_num_threads(), "matcher": [], "frontend": None}
+    modes = [("fp32", {}, False)] + ([("bf16", {"mixed_precision": "bf16"}, False)] if a.bf16 else []) \
+        + ([("plain", {}, True)] if a.plain else [])
+    print("| matcher (full model) | mode | median ms | peak MB |\n|---|---|---|---|")
+    for n, l in MATCHER_SIZES:
+        for mode, conf, plain in modes:
+            r = time_matcher(n, l, a.repeats, conf, plain=plain)
+            results["matcher"].append({"nodes": n, "lines": l, "mode": mode, **r})
+            print(f"| {n} nodes / {l} lines | {mode} | {r['median_ms']:.0f} | {r['peak_mem_mb'] or float('nan'):.0f} |")
+    fr = time_frontend(a.repeats, num_threads=a.threads)
+    results["frontend"] = fr
+    print(f"| front-end 640x480 ({fr['num_nodes']} nodes, {fr['num_lines']} lines) | fp32 | "
+          f"{fr['median_ms']:.0f} | {fr['peak_mem_mb']:.0f} |")
+    if a.json:
+        a.json.write_text(json.dumps(results, indent=2))
+    return results
+
+
+if __name__ == "__main__":
+    main()
