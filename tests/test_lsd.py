@@ -105,3 +105,25 @@ def test_bad_input():
         detect_lsd_lines(np.zeros((32, 32, 3), np.uint8))
     with pytest.raises(ValueError, match="empty"):
         detect_lsd_lines(np.zeros((0, 32), np.uint8))
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        return int(f.read().split("VmRSS:")[1].split()[0]) / 1024
+
+
+def test_lsd_runs_without_growing_memory(monkeypatch):
+    """pytlsd 0.0.2 leaks ~50 MB per image; the helper process keeps this process flat."""
+    rng = np.random.default_rng(0)
+    image = (rng.random((480, 640)) * 40 + 100).astype(np.uint8)  # few lines: all six scales run
+    image[100:380, 200:205] = 250
+    first = detect_lsd_lines(image, 300)
+    before = _rss_mb()
+    for _ in range(12):
+        lines, scores = detect_lsd_lines(image, 300)
+    assert _rss_mb() - before < 60
+    np.testing.assert_array_equal(lines, first[0])
+    monkeypatch.setenv("GLUESTICK_LOC_LSD_IN_PROCESS", "1")
+    in_process = detect_lsd_lines(image, 300)
+    np.testing.assert_array_equal(in_process[0], first[0])
+    np.testing.assert_array_equal(in_process[1], first[1])
