@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 ENV_VAR = "GLUESTICK_LOC_WEIGHTS"
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
 CHUNK_SIZE = 1 << 20  # 1 MiB per read while streaming
 
 
@@ -97,6 +98,8 @@ def locate(key: str, path: str | os.PathLike | None = None) -> tuple[Path | None
     info = _info(key)
     if path is not None:
         candidates = [Path(path).expanduser()]
+        if not candidates[0].is_absolute():  # e.g. the project's own gluestick_loc/assets/...
+            candidates.append(PROJECT_ROOT / candidates[0])
     else:
         candidates = [d / info.filename for d in search_dirs()]
     for p in candidates:

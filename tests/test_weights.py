@@ -278,3 +278,13 @@ def test_local_mirror_file_url(tmp_path):
     mirror.write_bytes(PAYLOAD)
     path = download(KEY, tmp_path / "w", url=mirror.as_uri(), expected_sha256=PAYLOAD_SHA, progress=False)
     assert path.read_bytes() == PAYLOAD
+
+
+def test_relative_explicit_path_also_found_from_the_project_root(tmp_path, monkeypatch):
+    from gluestick_loc.weights import PROJECT_ROOT
+
+    monkeypatch.chdir(tmp_path)  # not the repository: the path is not valid from here
+    found = resolve_weights("gluestick_md", "tests/data/gluestick_small.pt")
+    assert found == PROJECT_ROOT / "tests/data/gluestick_small.pt"
+    with pytest.raises(MissingWeightsError, match="nope.pt"):
+        resolve_weights("gluestick_md", "nope.pt")

@@ -692,10 +692,11 @@ class GlueStickMatcher:
         conf = merge_conf(self.default_conf, conf)
         device = conf.pop("device")
         allow_random = conf.pop("allow_random_weights")
-        if conf["weights"] is None and not allow_random:
-            from gluestick_loc.weights import resolve_weights  # lazy: optional module
+        if conf["weights"] is not None or not allow_random:
+            from gluestick_loc.weights import resolve_weights
 
-            conf["weights"] = str(resolve_weights("gluestick_md", None))
+            # an explicit path is checked too (relative ones also against the project root)
+            conf["weights"] = str(resolve_weights("gluestick_md", conf["weights"]))
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
         self.conf = {**conf, "device": device, "allow_random_weights": allow_random}
