@@ -257,6 +257,13 @@ def test_bad_inputs_fail_before_any_work(tmp_path):
     with pytest.raises(tdata.MissingDataError, match="no_rgbd"):
         Trainer(bad_depth, progress=False)
     Trainer(conf, progress=False).run()
+    # the run's curves: one validation row per validation, and a drawn figure
+    from gluestick_loc.training.report import draw_curves, join_runs, val_table
+
+    recs = join_runs([tmp_path / "run"])
+    assert [r["gstep"] for r in val_table(recs)] == [0, 5]
+    img = draw_curves(recs, tmp_path / "curves.png")
+    assert (tmp_path / "curves.png").is_file() and (img < 128).any()
     bigger = {**conf, "model": {**TINY_MODEL, "descriptor_dim": 64}}
     with pytest.raises(ResumeError, match="descriptor_dim"):
         Trainer(bigger, progress=False)
@@ -273,8 +280,9 @@ def test_shipped_model_is_the_default_of_the_sift_gluestick_config(monkeypatch):
     assert asset.stat().st_size < 5 * 2**20
     shipped = json.loads(asset.with_name("gluestick_sift_small_conf.json").read_text())
     conf = load_config("sift_gluestick")
-    for key, value in shipped.items():
-        assert conf.matcher[key] == value, key
+    defaults = GlueStick.default_conf
+    for key, value in shipped.items():  # the config states the size, or relies on a matching default
+        assert conf.matcher.get(key, defaults[key]) == value, key
     monkeypatch.chdir(REPO)  # the config names the weights relative to the repository root
     matcher = Matcher("sift_gluestick")
     img0 = cv2.imread(str(DATA / "gluestick_pair" / "img1.jpg"), cv2.IMREAD_GRAYSCALE)

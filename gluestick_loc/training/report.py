@@ -139,7 +139,9 @@ def draw_curves(records: list[dict], path: str | Path | None = None, run_ends: S
             x = int(x0 + w * end / max(1, x_max))
             cv2.line(canvas, (x, y0), (x, y0 + h), (0, 140, 255), 1)
     if path is not None:
-        cv2.imwrite(str(path), canvas)
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(path), canvas):
+            raise OSError(f"Could not write the curves figure {path}")
     return canvas
 
 
