@@ -32,6 +32,8 @@ import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 
+from .utils.fs import replace_durably
+
 ENV_VAR = "GLUESTICK_LOC_WEIGHTS"
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 CHUNK_SIZE = 1 << 20  # 1 MiB per read while streaming
@@ -208,10 +210,7 @@ def download(
         )
     if sha is None:
         print(f"{info.filename}: sha256 {digest} ({got} bytes); pin it with --sha256 {digest}", file=sys.stderr)
-    with open(part, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(part, final)
-    _fsync_dir(dest)
+    replace_durably(part, final)
     print(f"{info.filename}: saved to {final}", file=sys.stderr)
     return final
 
@@ -323,20 +322,6 @@ def _content_range_start(value: str | None) -> int | None:
 def _content_range_total(value: str | None) -> int | None:
     m = _RANGE.match(value or "")
     return int(m.group(3)) if m and m.group(3) != "*" else None
-
-
-def _fsync_dir(path: Path) -> None:
-    """Make the rename durable (POSIX); a no-op where directories cannot be opened."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 # ----------------------------------------------------------------------------------------------

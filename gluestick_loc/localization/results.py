@@ -15,6 +15,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
+from ..utils.fs import atomic_write_text
 from ..utils.geometry import Pose, qvec_to_rotmat, rotmat_to_qvec  # noqa: F401  (re-exported)
 
 
@@ -44,10 +45,7 @@ def write_results(path: str | Path, poses: Mapping[str, object], order: Iterable
         p = Pose.from_any(poses[name])
         lines.append(" ".join([name, *map(_fmt, p.q), *map(_fmt, p.t)]) + "\n")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(lines))
-    tmp.replace(path)
-    return path
+    return atomic_write_text(path, "".join(lines))
 
 
 def read_results(path: str | Path) -> dict[str, Pose]:

@@ -9,8 +9,10 @@ by the scale and adds no offset), endpoints ordered as LSD returns them.
 from __future__ import annotations
 
 import atexit
-import multiprocessing as mp
 import os
+import struct
+import subprocess
+import sys
 from typing import Sequence
 
 import numpy as np
@@ -20,29 +22,86 @@ DEFAULT_SCALES: tuple[float, ...] = (0.3, 0.4, 0.5, 0.7, 0.8, 1.0)
 
 # pytlsd 0.0.2, the build on PyPI, leaks the gradient buffers of every call (about 50 MB per
 # 640x480 image through all six scales; a known bug fixed upstream after that release). So LSD
-# runs in a helper process that is replaced every few images, which hands the memory back.
-# GLUESTICK_LOC_LSD_IN_PROCESS=1 runs it in this process instead.
-TASKS_PER_WORKER = 8
-_pool: tuple[int, object] | None = None  # (pid that created it, multiprocessing pool)
+# runs in a helper process (`python -m gluestick_loc.models.lsd`, a fresh interpreter: a forked
+# one would inherit open files and their HDF5 locks) that is replaced every 16 images, which
+# hands the memory back. GLUESTICK_LOC_LSD_IN_PROCESS=1 runs it in this process instead.
+TASKS_PER_WORKER = 16
+_REQUEST = struct.Struct("<iiii")  # height, width, min_count, number of scales
+_REPLY = struct.Struct("<id")  # number of segments, scale used
 
 
-def _close_pool() -> None:
-    global _pool
-    if _pool is not None and _pool[0] == os.getpid():
-        _pool[1].terminate()
-    _pool = None
+def _read_exactly(stream, n: int) -> bytes:
+    data = stream.read(n)
+    if len(data) != n:
+        raise EOFError
+    return data
 
 
-def _worker_pool():
-    """The LSD helper pool of this process, or None where one cannot be used."""
-    global _pool
-    if os.environ.get("GLUESTICK_LOC_LSD_IN_PROCESS") == "1" or mp.current_process().daemon:
-        return None  # daemonic processes (e.g. pool workers) may not start children
-    if _pool is None or _pool[0] != os.getpid():  # none yet, or inherited through a fork
-        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-        _pool = (os.getpid(), mp.get_context(method).Pool(1, maxtasksperchild=TASKS_PER_WORKER))
-        atexit.register(_close_pool)
-    return _pool[1]
+class _LsdWorker:
+    """One helper process answering run_lsd_multiscale requests over its stdin / stdout."""
+
+    def __init__(self) -> None:
+        self.proc: subprocess.Popen | None = None
+        self.pid = os.getpid()
+        self.calls = 0
+
+    def _start(self) -> subprocess.Popen:
+        # the package's own root first, so the helper imports this very code
+        root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
+        return subprocess.Popen([sys.executable, "-m", __name__], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+
+    def close(self) -> None:
+        if self.proc is not None and self.pid == os.getpid():
+            self.proc.stdin.close()
+            self.proc.wait()
+        self.proc = None
+
+    def __call__(self, image_u8: np.ndarray, min_count: int, scales: Sequence[float]):
+        if self.proc is None or self.calls >= TASKS_PER_WORKER:
+            self.close()
+            self.proc, self.calls = self._start(), 0
+        h, w = image_u8.shape
+        try:
+            self.proc.stdin.write(_REQUEST.pack(h, w, min_count, len(scales))
+                                  + np.asarray(scales, "<f8").tobytes() + image_u8.tobytes())
+            self.proc.stdin.flush()
+            n, scale = _REPLY.unpack(_read_exactly(self.proc.stdout, _REPLY.size))
+            segs = np.frombuffer(_read_exactly(self.proc.stdout, n * 20), "<f4").reshape(n, 5)
+        except (EOFError, BrokenPipeError) as err:
+            stderr = self.proc.stderr.read().decode(errors="replace")[-2000:]
+            self.proc = None
+            raise RuntimeError(f"The LSD helper process failed:\n{stderr}") from err
+        self.calls += 1
+        return segs.copy(), scale
+
+
+def _serve(stdin, stdout) -> None:
+    """The helper's loop: one request, one reply, until stdin closes."""
+    while True:
+        try:
+            h, w, min_count, n_scales = _REQUEST.unpack(_read_exactly(stdin, _REQUEST.size))
+        except EOFError:
+            return
+        scales = np.frombuffer(_read_exactly(stdin, 8 * n_scales), "<f8")
+        image = np.frombuffer(_read_exactly(stdin, h * w), np.uint8).reshape(h, w)
+        segs, scale = run_lsd_multiscale(image, min_count, tuple(scales))
+        stdout.write(_REPLY.pack(len(segs), scale) + np.ascontiguousarray(segs, "<f4").tobytes())
+        stdout.flush()
+
+
+_worker: _LsdWorker | None = None
+
+
+def _get_worker() -> _LsdWorker | None:
+    global _worker
+    if os.environ.get("GLUESTICK_LOC_LSD_IN_PROCESS") == "1":
+        return None
+    if _worker is None or _worker.pid != os.getpid():  # none yet, or inherited through a fork
+        _worker = _LsdWorker()
+        atexit.register(_worker.close)
+    return _worker
 
 
 def run_lsd_multiscale(image_u8: np.ndarray, min_count: int,
@@ -80,11 +139,9 @@ def detect_lsd_lines(image_u8: np.ndarray, max_n_lines: int = 250, min_length: f
     if max_n_lines <= 0:
         return np.zeros((0, 2, 2), np.float32), np.zeros((0,), np.float32)
     image_u8 = np.ascontiguousarray(image_u8)
-    pool = _worker_pool()
-    if pool is None:
-        segs, _ = run_lsd_multiscale(image_u8, max_n_lines, tuple(scales))
-    else:
-        segs, _ = pool.apply(run_lsd_multiscale, (image_u8, max_n_lines, tuple(scales)))
+    worker = _get_worker()
+    run = run_lsd_multiscale if worker is None else worker
+    segs, _ = run(image_u8, max_n_lines, tuple(scales))
     lines = segs[:, :4].reshape(-1, 2, 2)
     lengths = np.linalg.norm(lines[:, 1] - lines[:, 0], axis=1)  # float32, as the reference
     keep = lengths >= min_length
@@ -93,3 +150,7 @@ def detect_lsd_lines(image_u8: np.ndarray, max_n_lines: int = 250, min_length: f
     order = np.argsort(-scores)[:max_n_lines]
     return (np.ascontiguousarray(lines[order], dtype=np.float32),
             np.ascontiguousarray(scores[order], dtype=np.float32))
+
+
+if __name__ == "__main__":
+    _serve(sys.stdin.buffer, sys.stdout.buffer)

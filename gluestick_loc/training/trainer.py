@@ -40,6 +40,7 @@ import torch
 from tqdm import tqdm
 
 from ..config import to_dict
+from ..utils.fs import atomic_write, atomic_write_text
 from ..evaluation.matching import MatchRecord, line_lengths
 from ..models.gluestick import GlueStick, check_state_dict, load_checkpoint, merge_conf
 from ..models.sift import SIFTWireframe
@@ -60,37 +61,9 @@ class ResumeError(ValueError):
 # ----------------------------------------------------------------------------------------------
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(str(path), os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def atomic_torch_save(obj: Any, path: Path) -> None:
     """torch.save to ``<path>.tmp``, fsync, rename over ``path``."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        torch.save(obj, fh)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    atomic_write(path, lambda fh: torch.save(obj, fh))
 
 
 def export_model(state_dict: Mapping[str, torch.Tensor], model_conf: Mapping[str, Any], path: Path,

@@ -23,6 +23,8 @@ from typing import Iterable, Mapping
 import h5py
 import numpy as np
 
+from .fs import replace_durably
+
 
 class CorruptH5Error(OSError):
     """An HDF5 file cannot be read (truncated or not HDF5)."""
@@ -54,14 +56,6 @@ def list_entries(h5: h5py.Group) -> list[str]:
 
     h5.visititems(visit)
     return list(dict.fromkeys(names))
-
-
-def _fsync(path: Path) -> None:
-    fd = os.open(str(path), os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _write_entry(h5: h5py.File, name: str, data: Mapping[str, np.ndarray | int | float]) -> None:
@@ -141,8 +135,7 @@ class H5Store:
         with h5py.File(str(tmp), "w") as h5:
             for name, data in self._buffer.items():
                 _write_entry(h5, name, data)
-        _fsync(tmp)
-        os.replace(tmp, final)
+        replace_durably(tmp, final)
         self._done.update(self._buffer)
         self._buffer.clear()
 
@@ -161,8 +154,7 @@ class H5Store:
             for part in parts:
                 with open_h5(part) as src:
                     _copy_entries(src, dst)
-        _fsync(tmp)
-        os.replace(tmp, self.path)
+        replace_durably(tmp, self.path)
         shutil.rmtree(self.parts_dir, ignore_errors=True)
 
     def __enter__(self) -> "H5Store":
