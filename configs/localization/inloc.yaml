@@ -14,7 +14,7 @@ localization:
   ransac:
     point_threshold: 12.0
     line_threshold: 12.0
-    min_inliers: 6
+    min_inliers: 10        # a random pose gathers ~7 inliers by chance among outliers
     seed: 0
 variants:
   points_lines:

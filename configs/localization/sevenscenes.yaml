@@ -22,7 +22,7 @@ localization:
   ransac:               # gluestick_loc.localization.hybrid_ransac options
     point_threshold: 5.0
     line_threshold: 5.0
-    min_inliers: 6
+    min_inliers: 10        # a random pose gathers ~7 inliers by chance among outliers
     seed: 0
 variants:               # method variants, one output folder each
   points_lines:
