@@ -45,3 +45,22 @@ def to_dict(conf: DictConfig | dict | None) -> dict:
     if isinstance(conf, DictConfig):
         return OmegaConf.to_container(conf, resolve=True)  # type: ignore[return-value]
     return dict(conf)
+
+
+def dataclass_from_conf(cls, conf, what: str):
+    """An options dataclass from None (defaults), an instance, or a mapping of its fields.
+
+    Unknown keys raise a ValueError naming ``what`` and the valid keys.
+    """
+    from dataclasses import fields
+
+    if conf is None:
+        return cls()
+    if isinstance(conf, cls):
+        return conf
+    conf = to_dict(conf) if isinstance(conf, DictConfig) else dict(conf)
+    names = {f.name for f in fields(cls)}
+    unknown = set(conf) - names
+    if unknown:
+        raise ValueError(f"Unknown {what} options {sorted(unknown)}; valid: {sorted(names)}")
+    return cls(**conf)

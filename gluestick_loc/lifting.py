@@ -20,10 +20,12 @@ projections of the inliers. RANSAC runs batched over all lines with a fixed hypo
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Any, Mapping
 
 import numpy as np
+
+from .config import dataclass_from_conf
 
 K_CONVENTIONS = ("colmap", "hloc")
 
@@ -252,16 +254,7 @@ class LineLiftConfig:
 
     @classmethod
     def make(cls, conf: "LineLiftConfig | Mapping[str, Any] | None") -> "LineLiftConfig":
-        if conf is None:
-            return cls()
-        if isinstance(conf, cls):
-            return conf
-        conf = dict(conf)
-        names = {f.name for f in fields(cls)}
-        unknown = set(conf) - names
-        if unknown:
-            raise ValueError(f"unknown line lifting options: {sorted(unknown)}")
-        return cls(**conf)
+        return dataclass_from_conf(cls, conf, "line lifting")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

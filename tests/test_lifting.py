@@ -178,7 +178,7 @@ def test_bad_shapes_raise_clear_errors():
         lift_points(np.zeros((4, 2)), depth, K, np.eye(3))
     with pytest.raises(ValueError, match="k_convention"):
         lift_points(np.zeros((4, 2)), depth, K, np.eye(4), k_convention="opencv")
-    with pytest.raises(ValueError, match="unknown line lifting options"):
+    with pytest.raises(ValueError, match="Unknown line lifting options"):
         lift_lines(np.zeros((1, 2, 2)), depth, K, np.eye(4), {"ransac_th": 1.0})
 
 

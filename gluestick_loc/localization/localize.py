@@ -26,13 +26,14 @@ the detector's sub-pixel segments (``orig_lines``) by default.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from .hybrid_ransac import estimate_pose
+from ..config import dataclass_from_conf
 from ..utils.geometry import Pose
+from .hybrid_ransac import estimate_pose
 
 DEDUP_MODES = ("best", "none")
 
@@ -52,18 +53,9 @@ class LocalizeConfig:
 
     @classmethod
     def make(cls, conf: "LocalizeConfig | Mapping[str, Any] | None") -> "LocalizeConfig":
-        if conf is None:
-            return cls()
-        if isinstance(conf, cls):
-            return conf
-        conf = dict(conf)
-        names = {f.name for f in fields(cls)}
-        unknown = set(conf) - names
-        if unknown:
-            raise ValueError(f"Unknown localization options {sorted(unknown)}; valid: {sorted(names)}")
-        if "ransac" in conf:
-            conf["ransac"] = dict(conf["ransac"] or {})
-        out = cls(**conf)
+        if isinstance(conf, Mapping) and "ransac" in conf:
+            conf = {**conf, "ransac": dict(conf["ransac"] or {})}
+        out = dataclass_from_conf(cls, conf, "localization")
         if out.dedup not in DEDUP_MODES:
             raise ValueError(f"dedup must be one of {DEDUP_MODES}, got {out.dedup!r}")
         if not (out.use_points or out.use_lines):
