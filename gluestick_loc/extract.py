@@ -76,7 +76,7 @@ def parse_args(argv=None):
     p.add_argument("--glob", help="glob below the root, e.g. '**/*.jpg'")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
-    return p.parse_args(argv)
+    return p.parse_intermixed_args(argv)
 
 
 def cli(argv=None) -> None:

@@ -121,7 +121,7 @@ def parse_args(argv=None):
     p.add_argument("--images", type=Path, help="image root, needed with rotations=4")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("overrides", nargs="*")
-    return p.parse_args(argv)
+    return p.parse_intermixed_args(argv)
 
 
 def cli(argv=None) -> None:

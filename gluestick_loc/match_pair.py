@@ -59,7 +59,7 @@ def cli(argv=None) -> None:
     p.add_argument("--rotations", type=int, choices=(1, 4), default=None,
                    help="4: also try image 1 rotated by 90/180/270 degrees")
     p.add_argument("overrides", nargs="*")
-    args = p.parse_args(argv)
+    args = p.parse_intermixed_args(argv)
     summary = main(args.image0, args.image1, args.out, args.config, args.overrides, args.rotations)
     print(json.dumps(summary, indent=2))
 

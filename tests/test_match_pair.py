@@ -77,3 +77,11 @@ def test_missing_weights_say_what_and_where(pair, tmp_path, monkeypatch):
     msg = str(err.value)
     assert "superpoint_v1.pth" in msg and "python -m gluestick_loc.weights download" in msg
     assert "weightfree" in msg and str(tmp_path / "cache") in msg
+
+
+def test_cli_takes_overrides_after_the_options(pair, tmp_path, capsys):
+    match_pair.cli([str(pair[0]), str(pair[1]), "--out", str(tmp_path), "--config", "weightfree",
+                    "extractor.resize_max=320", "extractor.max_n_lines=50"])
+    summary = json.loads(capsys.readouterr().out)
+    assert max(summary["num_lines"]) <= 50
+    assert (tmp_path / "matches.png").is_file()
