@@ -14,6 +14,7 @@ import numpy as np
 
 from .gt import IGNORE, MATCHED, UNMATCHED
 from .lifting import as_lines2d
+from .viz import match_colors
 
 # RGB
 GREEN = (0, 200, 0)
@@ -35,13 +36,8 @@ def _to_rgb_uint8(image: np.ndarray) -> np.ndarray:
 
 
 def pair_colors(n: int, seed: int = 0) -> np.ndarray:
-    """(n, 3) uint8 RGB colours, well spread in hue, saturated and bright."""
-    if n == 0:
-        return np.zeros((0, 3), np.uint8)
-    rng = np.random.default_rng(seed)
-    hue = ((np.arange(n) * 0.618033988749895 + rng.random()) % 1.0) * 180
-    hsv = np.stack([hue, np.full(n, 230), np.full(n, 255)], axis=-1).astype(np.uint8)
-    return cv2.cvtColor(hsv[None], cv2.COLOR_HSV2RGB)[0]
+    """(n, 3) uint8 RGB colours: the palette of :func:`gluestick_loc.viz.match_colors`."""
+    return np.ascontiguousarray(match_colors(n, seed)[:, ::-1]).astype(np.uint8).reshape(n, 3)
 
 
 def _line_colors(gt: np.ndarray, pair_color: np.ndarray | None) -> list[tuple[int, int, int]]:
