@@ -4,7 +4,8 @@
     python -m pipelines.train --config configs/train/finetune_depth.yaml init_from=outputs/train/homography/model.pt
 
 Rerunning the same command after an interruption (even SIGKILL) resumes from
-``<output_dir>/last.pt``. See :mod:`gluestick_loc.training.trainer` for the output layout.
+``<output_dir>/last.pt``. ``--prepare-only`` builds the feature caches and stops (e.g. on a
+machine with many cores before training elsewhere). See :mod:`gluestick_loc.training.trainer` for the output layout.
 """
 
 from __future__ import annotations
@@ -20,12 +21,19 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", required=True, help="training YAML (e.g. configs/train/homography.yaml)")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    parser.add_argument("--prepare-only", action="store_true",
+                        help="build the feature caches of every pool, then stop (no training)")
     parser.add_argument("overrides", nargs="*", help="key=value overrides (OmegaConf dotlist)")
     args = parser.parse_args(argv)
     from gluestick_loc.training.trainer import Trainer
 
     conf = to_dict(load_config(args.config, args.overrides))
-    result = Trainer(conf, progress=not args.no_progress).run()
+    trainer = Trainer(conf, progress=not args.no_progress)
+    if args.prepare_only:
+        trainer.setup()
+        print(json.dumps({name: len(p) for name, p in {**trainer.pools, **trainer.val_pools}.items()}))
+        return 0
+    result = trainer.run()
     print(json.dumps({"step": result["step"], "best_score": result["best_score"], "val": result["val"]}, indent=1))
     return 0
 

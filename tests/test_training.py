@@ -291,3 +291,15 @@ def test_shipped_model_is_the_default_of_the_sift_gluestick_config(monkeypatch):
     res = matcher(img0, img1)
     assert (res.matches["matches0"] >= 0).sum() > 0
     assert (res.matches["line_matches0"] >= 0).sum() > 0
+
+
+def test_learning_rate_warms_up_then_follows_a_cosine(tmp_path):
+    conf = tiny_conf(tmp_path, steps=100)
+    conf["train"].update(lr=1e-3, lr_schedule="cosine", lr_min_factor=0.1, warmup_steps=10)
+    t = Trainer(conf, progress=False)
+    lrs = [t.lr_at(s, 100) for s in range(1, 101)]
+    assert lrs[0] == pytest.approx(1e-4) and lrs[9] == pytest.approx(1e-3)  # linear warm-up
+    assert lrs[10] == pytest.approx(1e-3) and lrs[-1] == pytest.approx(1e-4)  # cosine down to 0.1 lr
+    assert all(a >= b for a, b in zip(lrs[9:], lrs[10:]))
+    with pytest.raises(ValueError, match="lr_schedule"):
+        Trainer({**conf, "train": {**conf["train"], "lr_schedule": "step"}}, progress=False)

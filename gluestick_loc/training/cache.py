@@ -145,7 +145,9 @@ def build_cache(path: str | Path, num: int, make_fn: Callable[[], Callable[[int]
         with store:
             bar = tqdm(total=len(todo), desc=f"extract {desc}", unit="pair", dynamic_ncols=True)
             if workers > 1:
-                ctx = mp.get_context("fork")
+                # spawn, not fork: a forked child can inherit locks held by threads of the parent
+                # (BLAS, OpenMP, HDF5) and hang on its first call
+                ctx = mp.get_context("spawn")
                 with ctx.Pool(workers, initializer=_init_worker, initargs=(make_fn,)) as pool:
                     for i, entry in pool.imap_unordered(_run_worker, todo):
                         store.write(names[i], entry)

@@ -16,6 +16,11 @@ any point and resumed reaches the same weights as an uninterrupted one. Files ar
 temporary name, fsynced and renamed, so a SIGKILL never leaves a half-written checkpoint. Metrics
 logged after the last checkpoint are dropped on resume (they are logged again).
 
+Initialisation: ``init: random`` (default; ``torch.manual_seed(seed)``), ``init: nn`` (the
+calibrated nearest-neighbour matcher, :mod:`gluestick_loc.training.init`, calibrated on up to 16
+pairs of each training pool) or ``init_from: <checkpoint>`` (e.g. the pre-trained model before
+fine-tuning). A resumed run takes its weights from ``last.pt`` whatever the initialisation.
+
 Curriculum (homography pre-training): pool pairs are sorted by difficulty; step ``s`` of ``S``
 draws from the first ``n * min(1, f0 + (1 - f0) * s / (r * S))`` pairs (``curriculum: [f0, r]``).
 
@@ -46,9 +51,10 @@ from ..models.gluestick import GlueStick, check_state_dict, load_checkpoint, mer
 from ..models.sift import SIFTWireframe
 from . import data as tdata
 from .cache import build_cache, fingerprint, pack_pair, unpack_pair
+from .init import nn_init
 from .loss import gluestick_loss
 
-MODEL_SIZE_KEYS = ("input_dim", "descriptor_dim", "keypoint_encoder", "GNN_layers", "num_line_iterations",
+MODEL_SIZE_KEYS = ("input_dim", "input_projection", "descriptor_dim", "keypoint_encoder", "GNN_layers", "num_line_iterations",
                    "line_attention", "bottleneck_dim")
 
 
@@ -247,6 +253,9 @@ def validation_score(metrics: Mapping[str, Mapping[str, float]]) -> float:
 DEFAULT_TRAIN = {
     "steps": 1000,
     "lr": 1e-4,
+    "lr_schedule": "constant",  # "constant" | "cosine": lr -> lr_min_factor * lr over `steps`
+    "lr_min_factor": 0.1,
+    "warmup_steps": 0,  # linear warm-up from 0 to lr over the first steps (Adam's first steps are lr-sized)
     "clip_grad": 1.0,
     "curriculum": None,  # [f0, r]: see the module docstring
     "loss_balancing": None,
@@ -269,6 +278,8 @@ class Trainer:
         unknown = set(conf.get("train") or {}) - set(DEFAULT_TRAIN)
         if unknown:
             raise ValueError(f"unknown train keys {sorted(unknown)}; known: {sorted(DEFAULT_TRAIN)}")
+        if self.train_conf["lr_schedule"] not in ("constant", "cosine"):
+            raise ValueError(f"train.lr_schedule must be 'constant' or 'cosine', got {self.train_conf['lr_schedule']!r}")
         self.seed = int(conf.get("seed", 0))
         self.progress = progress
         self.out = Path(conf["output_dir"])
@@ -286,6 +297,15 @@ class Trainer:
         init = conf.get("init_from")
         if init and self.resume_state is None and not Path(init).is_file():
             raise FileNotFoundError(f"init_from checkpoint not found: {init}")
+        self.init_kind = conf.get("init") or "random"
+        if self.init_kind not in ("random", "nn"):
+            raise ValueError(f"init must be 'random' or 'nn', got {self.init_kind!r}")
+        if self.init_kind == "nn":
+            if init:
+                raise ValueError("init: nn and init_from exclude each other (init_from loads all the weights)")
+            if self.model_conf["input_dim"] != self.model_conf["descriptor_dim"]:
+                raise ValueError(f"init: nn needs model.descriptor_dim == model.input_dim, got "
+                                 f"{self.model_conf['descriptor_dim']} and {self.model_conf['input_dim']}")
 
     # -------------------------------------------------------------------------------------------
     def _read_resume(self) -> dict | None:
@@ -343,6 +363,19 @@ class Trainer:
         f0, r = float(cur[0]), float(cur[1])
         frac = min(1.0, f0 + (1 - f0) * step / max(1.0, r * total))
         return max(1, min(pool_len, int(math.ceil(pool_len * frac))))
+
+    def lr_at(self, step: int, total: int) -> float:
+        """Learning rate of step ``step`` (1-based) of ``total``: a pure function, so resume is exact."""
+        tc = self.train_conf
+        lr = float(tc["lr"])
+        warm = int(tc["warmup_steps"])
+        if step <= warm:
+            return lr * step / warm
+        if tc["lr_schedule"] == "constant":
+            return lr
+        frac = min(1.0, max(0.0, (step - 1 - warm) / max(1, total - 1 - warm)))
+        low = lr * float(tc["lr_min_factor"])
+        return low + 0.5 * (lr - low) * (1 + math.cos(math.pi * frac))
 
     def _sample(self, step: int, total: int) -> tuple[dict, dict, dict]:
         rng = np.random.default_rng([self.seed, 99, step])
@@ -411,6 +444,18 @@ class Trainer:
                 raise tdata.MissingDataError(f"training pool {name!r} is empty")
         vconf = self.conf.get("val") or {}
         self.val_pools = {name: load_pool(name, pool, self.conf) for name, pool in vconf.get("pools", {}).items()}
+        self.init_values = None
+        if self.init_kind == "nn" and self.resume_state is None:
+            self.init_values = nn_init(self.model, self.calibration_pairs())
+            self.model.train()
+
+    def calibration_pairs(self, per_pool: int = 16) -> list[tuple[dict, dict, dict]]:
+        """Up to ``per_pool`` pairs of each training pool, evenly spaced (deterministic)."""
+        out = []
+        for pool in self.pools.values():
+            idx = np.unique(np.linspace(0, len(pool) - 1, min(per_pool, len(pool))).round().astype(int))
+            out += [unpack_pair(pool[int(i)]) for i in idx]
+        return out
 
     def run(self) -> dict[str, Any]:
         """Train to ``train.steps`` (or ``max_minutes``); returns the last validation metrics."""
@@ -426,6 +471,8 @@ class Trainer:
             self._truncate_log(step)
         else:
             (self.out / "metrics.jsonl").unlink(missing_ok=True)
+            if self.init_values is not None:
+                self._log({"type": "init", "step": 0, "init": "nn", **self.init_values})
             if self.val_pools:
                 self._log({"type": "baseline", "step": 0, "matcher": "nn_endpoints", **self.baseline()})
         atomic_write_text(self.out / "config.json", json.dumps(self.conf, indent=2, default=str) + "\n")
@@ -441,6 +488,7 @@ class Trainer:
         while step < total:
             f0, f1, labels = self._sample(step, total)
             step += 1
+            lr = self.lr_at(step, total)
             if len(f0["keypoints"]) and len(f1["keypoints"]):
                 data, gt = to_batch(f0, f1, labels, self.device)
                 pred = self.model(data)
@@ -450,6 +498,8 @@ class Trainer:
                     loss["total"].backward()
                     if tc["clip_grad"]:
                         torch.nn.utils.clip_grad_norm_(self.model.parameters(), float(tc["clip_grad"]))
+                    for group in self.optimizer.param_groups:
+                        group["lr"] = lr
                     self.optimizer.step()
                 acc["loss"].append(float(loss["total"].detach()))
                 acc["points"].append(float(loss["points"]))
@@ -459,7 +509,7 @@ class Trainer:
             out_of_time = elapsed > max_s
             if step % int(tc["log_every"]) == 0 and acc["loss"]:
                 rec = {k: float(np.nanmean(v)) if np.isfinite(v).any() else None for k, v in acc.items()}
-                self._log({"type": "train", "step": step, "time_s": elapsed, "lr": float(tc["lr"]), **rec})
+                self._log({"type": "train", "step": step, "time_s": elapsed, "lr": lr, **rec})
                 bar.set_postfix(loss=f"{rec['loss']:.3f}")
                 acc = {k: [] for k in acc}
             if val_every and self.val_pools and (step % val_every == 0 or step == total or out_of_time):
