@@ -15,6 +15,8 @@ depth:
 # Evaluation 2: homographies on the landmark photos warped by fixed random homographies.
 homography:
   images: tests/data/sacre_coeur   # folder of .jpg, relative to the repository root
+  skip_images: 0                   # leave out the first photos (sorted by name); 5 = the photos the
+                                   # shipped GlueStick never saw in training (docs/model_card.md)
   num_images: null                 # null = all photos (sorted by name)
   max_size: 512                    # photos downscaled to this longer side
   num_warps: 2                     # upright warps per photo

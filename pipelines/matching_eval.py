@@ -83,6 +83,9 @@ def prepare_homography(conf) -> dict:
     paths = sorted(folder.glob("*.jpg"))
     if not paths:
         raise FileNotFoundError(f"No .jpg photos in {folder}")
+    paths = paths[int(conf.get("skip_images") or 0):]
+    if not paths:
+        raise FileNotFoundError(f"homography.skip_images={conf.skip_images} leaves no photo of {folder}")
     if conf.num_images:
         paths = paths[: int(conf.num_images)]
     upright = homography.make_pairs(paths, conf.num_warps, conf.seed, conf.max_size)

@@ -184,6 +184,21 @@ def test_default_state_dict_matches_manifest():
     assert list(got) == list(expected)  # registration order too
     assert sum(p.numel() for p in model.parameters()) == 16_934_210
     assert GlueStick({"input_dim": 128}).input_proj.weight.shape == (256, 128, 1)
+    # project additions: a square input projection on request, none by default (reference layout)
+    assert GlueStick({"input_dim": 256, "input_projection": True}).input_proj.weight.shape == (256, 256, 1)
+    assert not hasattr(GlueStick({"input_dim": 256}), "input_proj")
+
+
+def test_a_separate_line_threshold_only_changes_the_line_matches(small_model):
+    inputs = CASES[next(iter(CASES))]["inputs"]
+    with torch.inference_mode():
+        ref = small_model(inputs)
+        out = GlueStick({**SMALL_CONF, "weights": str(CKPT), "line_filter_threshold": 0.0})(inputs)
+    torch.testing.assert_close(out["matches0"], ref["matches0"])
+    kept, more = ref["line_matches0"] >= 0, out["line_matches0"] >= 0
+    assert (more | ~kept).all() and (out["line_matches0"][kept] == ref["line_matches0"][kept]).all()
+    # threshold 0 keeps every mutual pair: all lines with a non-zero score
+    assert torch.equal(more, out["line_match_scores0"] > 0)
 
 
 def test_unknown_conf_key():

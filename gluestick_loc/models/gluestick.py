@@ -69,6 +69,11 @@ DEFAULT_CONF: dict[str, Any] = {
     # additions of this project
     "allow_pickle": False,  # let load_checkpoint unpickle arbitrary objects (trusted files only)
     "mixed_precision": None,  # None | "bf16": bf16 autocast for the GNN GEMMs (inference only)
+    # 1x1 conv input_dim -> descriptor_dim before the GNN: None = only when the two differ (the
+    # reference has none); True = always (training from init: nn uses it to rescale the input)
+    "input_projection": None,
+    # line matches: mutual and above this score; None = filter_threshold (the reference's one threshold)
+    "line_filter_threshold": None,
 }
 
 
@@ -137,9 +142,12 @@ def check_state_dict(model: nn.Module, state: dict[str, Any], source: str = "sta
         n_layers = len({k.split(".")[2] for k in state if k.startswith("gnn.layers.")})
         hint = (f" The checkpoint looks like descriptor_dim={state['final_proj.weight'].shape[0]} "
                 f"with {n_layers} GNN layers.")
+    if any(k.startswith("input_proj.") for k in missing + unexpected):
+        hint += (" The checkpoint " + ("has" if "input_proj.weight" in state else "has no")
+                 + " input projection: set input_projection accordingly.")
     lines.append(
-        "  Is the config right for these weights (descriptor_dim, input_dim, keypoint_encoder, "
-        "GNN_layers)? Is this a GlueStick matcher checkpoint at all?" + hint
+        "  Is the config right for these weights (descriptor_dim, input_dim, input_projection, "
+        "keypoint_encoder, GNN_layers)? Is this a GlueStick matcher checkpoint at all?" + hint
     )
     raise ValueError("\n".join(lines))
 
@@ -459,7 +467,9 @@ class GlueStick(nn.Module):
             raise NotImplementedError("bottleneck_dim is not supported (reference default: None)")
         if conf["mixed_precision"] not in (None, "bf16"):
             raise ValueError(f"mixed_precision must be None or 'bf16', got {conf['mixed_precision']!r}")
-        if conf["input_dim"] != dim:
+        if conf["input_projection"] is False and conf["input_dim"] != dim:
+            raise ValueError("input_projection: false needs input_dim == descriptor_dim")
+        if conf["input_dim"] != dim or conf["input_projection"]:
             self.input_proj = nn.Conv1d(conf["input_dim"], dim, kernel_size=1)
             nn.init.constant_(self.input_proj.bias, 0.0)
         self.kenc = KeypointEncoder(dim, conf["keypoint_encoder"])
@@ -545,7 +555,8 @@ class GlueStick(nn.Module):
     def _fused_weights(self, dtype: torch.dtype) -> dict[str, Any]:
         """Inference weights derived from the parameters, cached until a parameter changes."""
         tensors = [*self.gnn.parameters(), *self.gnn.buffers()]
-        key = (dtype, *((t.data_ptr(), t._version, t.dtype) for t in tensors))
+        # inference tensors (a model built under torch.inference_mode) have no version counter
+        key = (dtype, *((t.data_ptr(), -1 if t.is_inference() else t._version, t.dtype) for t in tensors))
         if self._fused is None or self._fused[0] != key:
             with torch.no_grad():
                 lines = [_fuse_line_layer(l) for l in self.gnn.line_layers]
@@ -623,7 +634,8 @@ class GlueStick(nn.Module):
             t = l0 @ l1.transpose(1, 2) / dim**0.5  # [B, 2L0, 2L1] node similarities
             raw = line_scores_from_nodes(t, junc0, junc1)
             line_log_assignment = log_double_softmax(raw, self.line_bin_score)
-            lm0, lm1, ls0, ls1 = mutual_matches(line_log_assignment, thr)
+            line_thr = self.conf["line_filter_threshold"]
+            lm0, lm1, ls0, ls1 = mutual_matches(line_log_assignment, thr if line_thr is None else line_thr)
         else:  # one image without lines: no dustbins, nothing matched
             raw = line_log_assignment = rows0.new_zeros(b, n_lines0, n_lines1)
             lm0, lm1 = junc0.new_full((b, n_lines0), -1), junc0.new_full((b, n_lines1), -1)
