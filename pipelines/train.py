@@ -23,6 +23,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     parser.add_argument("--prepare-only", action="store_true",
                         help="build the feature caches of every pool, then stop (no training)")
+    parser.add_argument("--sweep", nargs=2, metavar=("POINTS", "LINES"),
+                        help="comma-separated point and line matching thresholds: validation metrics of "
+                             "<output_dir>/model.pt for each (no training), e.g. --sweep 0.1,0.2,0.4 0.02,0.05,0.2")
     parser.add_argument("overrides", nargs="*", help="key=value overrides (OmegaConf dotlist)")
     args = parser.parse_args(argv)
     from gluestick_loc.training.trainer import Trainer
@@ -32,6 +35,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.prepare_only:
         trainer.setup()
         print(json.dumps({name: len(p) for name, p in {**trainer.pools, **trainer.val_pools}.items()}))
+        return 0
+    if args.sweep:
+        from gluestick_loc.models.gluestick import load_checkpoint
+
+        trainer.init_kind = "random"  # the weights come from model.pt
+        trainer.setup()
+        trainer.model.load_state_dict(load_checkpoint(trainer.out / "model.pt"))
+        points, lines = ([float(x) for x in a.split(",")] for a in args.sweep)
+        for rec in trainer.sweep_thresholds(points, lines):
+            print(json.dumps(rec))
         return 0
     result = trainer.run()
     print(json.dumps({"step": result["step"], "best_score": result["best_score"], "val": result["val"]}, indent=1))

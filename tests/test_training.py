@@ -303,3 +303,14 @@ def test_learning_rate_warms_up_then_follows_a_cosine(tmp_path):
     assert all(a >= b for a, b in zip(lrs[9:], lrs[10:]))
     with pytest.raises(ValueError, match="lr_schedule"):
         Trainer({**conf, "train": {**conf["train"], "lr_schedule": "step"}}, progress=False)
+
+
+def test_threshold_sweep_on_the_validation_pools(tmp_path):
+    t = Trainer(tiny_conf(tmp_path), progress=False)
+    t.setup()
+    recs = t.sweep_thresholds([0.0, 0.2, 0.9], [0.0, 0.5])
+    assert [(r["kind"], r["threshold"]) for r in recs] == [("points", 0.0), ("points", 0.2), ("points", 0.9),
+                                                          ("lines", 0.0), ("lines", 0.5)]
+    recall = [r["recall"] for r in recs if r["kind"] == "points"]
+    assert recall == sorted(recall, reverse=True)  # a higher threshold never adds matches
+    assert all(0.0 <= r["ap"] <= 1.0 for r in recs if r["kind"] == "lines")

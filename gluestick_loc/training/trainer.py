@@ -410,6 +410,53 @@ class Trainer:
         self.model.train()
         return out
 
+    @torch.no_grad()
+    def sweep_thresholds(self, points: list[float], lines: list[float]) -> list[dict[str, Any]]:
+        """Validation metrics of the current model for each point / line matching threshold.
+
+        The network runs once per pair; matches are re-derived from its assignments (mutual
+        nearest neighbours above the threshold), so a sweep costs one validation. Returns one
+        record per (pool, kind, threshold): point precision / recall for point thresholds, line
+        AP / precision / recall for line thresholds. Thresholds are chosen here, on the
+        validation pools, never on the evaluation pairs.
+        """
+        from ..models.gluestick import mutual_matches
+
+        self.model.eval()
+        out = []
+        for name, entries in self.val_pools.items():
+            by_p = {t: PairScores() for t in points}
+            by_l = {t: PairScores() for t in lines}
+            for e in entries:
+                f0, f1, lab = unpack_pair(e)
+                if len(f0["keypoints"]) == 0 or len(f1["keypoints"]) == 0:
+                    continue
+                data, _ = to_batch(f0, f1, lab, self.device)
+                pred = self.model(data)
+                g = (lab["gt_matches0"], lab["gt_matches1"])
+                lg = (lab["gt_line_matches0"], lab["gt_line_matches1"])
+                n_lines0, n_lines1 = len(f0["lines"]), len(f1["lines"])
+                no_lines = (np.full(n_lines0, -1), np.zeros(n_lines0))
+                for t, sc in by_p.items():
+                    m0 = mutual_matches(pred["log_assignment"], float(t))[0][0].cpu().numpy()
+                    sc.add(m0, *g, *no_lines, *lg, f0["lines"])
+                for t, sc in by_l.items():
+                    lm = no_lines
+                    if n_lines0 and n_lines1:  # else no line assignment (no dustbins)
+                        m0, _, s0, _ = mutual_matches(pred["line_log_assignment"], float(t))
+                        lm = (m0[0].cpu().numpy(), s0[0].cpu().numpy())
+                    sc.add(pred["matches0"][0].cpu().numpy(), *g, *lm, *lg, f0["lines"])
+            for t, sc in by_p.items():
+                m = sc.summary()
+                out.append({"pool": name, "kind": "points", "threshold": t,
+                            "precision": m["point_precision"], "recall": m["point_recall"]})
+            for t, sc in by_l.items():
+                m = sc.summary()
+                out.append({"pool": name, "kind": "lines", "threshold": t, "ap": m["line_ap"],
+                            "precision": m["line_precision"], "recall": m["line_recall"]})
+        self.model.train()
+        return out
+
     def baseline(self) -> dict[str, dict[str, float]]:
         """The heuristic matcher on the validation pools (same metrics)."""
         from ..models.nn_endpoints import NNEndpointsMatcher
