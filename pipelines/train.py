@@ -1,11 +1,15 @@
 """Train GlueStick on cached SIFT + wireframe features.
 
-    python -m pipelines.train --config configs/train/homography.yaml [key=value ...]
-    python -m pipelines.train --config configs/train/finetune_depth.yaml init_from=outputs/train/homography/model.pt
+    python -m pipelines.train --config configs/train/sift_small.yaml [key=value ...]    # the shipped model
+    python -m pipelines.train --config configs/train/homography.yaml                     # paper recipe, stage 1
+    python -m pipelines.train --config configs/train/finetune_depth.yaml                 # paper recipe, stage 2
+    python -m pipelines.train --config configs/train/sift_small.yaml --sweep 0.1,0.2,0.4 0.02,0.05,0.2
 
 Rerunning the same command after an interruption (even SIGKILL) resumes from
 ``<output_dir>/last.pt``. ``--prepare-only`` builds the feature caches and stops (e.g. on a
-machine with many cores before training elsewhere). See :mod:`gluestick_loc.training.trainer` for the output layout.
+machine with many cores before training elsewhere). ``--sweep`` scores ``<output_dir>/model.pt``
+on the validation pools for several matching thresholds (one JSON record per line). See
+:mod:`gluestick_loc.training.trainer` for the output layout.
 """
 
 from __future__ import annotations
@@ -25,7 +29,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="build the feature caches of every pool, then stop (no training)")
     parser.add_argument("--sweep", nargs=2, metavar=("POINTS", "LINES"),
                         help="comma-separated point and line matching thresholds: validation metrics of "
-                             "<output_dir>/model.pt for each (no training), e.g. --sweep 0.1,0.2,0.4 0.02,0.05,0.2")
+                             "<output_dir>/model.pt for each, and of the heuristic matcher for each line threshold "
+                             "(no training), e.g. --sweep 0.1,0.2,0.4 0.02,0.05,0.2")
     parser.add_argument("overrides", nargs="*", help="key=value overrides (OmegaConf dotlist)")
     args = parser.parse_args(argv)
     from gluestick_loc.training.trainer import Trainer
@@ -45,6 +50,10 @@ def main(argv: list[str] | None = None) -> int:
         points, lines = ([float(x) for x in a.split(",")] for a in args.sweep)
         for rec in trainer.sweep_thresholds(points, lines):
             print(json.dumps(rec))
+        for t in lines:  # the heuristic matcher with the same line thresholds, for comparison
+            for pool, m in trainer.baseline({"line_threshold": t}).items():
+                print(json.dumps({"pool": pool, "kind": "lines", "matcher": "nn_endpoints", "threshold": t,
+                                  "ap": m["line_ap"], "precision": m["line_precision"], "recall": m["line_recall"]}))
         return 0
     result = trainer.run()
     print(json.dumps({"step": result["step"], "best_score": result["best_score"], "val": result["val"]}, indent=1))

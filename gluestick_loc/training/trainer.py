@@ -457,11 +457,11 @@ class Trainer:
         self.model.train()
         return out
 
-    def baseline(self) -> dict[str, dict[str, float]]:
-        """The heuristic matcher on the validation pools (same metrics)."""
+    def baseline(self, matcher_conf: Mapping[str, Any] | None = None) -> dict[str, dict[str, float]]:
+        """The heuristic matcher (``NNEndpointsMatcher(matcher_conf)``) on the validation pools (same metrics)."""
         from ..models.nn_endpoints import NNEndpointsMatcher
 
-        matcher = NNEndpointsMatcher()
+        matcher = NNEndpointsMatcher(matcher_conf)
         out = {}
         for name, entries in self.val_pools.items():
             scores = PairScores()
