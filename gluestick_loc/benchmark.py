@@ -1,6 +1,7 @@
 """Speed of the matcher network and of the front-end, on synthetic but realistic inputs.
 
     python -m gluestick_loc.benchmark [--repeats 5] [--threads 2] [--bf16] [--plain] [--json FILE]
+        [--matcher-config sift_gluestick]
 
 Prints median milliseconds and peak resident memory for
 
@@ -8,7 +9,8 @@ Prints median milliseconds and peak resident memory for
   time does not depend on the values), at 512/128, 1000/250 and 2000/500 nodes/lines per image
   (nodes inside a 640x480 image, junction nodes first, every junction index < 2L);
   ``--plain`` also times the module-by-module path of the reference layout, ``--bf16`` the
-  bfloat16 mode;
+  bfloat16 mode; ``--matcher-config NAME`` times the GlueStick of a config instead (e.g. the
+  shipped 128-d, 4-block model of ``sift_gluestick``);
 * the SuperPoint + LSD + wireframe front-end on a deterministic 640x480 image (random
   SuperPoint weights: with them SuperPoint fills its keypoint budget, the slowest case);
 
@@ -180,13 +182,26 @@ def main(argv=None) -> dict:
     p.add_argument("--bf16", action="store_true", help="also time mixed_precision=bf16")
     p.add_argument("--plain", action="store_true", help="also time the module-by-module reference layout")
     p.add_argument("--json", type=Path, help="write the results here")
+    p.add_argument("--matcher-config", default=None,
+                   help="time the GlueStick of this config instead of the full model (e.g. sift_gluestick; "
+                        "random weights of its size)")
     a = p.parse_args(argv)
+    base, title = {}, "full model"
+    if a.matcher_config:
+        from .config import load_config, to_dict
+
+        m = to_dict(load_config(a.matcher_config).matcher)
+        if m.get("name") != "gluestick":
+            raise SystemExit(f"config {a.matcher_config!r} has no GlueStick matcher (matcher.name={m.get('name')!r})")
+        base = {k: v for k, v in m.items() if k in GlueStick.default_conf and k != "weights"}
+        base.pop("name", None)
+        title = f"{a.matcher_config}: {base.get('descriptor_dim')}-d, {len(base.get('GNN_layers', [])) // 2} blocks"
     torch.set_num_threads(a.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     results: dict = {"threads": torch.get_num_threads(), "matcher": [], "frontend": None}
-    modes = [("fp32", {}, False)] + ([("bf16", {"mixed_precision": "bf16"}, False)] if a.bf16 else []) \
-        + ([("plain", {}, True)] if a.plain else [])
-    print("| matcher (full model) | mode | median ms | peak MB |\n|---|---|---|---|")
+    modes = [("fp32", base, False)] + ([("bf16", {**base, "mixed_precision": "bf16"}, False)] if a.bf16 else []) \
+        + ([("plain", base, True)] if a.plain else [])
+    print(f"| matcher ({title}) | mode | median ms | peak MB |\n|---|---|---|---|")
     for n, l in MATCHER_SIZES:
         for mode, conf, plain in modes:
             r = time_matcher(n, l, a.repeats, conf, plain=plain)
