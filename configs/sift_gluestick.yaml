@@ -1,19 +1,21 @@
-# Weight-free front-end + the small GlueStick trained by this project (no download needed).
+# The default configuration: weight-free front-end + the GlueStick trained by this project (no download).
 # RootSIFT keypoints + LSD wireframe (junction descriptors from SIFT too), matched by a
-# 64-d, 4-block GlueStick trained with `python -m pipelines.train` (configs/train/), shipped in
-# gluestick_loc/assets/. See docs/model_card.md for data, training and scores.
-# The weights path is relative to the repository root (run from there, or override
-# matcher.weights=/path/to/gluestick_sift_small.pt).
+# 128-d, 4-block GlueStick trained with `python -m pipelines.train --config configs/train/sift_small.yaml`,
+# shipped in gluestick_loc/assets/. See docs/model_card.md for data, training and scores.
+# The weights path is relative to the repository root (also found from any working directory;
+# override with matcher.weights=/path/to/model.pt).
 extractor:
   name: sift_wireframe
   resize_max: null
-  max_num_keypoints: 512        # the caps the model was trained with (more nodes lower its scores)
-  max_n_lines: 128
+  max_num_keypoints: 2048       # the caps of `weightfree` (training used 512 / 128; see the model card)
+  max_n_lines: 300
 matcher:
   name: gluestick
   weights: gluestick_loc/assets/gluestick_sift_small.pt
   input_dim: 128
-  descriptor_dim: 64
-  keypoint_encoder: [32, 64]
+  input_projection: true
+  descriptor_dim: 128
+  keypoint_encoder: [32, 64, 128]
   GNN_layers: [self, cross, self, cross, self, cross, self, cross]
-  filter_threshold: 0.2
+  filter_threshold: 0.2         # points (the paper's eta)
+  line_filter_threshold: 0.05   # lines: chosen on the validation pools (docs/model_card.md)

@@ -1,7 +1,7 @@
 """Two-view matching of points and lines as a Python API.
 
 >>> from gluestick_loc import Matcher
->>> m = Matcher("weightfree")                 # or "gluestick" when the weights are present
+>>> m = Matcher()        # sift_gluestick; "weightfree", or "gluestick" when its weights are present
 >>> res = m("a.jpg", "b.jpg")
 >>> res.matched_points[0].shape, res.matched_lines[0].shape   # (K, 2), (M, 2, 2)
 """
@@ -15,7 +15,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .config import load_config
+from .config import DEFAULT_CONFIG, load_config
 from .models import build_extractor, build_matcher
 from .utils.io import read_image
 
@@ -140,13 +140,14 @@ def match_rotations(extractor, matcher, feats0: dict, gray1: np.ndarray, rotatio
 class Matcher:
     """Extract and match points and lines of two images.
 
-    ``config`` names a file in ``configs/`` ("weightfree", "gluestick") or is a path or dict;
+    ``config`` names a file in ``configs/`` ("sift_gluestick", the default; "weightfree",
+    "gluestick") or is a path or dict;
     ``overrides`` are ``key=value`` strings. With ``rotations=4``, image 1 is also matched
     rotated by 90, 180 and 270 degrees and the rotation with the most matches is kept
     (GlueStick is trained for in-plane rotations below 45 degrees).
     """
 
-    def __init__(self, config="weightfree", overrides: Sequence[str] = (), rotations: int | None = None):
+    def __init__(self, config=DEFAULT_CONFIG, overrides: Sequence[str] = (), rotations: int | None = None):
         self.conf = load_config(config, overrides)
         self.extractor = build_extractor(self.conf.extractor)
         self.matcher = build_matcher(self.conf.matcher)

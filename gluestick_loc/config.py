@@ -9,6 +9,10 @@ from typing import Iterable
 from omegaconf import DictConfig, OmegaConf
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+# The default extractor + matcher of every entry point: RootSIFT + LSD wireframe matched by the
+# GlueStick this project trained and ships (no download). ``weightfree`` is the network-free
+# heuristic, ``gluestick`` the authors' SuperPoint + GlueStick.
+DEFAULT_CONFIG = "sift_gluestick"
 
 
 def find_config(name_or_path: str | os.PathLike) -> Path:

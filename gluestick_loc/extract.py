@@ -1,7 +1,7 @@
 """Stage 1: images -> features.h5 (points, lines and their wireframe), hloc's layout.
 
     python -m gluestick_loc.extract --images DIR --export features.h5 \
-        [--config weightfree] [--list names.txt | --glob '**/*.jpg'] [key=value ...]
+        [--config sift_gluestick] [--list names.txt | --glob '**/*.jpg'] [key=value ...]
 
 One group per image, named by its path relative to the image root; see
 ``gluestick_loc.features`` for the datasets. Resumable (images already in the file are
@@ -17,7 +17,7 @@ from typing import Sequence
 
 from tqdm import tqdm
 
-from .config import load_config
+from .config import DEFAULT_CONFIG, load_config
 from .features import to_storage
 from .models import build_extractor
 from .utils.h5 import H5Store
@@ -71,7 +71,7 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--images", required=True, type=Path, help="image root")
     p.add_argument("--export", required=True, type=Path, help="output features.h5")
-    p.add_argument("--config", default="weightfree", help="config name in configs/ or a YAML path")
+    p.add_argument("--config", default=DEFAULT_CONFIG, help="config name in configs/ or a YAML path")
     p.add_argument("--list", type=Path, help="text file of image names relative to the root")
     p.add_argument("--glob", help="glob below the root, e.g. '**/*.jpg'")
     p.add_argument("--overwrite", action="store_true")

@@ -14,7 +14,7 @@ subclass *defined in that module*. To plug ours in, create ``hloc/matchers/glues
 and name it in a match conf (features from ``gluestick_loc.extract``, which hloc reads as is)::
 
     conf = {"output": "matches-gluestick_loc",
-            "model": {"name": "gluestick_loc", "config": "weightfree"}}
+            "model": {"name": "gluestick_loc", "config": "sift_gluestick"}}
     match_features.main(conf, pairs, features="features", export_dir=outputs)
 
 hloc passes each image's datasets with a ``0``/``1`` suffix as batched tensors; the mixin
@@ -28,13 +28,13 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .config import load_config
+from .config import DEFAULT_CONFIG, load_config
 from .features import FEATURE_KEYS, to_storage
 from .models import build_matcher
 
 
 class HlocMatcherMixin:
-    default_conf = {"config": "weightfree", "overrides": []}
+    default_conf = {"config": DEFAULT_CONFIG, "overrides": []}
     required_inputs = ["keypoints0", "keypoints1", "descriptors0", "descriptors1", "lines0", "lines1",
                        "lines_junc_idx0", "lines_junc_idx1"]
 

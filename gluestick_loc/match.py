@@ -1,7 +1,7 @@
 """Stage 2: pairs file + features.h5 -> matches.h5 (points and lines), hloc's layout.
 
     python -m gluestick_loc.match --pairs pairs.txt --features features.h5 \
-        --export matches.h5 [--config weightfree] [key=value ...]
+        --export matches.h5 [--config sift_gluestick] [key=value ...]
 
 One group per pair, named ``names_to_pair(query, db)``, with ``matches0`` (index into the
 db image's keypoints or -1), ``matching_scores0``, ``line_matches0`` (index into the db
@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from .config import load_config
+from .config import DEFAULT_CONFIG, load_config
 from .datasets.pairs import parse_pairs, unique_pairs
 from .features import from_storage
 from .api import match_rotations
@@ -117,7 +117,7 @@ def parse_args(argv=None):
     p.add_argument("--pairs", required=True, type=Path)
     p.add_argument("--features", required=True, type=Path)
     p.add_argument("--export", required=True, type=Path)
-    p.add_argument("--config", default="weightfree")
+    p.add_argument("--config", default=DEFAULT_CONFIG)
     p.add_argument("--images", type=Path, help="image root, needed with rotations=4")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("overrides", nargs="*")

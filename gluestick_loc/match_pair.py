@@ -1,6 +1,6 @@
 """Match points and lines of two images and draw them.
 
-    python -m gluestick_loc.match_pair IMG0 IMG1 --out DIR [--config weightfree|gluestick] \
+    python -m gluestick_loc.match_pair IMG0 IMG1 --out DIR [--config sift_gluestick|weightfree|gluestick] \
         [--rotations 4] [key=value ...]
 
 Writes ``DIR/matches.png`` (point and line matches side by side), ``DIR/matches.npz``
@@ -16,13 +16,14 @@ import time
 from pathlib import Path
 
 from .api import Matcher
+from .config import DEFAULT_CONFIG
 from .utils.io import read_image
 from .viz import draw_matches
 
 logger = logging.getLogger(__name__)
 
 
-def main(image0: str | Path, image1: str | Path, out_dir: str | Path, config="weightfree",
+def main(image0: str | Path, image1: str | Path, out_dir: str | Path, config=DEFAULT_CONFIG,
          overrides=(), rotations: int | None = None) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -55,7 +56,7 @@ def cli(argv=None) -> None:
     p.add_argument("image0", type=Path)
     p.add_argument("image1", type=Path)
     p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--config", default="weightfree")
+    p.add_argument("--config", default=DEFAULT_CONFIG)
     p.add_argument("--rotations", type=int, choices=(1, 4), default=None,
                    help="4: also try image 1 rotated by 90/180/270 degrees")
     p.add_argument("overrides", nargs="*")

@@ -8,7 +8,9 @@ looks for it in this order and takes the first hit:
 3. the user cache directory: ``$XDG_CACHE_HOME/gluestick_loc`` (default ``~/.cache/gluestick_loc``).
 
 ``python -m gluestick_loc.weights download`` fetches the files into the cache directory.
-Without weights, the weight-free configuration (``configs/weightfree.yaml``) runs end to end.
+Without them, the default configuration (``configs/sift_gluestick.yaml``: SIFT + LSD and the
+GlueStick trained by this project, shipped in ``gluestick_loc/assets/``) and the network-free
+``configs/weightfree.yaml`` run end to end.
 
 Command line::
 
@@ -126,7 +128,8 @@ def resolve_weights(key: str, path: str | os.PathLike | None = None) -> Path:
         f"Missing weights: {info.filename} ({info.description}).\nLooked at:\n{where}\n"
         f"Get it with:  python -m gluestick_loc.weights download {key}\n"
         f"  (or download {info.url} yourself and put it in ${ENV_VAR} or {cache_dir()}).\n"
-        "Without weights, use the weight-free configuration: --config configs/weightfree.yaml"
+        "Without them, use the default configuration (--config sift_gluestick, shipped weights) or the "
+        "network-free --config weightfree"
     )
 
 

@@ -33,7 +33,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from gluestick_loc import extract, match, retrieval
-from gluestick_loc.config import load_config, to_dict
+from gluestick_loc.config import DEFAULT_CONFIG, load_config, to_dict
 from gluestick_loc.datasets.pairs import pairs_by_query, parse_pairs, write_pairs
 from gluestick_loc.evaluation.localization import evaluate, format_metrics, write_metrics
 from gluestick_loc.features import from_storage
@@ -77,9 +77,9 @@ class Task:
 
 def load_pipeline_config(config: str | Path, overrides: Sequence[str] = ()) -> DictConfig:
     """A localization config (``configs/localization/*.yaml``) over its ``features`` config
-    (extractor + matcher, default ``weightfree``), with ``key=value`` overrides applied last."""
+    (extractor + matcher, default ``sift_gluestick``), with ``key=value`` overrides applied last."""
     loc = load_config(config, overrides)
-    base = load_config(loc.get("features") or "weightfree")
+    base = load_config(loc.get("features") or DEFAULT_CONFIG)
     return OmegaConf.merge(base, loc)
 
 

@@ -29,7 +29,7 @@ logger = logging.getLogger("pipelines.demo")
 def run(outputs: Path, skip_pair: bool = False) -> str:
     outputs = Path(outputs)
     if not skip_pair:
-        s = match_pair.main(PAIR / "img1.jpg", PAIR / "img2.jpg", outputs / "demo" / "pair", "weightfree")
+        s = match_pair.main(PAIR / "img1.jpg", PAIR / "img2.jpg", outputs / "demo" / "pair")
         logger.info("Facade pair: %d point and %d line matches -> %s", s["num_point_matches"],
                     s["num_line_matches"], outputs / "demo" / "pair" / "matches.png")
     data = outputs / "data" / "7scenes"

@@ -1,6 +1,6 @@
 """Run the matching evaluations for a list of configurations and write tables and figures.
 
-    python -m pipelines.matching_eval [--configs weightfree gluestick] [--evals depth homography rotation]
+    python -m pipelines.matching_eval [--configs sift_gluestick weightfree gluestick] [--evals depth homography rotation]
         [--out DIR] [--quick] [--eval-config configs/matching_eval.yaml] [--set KEY=VALUE ...]
         [--override CONFIG:KEY=VALUE ...]
 
@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
-from gluestick_loc.config import load_config
+from gluestick_loc.config import DEFAULT_CONFIG, load_config
 from gluestick_loc.evaluation import depth_pairs, homography, rotation
 from gluestick_loc.evaluation.matching import LENGTH_BINS, OVERLAP_BINS, draw_pr_curves, strip_curves
 
@@ -324,7 +324,7 @@ def run(configs: list[str], evals: list[str], out: str | Path, quick: bool = Fal
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--configs", nargs="+", default=["weightfree", "gluestick"],
+    p.add_argument("--configs", nargs="+", default=[DEFAULT_CONFIG, "weightfree", "gluestick"],
                    help="configurations (names in configs/ or YAML paths)")
     p.add_argument("--evals", nargs="+", default=list(EVALS), choices=EVALS)
     p.add_argument("--out", type=Path, default=ROOT / "outputs" / "matching_eval")

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from gluestick_loc import extract, match
-from gluestick_loc.config import load_config
+from gluestick_loc.config import DEFAULT_CONFIG, load_config
 from gluestick_loc.utils.h5 import list_entries, names_to_pair
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -121,12 +121,15 @@ def test_extract_and_match_survive_sigkill(images, features, tmp_path):
             "--export", str(mout)]
     assert _kill_when_part_written(mcmd, mout) == -signal.SIGKILL
     subprocess.run(mcmd, cwd=ROOT, check=True, capture_output=True)
-    reference = match.main(load_config("weightfree"), pairs_file, out, tmp_path / "clean_matches.h5")
+    reference = match.main(load_config(DEFAULT_CONFIG), pairs_file, out, tmp_path / "clean_matches.h5")
     a, b = read_all(mout), read_all(reference)
     assert sorted(a) == sorted(b) and len(a) == 60
     for name in b:
         for k in b[name]:
-            np.testing.assert_array_equal(a[name][k], b[name][k])
+            if "score" in k:  # network scores: the subprocess may use another thread count (float rounding)
+                np.testing.assert_allclose(a[name][k], b[name][k], atol=1e-5)
+            else:
+                np.testing.assert_array_equal(a[name][k], b[name][k], err_msg=f"{name}/{k}")
 
 
 def test_match_stage_rotation_option_recovers_a_rotated_copy(tmp_path, data_dir):

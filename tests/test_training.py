@@ -269,28 +269,32 @@ def test_bad_inputs_fail_before_any_work(tmp_path):
         Trainer(bigger, progress=False)
 
 
-def test_shipped_model_is_the_default_of_the_sift_gluestick_config(monkeypatch):
+def test_shipped_model_is_loaded_by_the_default_configuration(tmp_path, monkeypatch):
     import cv2
     from gluestick_loc.api import Matcher
-    from gluestick_loc.config import load_config
+    from gluestick_loc.config import DEFAULT_CONFIG, load_config
 
+    assert DEFAULT_CONFIG == "sift_gluestick"
     asset = REPO / "gluestick_loc" / "assets" / "gluestick_sift_small.pt"
     raw = torch.load(asset, map_location="cpu", weights_only=True)  # official layout, plain tensors
     assert set(raw) == {"model"} and all(k.startswith("matcher.") for k in raw["model"])
     assert asset.stat().st_size < 5 * 2**20
     shipped = json.loads(asset.with_name("gluestick_sift_small_conf.json").read_text())
-    conf = load_config("sift_gluestick")
+    conf = load_config(DEFAULT_CONFIG)
     defaults = GlueStick.default_conf
     for key, value in shipped.items():  # the config states the size, or relies on a matching default
         assert conf.matcher.get(key, defaults[key]) == value, key
-    monkeypatch.chdir(REPO)  # the config names the weights relative to the repository root
-    matcher = Matcher("sift_gluestick")
+    monkeypatch.chdir(tmp_path)  # the relative weights path is found from any working directory
+    matcher = Matcher()  # no config named, no weights given: the shipped model
+    assert isinstance(matcher.matcher.model, GlueStick)
+    state = load_checkpoint(asset)
+    assert all(torch.equal(v, state[k].float()) for k, v in matcher.matcher.model.state_dict().items())
     img0 = cv2.imread(str(DATA / "gluestick_pair" / "img1.jpg"), cv2.IMREAD_GRAYSCALE)
     img1 = cv2.imread(str(DATA / "gluestick_pair" / "img2.jpg"), cv2.IMREAD_GRAYSCALE)
     img0, img1 = (cv2.resize(i, None, fx=0.3, fy=0.3, interpolation=cv2.INTER_AREA) for i in (img0, img1))
     res = matcher(img0, img1)
-    assert (res.matches["matches0"] >= 0).sum() > 0
-    assert (res.matches["line_matches0"] >= 0).sum() > 0
+    assert (res.matches["matches0"] >= 0).sum() > 50
+    assert (res.matches["line_matches0"] >= 0).sum() > 10
 
 
 def test_learning_rate_warms_up_then_follows_a_cosine(tmp_path):

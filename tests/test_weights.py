@@ -74,7 +74,7 @@ def test_missing_weights_message_says_what_to_do(tmp_path, monkeypatch):
     assert str(tmp_path / "env" / "checkpoint_GlueStick_MD.tar") in msg
     assert str(tmp_path / "xdg" / "gluestick_loc" / "checkpoint_GlueStick_MD.tar") in msg
     assert "python -m gluestick_loc.weights download gluestick_md" in msg
-    assert "configs/weightfree.yaml" in msg
+    assert "--config sift_gluestick" in msg and "--config weightfree" in msg  # the download-free ones
     assert isinstance(err.value, FileNotFoundError)
 
 

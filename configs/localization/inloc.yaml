@@ -1,6 +1,6 @@
 # InLoc localization with points and lines (LIMAP's settings on hloc conventions).
 # 3D from the cutouts' XYZcut; thresholds 12 px for points and lines.
-features: weightfree
+features: sift_gluestick
 dataset: {}
 retrieval:              # weight-free global descriptor, used when no --pairs is given
   num_pairs: 40

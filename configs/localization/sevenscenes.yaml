@@ -1,7 +1,7 @@
 # 7-Scenes localization with points and lines (LIMAP's settings on hloc conventions).
 # Extractor + matcher come from the `features` config (configs/<name>.yaml); the weight-free
 # one runs without any download. Override anything on the command line: key=value.
-features: weightfree
+features: sift_gluestick
 dataset:
   scenes: null          # scene folders of --dataset; null: every folder with a TrainSplit.txt
   camera: null          # {model, width, height, params}; null: synthetic.json's, else PINHOLE f=525 c=(320,240)

@@ -11,6 +11,7 @@ workers: 2
 output_dir: outputs/train/sift_small
 cache_dir: outputs/train/cache
 max_nodes: 512
+export_half: true              # model.pt in float16 (3.8 MB), as shipped
 extractor:
   max_num_keypoints: 512
   max_n_lines: 128

@@ -214,10 +214,10 @@ def _residuals(H: np.ndarray, p0, p1, l0, l1) -> np.ndarray:
         out.append(np.nan_to_num(np.linalg.norm(q - p1[None], axis=-1), nan=np.inf))
     if len(l0):
         q = np.einsum("bij,nkj->bnki", H, _homog(l0))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            q = q[..., :2] / q[..., 2:]
         lines1 = _lines_from_segments(l1)
-        d = np.abs((q * lines1[None, :, None, :2]).sum(-1) + lines1[None, :, None, 2])
+        with np.errstate(divide="ignore", invalid="ignore"):  # endpoints mapped to infinity -> inf below
+            q = q[..., :2] / q[..., 2:]
+            d = np.abs((q * lines1[None, :, None, :2]).sum(-1) + lines1[None, :, None, 2])
         out.append(np.nan_to_num(d.max(-1), nan=np.inf))
     return np.concatenate(out, 1) if out else np.zeros((H.shape[0], 0))
 
