@@ -318,3 +318,20 @@ def test_threshold_sweep_on_the_validation_pools(tmp_path):
     recall = [r["recall"] for r in recs if r["kind"] == "points"]
     assert recall == sorted(recall, reverse=True)  # a higher threshold never adds matches
     assert all(0.0 <= r["ap"] <= 1.0 for r in recs if r["kind"] == "lines")
+
+
+def test_depth_labels_without_the_ignore_ring(tmp_path):
+    from gluestick_loc.evaluation import depth_pairs
+
+    root = depth_pairs.prepare_dataset(tmp_path, "room", 3, num_frames=6, scale=0.5)
+    (a, b, _), = depth_pairs.find_pairs(root, 1, 0.3, 0.95)
+    s = tdata.depth_sample(root, a, b)
+    ext = SIFTWireframe({"max_num_keypoints": 256, "max_n_lines": 64})
+    f0, f1 = ext(s["image0"]), ext(s["image1"])
+    ring, strict = tdata.depth_labels(f0, f1, s), tdata.depth_labels(f0, f1, s, ignore_radius=None)
+    g, h = ring["gt_matches0"], strict["gt_matches0"]
+    assert (g >= 0).sum() > 10 and np.array_equal(g[g >= 0], h[g >= 0])  # the same matches
+    # the ring's IGNORE keypoints become UNMATCHED; IGNORE stays only where depth cannot decide
+    assert (h == IGNORE).sum() < (g == IGNORE).sum()
+    assert ((g == IGNORE) & (h == UNMATCHED)).any() and not ((g == UNMATCHED) & (h != UNMATCHED)).any()
+    assert np.array_equal(ring["gt_line_matches0"], strict["gt_line_matches0"])

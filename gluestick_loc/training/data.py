@@ -268,11 +268,18 @@ def depth_sample(root: Path, name0: str, name1: str) -> dict[str, Any]:
     return out
 
 
-def depth_labels(f0: Mapping, f1: Mapping, sample: Mapping) -> dict[str, np.ndarray]:
-    """GT labels of an RGB-D pair (points: 3 px, occlusion 0.1, IGNORE ring to 5 px; lines: Sec. 3.4)."""
+def depth_labels(f0: Mapping, f1: Mapping, sample: Mapping, ignore_radius: float | None = 5.0
+                 ) -> dict[str, np.ndarray]:
+    """GT labels of an RGB-D pair (lines: Sec. 3.4).
+
+    Points: matched within 3 px (occlusion 0.1); keypoints whose reprojection lands 3 to
+    ``ignore_radius`` px from the nearest one are IGNORE (the paper's ring), beyond it UNMATCHED.
+    ``ignore_radius=None``: no ring, everything beyond 3 px is UNMATCHED (the definition of a
+    correct match of the matching evaluation).
+    """
     d0, d1, K, T = sample["depth0"], sample["depth1"], sample["K"], sample["T"]
     g0, g1 = gtlib.point_gt_depth(f0["keypoints"], f1["keypoints"], d0, d1, K, K, T, radius=3.0,
-                                  t_occlusion=0.1, ignore_radius=5.0)
+                                  t_occlusion=0.1, ignore_radius=ignore_radius)
     lg0, lg1 = gtlib.line_gt_depth(f0["lines"], f1["lines"], d0, d1, K, K, T)
     return {"gt_matches0": g0, "gt_matches1": g1, "gt_line_matches0": lg0, "gt_line_matches1": lg1}
 

@@ -128,9 +128,11 @@ class _HomographyFn:
 
 
 class _DepthFn:
-    def __init__(self, pairs: list, extractor_conf: Mapping[str, Any], max_nodes: int):
+    def __init__(self, pairs: list, extractor_conf: Mapping[str, Any], max_nodes: int,
+                 ignore_radius: float | None = 5.0):
         self.pairs, self.ext, self.max_nodes = [(str(r), a, b, o) for r, a, b, o in pairs], dict(extractor_conf), \
             max_nodes
+        self.ignore_radius = ignore_radius
 
     def __call__(self):
         ext = SIFTWireframe(self.ext)
@@ -140,7 +142,7 @@ class _DepthFn:
             s = tdata.depth_sample(Path(root), a, b)
             f0 = tdata.cap_features(ext(s["image0"]), self.max_nodes)
             f1 = tdata.cap_features(ext(s["image1"]), self.max_nodes)
-            return pack_pair(f0, f1, tdata.depth_labels(f0, f1, s), {"overlap": o})
+            return pack_pair(f0, f1, tdata.depth_labels(f0, f1, s, self.ignore_radius), {"overlap": o})
         return fn
 
 
@@ -180,7 +182,8 @@ def load_pool(name: str, pool: Mapping[str, Any], conf: Mapping[str, Any]) -> li
     settings = {"pool": pool_key, "pairs": [(str(p[0].name), p[1], p[2]) for p in pairs], "extractor": ext_conf,
                 "max_nodes": max_nodes}
     path = cache_dir / f"{name}-{fingerprint(settings)}.h5"
-    return build_cache(path, len(pairs), _DepthFn(pairs, ext_conf, max_nodes), workers, desc=name)
+    ignore = pool.get("point_ignore_radius", 5.0)  # part of pool_key, hence of the cache fingerprint
+    return build_cache(path, len(pairs), _DepthFn(pairs, ext_conf, max_nodes, ignore), workers, desc=name)
 
 
 def to_batch(f0: Mapping, f1: Mapping, labels: Mapping, device: torch.device) -> tuple[dict, dict]:
