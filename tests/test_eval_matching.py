@@ -17,6 +17,7 @@ from gluestick_loc.evaluation.matching import (
     error_auc,
     pr_curve,
     precision_recall,
+    msac,
     ransac_iterations,
 )
 from gluestick_loc.gt import IGNORE, UNMATCHED
@@ -204,3 +205,22 @@ def test_ransac_iterations_bounds():
     assert ransac_iterations(1.0, 4, 0.999, 500) == 0
     # 50 % inliers, pairs: log(0.001) / log(0.75) = 24.01 -> 25
     assert ransac_iterations(0.5, 2, 0.999, 500) == 25
+
+
+def test_msac_finds_the_consensus_model_and_polishes_it():
+    rng = np.random.default_rng(0)
+    y = np.r_[5.0 + rng.normal(0, 0.01, 60), rng.uniform(-100, 100, 40)]  # a constant with 40 % outliers
+
+    def fit(idx):  # 1-sample model: the value itself, (B, 1)
+        return y[idx]
+
+    def residuals(models):
+        return np.abs(y[None] - models)
+
+    model, inl = msac(len(y), 1, fit, residuals, 0.05, lambda m: y[m].mean(keepdims=True), 500, 0.999, 0, 64)
+    assert abs(model[0] - 5.0) < 0.005 and inl[:60].all() and inl.sum() < 63
+    again, _ = msac(len(y), 1, fit, residuals, 0.05, lambda m: y[m].mean(keepdims=True), 500, 0.999, 0, 64)
+    assert np.array_equal(model, again)  # the seed is the only randomness
+    none, mask = msac(len(y), 1, lambda idx: np.full((len(idx), 1), np.nan), residuals, 0.05,
+                      lambda m: y[m].mean(keepdims=True), 100, 0.999, 0, 64)
+    assert none is None and not mask.any()  # non-finite models are never kept

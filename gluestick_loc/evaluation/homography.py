@@ -47,7 +47,7 @@ import numpy as np
 
 from .. import gt as gtlib
 from .matching import (MatchRecord, error_auc, line_lengths, matched_segments, precision_recall,
-                       ransac_iterations)
+                       msac)
 
 AUC_THRESHOLDS = (3.0, 5.0, 10.0)
 VARIANTS = ("points", "lines", "points+lines", "points (OpenCV)")
@@ -251,36 +251,16 @@ def ransac_homography(p0: np.ndarray, p1: np.ndarray, l0: np.ndarray | None = No
     T1inv = np.linalg.inv(T1)
     denorm = lambda Hn: T1inv @ Hn @ T0  # noqa: E731
 
-    rng = np.random.default_rng(seed)
-    best_cost, best_H, best_inl = np.inf, None, np.zeros(n, bool)
-    needed, it = max_iters, 0
-    t2 = threshold**2
-    while it < min(needed, max_iters):
-        b = min(batch, max_iters - it)
-        # 4 distinct features per sample: argsort of random keys picks them without a loop.
-        idx = np.argsort(rng.random((b, n)), axis=1)[:, :4]
-        Hs = np.array([denorm(Hn) for Hn in _solve_batched(rows[idx].reshape(b, 8, 9))])
-        res = _residuals(Hs, p0, p1, l0, l1)
-        cost = (np.minimum(res, threshold) ** 2).sum(1)
-        cost[~np.isfinite(Hs).all((1, 2))] = np.inf
-        k = int(np.argmin(cost))
-        if cost[k] < best_cost:
-            best_cost, best_H, best_inl = cost[k], Hs[k], res[k] < threshold
-            w = best_inl.mean()
-            needed = ransac_iterations(w, 4, confidence, max_iters)
-        it += b
-    if best_H is None or best_inl.sum() < 4:
-        return None, np.zeros(n, bool)
-    H, inl = best_H, best_inl
-    for _ in range(2):  # least squares over the inliers, then new inliers
-        Hn = _solve_batched(rows[inl].reshape(1, -1, 9))[0]
-        cand = denorm(Hn)
-        if not np.all(np.isfinite(cand)):
-            break
-        res = _residuals(cand[None], p0, p1, l0, l1)[0]
-        if (res < threshold).sum() < 4:
-            break
-        H, inl = cand, res < threshold
+    def fit(idx: np.ndarray) -> np.ndarray:  # (B, 4) features -> (B, 3, 3), 8 DLT rows each
+        return np.array([denorm(Hn) for Hn in _solve_batched(rows[idx].reshape(len(idx), 8, 9))])
+
+    def refit(inl: np.ndarray) -> np.ndarray:  # least squares over the inliers
+        return denorm(_solve_batched(rows[inl].reshape(1, -1, 9))[0])
+
+    H, inl = msac(n, 4, fit, lambda Hs: _residuals(Hs, p0, p1, l0, l1), threshold, refit, max_iters, confidence,
+                  seed, batch)
+    if H is None:
+        return None, inl
     if abs(H[2, 2]) > 1e-12:
         H = H / H[2, 2]
     return H, inl

@@ -22,7 +22,7 @@ split (by length, by overlap) is a boolean filter of the same record.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -312,6 +312,54 @@ def ransac_iterations(inlier_ratio: float, sample_size: int, confidence: float, 
     if p_good >= 1.0:
         return 0
     return int(min(max_iters, np.ceil(np.log(1.0 - confidence) / np.log(1.0 - p_good))))
+
+
+def msac(n: int, sample_size: int, fit: Callable[[np.ndarray], np.ndarray],
+         residuals: Callable[[np.ndarray], np.ndarray], threshold: float, refit: Callable[[np.ndarray], np.ndarray],
+         max_iters: int, confidence: float, seed: int, batch: int) -> tuple[np.ndarray | None, np.ndarray]:
+    """Batched MSAC with adaptive stopping and a least-squares polish: the loop the geometric
+    evaluations share (homography, pure rotation); the models are theirs.
+
+    Args:
+        n: number of correspondences; sample_size: minimal sample.
+        fit: (B, sample_size) indices -> (B, ...) models (non-finite ones are discarded).
+        residuals: (B, ...) models -> (B, n) residuals (inf for unusable ones).
+        threshold: inlier threshold on the residuals; MSAC cost = sum of min(r, threshold)^2.
+        refit: (n,) inlier mask -> one model fitted to those inliers (two rounds, each kept only
+            when it still has ``sample_size`` inliers).
+        max_iters, confidence: sample budget and stopping confidence (:func:`ransac_iterations`);
+        seed: the only source of randomness; batch: models hypothesised per step.
+    Returns:
+        the model (None when no sample gave ``sample_size`` inliers) and the inlier mask (n,).
+    """
+    rng = np.random.default_rng(seed)
+    best_cost, best, best_inl = np.inf, None, np.zeros(n, bool)
+    needed, it = max_iters, 0
+    while it < min(needed, max_iters):
+        b = min(batch, max_iters - it)
+        # distinct correspondences per sample: argsort of random keys picks them without a loop
+        idx = np.argsort(rng.random((b, n)), axis=1)[:, :sample_size]
+        models = fit(idx)
+        res = residuals(models)
+        cost = (np.minimum(res, threshold) ** 2).sum(1)
+        cost[~np.isfinite(models.reshape(b, -1)).all(1)] = np.inf
+        k = int(np.argmin(cost))
+        if cost[k] < best_cost:
+            best_cost, best, best_inl = cost[k], models[k], res[k] < threshold
+            needed = ransac_iterations(best_inl.mean(), sample_size, confidence, max_iters)
+        it += b
+    if best is None or best_inl.sum() < sample_size:
+        return None, np.zeros(n, bool)
+    model, inl = best, best_inl
+    for _ in range(2):
+        cand = refit(inl)
+        if not np.all(np.isfinite(cand)):
+            break
+        r = residuals(cand[None])[0]
+        if (r < threshold).sum() < sample_size:
+            break
+        model, inl = cand, r < threshold
+    return model, inl
 
 
 def matched_segments(res, key: str = "orig_lines") -> tuple[np.ndarray, np.ndarray]:

@@ -39,7 +39,7 @@ from .. import gt as gtlib
 from ..utils import geometry
 from ..lifting import hloc_intrinsics
 from .matching import (MatchRecord, error_auc, line_lengths, matched_segments, precision_recall,
-                       ransac_iterations)
+                       msac)
 
 AUC_THRESHOLDS = (0.25, 0.5, 1.0, 2.0, 5.0, 10.0)
 VARIANTS = ("points", "lines", "points+lines")
@@ -169,31 +169,9 @@ def ransac_rotation(f0: np.ndarray, f1: np.ndarray, e0: np.ndarray, e1: np.ndarr
     n = len(a)
     if n < 2:
         return None, np.zeros(n, bool)
-    rng = np.random.default_rng(seed)
-    best_cost, best_R, best_inl = np.inf, None, np.zeros(n, bool)
-    needed, it = max_iters, 0
-    while it < min(needed, max_iters):
-        bsz = min(batch, max_iters - it)
-        idx = np.argsort(rng.random((bsz, n)), axis=1)[:, :2]
-        Rs = kabsch(a[idx], b[idx])
-        res = rotation_residuals(Rs, f0, f1, n0, e1)
-        cost = (np.minimum(res, threshold) ** 2).sum(1)
-        k = int(np.argmin(cost))
-        if cost[k] < best_cost:
-            best_cost, best_R, best_inl = cost[k], Rs[k], res[k] < threshold
-            w = best_inl.mean()
-            needed = ransac_iterations(w, 2, confidence, max_iters)
-        it += bsz
-    if best_R is None or best_inl.sum() < 2:
-        return None, np.zeros(n, bool)
-    R, inl = best_R, best_inl
-    for _ in range(2):
-        cand = kabsch(a[inl][None], b[inl][None], weights[inl][None])[0]
-        res = rotation_residuals(cand[None], f0, f1, n0, e1)[0]
-        if (res < threshold).sum() < 2:
-            break
-        R, inl = cand, res < threshold
-    return R, inl
+    return msac(n, 2, lambda idx: kabsch(a[idx], b[idx]), lambda Rs: rotation_residuals(Rs, f0, f1, n0, e1),
+                threshold, lambda inl: kabsch(a[inl][None], b[inl][None], weights[inl][None])[0], max_iters,
+                confidence, seed, batch)
 
 
 def rotation_error_deg(R_est: np.ndarray | None, R_gt: np.ndarray) -> float:
