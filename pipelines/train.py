@@ -38,14 +38,13 @@ def main(argv: list[str] | None = None) -> int:
     conf = to_dict(load_config(args.config, args.overrides))
     trainer = Trainer(conf, progress=not args.no_progress)
     if args.prepare_only:
-        trainer.setup()
+        trainer.setup(initialise=False)
         print(json.dumps({name: len(p) for name, p in {**trainer.pools, **trainer.val_pools}.items()}))
         return 0
     if args.sweep:
         from gluestick_loc.models.gluestick import load_checkpoint
 
-        trainer.init_kind = "random"  # the weights come from model.pt
-        trainer.setup()
+        trainer.setup(initialise=False)  # the weights come from model.pt
         trainer.model.load_state_dict(load_checkpoint(trainer.out / "model.pt"))
         points, lines = ([float(x) for x in a.split(",")] for a in args.sweep)
         for rec in trainer.sweep_thresholds(points, lines):

@@ -317,6 +317,7 @@ def test_threshold_sweep_on_the_validation_pools(tmp_path):
                                                           ("lines", 0.0), ("lines", 0.5)]
     recall = [r["recall"] for r in recs if r["kind"] == "points"]
     assert recall == sorted(recall, reverse=True)  # a higher threshold never adds matches
+    assert recall[0] > recall[-1]  # and the thresholds are applied
     assert all(0.0 <= r["ap"] <= 1.0 for r in recs if r["kind"] == "lines")
 
 

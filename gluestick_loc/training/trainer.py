@@ -123,7 +123,8 @@ class _HomographyFn:
             s = tdata.homography_sample(i, num, self.pool, photos, self.seed)
             f0 = tdata.cap_features(ext(s["image0"]), self.max_nodes)
             f1 = tdata.cap_features(ext(s["image1"]), self.max_nodes)
-            return pack_pair(f0, f1, tdata.homography_labels(f0, f1, s["H"]), {"difficulty": s["difficulty"]})
+            labels = tdata.homography_labels(f0, f1, s["H"], ignore_radius=self.pool.get("point_ignore_radius", 5.0))
+            return pack_pair(f0, f1, labels, {"difficulty": s["difficulty"]})
         return fn
 
 
@@ -393,18 +394,22 @@ class Trainer:
         return f0, f1, labels
 
     # -------------------------------------------------------------------------------------------
+    def _predict(self, entries: list[dict]):
+        """(features0, features1, labels, label tensors, prediction) of every pair with nodes in both images."""
+        for e in entries:
+            f0, f1, lab = unpack_pair(e)
+            if len(f0["keypoints"]) == 0 or len(f1["keypoints"]) == 0:
+                continue
+            data, gt = to_batch(f0, f1, lab, self.device)
+            yield f0, f1, lab, gt, self.model(data)
+
     @torch.no_grad()
     def validate(self) -> dict[str, dict[str, float]]:
         self.model.eval()
         out = {}
         for name, entries in self.val_pools.items():
             scores = PairScores()
-            for e in entries:
-                f0, f1, lab = unpack_pair(e)
-                if len(f0["keypoints"]) == 0 or len(f1["keypoints"]) == 0:
-                    continue
-                data, gt = to_batch(f0, f1, lab, self.device)
-                pred = self.model(data)
+            for f0, f1, lab, gt, pred in self._predict(entries):
                 scores.losses.append(float(gluestick_loss(pred, gt, self.train_conf["loss_balancing"])["total"]))
                 scores.add(pred["matches0"][0].cpu().numpy(), lab["gt_matches0"], lab["gt_matches1"],
                            pred["line_matches0"][0].cpu().numpy(), pred["line_match_scores0"][0].cpu().numpy(),
@@ -430,12 +435,7 @@ class Trainer:
         for name, entries in self.val_pools.items():
             by_p = {t: PairScores() for t in points}
             by_l = {t: PairScores() for t in lines}
-            for e in entries:
-                f0, f1, lab = unpack_pair(e)
-                if len(f0["keypoints"]) == 0 or len(f1["keypoints"]) == 0:
-                    continue
-                data, _ = to_batch(f0, f1, lab, self.device)
-                pred = self.model(data)
+            for f0, f1, lab, _, pred in self._predict(entries):
                 g = (lab["gt_matches0"], lab["gt_matches1"])
                 lg = (lab["gt_line_matches0"], lab["gt_line_matches1"])
                 n_lines0, n_lines1 = len(f0["lines"]), len(f1["lines"])
@@ -477,7 +477,9 @@ class Trainer:
         return out
 
     # -------------------------------------------------------------------------------------------
-    def setup(self) -> None:
+    def setup(self, initialise: bool = True) -> None:
+        """Model, optimizer and pools (built or read from the cache). ``initialise=False`` skips
+        ``init: nn`` (for callers that load weights themselves or only need the caches)."""
         torch.manual_seed(self.seed)
         self.model = GlueStick(self.model_conf).to(self.device)
         init = self.conf.get("init_from")
@@ -495,7 +497,7 @@ class Trainer:
         vconf = self.conf.get("val") or {}
         self.val_pools = {name: load_pool(name, pool, self.conf) for name, pool in vconf.get("pools", {}).items()}
         self.init_values = None
-        if self.init_kind == "nn" and self.resume_state is None:
+        if initialise and self.init_kind == "nn" and self.resume_state is None:
             self.init_values = nn_init(self.model, self.calibration_pairs())
             self.model.train()
 
