@@ -32,6 +32,7 @@ import torch
 
 from .models.gluestick import GlueStick
 from .models.wireframe import SuperPointWireframe
+from .cli import cli_errors
 
 IMAGE_WH = (640, 480)
 MATCHER_SIZES = ((512, 128), (1000, 250), (2000, 500))
@@ -175,6 +176,7 @@ def time_frontend(repeats: int = 5, image: np.ndarray | None = None, num_threads
     }
 
 
+@cli_errors
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--repeats", type=int, default=5)

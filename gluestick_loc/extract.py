@@ -22,6 +22,7 @@ from .features import to_storage
 from .models import build_extractor
 from .utils.h5 import H5Store
 from .utils.io import read_image
+from .cli import cli_errors
 
 logger = logging.getLogger(__name__)
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".ppm", ".bmp", ".tif", ".tiff", ".webp")
@@ -79,6 +80,7 @@ def parse_args(argv=None):
     return p.parse_intermixed_args(argv)
 
 
+@cli_errors
 def cli(argv=None) -> None:
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s] %(message)s")
     args = parse_args(argv)

@@ -25,6 +25,7 @@ from .api import match_rotations
 from .models import build_extractor, build_matcher
 from .utils.h5 import H5Store, find_pair, list_entries, names_to_pair, open_h5, read_group
 from .utils.io import read_image
+from .cli import cli_errors
 
 logger = logging.getLogger(__name__)
 MATCH_KEYS = ("matches0", "matching_scores0", "line_matches0", "line_matching_scores0")
@@ -124,6 +125,7 @@ def parse_args(argv=None):
     return p.parse_intermixed_args(argv)
 
 
+@cli_errors
 def cli(argv=None) -> None:
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s] %(message)s")
     args = parse_args(argv)

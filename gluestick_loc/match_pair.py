@@ -19,6 +19,7 @@ from .api import Matcher
 from .config import DEFAULT_CONFIG
 from .utils.io import read_image
 from .viz import draw_matches
+from .cli import cli_errors
 
 logger = logging.getLogger(__name__)
 
@@ -50,6 +51,7 @@ def main(image0: str | Path, image1: str | Path, out_dir: str | Path, config=DEF
     return summary
 
 
+@cli_errors
 def cli(argv=None) -> None:
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s] %(message)s")
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -30,6 +30,7 @@ from tqdm import tqdm
 from .datasets.pairs import write_pairs
 from .utils.h5 import H5Store, open_h5
 from .utils.io import read_image
+from .cli import cli_errors
 
 logger = logging.getLogger(__name__)
 
@@ -135,6 +136,7 @@ def main(image_dir: str | Path, query_names: Sequence[str], db_names: Sequence[s
     return export_path
 
 
+@cli_errors
 def cli(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--images", type=Path, required=True)

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .utils.fs import replace_durably
+from .cli import cli_errors
 
 ENV_VAR = "GLUESTICK_LOC_WEIGHTS"
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
@@ -346,6 +347,7 @@ def _where() -> str:
     return "\n".join(lines)
 
 
+@cli_errors
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m gluestick_loc.weights", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)

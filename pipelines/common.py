@@ -33,6 +33,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from gluestick_loc import extract, match, retrieval
+from gluestick_loc.cli import cli_errors  # noqa: F401  (the entry points' error handler)
 from gluestick_loc.config import DEFAULT_CONFIG, load_config, to_dict
 from gluestick_loc.datasets.pairs import pairs_by_query, parse_pairs, write_pairs
 from gluestick_loc.evaluation.localization import evaluate, format_metrics, write_metrics
@@ -92,23 +93,6 @@ def split_overrides(args):
             setattr(args, opt, [x for x in items if "=" not in x] or None)
             args.overrides = [x for x in items if "=" in x] + list(args.overrides)
     return args
-
-
-def cli_errors(fn):
-    """Run an entry point's main; bad input (missing files, malformed files or options) ends the
-    run with its message and exit status 1 instead of a traceback."""
-    import functools
-    import sys
-
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        try:
-            return fn(*args, **kwargs)
-        except (FileNotFoundError, ValueError, KeyError, OSError) as err:
-            logger.error("%s: %s", type(err).__name__, err)
-            sys.exit(1)
-
-    return wrapper
 
 
 def setup_logging(level: int = logging.INFO) -> None:

@@ -41,6 +41,7 @@ from omegaconf import OmegaConf
 from gluestick_loc.config import DEFAULT_CONFIG, load_config
 from gluestick_loc.evaluation import depth_pairs, homography, rotation
 from gluestick_loc.evaluation.matching import LENGTH_BINS, OVERLAP_BINS, draw_pr_curves, strip_curves
+from gluestick_loc.cli import cli_errors
 
 ROOT = Path(__file__).resolve().parent.parent
 EVALS = ("depth", "homography", "rotation")
@@ -322,6 +323,7 @@ def run(configs: list[str], evals: list[str], out: str | Path, quick: bool = Fal
     return {"results": results, "skipped": skipped, "meta": meta, "markdown": md}
 
 
+@cli_errors
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--configs", nargs="+", default=[DEFAULT_CONFIG, "weightfree", "gluestick"],

@@ -19,8 +19,10 @@ import json
 import sys
 
 from gluestick_loc.config import load_config, to_dict
+from gluestick_loc.cli import cli_errors
 
 
+@cli_errors
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", required=True, help="training YAML (e.g. configs/train/homography.yaml)")

@@ -52,6 +52,7 @@ import scipy.io
 
 from . import inloc, render
 from .render import Material, Scene, look_at
+from ..cli import cli_errors
 
 SCENES = ("room", "stairs")
 LAYOUTS = ("7scenes", "inloc")
@@ -502,6 +503,7 @@ def generate(layout: str, scene: str, out_dir: str | Path, seed: int = 0, num_db
     return generate_inloc(spec, out_dir, seed, num_db, num_query, scale)
 
 
+@cli_errors
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--layout", choices=LAYOUTS, required=True)

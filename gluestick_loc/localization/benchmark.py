@@ -22,6 +22,7 @@ import poselib
 from ..utils.geometry import rotation_error_deg
 
 from .hybrid_ransac import estimate_pose
+from ..cli import cli_errors
 
 CAMERA = {"model": "PINHOLE", "width": 640, "height": 480, "params": [500.0, 500.0, 320.5, 240.5]}
 
@@ -193,6 +194,7 @@ def to_markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+@cli_errors
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=10)

@@ -17,6 +17,7 @@ from typing import Sequence
 
 import cv2
 import numpy as np
+from ..cli import cli_errors
 
 COLOURS = [(200, 80, 20), (30, 140, 30), (20, 20, 200), (160, 40, 160)]  # BGR
 
@@ -145,6 +146,7 @@ def draw_curves(records: list[dict], path: str | Path | None = None, run_ends: S
     return canvas
 
 
+@cli_errors
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", type=Path)

@@ -1,0 +1,117 @@
+"""What every command line of the project does with an error: one line, an exit status, no traceback.
+
+    @cli_errors
+    def main(argv=None) -> None:
+        ...
+
+Exit status 2: bad input, i.e. a file, a config key or an option the user gave (missing, unreadable,
+malformed, of the wrong type, a disk that filled up while writing a named file); the line names the
+culprit. Exit status 1: an internal error (a bug); the line says so. ``--debug`` anywhere on the
+command line (or ``GLUESTICK_LOC_DEBUG=1``) prints the full traceback instead. Ctrl-C exits with 130.
+
+Errors count as bad input by type: ``OSError`` (``FileNotFoundError``, ``PermissionError``, h5py's
+errors, ``ENOSPC``), ``ValueError`` (``UnicodeDecodeError``, ``ImageReadError``, OmegaConf's
+``ValidationError``), ``KeyError`` (OmegaConf's ``ConfigKeyError``), ``EOFError``, unpickling errors
+and :class:`BadInput`. Library code raises one of these, with the file or key in the message.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import pickle
+import sys
+import traceback
+from typing import Callable, Sequence
+
+EXIT_INTERNAL = 1
+EXIT_BAD_INPUT = 2
+DEBUG_FLAG = "--debug"
+DEBUG_ENV = "GLUESTICK_LOC_DEBUG"
+
+
+class BadInput(ValueError):
+    """Something the user gave cannot be used; the message names it and says what to do."""
+
+
+def _bad_input_types() -> tuple[type[BaseException], ...]:
+    types: list[type[BaseException]] = [OSError, ValueError, KeyError, EOFError, pickle.UnpicklingError]
+    try:
+        from omegaconf.errors import OmegaConfBaseException
+
+        types.append(OmegaConfBaseException)
+    except ImportError:  # pragma: no cover - omegaconf is a dependency
+        pass
+    return tuple(types)
+
+
+def describe(err: BaseException) -> str:
+    """One line for ``err``: its type where it helps, its message, the file an OSError names."""
+    if isinstance(err, KeyError) and len(err.args) == 1 and isinstance(err.args[0], str):
+        msg = err.args[0]  # str(KeyError) wraps the message in quotes
+    else:
+        msg = str(err)
+    if isinstance(err, OSError) and err.filename is not None and str(err.filename) not in msg:
+        msg = f"{msg}: {err.filename}"
+    if isinstance(err, UnicodeDecodeError):
+        msg = f"not UTF-8 text ({err.reason} at byte {err.start})"
+    msg = " ".join(msg.split()) or "(no message)"
+    name = type(err).__name__
+    if name in ("ValueError", "BadInput", "ImageReadError") or msg.startswith(name):
+        return msg
+    return f"{name}: {msg}"
+
+
+def debug_requested(argv: Sequence[str] | None = None) -> bool:
+    args = sys.argv[1:] if argv is None else argv
+    return DEBUG_FLAG in args or os.environ.get(DEBUG_ENV, "") not in ("", "0")
+
+
+def add_debug_flag(parser) -> None:
+    """List ``--debug`` in an argparse parser's help (the flag itself is taken out by ``cli_errors``)."""
+    parser.add_argument(DEBUG_FLAG, action="store_true", help="show the full traceback of an error")
+
+
+def report(err: BaseException, prog: str, debug: bool = False) -> int:
+    """Print ``err`` as the run's last line on stderr; return the exit status it calls for."""
+    if debug:
+        traceback.print_exception(type(err), err, err.__traceback__, file=sys.stderr)
+    if isinstance(err, KeyboardInterrupt):
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+    if isinstance(err, _bad_input_types()):
+        print(f"{prog}: error: {describe(err)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    hint = "" if debug else f" (run again with {DEBUG_FLAG} for the traceback)"
+    print(f"{prog}: internal error: {describe(err)}{hint}", file=sys.stderr)
+    return EXIT_INTERNAL
+
+
+def _prog(fn: Callable) -> str:
+    module = fn.__module__
+    if module == "__main__":  # python -m package.module: the module's real name is in its spec
+        spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+        module = spec.name if spec is not None else os.path.basename(sys.argv[0])
+    return f"python -m {module}"
+
+
+def cli_errors(fn: Callable) -> Callable:
+    """Wrap an entry point ``fn(argv=None)``: ``--debug`` is removed from argv (and shows tracebacks);
+    an exception ends the run with one line and exit status 2 (bad input) or 1 (internal error)."""
+
+    @functools.wraps(fn)
+    def wrapper(argv: Sequence[str] | None = None, *args, **kwargs):
+        argv = list(sys.argv[1:] if argv is None else argv)
+        debug = debug_requested(argv)
+        argv = [a for a in argv if a != DEBUG_FLAG]
+        prog = _prog(fn)
+        try:
+            return fn(argv, *args, **kwargs)
+        except SystemExit:
+            raise
+        except BaseException as err:  # noqa: BLE001 - every error ends as one line and a status
+            code = report(err, prog, debug)
+            sys.stdout.flush()
+            raise SystemExit(code) from None
+
+    return wrapper
