@@ -2,10 +2,12 @@
 
     python -m gluestick_loc.extract --images DIR --export features.h5 \
         [--config sift_gluestick] [--list names.txt | --glob '**/*.jpg'] [key=value ...]
+        [--executor dask --workers 4 | --scheduler ADDRESS] [--shard I/N]
 
 One group per image, named by its path relative to the image root; see
 ``gluestick_loc.features`` for the datasets. Resumable (images already in the file are
-skipped) and crash-safe (see ``gluestick_loc.utils.h5``).
+skipped) and crash-safe (see ``gluestick_loc.utils.h5``). The units (images) run in this
+process, on Dask or as one shard of a job array (``gluestick_loc.executors``).
 """
 
 from __future__ import annotations
@@ -13,11 +15,11 @@ from __future__ import annotations
 import argparse
 import logging
 from pathlib import Path
-from typing import Sequence
+from dataclasses import dataclass
+from typing import Any, Sequence
 
-from tqdm import tqdm
-
-from .config import DEFAULT_CONFIG, load_config
+from . import executors
+from .config import DEFAULT_CONFIG, load_config, to_dict
 from .features import to_storage
 from .models import build_extractor
 from .utils.h5 import H5Store
@@ -46,24 +48,42 @@ def list_images(root: Path, names: Sequence[str] | None = None, glob: str | None
     return found
 
 
+@dataclass
+class ExtractWork:
+    """Features of images below ``image_dir``, by name (what a worker gets: settings and paths)."""
+
+    extractor_conf: dict
+    image_dir: str
+    extractor: Any = None  # a ready extractor, local executor only
+
+    def __call__(self, names: Sequence[str]):
+        extractor = self.extractor or executors.cached("extractor", self.extractor_conf, build_extractor)
+        for name in names:
+            yield name, to_storage(extractor(read_image(Path(self.image_dir) / name)))
+
+
 def main(conf, image_dir: str | Path, export_path: str | Path, image_list: Sequence[str] | None = None,
-         glob: str | None = None, overwrite: bool = False, extractor=None) -> Path:
+         glob: str | None = None, overwrite: bool = False, extractor=None,
+         executor: executors.ExecutorConfig | dict | None = None) -> Path:
     """Extract features of the images below ``image_dir`` into ``export_path``.
 
-    ``conf`` is the full configuration (its ``extractor`` section is used). Returns the path.
+    ``conf`` is the full configuration (its ``extractor`` section is used; its ``executor``
+    section, or ``executor``, says where the images are processed). Returns the path.
     """
     conf = load_config(conf)
+    ex = executors.from_conf(conf, executor)
+    if extractor is not None and ex.kind != "local":
+        raise ValueError("A ready extractor object runs only with the local executor; pass settings instead")
     names = list_images(Path(image_dir), image_list, glob)
     export_path = Path(export_path)
-    with H5Store(export_path, overwrite=overwrite) as store:
-        todo = [n for n in names if n not in store]
+    executors.connect(ex)
+    with H5Store(export_path, overwrite=overwrite, shard=ex.shard) as store:
+        todo = executors.plan(names, store, ex)
         if not todo:
-            logger.info("All %d images already in %s.", len(names), export_path)
+            logger.info("All %d images%s already in %s.", len(names), " of this shard" if ex.shard else "", export_path)
             return export_path
-        extractor = extractor or build_extractor(conf.extractor)
-        for name in tqdm(todo, desc="extract", unit="img"):
-            image = read_image(Path(image_dir) / name)
-            store.write(name, to_storage(extractor(image)))
+        work = ExtractWork(to_dict(conf.extractor), str(image_dir), extractor)
+        executors.run(work, todo, store, ex, desc="extract", unit="img")
     logger.info("Wrote features of %d images to %s.", len(todo), export_path)
     return export_path
 
@@ -77,6 +97,7 @@ def parse_args(argv=None):
     p.add_argument("--glob", help="glob below the root, e.g. '**/*.jpg'")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
+    executors.add_cli_options(p)
     return p.parse_intermixed_args(argv)
 
 
@@ -87,7 +108,9 @@ def cli(argv=None) -> None:
     names = None
     if args.list:
         names = [ln.strip() for ln in args.list.read_text().splitlines() if ln.strip()]
-    main(load_config(args.config, args.overrides), args.images, args.export, names, args.glob, args.overwrite)
+    conf = load_config(args.config, args.overrides)
+    main(conf, args.images, args.export, names, args.glob, args.overwrite,
+         executor=executors.from_conf(conf, None, **executors.cli_overrides(args)))
 
 
 if __name__ == "__main__":

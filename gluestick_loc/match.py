@@ -2,23 +2,27 @@
 
     python -m gluestick_loc.match --pairs pairs.txt --features features.h5 \
         --export matches.h5 [--config sift_gluestick] [key=value ...]
+        [--executor dask --workers 4 | --scheduler ADDRESS] [--shard I/N]
 
 One group per pair, named ``names_to_pair(query, db)``, with ``matches0`` (index into the
 db image's keypoints or -1), ``matching_scores0``, ``line_matches0`` (index into the db
 image's lines or -1) and ``line_matching_scores0``. Pairs are deduplicated over order;
-pairs already in the file are skipped; writing is crash-safe.
+pairs already in the file are skipped; writing is crash-safe. The units (pairs) run in this
+process, on Dask or as one shard of a job array (``gluestick_loc.executors``).
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Sequence
 
 import numpy as np
-from tqdm import tqdm
 
-from .config import DEFAULT_CONFIG, load_config
+from . import executors
+from .config import DEFAULT_CONFIG, load_config, to_dict
 from .datasets.pairs import parse_pairs, unique_pairs
 from .features import from_storage
 from .api import match_rotations
@@ -38,17 +42,65 @@ def to_stored(pred: dict) -> dict[str, np.ndarray]:
     return {k: np.asarray(pred[k], dtype=np.int64 if "matches" in k else np.float32) for k in STORED_KEYS}
 
 
+def pair_key(pair: tuple[str, str]) -> str:
+    return names_to_pair(*pair)
+
+
+@dataclass
+class MatchWork:
+    """Matches of pairs of images, read from ``features_path`` (what a worker gets: settings and paths).
+
+    ``conf`` holds ``matcher``, ``extractor`` and ``rotations``; ``image_dir`` is needed with
+    ``rotations: 4``.
+    """
+
+    conf: dict
+    features_path: str
+    image_dir: str | None = None
+    matcher: Any = None  # a ready matcher, local executor only
+
+    def __call__(self, pairs: Sequence[tuple[str, str]]):
+        rotations = int(self.conf.get("rotations", 1) or 1)
+        matcher = self.matcher or executors.cached("matcher", self.conf["matcher"], build_matcher)
+        extractor = executors.cached("extractor", self.conf["extractor"], build_extractor) if rotations > 1 else None
+        cache: dict[str, dict] = {}
+        with open_h5(self.features_path) as fh:
+            for a, b in pairs:
+                # Queries come in runs (hloc pairs files are sorted by query): keep the last few.
+                for name in (a, b):
+                    if name not in cache:
+                        if len(cache) > 64:
+                            cache.pop(next(iter(cache)))
+                        cache[name] = from_storage(read_group(fh, name, self.features_path),
+                                                   f"{self.features_path}:{name}")
+                if rotations == 1:
+                    yield names_to_pair(a, b), to_stored(matcher(cache[a], cache[b]))
+                    continue
+                gray1 = read_image(Path(self.image_dir) / b)
+                k, feats1, pred = match_rotations(extractor, matcher, cache[a], gray1, rotations,
+                                                  upright1=cache[b])
+                entry = to_stored(pred)
+                if k:
+                    entry.update(rotation1=np.int64(k), keypoints1=feats1["keypoints"], lines1=feats1["lines"])
+                yield names_to_pair(a, b), entry
+
+
 def main(conf, pairs_path: str | Path, features_path: str | Path, export_path: str | Path,
-         overwrite: bool = False, matcher=None, image_dir: str | Path | None = None) -> Path:
+         overwrite: bool = False, matcher=None, image_dir: str | Path | None = None,
+         executor: executors.ExecutorConfig | dict | None = None) -> Path:
     """Match every pair of ``pairs_path`` with the features of ``features_path``.
 
     With ``conf.rotations: 4`` (rotation-robust matching; needs ``image_dir``), the second
     image of each pair is also extracted rotated by 90/180/270 degrees and the rotation with
     the most matches is kept. For such a pair the group also stores ``rotation1`` (quarter
     turns) and the node set the indices refer to: ``keypoints1`` and ``lines1`` in the
-    coordinates of the unrotated image (``read_matches`` returns them).
+    coordinates of the unrotated image (``read_matches`` returns them). ``conf.executor`` or
+    ``executor`` says where the pairs are matched (``gluestick_loc.executors``).
     """
     conf = load_config(conf)
+    ex = executors.from_conf(conf, executor)
+    if matcher is not None and ex.kind != "local":
+        raise ValueError("A ready matcher object runs only with the local executor; pass settings instead")
     rotations = int(conf.get("rotations", 1))
     if rotations not in (1, 4):
         raise ValueError(f"rotations must be 1 or 4, got {rotations}")
@@ -58,36 +110,21 @@ def main(conf, pairs_path: str | Path, features_path: str | Path, export_path: s
     export_path = Path(export_path)
     with open_h5(features_path) as fh:
         available = set(list_entries(fh))
-        unknown = sorted({n for p in pairs for n in p} - available)
-        if unknown:
-            raise KeyError(f"{len(unknown)} images of pairs file {pairs_path} are not in features file "
-                           f"{features_path}, e.g. {unknown[:3]}. Run gluestick_loc.extract on them first.")
-        with H5Store(export_path, overwrite=overwrite) as store:
-            todo = [(a, b) for a, b in pairs
-                    if names_to_pair(a, b) not in store and names_to_pair(b, a) not in store]
-            if not todo:
-                logger.info("All %d pairs already in %s.", len(pairs), export_path)
-                return export_path
-            matcher = matcher or build_matcher(conf.matcher)
-            extractor = build_extractor(conf.extractor) if rotations > 1 else None
-            cache: dict[str, dict] = {}
-            for a, b in tqdm(todo, desc="match", unit="pair"):
-                # Queries come in runs (hloc pairs files are sorted by query): keep the last few.
-                for name in (a, b):
-                    if name not in cache:
-                        if len(cache) > 64:
-                            cache.pop(next(iter(cache)))
-                        cache[name] = from_storage(read_group(fh, name, features_path), f"{features_path}:{name}")
-                if rotations == 1:
-                    store.write(names_to_pair(a, b), to_stored(matcher(cache[a], cache[b])))
-                    continue
-                gray1 = read_image(Path(image_dir) / b)
-                k, feats1, pred = match_rotations(extractor, matcher, cache[a], gray1, rotations,
-                                                  upright1=cache[b])
-                entry = to_stored(pred)
-                if k:
-                    entry.update(rotation1=np.int64(k), keypoints1=feats1["keypoints"], lines1=feats1["lines"])
-                store.write(names_to_pair(a, b), entry)
+    unknown = sorted({n for p in pairs for n in p} - available)
+    if unknown:
+        raise KeyError(f"{len(unknown)} images of pairs file {pairs_path} are not in features file "
+                       f"{features_path}, e.g. {unknown[:3]}. Run gluestick_loc.extract on them first.")
+    executors.connect(ex)
+    with H5Store(export_path, overwrite=overwrite, shard=ex.shard) as store:
+        todo = executors.plan(pairs, store, ex, key=pair_key,
+                              done=lambda p: names_to_pair(*p) in store or names_to_pair(p[1], p[0]) in store)
+        if not todo:
+            logger.info("All %d pairs%s already in %s.", len(pairs), " of this shard" if ex.shard else "", export_path)
+            return export_path
+        work = MatchWork({"matcher": to_dict(conf.matcher), "extractor": to_dict(conf.extractor),
+                          "rotations": rotations}, str(features_path),
+                         None if image_dir is None else str(image_dir), matcher)
+        executors.run(work, todo, store, ex, desc="match", unit="pair")
     logger.info("Wrote matches of %d pairs to %s.", len(todo), export_path)
     return export_path
 
@@ -122,6 +159,7 @@ def parse_args(argv=None):
     p.add_argument("--images", type=Path, help="image root, needed with rotations=4")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("overrides", nargs="*")
+    executors.add_cli_options(p)
     return p.parse_intermixed_args(argv)
 
 
@@ -129,8 +167,9 @@ def parse_args(argv=None):
 def cli(argv=None) -> None:
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s] %(message)s")
     args = parse_args(argv)
-    main(load_config(args.config, args.overrides), args.pairs, args.features, args.export, args.overwrite,
-         image_dir=args.images)
+    conf = load_config(args.config, args.overrides)
+    main(conf, args.pairs, args.features, args.export, args.overwrite, image_dir=args.images,
+         executor=executors.from_conf(conf, None, **executors.cli_overrides(args)))
 
 
 if __name__ == "__main__":

@@ -25,7 +25,9 @@ def test_store_resumes_from_parts_after_a_crash(tmp_path):
     store = H5Store(path, flush_every=1)
     store.write("a", entry(0))
     store.write("b", entry(1))
-    # simulate a kill: no close(); plus a half-written part that must be ignored
+    # simulate a kill: no close() (dropping the store frees its lock, as the kernel does for a killed
+    # process); plus a half-written part that must be ignored
+    del store
     (tmp_path / "f.h5.parts" / "part-000009.h5.tmp").write_bytes(b"garbage")
     assert not path.exists()
     again = H5Store(path)

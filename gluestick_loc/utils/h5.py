@@ -1,22 +1,48 @@
-"""Crash-safe, resumable HDF5 stores in hloc's layout.
+"""Crash-safe, resumable HDF5 stores in hloc's layout, cheap to extend, one writer at a time.
 
-An HDF5 file that is being written when a process is killed can be left unreadable.
-So a stage never writes into its output file in place:
+An HDF5 file that is being written when a process is killed can be left unreadable. So a stage
+writes its results in two steps:
 
 * finished entries are buffered and flushed every few entries into a small *part* file
-  ``<out>.parts/part-XXXXXX.h5``, written under a temporary name and renamed when
-  complete (a rename is atomic), so a part file that exists is whole;
-* ``close()`` merges the existing output and all parts into ``<out>.tmp`` and renames it
-  over ``<out>``, then removes the parts.
+  ``<out>.parts/part-<time>-<pid>-<random>.h5``, written under a temporary name and renamed when
+  complete (a rename is atomic), so a part file that exists is whole. Names never collide, so
+  many processes (Dask workers, the shards of a job array) write parts of one output at once;
+* ``close()`` merges the parts into the output in one crash-safe step and removes them.
 
-A rerun after a crash sees the untouched output plus the complete parts, skips what they
-hold and recomputes only the rest. Leftover ``*.tmp`` files are never trusted.
+The merge costs what it adds, not what the output already holds:
+
+* the first merge builds ``<out>.tmp`` from the parts and renames it over ``<out>``;
+* later merges append to ``<out>`` in place, through a rollback journal
+  (:mod:`gluestick_loc.utils.journal`): new datasets go past the end of the file, and the few
+  metadata pages HDF5 rewrites (superblock, group B-tree nodes and heaps) keep their original
+  content in ``<out>.journal`` until the update is durable. A kill at any moment leaves the old
+  file and a hot journal (rolled back by the next open, :func:`open_h5` or ``H5Store``) or the
+  whole new file.
+
+Why not a master file of external links to the parts? h5py follows external links when a
+group is opened by name, but not when a file is walked (``visititems``), which is how hloc and
+this project list the names in a features file, and the result would not be one file that can
+be moved or copied on its own. The journal keeps the output one ordinary HDF5 file that any
+reader opens unchanged, and adding 10 images to 1 000 touches about 10 images' worth of bytes.
+
+A rerun after a crash sees the output plus the complete parts, skips what they hold and
+recomputes only the rest. Leftover ``*.tmp`` files are never trusted.
+
+Writers are exclusive: a store holds ``<out>.lock`` (:class:`~gluestick_loc.utils.lock.FileLock`)
+from creation to close, and a second run writing the same output is refused with a message
+naming the lock file. A shard of a job array (``shard=(i, n)``) instead holds
+``<out>.parts/shard-i-of-n.lock``, writes parts only, and never merges; shards of one output must
+agree on ``n`` (recorded in ``<out>.parts/shards.json``). The merging run refuses to start while
+any shard still runs.
 """
 
 from __future__ import annotations
 
+import json
 import os
+import secrets
 import shutil
+import time
 from pathlib import Path
 from typing import Iterable, Mapping
 
@@ -24,10 +50,26 @@ import h5py
 import numpy as np
 
 from .fs import replace_durably
+from .journal import JournaledFile, has_hot_journal, journal_path, rollback
+from .lock import FileLock, LockedError
 
 
 class CorruptH5Error(OSError):
     """An HDF5 file cannot be read (truncated or not HDF5)."""
+
+
+class ShardError(ValueError):
+    """A shard specification that is out of range or inconsistent with the other shards."""
+
+
+def recover(path: str | os.PathLike) -> bool:
+    """Roll back an interrupted in-place update of ``path`` (see the module doc), unless a run
+    is writing it right now (then :class:`LockedError`). Returns True if there was one."""
+    path = Path(path)
+    if not has_hot_journal(path):
+        return False
+    with FileLock(lock_path(path), what=str(path)):
+        return rollback(path)
 
 
 def open_h5(path: str | os.PathLike, mode: str = "r") -> h5py.File:
@@ -35,6 +77,8 @@ def open_h5(path: str | os.PathLike, mode: str = "r") -> h5py.File:
     path = Path(path)
     if mode == "r" and not path.exists():
         raise FileNotFoundError(f"HDF5 file not found: {path}")
+    if has_hot_journal(path):
+        recover(path)
     try:
         return h5py.File(str(path), mode)
     except OSError as err:
@@ -76,6 +120,53 @@ def _copy_entries(src: h5py.File, dst: h5py.File) -> None:
         src.copy(src[name], dst, name=name)
 
 
+def lock_path(path: str | os.PathLike) -> Path:
+    path = Path(path)
+    return path.with_name(path.name + ".lock")
+
+
+def parts_dir_of(path: str | os.PathLike) -> Path:
+    path = Path(path)
+    return path.with_name(path.name + ".parts")
+
+
+def write_part(parts_dir: str | os.PathLike, entries: Mapping[str, Mapping[str, np.ndarray]]) -> Path | None:
+    """Write ``{name: {key: array}}`` as one new part file (atomic; a unique name). Returns it."""
+    if not entries:
+        return None
+    parts_dir = Path(parts_dir)
+    parts_dir.mkdir(parents=True, exist_ok=True)
+    final = parts_dir / f"part-{time.time_ns():020d}-{os.getpid()}-{secrets.token_hex(4)}.h5"
+    tmp = final.with_name(final.name + ".tmp")
+    with h5py.File(str(tmp), "w") as h5:
+        for name, data in entries.items():
+            _write_entry(h5, name, data)
+    replace_durably(tmp, final)
+    return final
+
+
+def list_parts(parts_dir: str | os.PathLike) -> list[Path]:
+    """Complete part files, oldest first (a later part wins when two hold the same entry)."""
+    parts_dir = Path(parts_dir)
+    return sorted(parts_dir.glob("part-*.h5")) if parts_dir.is_dir() else []
+
+
+def parse_shard(spec: str | tuple[int, int] | None) -> tuple[int, int] | None:
+    """``"I/N"`` (0 <= I < N) -> (I, N); None stays None. Raises ShardError."""
+    if spec is None or spec == "":
+        return None
+    if isinstance(spec, str):
+        try:
+            i, n = (int(v) for v in spec.split("/"))
+        except ValueError:
+            raise ShardError(f"--shard must look like I/N (e.g. 0/4), got {spec!r}") from None
+    else:
+        i, n = (int(v) for v in spec)
+    if n < 1 or not 0 <= i < n:
+        raise ShardError(f"--shard {i}/{n} is out of range: N must be >= 1 and 0 <= I < N")
+    return i, n
+
+
 class H5Store:
     """Append entries (groups of datasets) to an HDF5 file, crash-safely.
 
@@ -83,31 +174,92 @@ class H5Store:
     ...     for name in names:
     ...         if name in store: continue          # resume
     ...         store.write(name, {"keypoints": kpts, ...})
+
+    ``shard=(i, n)``: this run is shard i of n (see the module doc); ``close()`` then leaves
+    the parts for the final, unsharded run to merge.
     """
 
-    def __init__(self, path: str | os.PathLike, overwrite: bool = False, flush_every: int = 8):
+    def __init__(self, path: str | os.PathLike, overwrite: bool = False, flush_every: int = 8,
+                 shard: tuple[int, int] | str | None = None):
         self.path = Path(path)
-        self.parts_dir = self.path.with_name(self.path.name + ".parts")
+        self.parts_dir = parts_dir_of(self.path)
         self.flush_every = flush_every
+        self.shard = parse_shard(shard)
         self._buffer: dict[str, dict] = {}
-        if overwrite:
-            self.path.unlink(missing_ok=True)
-            shutil.rmtree(self.parts_dir, ignore_errors=True)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._done: set[str] = set()
-        if self.path.exists():
-            with open_h5(self.path) as h5:
-                self._done.update(list_entries(h5))
-        for part in self._parts():
-            with open_h5(part) as h5:
-                self._done.update(list_entries(h5))
+        self._seen_parts: set[Path] = set()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if self.shard is not None and overwrite:
+            raise ShardError(f"overwrite cannot be combined with a shard: it would delete the parts of the other "
+                             f"shards of {self.path}. Delete {self.path} and {self.parts_dir} first.")
+        self._lock = self._take_lock()
+        try:
+            if overwrite:
+                self.path.unlink(missing_ok=True)
+                journal_path(self.path).unlink(missing_ok=True)
+                shutil.rmtree(self.parts_dir, ignore_errors=True)
+            rollback(self.path)  # an interrupted in-place merge (we hold the lock)
+            if self.shard is not None:
+                self._check_num_shards()
+            if self.path.exists():
+                with open_h5(self.path) as h5:
+                    self._done.update(list_entries(h5))
+            self.refresh()
+        except BaseException:
+            self._lock.release()
+            raise
 
-    def _parts(self) -> list[Path]:
-        if not self.parts_dir.is_dir():
-            return []
-        for stale in self.parts_dir.glob("*.tmp"):  # a part killed while being written
-            stale.unlink(missing_ok=True)
-        return sorted(self.parts_dir.glob("part-*.h5"))
+    # -- locking and shards
+    def _take_lock(self) -> FileLock:
+        main = FileLock(lock_path(self.path), what=str(self.path))
+        if self.shard is None:
+            main.acquire()
+            for other in sorted(self.parts_dir.glob("shard-*.lock")) if self.parts_dir.is_dir() else []:
+                if FileLock(other).is_held_elsewhere():
+                    main.release()
+                    raise LockedError(f"{self.path}: a shard is still writing parts (lock file {other}); "
+                                      "merge after every shard has finished.")
+            return main
+        i, n = self.shard
+        self.parts_dir.mkdir(parents=True, exist_ok=True)
+        lock = FileLock(self.parts_dir / f"shard-{i}-of-{n}.lock", what=f"shard {i}/{n} of {self.path}")
+        lock.acquire()
+        if main.is_held_elsewhere():
+            lock.release()
+            raise LockedError(f"{self.path} is being written or merged by another run (lock file {main.path}); "
+                              f"shard {i}/{n} refused.")
+        return lock
+
+    def _check_num_shards(self) -> None:
+        i, n = self.shard
+        record = self.parts_dir / "shards.json"
+        try:
+            fd = os.open(record, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            try:
+                known = int(json.loads(record.read_text())["num_shards"])
+            except (ValueError, KeyError, TypeError) as err:
+                raise ShardError(f"Cannot read {record} ({err}); delete it if no shard of {self.path} runs") from None
+            if known != n:
+                raise ShardError(f"Shard {i}/{n} refused: the shards of {self.path} were started with N={known} "
+                                 f"(recorded in {record}). Use --shard I/{known}, or delete {self.parts_dir} "
+                                 "to start over.") from None
+            return
+        with os.fdopen(fd, "w") as fh:
+            fh.write(json.dumps({"num_shards": n}) + "\n")
+
+    # -- entries
+    def refresh(self) -> None:
+        """Take in the entries of part files written by other processes (executors, shards)."""
+        for part in list_parts(self.parts_dir):
+            if part not in self._seen_parts:
+                with open_h5(part) as h5:
+                    self._done.update(list_entries(h5))
+                self._seen_parts.add(part)
+
+    def add_done(self, names: Iterable[str]) -> None:
+        """Names another process wrote to part files of this store."""
+        self._done.update(names)
 
     def __contains__(self, name: str) -> bool:
         return name in self._done or name in self._buffer
@@ -125,37 +277,43 @@ class H5Store:
         """Write buffered entries to a new part file (atomic)."""
         if not self._buffer:
             return
-        self.parts_dir.mkdir(parents=True, exist_ok=True)
-        index = len(self._parts())
-        final = self.parts_dir / f"part-{index:06d}.h5"
-        while final.exists():
-            index += 1
-            final = self.parts_dir / f"part-{index:06d}.h5"
-        tmp = final.with_name(final.name + ".tmp")
-        with h5py.File(str(tmp), "w") as h5:
-            for name, data in self._buffer.items():
-                _write_entry(h5, name, data)
-        replace_durably(tmp, final)
+        write_part(self.parts_dir, self._buffer)
         self._done.update(self._buffer)
         self._buffer.clear()
 
     def close(self) -> None:
-        """Flush and merge all parts into the output file (atomic)."""
-        self.flush()
-        parts = self._parts()
-        if not parts:
-            return
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        if self.path.exists():
-            shutil.copyfile(self.path, tmp)
-        else:
-            tmp.unlink(missing_ok=True)
-        with h5py.File(str(tmp), "a") as dst:
-            for part in parts:
-                with open_h5(part) as src:
-                    _copy_entries(src, dst)
-        replace_durably(tmp, self.path)
-        shutil.rmtree(self.parts_dir, ignore_errors=True)
+        """Flush; merge all parts into the output file (crash-safe), unless this is a shard."""
+        try:
+            self.flush()
+            if self.shard is None:
+                self._merge()
+        finally:
+            self._lock.release()
+
+    def _merge(self) -> None:
+        parts = list_parts(self.parts_dir)
+        if parts:
+            if self.path.exists():
+                jf = JournaledFile(self.path)
+                try:
+                    with h5py.File(jf, "r+") as dst:
+                        for part in parts:
+                            with open_h5(part) as src:
+                                _copy_entries(src, dst)
+                except BaseException:
+                    jf.abort()
+                    raise
+                jf.commit()
+            else:
+                tmp = self.path.with_name(self.path.name + ".tmp")
+                tmp.unlink(missing_ok=True)
+                with h5py.File(str(tmp), "w") as dst:
+                    for part in parts:
+                        with open_h5(part) as src:
+                            _copy_entries(src, dst)
+                replace_durably(tmp, self.path)
+        if self.parts_dir.is_dir():
+            shutil.rmtree(self.parts_dir, ignore_errors=True)
 
     def __enter__(self) -> "H5Store":
         return self
@@ -165,7 +323,10 @@ class H5Store:
         if exc_type is None:
             self.close()
         else:
-            self.flush()
+            try:
+                self.flush()
+            finally:
+                self._lock.release()
 
 
 def read_group(h5: h5py.File, name: str, path: Path | str = "?") -> dict[str, np.ndarray]:

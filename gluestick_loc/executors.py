@@ -1,0 +1,292 @@
+"""The one place that runs a stage's units: in this process, on Dask, or one shard of N.
+
+Every stage that loops over independent units (extract: images, match: pairs, lift_db:
+database images, localize: queries) gets its units and settings, skips what its output already
+holds, and hands the rest here::
+
+    run(work, todo, store, ExecutorConfig(kind="dask", workers=2), desc="extract", unit="img")
+
+* ``work`` is a picklable callable, ``work(units) -> iterable of (entry name, entry)``. It holds
+  paths and settings only, never arrays: a worker reads its inputs from the files itself, and
+  builds a model once per process (:func:`cached`).
+* ``store`` is the stage's :class:`~gluestick_loc.utils.h5.H5Store`; its ``close()`` merges.
+
+Executors (``ExecutorConfig.kind``):
+
+``local`` (default)
+    a loop in this process with a tqdm bar; entries are buffered into the store's part files.
+``dask``
+    chunks of ``chunk_size`` units become tasks on a ``distributed.LocalCluster`` of ``workers``
+    processes (``threads_per_worker`` torch threads each), or on the existing cluster at
+    ``scheduler`` (whose workers must have this package installed and see the same paths). A
+    task writes its entries into one part file of the store and returns only their names. A
+    worker killed mid-task loses that task alone: the scheduler runs it again elsewhere, and as
+    a part file is whole or absent and units are deterministic, the merged output is the one an
+    undisturbed run writes. A scheduler that does not answer within ``connect_timeout`` seconds
+    is an error before anything is written.
+
+``shard="I/N"`` (either executor) keeps only the units whose name hashes (CRC-32) to I modulo
+N: slices that are deterministic, disjoint, independent of order and of what other shards did.
+A shard leaves its part files; a final run without a shard computes whatever is still missing
+and merges. This is what a SLURM job array or a ``for`` loop over machines uses.
+
+Config: the ``executor`` section of a stage or pipeline config holds the same keys
+(``kind``, ``workers``, ``threads_per_worker``, ``scheduler``, ``shard``, ``chunk_size``,
+``connect_timeout``); the CLIs' ``--executor``, ``--workers``, ``--scheduler``, ``--shard``
+override it.
+"""
+
+from __future__ import annotations
+
+import atexit
+import json
+import logging
+import os
+import resource
+import time
+import zlib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+from tqdm import tqdm
+
+from .utils.h5 import H5Store, parse_shard, write_part
+
+logger = logging.getLogger(__name__)
+KINDS = ("local", "dask")
+
+
+class SchedulerError(ConnectionError):
+    """The Dask scheduler of ``--scheduler`` cannot be reached, or Dask is not installed."""
+
+
+@dataclass
+class ExecutorConfig:
+    """How a stage runs its units (see the module doc)."""
+
+    kind: str = "local"
+    workers: int = 2  # LocalCluster worker processes (kind dask without a scheduler)
+    threads_per_worker: int = 1  # torch threads per Dask worker process
+    scheduler: str | None = None  # address of an existing Dask cluster, e.g. tcp://10.0.0.5:8786
+    shard: str | None = None  # "I/N": only the I-th (0-based) of N deterministic slices
+    chunk_size: int = 8  # units per Dask task (one part file each)
+    connect_timeout: float = 10.0  # seconds to wait for --scheduler
+
+    @classmethod
+    def make(cls, conf: "ExecutorConfig | Mapping[str, Any] | None" = None, **overrides) -> "ExecutorConfig":
+        from .config import dataclass_from_conf
+
+        base = dataclass_from_conf(cls, conf, "executor")
+        out = cls(**{**asdict(base), **{k: v for k, v in overrides.items() if v is not None}})
+        if out.scheduler:
+            out.kind = "dask"
+        if out.kind not in KINDS:
+            raise ValueError(f"executor kind must be one of {KINDS}, got {out.kind!r}")
+        if int(out.workers) < 1 or int(out.threads_per_worker) < 1 or int(out.chunk_size) < 1:
+            raise ValueError(f"executor workers, threads_per_worker and chunk_size must be >= 1, got "
+                             f"{out.workers}, {out.threads_per_worker}, {out.chunk_size}")
+        parse_shard(out.shard)  # refuse a bad shard before any work
+        return out
+
+    @property
+    def shard_spec(self) -> tuple[int, int] | None:
+        return parse_shard(self.shard)
+
+
+def from_conf(conf, executor=None, **overrides) -> ExecutorConfig:
+    """The executor settings of a stage: ``executor`` (argument) over ``conf.executor``."""
+    if executor is None and conf is not None and hasattr(conf, "get"):
+        executor = conf.get("executor")
+    if executor is not None and not isinstance(executor, ExecutorConfig):
+        from .config import to_dict
+
+        executor = to_dict(executor) if not isinstance(executor, dict) else executor
+    return ExecutorConfig.make(executor, **overrides)
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def add_cli_options(parser) -> None:
+    g = parser.add_argument_group("execution (see gluestick_loc.executors)")
+    g.add_argument("--executor", choices=KINDS, help="local loop (default) or Dask")
+    g.add_argument("--workers", type=int, help="Dask LocalCluster worker processes (default 2)")
+    g.add_argument("--scheduler", help="address of an existing Dask scheduler (implies --executor dask)")
+    g.add_argument("--shard", help="I/N: process only the I-th (0-based) of N slices and leave part files; "
+                                   "a final run without --shard merges")
+
+
+def cli_overrides(args) -> dict:
+    return {"kind": args.executor, "workers": args.workers, "scheduler": args.scheduler, "shard": args.shard}
+
+
+# ----------------------------------------------------------------------------- units
+
+
+def unit_key(unit) -> str:
+    return unit if isinstance(unit, str) else "/".join(map(str, unit))
+
+
+def select_shard(units: Sequence, shard: tuple[int, int] | str | None,
+                 key: Callable[[Any], str] = unit_key) -> list:
+    """The units of shard (i, n): those whose key's CRC-32 is i modulo n (all when no shard)."""
+    spec = parse_shard(shard)
+    if spec is None:
+        return list(units)
+    i, n = spec
+    return [u for u in units if zlib.crc32(key(u).encode()) % n == i]
+
+
+_MODELS: dict[tuple[str, str], Any] = {}
+
+
+def cached(kind: str, conf: Mapping, build: Callable[[Any], Any]) -> Any:
+    """``build(conf)`` once per process and settings (a worker keeps its model between tasks)."""
+    key = (kind, json.dumps(conf, sort_keys=True, default=str))
+    if key not in _MODELS:
+        _MODELS[key] = build(conf)
+    return _MODELS[key]
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far (MB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+@dataclass
+class RunStats:
+    """What :func:`run` did: units done, seconds, and peak RSS (MB) of each process that worked."""
+
+    units: int = 0
+    seconds: float = 0.0
+    peak_rss_mb: dict[str, float] = field(default_factory=dict)  # "pid" -> MB
+
+
+# ----------------------------------------------------------------------------- Dask
+
+
+_CLIENTS: dict[tuple, Any] = {}
+
+
+def _import_distributed():
+    try:
+        import distributed
+    except ImportError as err:
+        raise SchedulerError("The dask executor needs dask[distributed]: pip install 'gluestick_loc[dask]'") from err
+    return distributed
+
+
+def get_client(conf: ExecutorConfig):
+    """A Dask client for ``conf`` (one per process and settings, reused by later stages)."""
+    distributed = _import_distributed()
+    if conf.scheduler:
+        key = ("scheduler", conf.scheduler)
+    else:
+        key = ("local", int(conf.workers), int(conf.threads_per_worker))
+    client = _CLIENTS.get(key)
+    if client is not None and client.status == "running":
+        return client
+    if conf.scheduler:
+        try:
+            client = distributed.Client(conf.scheduler, timeout=float(conf.connect_timeout), set_as_default=False)
+        except Exception as err:  # OSError, TimeoutError, ValueError for a malformed address
+            raise SchedulerError(f"No Dask scheduler answers at {conf.scheduler!r} within {conf.connect_timeout:g} s "
+                                 f"({type(err).__name__}: {err}). Nothing was written.") from None
+    else:
+        cluster = distributed.LocalCluster(n_workers=int(conf.workers), threads_per_worker=1, processes=True,
+                                           dashboard_address=None, silence_logs=logging.ERROR)
+        client = distributed.Client(cluster, set_as_default=False)
+        logger.info("Started a Dask LocalCluster of %d worker processes.", conf.workers)
+    _CLIENTS[key] = client
+    return client
+
+
+def shutdown() -> None:
+    """Close the Dask clients (and LocalClusters) this process started."""
+    while _CLIENTS:
+        _, client = _CLIENTS.popitem()
+        cluster = client.cluster
+        try:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+        except Exception as err:  # closing at exit must not raise
+            logger.debug("Closing a Dask client: %s", err)
+
+
+atexit.register(shutdown)
+
+
+def _run_chunk(work, units: list, parts_dir: str, threads: int) -> dict:
+    """A Dask task: compute ``units`` and write them as one part file. Returns names, not arrays."""
+    import torch
+
+    if torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
+    t0 = time.perf_counter()
+    entries = dict(work(units))
+    write_part(parts_dir, entries)
+    return {"names": list(entries), "seconds": time.perf_counter() - t0, "pid": os.getpid(),
+            "peak_rss_mb": peak_rss_mb()}
+
+
+def connect(conf: ExecutorConfig) -> None:
+    """Check an existing scheduler answers (before a stage creates any file)."""
+    if conf.kind == "dask" and conf.scheduler:
+        get_client(conf)
+
+
+# ----------------------------------------------------------------------------- run
+
+
+def run(work: Callable[[list], Iterable[tuple[str, Mapping]]], units: Sequence, store: H5Store,
+        conf: ExecutorConfig | None = None, desc: str = "units", unit: str = "unit") -> RunStats:
+    """Compute ``units`` with ``work`` into ``store`` (see the module doc). The caller closes the store."""
+    conf = conf or ExecutorConfig()
+    units = list(units)
+    stats = RunStats()
+    t0 = time.perf_counter()
+    if not units:
+        return stats
+    if conf.kind == "local":
+        with tqdm(total=len(units), desc=desc, unit=unit) as bar:
+            for name, entry in work(units):
+                store.write(name, entry)
+                bar.update()
+                stats.units += 1
+        stats.peak_rss_mb[str(os.getpid())] = peak_rss_mb()
+    else:
+        distributed = _import_distributed()
+        client = get_client(conf)
+        size = int(conf.chunk_size)
+        chunks = [units[i:i + size] for i in range(0, len(units), size)]
+        futures = client.map(_run_chunk, [work] * len(chunks), chunks, parts_dir=str(store.parts_dir),
+                             threads=int(conf.threads_per_worker), pure=False)
+        try:
+            with tqdm(total=len(units), desc=f"{desc} (dask)", unit=unit) as bar:
+                for fut in distributed.as_completed(futures, loop=client.loop):
+                    res = fut.result()
+                    store.add_done(res["names"])
+                    stats.units += len(res["names"])
+                    pid = str(res["pid"])
+                    stats.peak_rss_mb[pid] = max(stats.peak_rss_mb.get(pid, 0.0), res["peak_rss_mb"])
+                    bar.update(len(res["names"]))
+        except distributed.KilledWorker as err:
+            raise RuntimeError(f"{desc}: a task killed its Dask worker repeatedly ({err}); the finished units are "
+                               f"kept in {store.parts_dir}, rerun to go on.") from None
+        finally:
+            client.cancel([f for f in futures if not f.done()])
+    stats.seconds = time.perf_counter() - t0
+    if store.shard is not None:
+        i, n = store.shard
+        logger.info("Shard %d/%d of %s: %d %ss in part files under %s; run without --shard to merge.",
+                    i, n, store.path, stats.units, unit, store.parts_dir)
+    return stats
+
+
+def plan(units: Sequence, store: H5Store, conf: ExecutorConfig, key: Callable[[Any], str] = unit_key,
+         done: Callable[[Any], bool] | None = None) -> list:
+    """The units this run computes: not yet in ``store`` (or ``done``), within this run's shard."""
+    done = done or (lambda u: key(u) in store)
+    return select_shard([u for u in units if not done(u)], conf.shard_spec, key)

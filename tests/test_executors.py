@@ -1,0 +1,221 @@
+"""Executors: the local loop, Dask (a real LocalCluster of 2 worker processes) and shards.
+
+Runs extract and match on tiny drawn images with the weight-free configuration, so a whole
+stage takes a second or two.
+"""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+
+from gluestick_loc import executors, extract, match
+from gluestick_loc.config import load_config
+from gluestick_loc.executors import ExecutorConfig, SchedulerError, select_shard
+from gluestick_loc.utils.h5 import H5Store, ShardError, list_entries
+from gluestick_loc.utils.lock import LockedError
+
+ROOT = Path(__file__).resolve().parent.parent
+CONF = load_config("weightfree")
+
+
+def draw_image(seed: int, w: int = 192, h: int = 144) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (h, w)).astype(np.uint8), (0, 0), 1.5)
+    for _ in range(6):
+        x0, y0 = int(rng.integers(0, w - 40)), int(rng.integers(0, h - 30))
+        cv2.rectangle(img, (x0, y0), (x0 + int(rng.integers(20, 40)), y0 + int(rng.integers(15, 30))),
+                      int(rng.integers(0, 255)), -1)
+    return img
+
+
+@pytest.fixture(scope="module")
+def images(tmp_path_factory):
+    root = tmp_path_factory.mktemp("drawn")
+    for i in range(12):
+        sub = root / ("db" if i < 8 else "query")
+        sub.mkdir(exist_ok=True)
+        cv2.imwrite(str(sub / f"im{i:02d}.png"), draw_image(i))
+    return root
+
+
+@pytest.fixture(scope="module")
+def pairs_file(images, tmp_path_factory):
+    names = extract.list_images(images)
+    path = tmp_path_factory.mktemp("pairs") / "pairs.txt"
+    path.write_text("".join(f"{q} {d}\n" for q in names[8:] for d in names[:8]))
+    return path
+
+
+@pytest.fixture(scope="module")
+def reference(images, pairs_file, tmp_path_factory):
+    """Features and matches of an undisturbed local run."""
+    out = tmp_path_factory.mktemp("ref")
+    feats = extract.main(CONF, images, out / "features.h5")
+    return feats, match.main(CONF, pairs_file, feats, out / "matches.h5")
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  silence_logs=40) as c:
+        # the very client the stages use (one client per process: two would share futures' events)
+        client = executors.get_client(ExecutorConfig.make({"scheduler": c.scheduler_address}))
+        client.wait_for_workers(2, timeout=120)
+        yield c, client
+        executors.shutdown()
+
+
+def read_all(path):
+    with h5py.File(path, "r") as h5:
+        return {n: {k: h5[n][k][()] for k in h5[n]} for n in list_entries(h5)}
+
+
+def assert_same(a_path, b_path, rtol=0.0):
+    a, b = read_all(a_path), read_all(b_path)
+    assert sorted(a) == sorted(b)
+    for name in a:
+        assert sorted(a[name]) == sorted(b[name]), name
+        for k in a[name]:
+            if rtol and a[name][k].dtype.kind == "f":
+                np.testing.assert_allclose(a[name][k], b[name][k], rtol=rtol, atol=1e-5, err_msg=f"{name}/{k}")
+            else:
+                np.testing.assert_array_equal(a[name][k], b[name][k], err_msg=f"{name}/{k}")
+
+
+# ----------------------------------------------------------------------------- shards
+
+
+def test_shards_are_disjoint_deterministic_and_cover_everything():
+    units = [f"db/{i:04d}.jpg" for i in range(200)]
+    slices = [select_shard(units, f"{i}/3") for i in range(3)]
+    assert sorted(sum(slices, [])) == sorted(units)
+    assert all(30 < len(s) < 100 for s in slices)  # roughly even
+    assert select_shard(list(reversed(units)), "1/3") == list(reversed(slices[1]))  # order-independent
+    for bad in ("3/3", "-1/2", "0/0", "1", "a/b"):
+        with pytest.raises(ShardError):
+            ExecutorConfig.make({"shard": bad})
+
+
+def test_shards_leave_parts_and_a_final_run_merges(images, pairs_file, reference, tmp_path):
+    feats = tmp_path / "features.h5"
+    for i in range(3):
+        extract.main(CONF, images, feats, executor={"shard": f"{i}/3"})
+        assert not feats.exists()  # a shard never merges
+    parts = feats.with_name("features.h5.parts")
+    assert len(list(parts.glob("part-*.h5"))) >= 3
+    with pytest.raises(ShardError, match="N=3"):
+        extract.main(CONF, images, feats, executor={"shard": "0/2"})
+    extract.main(CONF, images, feats)  # nothing left to compute: merges
+    assert not parts.exists()
+    assert_same(feats, reference[0])
+
+    m = tmp_path / "matches.h5"
+    match.main(CONF, pairs_file, feats, m, executor={"shard": "1/2"})
+    with H5Store(m) as store:  # the unsharded run sees what shard 1 did and does the rest
+        done = set(store.names)
+    assert 0 < len(done) < 32
+    match.main(CONF, pairs_file, feats, m)
+    assert_same(m, reference[1])
+
+
+# ----------------------------------------------------------------------------- locks
+
+
+def test_second_writer_is_refused_naming_the_lock(images, tmp_path):
+    out = tmp_path / "features.h5"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time\nfrom gluestick_loc.utils.h5 import H5Store\n"
+         f"s = H5Store({str(out)!r})\nprint('ready', flush=True)\ntime.sleep(60)\n"],
+        cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "ready"
+        with pytest.raises(LockedError, match="features.h5.lock"):
+            extract.main(CONF, images, out)
+        assert not out.exists() and not out.with_name("features.h5.parts").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    extract.main(CONF, images, out, image_list=["db/im00.png"])  # a killed holder frees the lock
+    assert out.exists() and not out.with_name("features.h5.lock").exists()
+
+
+def test_merge_waits_for_running_shards(tmp_path):
+    out = tmp_path / "f.h5"
+    shard = H5Store(out, shard="0/2")
+    shard.write("a", {"x": np.zeros(2)})
+    with pytest.raises(LockedError, match="shard-0-of-2.lock"):
+        H5Store(out)
+    shard.close()
+    with H5Store(out) as store:
+        assert "a" in store
+    with h5py.File(out) as h5:
+        assert list_entries(h5) == ["a"]
+
+
+# ----------------------------------------------------------------------------- Dask
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_unreachable_scheduler_fails_fast_and_writes_nothing(images, tmp_path):
+    pytest.importorskip("distributed")
+    out = tmp_path / "out" / "features.h5"
+    t0 = time.time()
+    with pytest.raises(SchedulerError, match=r"No Dask scheduler answers at 'tcp://127.0.0.1:\d+'"):
+        extract.main(CONF, images, out, executor={"scheduler": f"tcp://127.0.0.1:{_free_port()}",
+                                                  "connect_timeout": 2})
+    assert time.time() - t0 < 15
+    assert not (tmp_path / "out").exists()
+
+
+def test_dask_run_equals_the_local_run(cluster, images, pairs_file, reference, tmp_path):
+    ex = {"scheduler": cluster[0].scheduler_address, "chunk_size": 3}
+    feats = extract.main(CONF, images, tmp_path / "features.h5", executor=ex)
+    assert_same(feats, reference[0], rtol=1e-5)  # workers run 1 torch thread: float rounding may differ
+    matches = match.main(CONF, pairs_file, reference[0], tmp_path / "matches.h5", executor=ex)
+    assert_same(matches, reference[1], rtol=1e-5)
+
+
+def _kill_one_worker_when(pid: int, parts: Path, delay: float, killed: list):
+    t0 = time.time()
+    while time.time() - t0 < 60 and not (parts.is_dir() and any(parts.glob("part-*.h5"))):
+        time.sleep(0.01)
+    time.sleep(delay)
+    os.kill(pid, signal.SIGKILL)
+    killed.append(pid)
+
+
+@pytest.mark.parametrize("stage", ["extract", "match"])
+def test_worker_killed_mid_run_changes_nothing(cluster, images, pairs_file, reference, tmp_path, stage):
+    c, client = cluster
+    ex = {"scheduler": c.scheduler_address, "chunk_size": 1}
+    undisturbed = tmp_path / "undisturbed.h5"
+    out = tmp_path / "disturbed.h5"
+    run = ((lambda path: extract.main(CONF, images, path, executor=ex)) if stage == "extract" else
+           (lambda path: match.main(CONF, pairs_file, reference[0], path, executor=ex)))
+    run(undisturbed)
+    killed: list = []
+    pid = max(client.run(os.getpid).values())  # asked here: a Dask client is not for other threads
+    killer = threading.Thread(target=_kill_one_worker_when,
+                              args=(pid, out.with_name(out.name + ".parts"), 0.05, killed))
+    killer.start()
+    run(out)
+    killer.join()
+    assert killed, "no worker was killed"
+    assert_same(out, undisturbed)
+    client.wait_for_workers(2, timeout=120)  # the nanny restarts the killed worker
