@@ -15,8 +15,9 @@ depth:
 # Evaluation 2: homographies on the landmark photos warped by fixed random homographies.
 homography:
   images: tests/data/sacre_coeur   # folder of .jpg, relative to the repository root
-  skip_images: 0                   # leave out the first photos (sorted by name); 5 = the photos the
-                                   # shipped GlueStick never saw in training (docs/model_card.md)
+  skip_images: 5                   # leave out the first photos (sorted by name): the first 5 are
+                                   # training photos; the last 5 are the held-out split, never used
+                                   # for training or threshold tuning (docs/model_card.md)
   num_images: null                 # null = all photos (sorted by name)
   max_size: 512                    # photos downscaled to this longer side
   num_warps: 2                     # upright warps per photo
@@ -32,7 +33,18 @@ rotation:
   fov_deg: 80
   threshold_px: 2.0    # RANSAC inlier threshold, converted to an angle with the focal length
 
+# Evaluation 4: unrelated pairs (different places; every match is wrong). The held-out photos are
+# those of the homography block; the synthetic room and stairs are rendered with the global seed.
+unrelated:
+  other_photos: tests/data/gluestick_pair   # photos of another place (the facade pair)
+  num_frames: 24       # frames rendered per synthetic scene
+  scale: 1.0
+  num_synthetic: 6     # frames per scene used (room/stairs pairs, photo/synthetic pairs)
+  num_procedural: 4    # procedural/photo pairs
+  num_no_overlap: 8    # same-room pairs with zero overlap (reported apart)
+
 quick:
   depth: {num_frames: 9, scale: 0.5, num_pairs: 3, min_overlap: 0.05, max_overlap: 0.95}
   homography: {num_images: 2, max_size: 320}
   rotation: {num_pairs: 2, width: 320, height: 240}
+  unrelated: {num_frames: 9, scale: 0.5, num_synthetic: 2, num_procedural: 1, num_no_overlap: 1}

@@ -6,7 +6,10 @@
 
 Evaluations (``gluestick_loc/evaluation/``): ``depth`` (line PR/AP on synthetic RGB-D pairs),
 ``homography`` (warped landmark photos, upright and rotated, the latter with and without the
-rotation-robust option ``rotations=4``), ``rotation`` (pure rotations). Sizes come from
+rotation-robust option ``rotations=4``), ``rotation`` (pure rotations), ``unrelated`` (pairs of
+different places: matches per pair, share of pairs with >= 15 matches, score distribution; with
+``homography`` also the precision-abstention view). The configuration name ``opencv_sift`` is the
+plain OpenCV SIFT + ratio-test baseline (:mod:`gluestick_loc.evaluation.sift_baseline`, points only). Sizes come from
 ``configs/matching_eval.yaml`` (``--set depth.num_pairs=6`` changes one; ``--quick`` applies its
 ``quick`` block). ``--override gluestick:matcher.weights=PATH`` passes a configuration override to
 one configuration (``all:KEY=VALUE`` to every one). A configuration whose weights are missing is
@@ -22,7 +25,8 @@ and does not fit SuperPoint's 256-d ones.)
 
 Outputs in ``--out`` (default ``outputs/matching_eval``): ``results.md`` (printed too),
 ``results.json`` (all numbers, per pair), ``pr_depth_<config>.png`` (line PR curves overall, per
-length and per overlap bin), ``pr_homography_<config>.png``, ``gt_depth_example.png`` (line GT of
+length and per overlap bin), ``pr_homography_<config>.png``, ``abstention_points.png`` /
+``abstention_lines.png`` (homography precision against the share of matches abstained), ``gt_depth_example.png`` (line GT of
 the first depth pair) and the generated synthetic data under ``<out>/data``.
 """
 
@@ -39,12 +43,14 @@ import numpy as np
 from omegaconf import OmegaConf
 
 from gluestick_loc.config import DEFAULT_CONFIG, load_config
-from gluestick_loc.evaluation import depth_pairs, homography, rotation
+from gluestick_loc.evaluation import depth_pairs, homography, rotation, unrelated
+from gluestick_loc.evaluation.sift_baseline import NAME as SIFT_BASELINE, SIFTRatioMatcher
 from gluestick_loc.evaluation.matching import LENGTH_BINS, OVERLAP_BINS, draw_pr_curves, strip_curves
 from gluestick_loc.cli import cli_errors
 
 ROOT = Path(__file__).resolve().parent.parent
-EVALS = ("depth", "homography", "rotation")
+EVALS = ("depth", "homography", "rotation", "unrelated")
+ABSTENTION_THRESHOLDS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -57,6 +63,11 @@ def build_matcher(name: str, overrides: list[str]):
     from gluestick_loc.api import Matcher
     from gluestick_loc.weights import MissingWeightsError
 
+    if name == SIFT_BASELINE:
+        if overrides:
+            raise ValueError(f"{SIFT_BASELINE} takes no overrides, got {overrides}")
+        m = SIFTRatioMatcher()
+        return m, m  # rotation invariant: rotations=4 would change nothing
     try:
         m = Matcher(name, overrides, rotations=1)
     except (MissingWeightsError, FileNotFoundError) as err:
@@ -78,9 +89,14 @@ def prepare_depth(conf, out: Path) -> dict:
     return {"root": root, "pairs": pairs, "time_s": time.time() - t}
 
 
-def prepare_homography(conf) -> dict:
-    folder = Path(conf.images)
-    folder = folder if folder.is_absolute() else ROOT / folder
+def _folder(path) -> Path:
+    path = Path(path)
+    return path if path.is_absolute() else ROOT / path
+
+
+def held_out_photos(conf) -> list[Path]:
+    """The homography evaluation's photos (after ``skip_images`` / ``num_images``)."""
+    folder = _folder(conf.images)
     paths = sorted(folder.glob("*.jpg"))
     if not paths:
         raise FileNotFoundError(f"No .jpg photos in {folder}")
@@ -89,9 +105,27 @@ def prepare_homography(conf) -> dict:
         raise FileNotFoundError(f"homography.skip_images={conf.skip_images} leaves no photo of {folder}")
     if conf.num_images:
         paths = paths[: int(conf.num_images)]
+    return paths
+
+
+def prepare_homography(conf) -> dict:
+    paths = held_out_photos(conf)
     upright = homography.make_pairs(paths, conf.num_warps, conf.seed, conf.max_size)
     rotated = homography.make_pairs(paths, 1, conf.seed, conf.max_size, rotated=True) if conf.rotated else []
     return {"upright": upright, "rotated": rotated}
+
+
+def prepare_unrelated(conf, hconf, out: Path) -> dict:
+    t = time.time()
+    other = sorted(_folder(conf.other_photos).glob("*.jpg"))
+    if not other:
+        raise FileNotFoundError(f"unrelated.other_photos: no .jpg photos in {_folder(conf.other_photos)}")
+    data = out / "data" / "unrelated"
+    room = depth_pairs.prepare_dataset(data / "room", "room", conf.seed, conf.num_frames, conf.scale)
+    stairs = depth_pairs.prepare_dataset(data / "stairs", "stairs", conf.seed, conf.num_frames, conf.scale)
+    pairs = unrelated.make_pairs(held_out_photos(hconf), other, room, stairs, conf.seed, hconf.max_size,
+                                 conf.num_synthetic, conf.num_procedural, conf.num_no_overlap)
+    return {"pairs": pairs, "time_s": time.time() - t}
 
 
 def prepare_rotation(conf) -> dict:
@@ -131,17 +165,37 @@ def _rp(summary: dict) -> tuple[np.ndarray, np.ndarray]:
     return summary["curve"]["recall"], summary["curve"]["precision"]
 
 
-def run_homography(matcher, matcher4, data: dict, conf, out: Path, name: str) -> dict:
+def run_homography(matcher, matcher4, data: dict, conf, out: Path, name: str, records: dict) -> dict:
     res = {"upright": homography.evaluate_pairs(matcher, data["upright"], conf.threshold)}
+    records["points"], records["lines"] = res["upright"]["point_record"], res["upright"]["line_record"]
     if data["rotated"]:
         res["rotated"] = homography.evaluate_pairs(matcher, data["rotated"], conf.threshold)
         res["rotated_rot4"] = homography.evaluate_pairs(matcher4, data["rotated"], conf.threshold)
     curves = []
     for key, r in res.items():
+        r.pop("point_record")
         s = r.pop("line_record").summary()
         curves.append((f"{key} AP {s['ap']:.3f}", s["curve"]["recall"], s["curve"]["precision"]))
     draw_pr_curves(curves, out / f"pr_homography_{name}.png", title=f"Line PR, warped photos, {name}")
     return res
+
+
+def run_unrelated(matcher, data: dict) -> dict:
+    r = unrelated.evaluate(matcher, data["pairs"])
+    for p in r["per_pair"]:
+        p["points_scores"], p["lines_scores"] = p["points_scores"].tolist(), p["lines_scores"].tolist()
+    return r
+
+
+def abstention(records: dict, unrel: dict) -> dict:
+    """Precision-abstention curves of one configuration (upright homography pairs vs unrelated pairs)."""
+    pairs = [p for p in unrel["per_pair"] if p["group"] in unrelated.GROUPS]
+    out = {}
+    for kind in ("points", "lines"):
+        a = records[kind].arrays()
+        u = np.concatenate([np.asarray(p[f"{kind}_scores"], np.float64) for p in pairs]) if pairs else np.zeros(0)
+        out[kind] = unrelated.abstention_curve(a["scores"], a["correct"], u, len(pairs), ABSTENTION_THRESHOLDS)
+    return out
 
 
 def run_rotation(matcher, data: dict, conf) -> dict:
@@ -156,7 +210,9 @@ def run_rotation(matcher, data: dict, conf) -> dict:
 
 
 def _f(x, digits: int = 3) -> str:
-    return "-" if x is None else (f"{x:.{digits}f}" if np.isfinite(x) else "inf")
+    if x is None or (isinstance(x, float) and np.isnan(x)):
+        return "-"
+    return f"{x:.{digits}f}" if np.isfinite(x) else "inf"
 
 
 def format_markdown(results: dict, skipped: dict, meta: dict) -> str:
@@ -229,6 +285,46 @@ def format_markdown(results: dict, skipped: dict, meta: dict) -> str:
                          f"{_f(r['lines']['precision'])} | {_f(r['lines']['recall'])} | {_f(r['lines']['ap'])} | "
                          f"{_f(r['time_s'], 0)} |")
         lines.append("")
+    have_u = [n for n in results if "unrelated" in results[n]]
+    if have_u:
+        u0 = results[have_u[0]]["unrelated"]
+        many = unrelated.MANY
+        lines += ["## 4. Unrelated pairs (different places: every match is wrong)", "",
+                  "Groups: " + ", ".join(f"{g} ({s['num_pairs']})" for g, s in u0["groups"].items())
+                  + f"; `all` = every group but `{unrelated.NO_OVERLAP}`.", "",
+                  f"| config | group | points / pair | max | pairs >= {many} points | points > 0.5 | points > 0.9 |"
+                  f" lines / pair | max | pairs >= {many} lines | lines > 0.5 | lines > 0.9 |",
+                  "|---|---|" + "---|" * 10]
+        for n in have_u:
+            r = results[n]["unrelated"]
+            for g, sm in [("all", r["all"])] + list(r["groups"].items()):
+                row = [n, g]
+                for kind in ("points", "lines"):
+                    k = sm[kind]
+                    row += [_f(k["mean_per_pair"], 1), str(k["max_per_pair"]), _f(k[f"share_pairs_ge{many}"], 2),
+                            str(k["num_above_0.5"]), str(k["num_above_0.9"])]
+                lines.append("| " + " | ".join(row) + " |")
+        lines += ["", "Score histograms (all groups but the no-overlap one; ten bins over [0, 1]):", ""]
+        for n in have_u:
+            a = results[n]["unrelated"]["all"]
+            lines.append(f"* `{n}`: points {a['points']['score_hist']}, lines {a['lines']['score_hist']}")
+        lines.append("")
+    have_a = [n for n in results if "abstention" in results[n]]
+    if have_a:
+        lines += ["## 5. Precision-abstention (upright warped photos vs unrelated pairs)", "",
+                  "A match is kept when its score > t. P: precision of the kept homography matches; kept: their "
+                  "share; U: false matches per unrelated pair kept at the same t.", ""]
+        for kind in ("points", "lines"):
+            ths = results[have_a[0]]["abstention"][kind]["threshold"]
+            lines += [f"{kind}:", "", "| config | " + " | ".join(f"t={t:g} P / kept / U" for t in ths) + " |",
+                      "|---|" + "---|" * len(ths)]
+            for n in have_a:
+                c = results[n]["abstention"][kind]
+                if kind == "lines" and n == SIFT_BASELINE:
+                    continue
+                lines.append(f"| {n} | " + " | ".join(f"{_f(p, 3)} / {_f(k, 2)} / {_f(u, 1)}" for p, k, u in
+                                                      zip(c["precision"], c["kept"], c["unrelated_per_pair"])) + " |")
+            lines.append("")
     return "\n".join(lines)
 
 
@@ -241,6 +337,8 @@ def _jsonable(x):
         return _jsonable(x.tolist())
     if isinstance(x, (np.floating, float)):
         return float(x) if np.isfinite(x) else str(float(x))
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
     if isinstance(x, (np.integer,)):
         return int(x)
     if isinstance(x, Path):
@@ -302,6 +400,9 @@ def run(configs: list[str], evals: list[str], out: str | Path, quick: bool = Fal
             data["homography"] = prepare_homography(conf.homography)
         if "rotation" in evals:
             data["rotation"] = prepare_rotation(conf.rotation)
+        if "unrelated" in evals:
+            data["unrelated"] = prepare_unrelated(conf.unrelated, conf.homography, out)
+    records: dict[str, dict] = {c: {} for c in matchers}
     for c, (m, m4) in matchers.items():
         safe = c.replace("/", "_").replace(".yaml", "")
         if "depth" in evals:
@@ -309,10 +410,22 @@ def run(configs: list[str], evals: list[str], out: str | Path, quick: bool = Fal
             results[c]["depth"] = run_depth(m, data["depth"], out, safe, example)
         if "homography" in evals:
             print(f"[matching_eval] {c}: homography ...", file=sys.stderr)
-            results[c]["homography"] = run_homography(m, m4, data["homography"], conf.homography, out, safe)
+            results[c]["homography"] = run_homography(m, m4, data["homography"], conf.homography, out, safe,
+                                                      records[c])
         if "rotation" in evals:
             print(f"[matching_eval] {c}: rotation ...", file=sys.stderr)
             results[c]["rotation"] = run_rotation(m, data["rotation"], conf.rotation)
+        if "unrelated" in evals:
+            print(f"[matching_eval] {c}: unrelated pairs ...", file=sys.stderr)
+            results[c]["unrelated"] = run_unrelated(m, data["unrelated"])
+            if "homography" in evals:
+                results[c]["abstention"] = abstention(records[c], results[c]["unrelated"])
+    for kind in ("points", "lines"):
+        curves = {c: r["abstention"][kind] for c, r in results.items() if "abstention" in r
+                  and (kind == "points" or c != SIFT_BASELINE)}
+        if curves:
+            unrelated.draw_abstention(curves, out / f"abstention_{kind}.png",
+                                      f"{kind}: precision on warped photos vs abstention")
     meta = {"seed": int(conf.seed), "quick": bool(quick), "time_s": time.time() - t_start,
             "eval_config": OmegaConf.to_container(conf, resolve=True),
             "data_time_s": {k: v.get("time_s") for k, v in data.items() if isinstance(v, dict)}}
@@ -326,8 +439,8 @@ def run(configs: list[str], evals: list[str], out: str | Path, quick: bool = Fal
 @cli_errors
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--configs", nargs="+", default=[DEFAULT_CONFIG, "weightfree", "gluestick"],
-                   help="configurations (names in configs/ or YAML paths)")
+    p.add_argument("--configs", nargs="+", default=[DEFAULT_CONFIG, "weightfree", "gluestick", SIFT_BASELINE],
+                   help=f"configurations (names in configs/ or YAML paths; {SIFT_BASELINE}: the OpenCV baseline)")
     p.add_argument("--evals", nargs="+", default=list(EVALS), choices=EVALS)
     p.add_argument("--out", type=Path, default=ROOT / "outputs" / "matching_eval")
     p.add_argument("--quick", action="store_true", help="smoke-test sizes (the quick block of the eval config)")

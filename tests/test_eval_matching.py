@@ -170,9 +170,24 @@ def test_evaluate_pair_on_a_plane_and_on_missing_depth():
 def test_matching_eval_quick_end_to_end(tmp_path):
     from pipelines import matching_eval
 
-    out = matching_eval.run(["weightfree", "gluestick"], ["depth", "homography", "rotation"], tmp_path, quick=True,
+    out = matching_eval.run(["weightfree", "gluestick", "opencv_sift"], ["depth", "homography", "rotation", "unrelated"],
+                            tmp_path, quick=True,
                             overrides=["gluestick:extractor.weights=" + str(tmp_path / "absent.pth")])
     assert "gluestick" in out["skipped"] and "weightfree" in out["results"]
+    # unrelated pairs: every group present, counts consistent with the per-pair records
+    for name in ("weightfree", "opencv_sift"):
+        u = out["results"][name]["unrelated"]
+        assert set(u["groups"]) == {"photo/photo", "photo/synthetic", "room/stairs", "procedural/photo",
+                                    "room/room no overlap"}
+        pairs = [p for p in u["per_pair"] if p["group"] != "room/room no overlap"]
+        assert u["all"]["num_pairs"] == len(pairs) >= 6
+        assert u["all"]["points"]["mean_per_pair"] == pytest.approx(np.mean([p["num_points"] for p in pairs]))
+        assert sum(u["all"]["points"]["score_hist"]) == sum(p["num_points"] for p in pairs)
+        a = out["results"][name]["abstention"]["points"]
+        assert a["kept"] == sorted(a["kept"], reverse=True) and a["kept"][0] == 1.0  # higher t abstains more
+        assert a["unrelated_per_pair"] == sorted(a["unrelated_per_pair"], reverse=True)
+    assert out["results"]["opencv_sift"]["unrelated"]["all"]["lines"]["mean_per_pair"] == 0  # points only
+    assert out["results"]["opencv_sift"]["homography"]["upright"]["points"]["precision"] > 0.5
     r = out["results"]["weightfree"]
     assert 0.0 <= r["depth"]["lines"]["all"]["ap"] <= r["depth"]["lines"]["all"]["recall"] + 1e-9
     assert r["depth"]["lines"]["all"]["num_gt"] > 0
@@ -182,10 +197,11 @@ def test_matching_eval_quick_end_to_end(tmp_path):
     assert r["rotation"]["per_pair"][0]["rotation_error"]["points"] < 2.0
     assert r["rotation"]["variants"]["points"]["auc@10"] > 0.3
     for f in ("results.md", "results.json", "pr_depth_weightfree.png", "pr_homography_weightfree.png",
-              "gt_depth_example.png"):
+              "gt_depth_example.png", "abstention_points.png", "abstention_lines.png"):
         assert (tmp_path / f).is_file(), f
     md = (tmp_path / "results.md").read_text()
     assert "| weightfree |" in md and "`gluestick`: skipped" in md
+    assert "## 4. Unrelated pairs" in md and "## 5. Precision-abstention" in md and "| opencv_sift |" in md
     data = json.loads((tmp_path / "results.json").read_text())
     assert data["results"]["weightfree"]["rotation"]["num_pairs"] == 2
 

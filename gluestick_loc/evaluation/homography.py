@@ -46,7 +46,7 @@ import cv2
 import numpy as np
 
 from .. import gt as gtlib
-from .matching import (MatchRecord, error_auc, line_lengths, matched_segments, precision_recall,
+from .matching import (MatchRecord, error_auc, line_lengths, matched_segments,
                        msac)
 
 AUC_THRESHOLDS = (3.0, 5.0, 10.0)
@@ -314,11 +314,12 @@ def evaluate_pairs(matcher: Callable, pairs: Sequence[dict], threshold: float = 
     Returns:
         ``{"variants": {name: {"auc@3", "auc@5", "auc@10", "median_error"}}, "points": {precision,
         recall, ...}, "lines": {precision, recall, ap, ...}, "num_pairs", "time_s", "per_pair": [...],
-        "line_record": MatchRecord}``.
+        "line_record": MatchRecord, "point_record": MatchRecord}`` (the records pool the scores and
+        correctness of every non-ignored match, for PR curves and the precision-abstention view).
     """
     errors = {v: [] for v in VARIANTS}
     pt_stats, ln_stats, per_pair = [], [], []
-    record = MatchRecord()
+    record, point_record = MatchRecord(), MatchRecord()
     t_start = time.time()
     for pair in pairs:
         img0, img1, H = pair["image0"], pair["image1"], pair["H"]
@@ -327,7 +328,7 @@ def evaluate_pairs(matcher: Callable, pairs: Sequence[dict], threshold: float = 
         f0, f1 = res.features0, res.features1
         g0, g1 = gtlib.point_gt_homography(f0["keypoints"], f1["keypoints"], H, size1, radius=point_radius,
                                            image_size0=size0)
-        pr_p = precision_recall(res.matches["matches0"], g0, g1)
+        pr_p = point_record.add(res.matches["matches0"], res.matches["matching_scores0"], g0, g1)
         lg0, lg1 = gtlib.line_gt_homography(f0["lines"], f1["lines"], H, size0, size1)
         pr_l = record.add(res.matches["line_matches0"], res.matches["line_matching_scores0"], lg0, lg1,
                           overlap=np.nan, lengths0=line_lengths(f0["lines"]))
@@ -355,4 +356,5 @@ def evaluate_pairs(matcher: Callable, pairs: Sequence[dict], threshold: float = 
     line_summary = record.summary()
     out["lines"]["ap"] = line_summary["ap"]
     out["line_record"] = record
+    out["point_record"] = point_record
     return out

@@ -253,8 +253,10 @@ _CURVE_COLORS_BGR = [(200, 80, 0), (0, 140, 255), (40, 160, 40), (40, 40, 220), 
 
 
 def draw_pr_curves(curves: Sequence[tuple[str, np.ndarray, np.ndarray]], path=None, title: str | None = None,
-                   size: tuple[int, int] = (640, 520)) -> np.ndarray:
+                   size: tuple[int, int] = (640, 520), xlabel: str = "recall") -> np.ndarray:
     """Precision (y) against recall (x) in [0, 1]^2, one polyline per curve, legend with labels.
+
+    ``xlabel`` names the x axis (any quantity in [0, 1], e.g. the share of matches abstained).
 
     ``curves``: (label, recall (K,), precision (K,)); empty curves are listed in the legend only.
     Returns the BGR canvas (H, W, 3) and writes it as PNG to ``path`` when given.
@@ -279,7 +281,7 @@ def draw_pr_curves(curves: Sequence[tuple[str, np.ndarray, np.ndarray]], path=No
             cv2.putText(canvas, f"{v:.1f}", (x - 12, top + ph + 18), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
             cv2.putText(canvas, f"{v:.1f}", (left - 32, y + 4), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.rectangle(canvas, (left, top), (left + pw, top + ph), (0, 0, 0), 1)
-    cv2.putText(canvas, "recall", (left + pw // 2 - 20, H - 12), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(canvas, xlabel, (left + pw // 2 - 4 * len(xlabel), H - 12), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(canvas, "precision", (4, top - 6), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     if title:
         cv2.putText(canvas, title, (left, 24), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
