@@ -336,3 +336,109 @@ def test_depth_labels_without_the_ignore_ring(tmp_path):
     assert (h == IGNORE).sum() < (g == IGNORE).sum()
     assert ((g == IGNORE) & (h == UNMATCHED)).any() and not ((g == UNMATCHED) & (h != UNMATCHED)).any()
     assert np.array_equal(ring["gt_line_matches0"], strict["gt_line_matches0"])
+
+
+# ---------------------------------------------------------------------------------------------- negatives
+
+
+def _entry(n: int, lines: int, source: str) -> dict:
+    f = {"keypoints": np.zeros((n, 2), np.float32), "scores": np.ones(n, np.float32),
+         "descriptors": np.zeros((128, n), np.float32), "lines": np.zeros((lines, 2, 2), np.float32),
+         "line_scores": np.ones(lines, np.float32), "lines_junc_idx": np.zeros((lines, 2), np.int64),
+         "image_size": np.array([64, 48])}
+    labels = {"gt_matches0": np.arange(n), "gt_matches1": np.arange(n), "gt_line_matches0": np.arange(lines),
+              "gt_line_matches1": np.arange(lines)}
+    return {**pack_pair(f, f, labels), "source": np.asarray(source.encode())}
+
+
+def test_negative_pairs_join_different_places_with_every_label_unmatched():
+    sources = {"a": [_entry(5, 2, "room_seed1"), _entry(6, 3, "room_seed1")], "b": [_entry(7, 1, "sacre_coeur")]}
+    neg = tdata.negative_pairs(sources, 20, seed=0)
+    assert len(neg) == 20
+    for e in neg:
+        a, b = str(e["source"]).split("|")
+        assert a != b
+        f0, f1, lab = __import__("gluestick_loc.training.cache", fromlist=["unpack_pair"]).unpack_pair(e)
+        assert lab["gt_matches0"].shape == (len(f0["keypoints"]),) and np.all(lab["gt_matches0"] == UNMATCHED)
+        assert np.all(lab["gt_matches1"] == UNMATCHED) and np.all(lab["gt_line_matches0"] == UNMATCHED)
+        assert lab["gt_line_matches1"].shape == (len(f1["lines"]),)
+    again = tdata.negative_pairs(sources, 20, seed=0)
+    assert [str(e["source"]) for e in again] == [str(e["source"]) for e in neg]  # deterministic
+    with pytest.raises(tdata.MissingDataError, match="two places"):
+        tdata.negative_pairs({"a": sources["a"]}, 3, seed=0)
+
+
+def test_photo_places_come_from_the_file_names():
+    assert tdata.photo_place("x/sacre_coeur_02928139_3448003521.jpg") == "sacre_coeur"
+    assert tdata.photo_place("x/gluestick_pair_img1.jpg") == "gluestick_pair"
+    assert tdata.photo_place("photos/sacre_coeur/02928139_3448003521.jpg") == "sacre_coeur"
+
+
+def test_occluded_features_are_unmatched():
+    conf = {"procedural_fraction": 1.0, "crop_size": [200, 150], "occlusion": 1.0}
+    s = tdata.homography_sample(0, 1, conf, [], seed=2)
+    mask = s["occlusion_mask"]
+    assert mask is not None and 0.25 < mask.mean() < 0.8
+    plain = tdata.homography_sample(0, 1, {**conf, "occlusion": 0.0}, [], seed=2)
+    assert np.array_equal(plain["image0"], s["image0"]) and plain["occlusion_mask"] is None
+    ext = SIFTWireframe({"max_num_keypoints": 200, "max_n_lines": 48})
+    f0, f1 = ext(s["image0"]), ext(s["image1"])
+    lab = tdata.homography_labels(f0, f1, s["H"], occlusion_mask=mask)
+    ref = tdata.homography_labels(f0, f1, s["H"])
+    kp1 = np.round(f1["keypoints"]).astype(int)
+    under = mask[kp1[:, 1].clip(0, mask.shape[0] - 1), kp1[:, 0].clip(0, mask.shape[1] - 1)]
+    assert under.any() and np.all(lab["gt_matches1"][under] == UNMATCHED)
+    matched = lab["gt_matches0"] >= 0
+    assert np.all(lab["gt_matches1"][lab["gt_matches0"][matched]] == np.flatnonzero(matched))  # consistent
+    assert (lab["gt_matches0"] >= 0).sum() < (ref["gt_matches0"] >= 0).sum()
+    assert (lab["gt_line_matches0"] >= 0).sum() <= (ref["gt_line_matches0"] >= 0).sum()
+
+
+def test_negative_pool_bad_input_fails_before_any_work(tmp_path):
+    conf = tiny_conf(tmp_path, steps=5)
+    empty = {**conf, "data": {**conf["data"], "neg": {"kind": "negative", "sources": [], "num_pairs": 4}}}
+    with pytest.raises(tdata.MissingDataError, match="zero images"):
+        Trainer(empty, progress=False)
+    unknown = {**conf, "data": {**conf["data"], "neg": {"kind": "negative", "sources": ["nope"], "num_pairs": 4}}}
+    with pytest.raises(tdata.MissingDataError, match="nope"):
+        Trainer(unknown, progress=False)
+    one_place = {**conf, "data": {"hom": {**conf["data"]["hom"], "images": str(DATA / "sacre_coeur"),
+                                          "procedural_fraction": 0.0},
+                                  "neg": {"kind": "negative", "sources": ["hom"], "num_pairs": 4}}}
+    with pytest.raises(tdata.MissingDataError, match="two different places"):
+        Trainer(one_place, progress=False)
+    assert not (tmp_path / "cache").exists()  # nothing was extracted
+
+
+def test_training_with_negatives_and_bf16_autocast_then_resume_checks(tmp_path):
+    conf = tiny_conf(tmp_path, steps=10)
+    conf["autocast"] = "bfloat16"
+    conf["data"]["neg"] = {"kind": "negative", "sources": ["hom"], "num_pairs": 8, "weight": 0.5}
+    conf["val"]["pools"]["neg_val"] = {"kind": "negative", "sources": ["hom_val"], "num_pairs": 2, "seed": 5}
+    conf["val"]["every"] = 10
+    threads = torch.get_num_threads()
+    try:
+        result = Trainer(conf, progress=False).run()
+    finally:
+        torch.set_num_threads(threads)
+    assert result["step"] == 10
+    neg = result["val"]["neg_val"]
+    assert neg["point_recall"] == 0.0 and neg["points_per_pair"] >= 0  # no GT match exists on negatives
+    recs = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(r["loss"]) for r in recs if r["type"] == "train")
+    other_frontend = {**conf, "extractor": {**conf["extractor"], "max_num_keypoints": 64}}
+    with pytest.raises(ResumeError, match="front-end"):
+        Trainer(other_frontend, progress=False)
+    with pytest.raises(ValueError, match="autocast"):
+        Trainer({**conf, "output_dir": str(tmp_path / "other"), "autocast": "float16"}, progress=False)
+
+
+def test_validation_score_counts_fabricated_matches_on_negative_pools():
+    from gluestick_loc.training.trainer import validation_score
+
+    pos = {"line_ap": 0.5, "point_precision": 0.9}
+    assert validation_score({"p": pos}) == pytest.approx(1.4)
+    clean = {"points_per_pair": 0.0, "lines_per_pair": 0.0}
+    noisy = {"points_per_pair": 30.0, "lines_per_pair": 7.5}
+    assert validation_score({"p": pos, "n": clean}, ["n"]) == pytest.approx((1.4 + 2.0) / 2)
+    assert validation_score({"p": pos, "n": noisy}, ["n"]) == pytest.approx((1.4 + 0.5) / 2)

@@ -618,7 +618,16 @@ class GlueStick(nn.Module):
 
     def _match(self, rows0: Tensor, rows1: Tensor, junc0: Tensor, junc1: Tensor,
                with_lines: bool) -> dict[str, Tensor]:
-        """Final GNN descriptors as rows [B, N_i, D] -> point and line assignments."""
+        """Final GNN descriptors as rows [B, N_i, D] -> point and line assignments.
+
+        Always float32, also inside a bf16 autocast region (training): the similarities feed the
+        dual-softmax, whose logits (up to ~30) bf16 would round by ~0.1.
+        """
+        with torch.autocast(rows0.device.type, enabled=False):
+            return self._match_fp32(rows0.float(), rows1.float(), junc0, junc1, with_lines)
+
+    def _match_fp32(self, rows0: Tensor, rows1: Tensor, junc0: Tensor, junc1: Tensor,
+                    with_lines: bool) -> dict[str, Tensor]:
         dim, thr = self.conf["descriptor_dim"], self.conf["filter_threshold"]
         b, n_lines0, n_lines1 = rows0.shape[0], junc0.shape[1] // 2, junc1.shape[1] // 2
         m0, m1 = _conv_rows(self.final_proj, rows0), _conv_rows(self.final_proj, rows1)

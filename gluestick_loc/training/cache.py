@@ -149,7 +149,10 @@ def build_cache(path: str | Path, num: int, make_fn: Callable[[], Callable[[int]
                 # (BLAS, OpenMP, HDF5) and hang on its first call
                 ctx = mp.get_context("spawn")
                 with ctx.Pool(workers, initializer=_init_worker, initargs=(make_fn,)) as pool:
-                    for i, entry in pool.imap_unordered(_run_worker, todo):
+                    # chunks of consecutive entries: a worker can reuse what neighbours share
+                    # (the frames of one RGB-D scene)
+                    chunk = max(1, min(8, len(todo) // (4 * workers)))
+                    for i, entry in pool.imap_unordered(_run_worker, todo, chunksize=chunk):
                         store.write(names[i], entry)
                         bar.update()
             else:

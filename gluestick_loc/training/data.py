@@ -23,6 +23,16 @@ curriculum draws from a growing prefix of the pool, so the homographies get hard
 Coordinates are hloc pixels (pixel centres at integers); ``H`` maps image-0 pixels to image-1
 pixels, the convention of ``cv2.warpPerspective`` and :mod:`gluestick_loc.gt`.
 
+Occluded pairs (``occlusion: p``): with probability ``p`` a homography pair gets a random
+occluder pasted over 30-65 % of image 1 (a procedural image inside a random convex polygon);
+every keypoint and line of image 1 under it, and every feature of image 0 that maps under it, is
+UNMATCHED (the occluder hides its partner).
+
+Negative pairs (:func:`negative_pairs`): image 0 of one cached pair and image 1 of another, from
+different places (:func:`photo_place`, RGB-D scene, or procedural image); every feature UNMATCHED,
+so the dustbins learn to reject whole images. They reuse the features of the other pools (no
+extraction).
+
 RGB-D pairs
 -----------
 Synthetic scenes of :mod:`gluestick_loc.datasets.synthetic` in the 7-Scenes layout (generated on
@@ -42,7 +52,8 @@ import numpy as np
 from .. import gt as gtlib
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
-KIND_IDS = {"homography": 1, "depth": 2}
+KIND_IDS = {"homography": 1, "depth": 2, "negative": 3}
+POOL_KINDS = ("homography", "depth", "negative")
 
 
 class MissingDataError(FileNotFoundError):
@@ -63,6 +74,32 @@ def list_images(folder: str | Path) -> list[Path]:
     paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     if not paths:
         raise MissingDataError(f"No {'/'.join(IMAGE_SUFFIXES)} images in training image folder {folder}")
+    return paths
+
+
+def photo_place(path: str | Path) -> str:
+    """The place a photo shows, from its name: the name tokens before the first one with a digit
+    (``sacre_coeur_02928139_3448003521.jpg`` -> ``sacre_coeur``, ``gluestick_pair_img1.jpg`` ->
+    ``gluestick_pair``), or the folder name when the name starts with a digit token. Photos of one
+    place are never paired as negatives."""
+    path = Path(path)
+    tokens = path.stem.split("_")
+    prefix = []
+    for t in tokens:
+        if any(c.isdigit() for c in t):
+            break
+        prefix.append(t)
+    return "_".join(prefix) or path.parent.name
+
+
+def pool_photos(pool: Mapping[str, Any]) -> list[Path]:
+    """The photo files of a homography pool (``images`` folder, ``select`` [start, stop) slice)."""
+    if not pool.get("images"):
+        return []
+    paths = list_images(pool["images"])
+    select = pool.get("select")
+    if select is not None:
+        paths = paths[int(select[0]):int(select[1])]
     return paths
 
 
@@ -175,29 +212,60 @@ def homography_pair(source: np.ndarray, rng: np.random.Generator, crop_wh: Seque
     return photometric(img0, rng, strength), photometric(img1, rng, strength), H
 
 
-def homography_sample(index: int, num: int, conf: Mapping[str, Any], photos: Sequence[np.ndarray], seed: int
-                      ) -> dict[str, Any]:
-    """Images and homography of sample ``index`` of a pool of ``num`` (deterministic)."""
+def occlude(image: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Paste a procedural occluder over 30-65 % of ``image`` (H, W): (occluded image, bool mask)."""
+    h, w = image.shape
+    target = rng.uniform(0.3, 0.65) * h * w
+    c = rng.uniform([0.2 * w, 0.2 * h], [0.8 * w, 0.8 * h])
+    ang = np.sort(rng.uniform(0, 2 * np.pi, int(rng.integers(4, 9))))
+    unit = np.stack([np.cos(ang) * w, np.sin(ang) * h], 1) * rng.uniform(0.7, 1.0, (len(ang), 1))
+    mask = np.zeros((h, w), np.uint8)
+    for r in np.linspace(0.15, 1.2, 22):  # grow the polygon until it covers the target area
+        mask[:] = 0
+        cv2.fillPoly(mask, [(c + r * unit).astype(np.int32)], 1)
+        if mask.sum() >= target:
+            break
+    occluder = procedural_image(rng, (w, h))
+    out = np.where(mask > 0, occluder, image).astype(np.uint8)
+    return out, mask > 0
+
+
+def homography_sample(index: int, num: int, conf: Mapping[str, Any], photos: Sequence[np.ndarray], seed: int,
+                      names: Sequence[str] | None = None) -> dict[str, Any]:
+    """Images and homography of sample ``index`` of a pool of ``num`` (deterministic).
+
+    ``names`` are the places of ``photos`` (:func:`photo_place`); the sample's ``source`` is the
+    place of its photo or ``procedural<index>``. ``occlusion_mask`` (H, W) bool of image 1, or None.
+    """
     rng = np.random.default_rng([seed, KIND_IDS["homography"], index])
     d_min, d_max = conf.get("difficulty", (0.0, 1.0))
     d = d_min + (d_max - d_min) * (index / max(1, num - 1))
     crop = tuple(conf.get("crop_size", (384, 288)))
     if photos and rng.uniform() >= float(conf.get("procedural_fraction", 0.3)):
-        source = photos[int(rng.integers(0, len(photos)))]
+        k = int(rng.integers(0, len(photos)))
+        source, place = photos[k], (names[k] if names is not None else f"photo{k}")
     else:
         pw, ph = int(crop[0] * 1.6), int(crop[1] * 1.6)
-        source = procedural_image(rng, (pw, ph))
+        source, place = procedural_image(rng, (pw, ph)), f"procedural{index}"
     img0, img1, H = homography_pair(source, rng, crop, d)
-    return {"image0": img0, "image1": img1, "H": H, "difficulty": d}
+    mask = None
+    p_occ = float(conf.get("occlusion", 0.0) or 0.0)
+    if p_occ > 0:  # a separate generator: pools without occlusion keep their samples
+        occ_rng = np.random.default_rng([seed, KIND_IDS["homography"], index, 1])
+        if occ_rng.uniform() < p_occ:
+            img1, mask = occlude(img1, occ_rng)
+    return {"image0": img0, "image1": img1, "H": H, "difficulty": d, "source": place, "occlusion_mask": mask}
 
 
 def homography_labels(f0: Mapping, f1: Mapping, H: np.ndarray, radius: float = 3.0,
-                      ignore_radius: float | None = 5.0) -> dict[str, np.ndarray]:
+                      ignore_radius: float | None = 5.0, occlusion_mask: np.ndarray | None = None
+                      ) -> dict[str, np.ndarray]:
     """GT labels of a homography pair (points within ``radius`` px, lines as in Sec. 3.4).
 
     Unlike :func:`gluestick_loc.gt.point_gt_homography` (IGNORE outside the other image), a
     keypoint that the homography maps outside the other image is UNMATCHED: a plane has no
     occlusion, so it certainly has no partner, and the dustbin must learn that.
+    ``occlusion_mask`` (H1, W1) bool: the occluded pixels of image 1 (module docstring).
     """
     size0, size1 = tuple(f0["image_size"]), tuple(f1["image_size"])
     g0, g1 = gtlib.point_gt_homography(f0["keypoints"], f1["keypoints"], H, size1, radius=radius,
@@ -208,7 +276,49 @@ def homography_labels(f0: Mapping, f1: Mapping, H: np.ndarray, radius: float = 3
         g0[(g0 == gtlib.IGNORE) & ~in0] = gtlib.UNMATCHED
         g1[(g1 == gtlib.IGNORE) & ~in1] = gtlib.UNMATCHED
     lg0, lg1 = gtlib.line_gt_homography(f0["lines"], f1["lines"], H, size0, size1)
+    if occlusion_mask is not None:
+        under = lambda xy: _under_mask(xy, occlusion_mask)  # noqa: E731
+        warped0, _ = gtlib.warp_homography(np.asarray(f0["keypoints"], np.float64), H, size1)
+        for labels0, labels1, hidden0, hidden1 in (
+                (g0, g1, under(warped0), under(np.asarray(f1["keypoints"], np.float64))),
+                (lg0, lg1, _line_hidden(f0["lines"], H, size1, occlusion_mask),
+                 _line_hidden(f1["lines"], None, size1, occlusion_mask))):
+            _unmatch(labels0, labels1, hidden0, hidden1)
     return {"gt_matches0": g0, "gt_matches1": g1, "gt_line_matches0": lg0, "gt_line_matches1": lg1}
+
+
+def _under_mask(xy: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(N,) bool: points (N, 2) (NaN = none) that fall on True pixels of ``mask`` (H, W)."""
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    ok = np.all(np.isfinite(xy), 1)
+    ij = np.zeros((len(xy), 2), np.int64)
+    ij[ok] = np.round(xy[ok]).astype(np.int64)
+    ok &= (ij[:, 0] >= 0) & (ij[:, 0] < mask.shape[1]) & (ij[:, 1] >= 0) & (ij[:, 1] < mask.shape[0])
+    out = np.zeros(len(xy), bool)
+    out[ok] = mask[ij[ok, 1], ij[ok, 0]]
+    return out
+
+
+def _line_hidden(lines: np.ndarray, H: np.ndarray | None, size1, mask: np.ndarray, k: int = 10) -> np.ndarray:
+    """(L,) bool: segments (L, 2, 2) with at least half of ``k`` samples under the mask (after ``H``)."""
+    lines = np.asarray(lines, np.float64).reshape(-1, 2, 2)
+    if not len(lines):
+        return np.zeros(0, bool)
+    t = np.linspace(0, 1, k)[None, :, None]
+    pts = (lines[:, :1] * (1 - t) + lines[:, 1:] * t).reshape(-1, 2)
+    if H is not None:
+        pts, _ = gtlib.warp_homography(pts, H, size1)
+    return _under_mask(pts, mask).reshape(-1, k).sum(1) * 2 >= k
+
+
+def _unmatch(g0: np.ndarray, g1: np.ndarray, hidden0: np.ndarray, hidden1: np.ndarray) -> None:
+    """In place: hidden features (and the partners of hidden features) become UNMATCHED."""
+    partner0 = np.where(g0 >= 0, g0, -1)
+    hidden1 = hidden1.copy()
+    hidden1[partner0[hidden0 & (partner0 >= 0)]] = True
+    hidden0 = hidden0 | ((partner0 >= 0) & hidden1[np.maximum(partner0, 0)])
+    g0[hidden0] = gtlib.UNMATCHED
+    g1[hidden1] = gtlib.UNMATCHED
 
 
 # ----------------------------------------------------------------------------------------------
@@ -282,6 +392,49 @@ def depth_labels(f0: Mapping, f1: Mapping, sample: Mapping, ignore_radius: float
                                   t_occlusion=0.1, ignore_radius=ignore_radius)
     lg0, lg1 = gtlib.line_gt_depth(f0["lines"], f1["lines"], d0, d1, K, K, T)
     return {"gt_matches0": g0, "gt_matches1": g1, "gt_line_matches0": lg0, "gt_line_matches1": lg1}
+
+
+# ----------------------------------------------------------------------------------------------
+# Negative pairs
+# ----------------------------------------------------------------------------------------------
+
+
+def negative_pairs(sources: Mapping[str, Sequence[Mapping[str, np.ndarray]]], num: int, seed: int,
+                   max_tries: int = 100) -> list[dict[str, np.ndarray]]:
+    """``num`` cache entries pairing images of different places; every label UNMATCHED.
+
+    sources: pool name -> cached entries, each with a ``source`` (its place). Pair ``i`` draws
+    from ``default_rng([seed, 3, i])``: a pool, an entry and a side for each image, again until the
+    two places differ. The entries share the arrays of ``sources`` (no copy).
+    """
+    from .cache import FEATURE_KEYS
+
+    pools = [list(v) for v in sources.values() if len(v)]
+    places = {str(e["source"]) for p in pools for e in p}
+    if len(places) < 2:
+        raise MissingDataError(f"negative pairs need images of at least two places, the source pools hold "
+                               f"{len(places)} ({sorted(places)})")
+    out = []
+    for i in range(num):
+        rng = np.random.default_rng([seed, KIND_IDS["negative"], i])
+        for _ in range(max_tries):
+            picks = []
+            for _side in range(2):
+                pool = pools[int(rng.integers(0, len(pools)))]
+                picks.append((pool[int(rng.integers(0, len(pool)))], int(rng.integers(0, 2))))
+            if str(picks[0][0]["source"]) != str(picks[1][0]["source"]):
+                break
+        else:
+            raise MissingDataError(f"negative pair {i}: no two places found in {max_tries} draws")
+        entry: dict[str, np.ndarray] = {}
+        for i_out, (e, side) in enumerate(picks):
+            for k in FEATURE_KEYS:
+                entry[f"{i_out}_{k}"] = e[f"{side}_{k}"]
+            entry[f"gt_matches{i_out}"] = np.full(len(e[f"{side}_keypoints"]), gtlib.UNMATCHED, np.int64)
+            entry[f"gt_line_matches{i_out}"] = np.full(len(e[f"{side}_lines"]), gtlib.UNMATCHED, np.int64)
+        entry["source"] = np.asarray(f"{picks[0][0]['source']}|{picks[1][0]['source']}")
+        out.append(entry)
+    return out
 
 
 # ----------------------------------------------------------------------------------------------

@@ -38,7 +38,7 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -93,6 +93,12 @@ def model_size(conf: Mapping[str, Any]) -> dict[str, Any]:
     return {k: conf[k] for k in MODEL_SIZE_KEYS}
 
 
+def frontend(conf: Mapping[str, Any]) -> dict[str, Any]:
+    """What the features of a run depend on besides the data: the extractor settings and the node cap."""
+    return {"extractor": {k: v for k, v in sorted(_extractor_conf(conf).items())},
+            "max_nodes": int(conf.get("max_nodes", 512))}
+
+
 # ----------------------------------------------------------------------------------------------
 # Pools
 # ----------------------------------------------------------------------------------------------
@@ -114,17 +120,21 @@ class _HomographyFn:
         ext = SIFTWireframe(self.ext)
         photos = tdata.load_photos(self.pool["images"], int(self.pool.get("max_size", 640))) \
             if self.pool.get("images") else []
+        names = [tdata.photo_place(p) for p in tdata.list_images(self.pool["images"])] if photos else []
         select = self.pool.get("select")
         if select is not None:
             photos = photos[int(select[0]):int(select[1])]
+            names = names[int(select[0]):int(select[1])]
         num = int(self.pool["num_pairs"])
 
         def fn(i: int) -> dict:
-            s = tdata.homography_sample(i, num, self.pool, photos, self.seed)
+            s = tdata.homography_sample(i, num, self.pool, photos, self.seed, names)
             f0 = tdata.cap_features(ext(s["image0"]), self.max_nodes)
             f1 = tdata.cap_features(ext(s["image1"]), self.max_nodes)
-            labels = tdata.homography_labels(f0, f1, s["H"], ignore_radius=self.pool.get("point_ignore_radius", 5.0))
-            return pack_pair(f0, f1, labels, {"difficulty": s["difficulty"]})
+            labels = tdata.homography_labels(f0, f1, s["H"], ignore_radius=self.pool.get("point_ignore_radius", 5.0),
+                                             occlusion_mask=s["occlusion_mask"])
+            return pack_pair(f0, f1, labels, {"difficulty": s["difficulty"], "source": s["source"].encode(),
+                                              "occluded": s["occlusion_mask"] is not None})
         return fn
 
 
@@ -137,19 +147,60 @@ class _DepthFn:
 
     def __call__(self):
         ext = SIFTWireframe(self.ext)
+        memo: dict[tuple[str, str], dict] = {}  # the frames of the current scene (pairs share frames)
+
+        def features(root: str, name: str, image: np.ndarray) -> dict:
+            if memo and next(iter(memo))[0] != root:
+                memo.clear()
+            if (root, name) not in memo:
+                memo[(root, name)] = tdata.cap_features(ext(image), self.max_nodes)
+            return memo[(root, name)]
 
         def fn(i: int) -> dict:
             root, a, b, o = self.pairs[i]
             s = tdata.depth_sample(Path(root), a, b)
-            f0 = tdata.cap_features(ext(s["image0"]), self.max_nodes)
-            f1 = tdata.cap_features(ext(s["image1"]), self.max_nodes)
+            f0, f1 = features(root, a, s["image0"]), features(root, b, s["image1"])
             return pack_pair(f0, f1, tdata.depth_labels(f0, f1, s, self.ignore_radius), {"overlap": o})
         return fn
 
 
-def check_pool_conf(name: str, pool: Mapping[str, Any]) -> None:
-    """Fail early (before any extraction or training) on a missing data folder."""
+def pool_places(pool: Mapping[str, Any]) -> set[str]:
+    """The places a pool's images come from, known without extraction: photo places, RGB-D
+    scenes, and when the pool draws procedural images ``procedural<i>`` for up to two of them
+    (every procedural image is a place of its own; two are enough to pair)."""
+    if pool.get("kind") == "depth":
+        return {f"{sc['name']}_seed{int(sc['seed'])}" for sc in pool.get("scenes") or []}
+    photos = tdata.pool_photos(pool)
+    places = {tdata.photo_place(p) for p in photos}
+    if float(pool.get("procedural_fraction", 0.3)) > 0 or not photos:
+        places |= {f"procedural{i}" for i in range(min(2, int(pool.get("num_pairs", 0))))}
+    return places
+
+
+def check_pool_conf(name: str, pool: Mapping[str, Any], section: Mapping[str, Any] | None = None) -> None:
+    """Fail early (before any extraction or training) on a missing data folder.
+
+    ``section``: the pools of the same section (``data`` or ``val.pools``), which a negative
+    pool's ``sources`` must name.
+    """
     kind = pool.get("kind")
+    if kind == "negative":
+        sources = list(pool.get("sources") or [])
+        if not sources:
+            raise tdata.MissingDataError(f"negative pool {name!r} has zero images: 'sources' names no pool "
+                                         f"(list the pools whose images it pairs)")
+        section = section or {}
+        bad = [s for s in sources if s not in section or section[s].get("kind") == "negative"]
+        if bad:
+            raise tdata.MissingDataError(f"negative pool {name!r}: sources {bad} are not homography or depth "
+                                         f"pools of the same section (known: {sorted(section)})")
+        places = set().union(*(pool_places(section[s]) for s in sources))
+        if int(pool.get("num_pairs", 0)) <= 0:
+            raise ValueError(f"negative pool {name!r}: num_pairs must be > 0")
+        if len(places) < 2:
+            raise tdata.MissingDataError(f"negative pool {name!r}: its sources show {len(places)} place(s) "
+                                         f"{sorted(places)}; negative pairs need images of two different places")
+        return
     if kind == "homography":
         if pool.get("images"):
             tdata.list_images(pool["images"])
@@ -160,7 +211,7 @@ def check_pool_conf(name: str, pool: Mapping[str, Any]) -> None:
             raise tdata.MissingDataError(f"pool {name!r}: RGB-D data folder not found: {pool['data_dir']} "
                                          f"(set generate: true to generate the synthetic scenes)")
     else:
-        raise ValueError(f"pool {name!r}: kind must be 'homography' or 'depth', got {kind!r}")
+        raise ValueError(f"pool {name!r}: kind must be one of {tdata.POOL_KINDS}, got {kind!r}")
 
 
 def load_pool(name: str, pool: Mapping[str, Any], conf: Mapping[str, Any]) -> list[dict]:
@@ -184,7 +235,20 @@ def load_pool(name: str, pool: Mapping[str, Any], conf: Mapping[str, Any]) -> li
                 "max_nodes": max_nodes}
     path = cache_dir / f"{name}-{fingerprint(settings)}.h5"
     ignore = pool.get("point_ignore_radius", 5.0)  # part of pool_key, hence of the cache fingerprint
-    return build_cache(path, len(pairs), _DepthFn(pairs, ext_conf, max_nodes, ignore), workers, desc=name)
+    entries = build_cache(path, len(pairs), _DepthFn(pairs, ext_conf, max_nodes, ignore), workers, desc=name)
+    for e, (root, *_rest) in zip(entries, pairs):
+        e["source"] = np.asarray(Path(root).parent.name.encode())  # the scene (e.g. room_seed3)
+    return entries
+
+
+def load_pools(pools: Mapping[str, Mapping[str, Any]], conf: Mapping[str, Any]) -> dict[str, list[dict]]:
+    """Every pool of a section; negative pools last, from the entries of their sources."""
+    out = {name: load_pool(name, p, conf) for name, p in pools.items() if p["kind"] != "negative"}
+    for name, p in pools.items():
+        if p["kind"] == "negative":
+            seed = int(p.get("seed", conf.get("seed", 0)))
+            out[name] = tdata.negative_pairs({s: out[s] for s in p["sources"]}, int(p["num_pairs"]), seed)
+    return {name: out[name] for name in pools}
 
 
 def to_batch(f0: Mapping, f1: Mapping, labels: Mapping, device: torch.device) -> tuple[dict, dict]:
@@ -220,6 +284,7 @@ class PairScores:
 
     def __init__(self):
         self.tp = self.npred = self.ngt = 0
+        self.pairs = self.point_matches = self.line_matches = 0
         self.lines = MatchRecord()
         self.losses: list[float] = []
 
@@ -227,6 +292,9 @@ class PairScores:
         from ..evaluation.matching import classify_matches
 
         _, correct, valid = classify_matches(np.asarray(matches0, np.int64), gt0, gt1)
+        self.pairs += 1
+        self.point_matches += int((np.asarray(matches0) >= 0).sum())
+        self.line_matches += int((np.asarray(line_matches0) >= 0).sum())
         self.tp += int(correct.sum())
         self.npred += int(valid.sum())
         self.ngt += int((np.asarray(gt0) >= 0).sum())
@@ -237,15 +305,31 @@ class PairScores:
         s = self.lines.summary()
         out = {"point_precision": self.tp / self.npred if self.npred else 0.0,
                "point_recall": self.tp / self.ngt if self.ngt else 0.0,
-               "line_ap": s["ap"], "line_precision": s["precision"], "line_recall": s["recall"]}
+               "line_ap": s["ap"], "line_precision": s["precision"], "line_recall": s["recall"],
+               "points_per_pair": self.point_matches / max(1, self.pairs),
+               "lines_per_pair": self.line_matches / max(1, self.pairs)}
         if self.losses:
             out["loss"] = float(np.mean(self.losses))
         return out
 
 
-def validation_score(metrics: Mapping[str, Mapping[str, float]]) -> float:
-    """One number to rank checkpoints: mean over validation pools of line AP + point precision."""
-    vals = [m["line_ap"] + m["point_precision"] for m in metrics.values()]
+NEGATIVE_SCALE = 15.0  # matches per unrelated pair that count as a complete failure to abstain
+
+
+def validation_score(metrics: Mapping[str, Mapping[str, float]], negative: Sequence[str] = ()) -> float:
+    """One number to rank checkpoints: the mean over validation pools of a score in [0, 2].
+
+    Pools with correspondences: line AP + point precision. Negative pools (``negative`` names
+    them; every match wrong): ``2 - min(1, p / 15) - min(1, l / 15)`` for ``p`` point and ``l``
+    line matches per pair, so that 15 fabricated matches per pair cost as much as a zero AP.
+    """
+    vals = []
+    for name, m in metrics.items():
+        if name in negative:
+            vals.append(2 - min(1.0, m["points_per_pair"] / NEGATIVE_SCALE)
+                        - min(1.0, m["lines_per_pair"] / NEGATIVE_SCALE))
+        else:
+            vals.append(m["line_ap"] + m["point_precision"])
     return float(np.mean(vals)) if vals else -math.inf
 
 
@@ -296,8 +380,14 @@ class Trainer:
             torch.set_num_threads(int(conf["threads"]))
         # Cheap checks first: nothing is extracted or trained with a configuration that cannot finish.
         self.resume_state = self._read_resume()
-        for name, pool in {**conf["data"], **(conf.get("val") or {}).get("pools", {})}.items():
-            check_pool_conf(name, pool)
+        val_pools = (conf.get("val") or {}).get("pools", {}) or {}
+        for section in (conf["data"], val_pools):
+            for name, pool in section.items():
+                check_pool_conf(name, pool, section)
+        self.negative_val = [n for n, p in val_pools.items() if p.get("kind") == "negative"]
+        self.autocast = conf.get("autocast") == "bfloat16"
+        if conf.get("autocast") not in (None, "bfloat16"):
+            raise ValueError(f"autocast must be null or 'bfloat16', got {conf.get('autocast')!r}")
         init = conf.get("init_from")
         if init and self.resume_state is None and not Path(init).is_file():
             raise FileNotFoundError(f"init_from checkpoint not found: {init}")
@@ -327,6 +417,12 @@ class Trainer:
                 f"Cannot resume {path}: it holds a model of size {saved}, the configuration asks for "
                 f"{model_size(self.model_conf)}. Use another output_dir for a different model, or restore "
                 f"the model settings of that run.")
+        saved_fe = state.get("frontend")
+        if saved_fe is not None and json.loads(saved_fe) != frontend(self.conf):
+            raise ResumeError(
+                f"Cannot resume {path}: it was trained on features of another front-end {json.loads(saved_fe)}, "
+                f"the configuration asks for {frontend(self.conf)}. Use another output_dir, or restore the "
+                f"extractor / max_nodes settings of that run.")
         return state
 
     def _log(self, record: dict) -> None:
@@ -356,6 +452,7 @@ class Trainer:
             "best_score": best,
             "elapsed_s": elapsed,
             "model_size": model_size(self.model_conf),
+            "frontend": json.dumps(frontend(self.conf)),
             "model_conf": json.dumps({k: self.model_conf[k] for k in (*MODEL_SIZE_KEYS, "filter_threshold")}),
             "conf": json.dumps(self.conf, default=str),
         }, path)
@@ -490,12 +587,12 @@ class Trainer:
         self.model.train()
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=float(self.train_conf["lr"]))
         self.out.mkdir(parents=True, exist_ok=True)
-        self.pools = {name: load_pool(name, pool, self.conf) for name, pool in self.conf["data"].items()}
+        self.pools = load_pools(self.conf["data"], self.conf)
         for name, pool in self.pools.items():
             if not pool:
                 raise tdata.MissingDataError(f"training pool {name!r} is empty")
         vconf = self.conf.get("val") or {}
-        self.val_pools = {name: load_pool(name, pool, self.conf) for name, pool in vconf.get("pools", {}).items()}
+        self.val_pools = load_pools(vconf.get("pools", {}) or {}, self.conf)
         self.init_values = None
         if initialise and self.init_kind == "nn" and self.resume_state is None:
             self.init_values = nn_init(self.model, self.calibration_pairs())
@@ -543,7 +640,10 @@ class Trainer:
             lr = self.lr_at(step, total)
             if len(f0["keypoints"]) and len(f1["keypoints"]):
                 data, gt = to_batch(f0, f1, labels, self.device)
-                pred = self.model(data)
+                # bf16 autocast covers the GNN's GEMMs; the similarities, the dual-softmax
+                # (GlueStick._match) and the loss stay float32
+                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.autocast):
+                    pred = self.model(data)
                 loss = gluestick_loss(pred, gt, tc["loss_balancing"])
                 self.optimizer.zero_grad(set_to_none=True)
                 if loss["total"].requires_grad and torch.isfinite(loss["total"]):
@@ -567,7 +667,7 @@ class Trainer:
             if val_every and self.val_pools and (step % val_every == 0 or step == total or out_of_time):
                 last_val = self.validate()
                 self._log({"type": "val", "step": step, "time_s": elapsed, **last_val})
-                score = validation_score(last_val)
+                score = validation_score(last_val, self.negative_val)
                 if score > best:
                     best = score
                     self._checkpoint(self.out / "best.pt", step, best, elapsed)

@@ -1,0 +1,104 @@
+# Second training stage of the shipped model: the first stage's weights (init_from) fine-tuned on
+# many more synthetic RGB-D scenes (tiny overlaps included), homography pairs from every training
+# photo and procedural images (some heavily occluded), and negative pairs (different scenes /
+# photos, every feature labelled UNMATCHED) so that the dustbins learn to reject.
+#   python -m pipelines.train --config configs/train/sift_negatives.yaml [key=value ...]
+# See docs/model_card.md for the data split and the results.
+seed: 0
+device: auto
+threads: 1
+workers: 2
+output_dir: outputs/train/sift_negatives
+cache_dir: outputs/train/cache
+max_nodes: 512
+export_half: true
+autocast: bfloat16             # the network under torch.autocast(cpu, bfloat16); loss and dual-softmax in fp32
+extractor:
+  max_num_keypoints: 512
+  max_n_lines: 128
+model:
+  input_dim: 128
+  input_projection: true
+  descriptor_dim: 128
+  keypoint_encoder: [32, 64, 128]
+  GNN_layers: [self, cross, self, cross, self, cross, self, cross]
+  filter_threshold: 0.2
+init: random                   # then overwritten by init_from
+init_from: gluestick_loc/assets/gluestick_sift_small.pt
+data:
+  depth:
+    kind: depth
+    weight: 0.45
+    data_dir: outputs/train/data
+    generate: true
+    # room seed 0 (matching evaluation, localization) and room seed 5 (validation) are held out
+    scenes: [{name: room, seed: 1}, {name: room, seed: 2}, {name: room, seed: 3}, {name: room, seed: 4},
+             {name: room, seed: 6}, {name: room, seed: 7}, {name: room, seed: 8}, {name: room, seed: 9},
+             {name: room, seed: 10}, {name: room, seed: 11}, {name: room, seed: 12}, {name: room, seed: 13},
+             {name: room, seed: 14}, {name: room, seed: 15}, {name: room, seed: 16}, {name: room, seed: 17},
+             {name: room, seed: 18}, {name: room, seed: 19}, {name: room, seed: 20}, {name: room, seed: 21},
+             {name: room, seed: 22}, {name: room, seed: 23}, {name: room, seed: 24}, {name: room, seed: 25},
+             {name: room, seed: 26}, {name: room, seed: 27}, {name: room, seed: 28}, {name: room, seed: 29},
+             {name: stairs, seed: 1}, {name: stairs, seed: 2}, {name: stairs, seed: 3}, {name: stairs, seed: 4},
+             {name: stairs, seed: 6}, {name: stairs, seed: 7}, {name: stairs, seed: 8}, {name: stairs, seed: 9},
+             {name: stairs, seed: 10}, {name: stairs, seed: 11}, {name: stairs, seed: 12}, {name: stairs, seed: 13}]
+    num_frames: 24
+    scale: 0.75
+    pairs_per_scene: 30
+    min_overlap: 0.02          # tiny overlaps too: most features there are UNMATCHED
+    max_overlap: 0.9
+  homography:
+    kind: homography
+    weight: 0.35
+    images: gluestick_loc/assets/train_images
+    select: [2, 7]             # the five Sacre-Coeur training photos (the facade pair validates)
+    max_size: 640
+    procedural_fraction: 0.4
+    occlusion: 0.25            # a quarter of the pairs: 30-65 % of image 1 hidden by an occluder
+    num_pairs: 600
+    crop_size: [384, 288]
+    difficulty: [0.0, 1.0]
+  negatives:
+    kind: negative             # image 0 of one pair, image 1 of a pair of another place; all UNMATCHED
+    weight: 0.2
+    sources: [depth, homography]
+    num_pairs: 3000
+val:
+  every: 250
+  pools:
+    homography_val:
+      kind: homography
+      images: gluestick_loc/assets/train_images
+      select: [0, 2]           # the facade pair (another place than every training photo)
+      procedural_fraction: 0.0
+      num_pairs: 20
+      crop_size: [384, 288]
+      difficulty: [0.3, 0.8]
+      seed: 1000
+    depth_val:
+      kind: depth
+      data_dir: outputs/train/data
+      scenes: [{name: room, seed: 5}]
+      num_frames: 24
+      scale: 0.75
+      pairs_per_scene: 18
+      min_overlap: 0.1
+      max_overlap: 0.9
+    negative_val:
+      kind: negative
+      sources: [homography_val, depth_val]
+      num_pairs: 24
+      seed: 1001
+train:
+  steps: 6000
+  lr: 5.0e-5
+  lr_schedule: cosine
+  lr_min_factor: 0.2
+  warmup_steps: 200
+  clip_grad: 1.0
+  curriculum: null
+  loss_balancing: null
+  swap_prob: 0.5
+  log_every: 25
+  checkpoint_every: 100
+  max_minutes: 50
