@@ -442,3 +442,25 @@ def test_validation_score_counts_fabricated_matches_on_negative_pools():
     noisy = {"points_per_pair": 30.0, "lines_per_pair": 7.5}
     assert validation_score({"p": pos, "n": clean}, ["n"]) == pytest.approx((1.4 + 2.0) / 2)
     assert validation_score({"p": pos, "n": noisy}, ["n"]) == pytest.approx((1.4 + 0.5) / 2)
+
+
+def test_shallower_model_starts_from_the_first_blocks_of_the_shipped_one(tmp_path):
+    asset = REPO / "gluestick_loc" / "assets" / "gluestick_sift_small.pt"
+    shipped = json.loads(asset.with_name("gluestick_sift_small_conf.json").read_text())
+    two_blocks = {**shipped, "GNN_layers": ["self", "cross", "self", "cross"]}
+    conf = {**tiny_conf(tmp_path, steps=1), "model": two_blocks, "init_from": str(asset)}
+    # without init_from_prefix the deeper checkpoint is refused, naming the keys that do not fit
+    t = Trainer(conf, progress=False)
+    with pytest.raises(ValueError, match=r"unexpected keys: gnn\.layers\.4\."):
+        t.setup()
+    t = Trainer({**conf, "init_from_prefix": True}, progress=False)
+    t.setup()
+    state = load_checkpoint(asset)
+    model = t.model.state_dict()
+    assert len(model) < len(state) and all(torch.equal(v, state[k].float()) for k, v in model.items())
+    # and the reverse: the shipped 4-block config cannot load a 2-block checkpoint
+    from gluestick_loc.training.trainer import export_model
+
+    export_model(t.model.state_dict(), t.model_conf, tmp_path / "two.pt")
+    with pytest.raises(ValueError, match=r"missing keys: gnn\.layers\.4\."):
+        GlueStickMatcher({**shipped, "weights": str(tmp_path / "two.pt"), "device": "cpu"})

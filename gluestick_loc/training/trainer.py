@@ -19,7 +19,7 @@ logged after the last checkpoint are dropped on resume (they are logged again).
 Initialisation: ``init: random`` (default; ``torch.manual_seed(seed)``), ``init: nn`` (the
 calibrated nearest-neighbour matcher, :mod:`gluestick_loc.training.init`, calibrated on up to 16
 pairs of each training pool) or ``init_from: <checkpoint>`` (e.g. the pre-trained model before
-fine-tuning). A resumed run takes its weights from ``last.pt`` whatever the initialisation.
+fine-tuning; with ``init_from_prefix: true`` a shallower model takes the checkpoint's first blocks). A resumed run takes its weights from ``last.pt`` whatever the initialisation.
 
 Curriculum (homography pre-training): pool pairs are sorted by difficulty; step ``s`` of ``S``
 draws from the first ``n * min(1, f0 + (1 - f0) * s / (r * S))`` pairs (``curriculum: [f0, r]``).
@@ -56,6 +56,15 @@ from .loss import gluestick_loss
 
 MODEL_SIZE_KEYS = ("input_dim", "input_projection", "descriptor_dim", "keypoint_encoder", "GNN_layers", "num_line_iterations",
                    "line_attention", "bottleneck_dim")
+
+
+def truncated_state(state: Mapping[str, torch.Tensor], model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """``state`` without the GNN blocks beyond the model's (``init_from_prefix: true``): a model with
+    the first k blocks of a deeper checkpoint starts from them. Only ``gnn.layers.<i>`` /
+    ``gnn.line_layers.<i>`` keys may be dropped; anything else must still fit exactly."""
+    keys = set(model.state_dict())
+    drop = [k for k in state if k not in keys and k.split(".")[:2] in (["gnn", "layers"], ["gnn", "line_layers"])]
+    return {k: v for k, v in state.items() if k not in drop}
 
 
 class ResumeError(ValueError):
@@ -582,6 +591,8 @@ class Trainer:
         init = self.conf.get("init_from")
         if init and self.resume_state is None:
             state = load_checkpoint(init)
+            if self.conf.get("init_from_prefix"):
+                state = truncated_state(state, self.model)
             check_state_dict(self.model, state, source=f"init_from checkpoint {init}")
             self.model.load_state_dict({k: v.float() for k, v in state.items()})
         self.model.train()
