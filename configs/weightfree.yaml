@@ -7,3 +7,7 @@ extractor:
   resize_max: null
 matcher:
   name: nn_endpoints
+  # minimum support: a pair with fewer than 10 mutual point matches gets no match at all (points
+  # and lines): the localization configs need 10 inliers, and unrelated images share a few chance
+  # nearest neighbours but rarely 10 (docs/model_card.md, "unrelated pairs")
+  min_point_matches: 10

@@ -297,3 +297,40 @@ def test_built_by_name_from_a_config():
     assert matcher.conf["ratio_threshold"] == 0.9 and matcher.conf["temperature"] == 0.01
     feats0, feats1, gt_nodes0, _ = make_pair(seed=11)
     np.testing.assert_array_equal(matcher(feats0, feats1)["matches0"], gt_nodes0)
+
+
+def test_minimum_support_abstains_on_an_unrelated_pair():
+    feats0, feats1, gt_nodes0, gt_lines0 = make_pair(seed=11)
+    rng = np.random.default_rng(12)
+    # image 1 replaced by unrelated descriptors: the plain matcher still returns some matches
+    other = {**feats1, "descriptors": _random_desc(rng, 256, feats1["descriptors"].shape[1], "superpoint")}
+    plain = NNEndpointsMatcher({"ratio_threshold": None})(feats0, other)
+    assert (plain["line_matches0"] >= 0).sum() > 0 and (plain["matches0"] >= 0).sum() > 0
+    strict = NNEndpointsMatcher({"ratio_threshold": None, "min_point_matches": 1000})(feats0, other)
+    _check_consistent(strict, *(len(f["keypoints"]) for f in (feats0, other)),
+                      *(len(f["lines_junc_idx"]) for f in (feats0, other)))
+    assert (strict["matches0"] >= 0).sum() == 0 and (strict["line_matches0"] >= 0).sum() == 0
+    # the related pair has the support and keeps every match
+    out = NNEndpointsMatcher({"min_point_matches": 10})(feats0, feats1)
+    np.testing.assert_array_equal(out["matches0"], gt_nodes0)
+    np.testing.assert_array_equal(out["line_matches0"], gt_lines0)
+
+
+def test_line_ratio_test_and_point_consistency():
+    feats0, feats1, gt_nodes0, gt_lines0 = make_pair(seed=13)
+    out = NNEndpointsMatcher({"line_ratio_threshold": 0.9, "line_point_consistency": True})(feats0, feats1)
+    np.testing.assert_array_equal(out["line_matches0"], gt_lines0)  # distinct lines pass both rules
+    # a duplicated line in image 1 (same endpoints' descriptors) is ambiguous: the ratio test drops it
+    j = feats1["lines_junc_idx"]
+    dup = {**feats1, "lines_junc_idx": np.concatenate([j, j[gt_lines0[:1]][:, ::-1]]),
+           "lines": np.concatenate([feats1["lines"], feats1["lines"][gt_lines0[:1]]]),
+           "line_scores": np.ones(len(j) + 1, np.float32)}
+    amb = NNEndpointsMatcher({"line_ratio_threshold": 0.9, "line_threshold": 0.0})(feats0, dup)
+    assert amb["line_matches0"][0] == -1
+    # a line whose endpoint is point-matched elsewhere contradicts the point matches
+    from gluestick_loc.models.nn_endpoints import consistent_with_points
+
+    lm0 = torch.tensor([0, 1, -1])
+    junc0, junc1 = torch.tensor([[0, 1], [2, 3], [4, 5]]), torch.tensor([[0, 1], [2, 3]])
+    pm0 = torch.tensor([1, -1, 3, 0, -1, -1])  # node 3 of image 0 -> node 0 of image 1: not on line 1
+    assert consistent_with_points(lm0, junc0, junc1, pm0).tolist() == [True, False, False]

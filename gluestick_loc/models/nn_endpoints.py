@@ -54,6 +54,23 @@ class NNEndpointsMatcher:
     * ``line_threshold`` (0.5): a mutual nearest neighbour line pair is kept when its
       dual-softmax score is strictly greater than this.
 
+    Rejection of lines (a dual-softmax without a dustbin always finds "a best partner", so on
+    images of different places it returns many confident lines); each rule is applied after the
+    mutual check and threshold above:
+
+    * ``line_ratio_threshold`` (None): Lowe's ratio test on the endpoint score, in both
+      directions. The raw score is the mean cosine of the two endpoint pairs, so
+      ``d = sqrt(2 - 2 * raw)`` is the Euclidean distance of the stacked endpoint descriptors
+      (divided by sqrt 2); a line match needs ``d_best < ratio * d_second`` among the lines of
+      the other image, from both sides. Lines with a single candidate pass.
+    * ``line_point_consistency`` (False): a line match is dropped when one of its endpoint
+      junctions is matched, as a point, to a node that is not an endpoint of the partner line
+      (the point and line matches contradict each other).
+    * ``min_point_matches`` (0): minimum support. A pair with fewer mutual point matches than
+      this gets no match at all, neither points nor lines: images of two different places still
+      share a few chance nearest neighbours, but rarely this many, and a pair this weak is of
+      no use to pose estimation anyway.
+
     Scores (all in [0, 1], and exactly 0 wherever the match is -1):
 
     * ``matching_scores0[i] = (1 + cos(d0_i, d1_j)) / 2`` for a match ``i -> j`` (the linear map of
@@ -70,6 +87,9 @@ class NNEndpointsMatcher:
         "line_threshold": 0.5,
         "temperature": 0.01,
         "line_dustbin": None,
+        "line_ratio_threshold": None,
+        "line_point_consistency": False,
+        "min_point_matches": 0,
     }
 
     def __init__(self, conf: Mapping[str, Any] | None = None):
@@ -85,6 +105,9 @@ class NNEndpointsMatcher:
         r = self.conf["ratio_threshold"]
         if r is not None and not 0 < r <= 1:
             raise ValueError(f"ratio_threshold must be in (0, 1] or None, got {r}")
+        r = self.conf["line_ratio_threshold"]
+        if r is not None and not 0 < r <= 1:
+            raise ValueError(f"line_ratio_threshold must be in (0, 1] or None, got {r}")
 
     @torch.no_grad()
     def __call__(self, feats0: FeatureDict, feats1: FeatureDict) -> MatchDict:
@@ -129,6 +152,8 @@ class NNEndpointsMatcher:
         m0, m1, s0, s1 = match_points(
             sim, self.conf["ratio_threshold"], self.conf["distance_threshold"]
         )
+        if int((m0 >= 0).sum()) < int(self.conf["min_point_matches"]):
+            return out  # too little support: abstain on the whole pair
         out["matches0"], out["matches1"] = m0.numpy(), m1.numpy()
         out["matching_scores0"], out["matching_scores1"] = s0.numpy(), s1.numpy()
 
@@ -137,6 +162,12 @@ class NNEndpointsMatcher:
         raw = endpoint_line_scores(sim, torch.from_numpy(junc0), torch.from_numpy(junc1))
         scores = dual_softmax(raw, self.conf["temperature"], self.conf["line_dustbin"])
         lm0, lm1, ls0, ls1 = mutual_matches(scores, self.conf["line_threshold"])
+        keep = lm0 >= 0
+        if self.conf["line_ratio_threshold"] is not None:
+            keep &= line_ratio_test(raw, lm0, self.conf["line_ratio_threshold"])
+        if self.conf["line_point_consistency"]:
+            keep &= consistent_with_points(lm0, torch.from_numpy(junc0), torch.from_numpy(junc1), m0)
+        lm0, lm1, ls0, ls1 = _drop_line_matches(lm0, lm1, ls0, ls1, keep)
         out["raw_line_scores"] = raw.numpy().astype(np.float32)
         out["line_matches0"], out["line_matches1"] = lm0.numpy(), lm1.numpy()
         out["line_matching_scores0"] = ls0.numpy().astype(np.float32)
@@ -241,6 +272,60 @@ def mutual_matches(
     return matches0, matches1, scores0, scores1
 
 
+def line_ratio_test(raw: torch.Tensor, matches0: torch.Tensor, ratio: float) -> torch.Tensor:
+    """Ratio test on endpoint scores (see NNEndpointsMatcher), both directions.
+
+    raw: (L0, L1) raw endpoint scores; matches0: (L0,) int64 partner or -1. Returns (L0,) bool,
+    True where line ``a`` is matched and passes from both sides.
+    """
+    d2 = (2 - 2 * raw).clamp(min=0)  # squared distances
+    ok = matches0 >= 0
+    a = torch.nonzero(ok, as_tuple=True)[0]
+    b = matches0[a]
+    out = torch.zeros_like(ok)
+    if a.numel() == 0:
+        return out
+
+    def second(d: torch.Tensor) -> torch.Tensor:  # (K, M): second smallest per row, inf when M == 1
+        if d.shape[1] < 2:
+            return torch.full((d.shape[0],), float("inf"), dtype=d.dtype)
+        return d.topk(2, dim=1, largest=False).values[:, 1]
+
+    best = d2[a, b]
+    pass0 = best < ratio**2 * second(d2[a])
+    pass1 = best < ratio**2 * second(d2[:, b].t())
+    out[a] = pass0 & pass1
+    return out
+
+
+def consistent_with_points(line_matches0: torch.Tensor, junc0: torch.Tensor, junc1: torch.Tensor,
+                           point_matches0: torch.Tensor) -> torch.Tensor:
+    """(L0,) bool: matched lines none of whose endpoint nodes is point-matched outside the partner line.
+
+    line_matches0: (L0,) partner line or -1; junc0 (L0, 2), junc1 (L1, 2) endpoint node indices;
+    point_matches0: (N0,) partner node or -1.
+    """
+    ok = line_matches0 >= 0
+    b = line_matches0.clamp(min=0)
+    ends1 = junc1[b]  # (L0, 2) endpoint nodes of the partner line
+    pm = point_matches0[junc0]  # (L0, 2) point partners of the line's endpoints
+    contradicts = (pm >= 0) & (pm != ends1[:, :1]) & (pm != ends1[:, 1:])
+    return ok & ~contradicts.any(1)
+
+
+def _drop_line_matches(m0, m1, s0, s1, keep):
+    """Unmatch the image-0 lines where ``keep`` is False, and their partners."""
+    drop = (m0 >= 0) & ~keep
+    if drop.any():
+        m1 = m1.clone()
+        s1 = s1.clone()
+        m1[m0[drop]] = -1
+        s1[m0[drop]] = 0
+        m0 = torch.where(drop, torch.full_like(m0, -1), m0)
+        s0 = torch.where(drop, torch.zeros_like(s0), s0)
+    return m0, m1, s0, s1
+
+
 def _descriptors(feats: FeatureDict, name: str) -> np.ndarray:
     if "descriptors" not in feats:
         raise KeyError(f"{name} has no 'descriptors' (expected float32 (D, N))")
@@ -278,6 +363,8 @@ def _line_nodes(feats: FeatureDict, num_nodes: int, name: str) -> np.ndarray:
 
 __all__ = [
     "NNEndpointsMatcher",
+    "consistent_with_points",
+    "line_ratio_test",
     "dual_softmax",
     "endpoint_line_scores",
     "match_points",

@@ -531,8 +531,9 @@ class Trainer:
         The network runs once per pair; matches are re-derived from its assignments (mutual
         nearest neighbours above the threshold), so a sweep costs one validation. Returns one
         record per (pool, kind, threshold): point precision / recall for point thresholds, line
-        AP / precision / recall for line thresholds. Thresholds are chosen here, on the
-        validation pools, never on the evaluation pairs.
+        AP / precision / recall for line thresholds, and the matches per pair (``per_pair``; on a
+        negative pool every one is wrong). Thresholds are chosen here, on the validation pools,
+        never on the evaluation pairs.
         """
         from ..models.gluestick import mutual_matches
 
@@ -557,12 +558,13 @@ class Trainer:
                     sc.add(pred["matches0"][0].cpu().numpy(), *g, *lm, *lg, f0["lines"])
             for t, sc in by_p.items():
                 m = sc.summary()
-                out.append({"pool": name, "kind": "points", "threshold": t,
-                            "precision": m["point_precision"], "recall": m["point_recall"]})
+                out.append({"pool": name, "kind": "points", "threshold": t, "precision": m["point_precision"],
+                            "recall": m["point_recall"], "per_pair": m["points_per_pair"]})
             for t, sc in by_l.items():
                 m = sc.summary()
                 out.append({"pool": name, "kind": "lines", "threshold": t, "ap": m["line_ap"],
-                            "precision": m["line_precision"], "recall": m["line_recall"]})
+                            "precision": m["line_precision"], "recall": m["line_recall"],
+                            "per_pair": m["lines_per_pair"]})
         self.model.train()
         return out
 
