@@ -40,8 +40,7 @@ data:
              {name: room, seed: 22}, {name: room, seed: 23}, {name: room, seed: 24}, {name: room, seed: 25},
              {name: room, seed: 26}, {name: room, seed: 27}, {name: room, seed: 28}, {name: room, seed: 29},
              {name: stairs, seed: 1}, {name: stairs, seed: 2}, {name: stairs, seed: 3}, {name: stairs, seed: 4},
-             {name: stairs, seed: 6}, {name: stairs, seed: 7}, {name: stairs, seed: 8}, {name: stairs, seed: 9},
-             {name: stairs, seed: 10}, {name: stairs, seed: 11}, {name: stairs, seed: 12}, {name: stairs, seed: 13}]
+             {name: stairs, seed: 6}, {name: stairs, seed: 7}, {name: stairs, seed: 8}, {name: stairs, seed: 9}]
     num_frames: 24
     scale: 0.75
     pairs_per_scene: 30
@@ -55,7 +54,7 @@ data:
     max_size: 640
     procedural_fraction: 0.4
     occlusion: 0.25            # a quarter of the pairs: 30-65 % of image 1 hidden by an occluder
-    num_pairs: 600
+    num_pairs: 300
     crop_size: [384, 288]
     difficulty: [0.0, 1.0]
   negatives:
