@@ -3,7 +3,7 @@
     python -m pipelines.train --config configs/train/sift_small.yaml [key=value ...]    # the shipped model
     python -m pipelines.train --config configs/train/homography.yaml                     # paper recipe, stage 1
     python -m pipelines.train --config configs/train/finetune_depth.yaml                 # paper recipe, stage 2
-    python -m pipelines.train --config configs/train/sift_small.yaml --sweep 0.1,0.2,0.4 0.02,0.05,0.2
+    python -m pipelines.train --config configs/train/sift_small.yaml --sweep 0.1,0.2,0.4 0.02,0.05,0.2 --min-points 0,10
 
 Rerunning the same command after an interruption (even SIGKILL) resumes from
 ``<output_dir>/last.pt``. ``--prepare-only`` builds the feature caches and stops (e.g. on a
@@ -31,8 +31,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="build the feature caches of every pool, then stop (no training)")
     parser.add_argument("--sweep", nargs=2, metavar=("POINTS", "LINES"),
                         help="comma-separated point and line matching thresholds: validation metrics of "
-                             "<output_dir>/model.pt for each, and of the heuristic matcher for each line threshold "
-                             "(no training), e.g. --sweep 0.1,0.2,0.4 0.02,0.05,0.2")
+                             "<output_dir>/model.pt (or --weights) over their grid, and of the heuristic matcher for "
+                             "each line threshold (no training), e.g. --sweep 0.1,0.2,0.4 0.02,0.05,0.2")
+    parser.add_argument("--min-points", default="0", help="with --sweep: comma-separated minimum-support values "
+                        "(a pair with fewer point matches gets none), e.g. 0,10")
+    parser.add_argument("--weights", default=None, help="with --sweep: the model to score (default "
+                        "<output_dir>/model.pt), e.g. the shipped one")
     parser.add_argument("overrides", nargs="*", help="key=value overrides (OmegaConf dotlist)")
     args = parser.parse_args(argv)
     from gluestick_loc.training.trainer import Trainer
@@ -47,14 +51,16 @@ def main(argv: list[str] | None = None) -> int:
         from gluestick_loc.models.gluestick import load_checkpoint
 
         trainer.setup(initialise=False)  # the weights come from model.pt
-        trainer.model.load_state_dict(load_checkpoint(trainer.out / "model.pt"))
+        trainer.model.load_state_dict(load_checkpoint(args.weights or trainer.out / "model.pt"))
         points, lines = ([float(x) for x in a.split(",")] for a in args.sweep)
-        for rec in trainer.sweep_thresholds(points, lines):
+        min_points = [int(x) for x in args.min_points.split(",")]
+        for rec in trainer.sweep_thresholds(points, lines, min_points):
             print(json.dumps(rec))
         for t in lines:  # the heuristic matcher with the same line thresholds, for comparison
-            for pool, m in trainer.baseline({"line_threshold": t}).items():
-                print(json.dumps({"pool": pool, "kind": "lines", "matcher": "nn_endpoints", "threshold": t,
-                                  "ap": m["line_ap"], "precision": m["line_precision"], "recall": m["line_recall"]}))
+            for k in min_points:
+                for pool, m in trainer.baseline({"line_threshold": t, "min_point_matches": k}).items():
+                    print(json.dumps({"pool": pool, "matcher": "nn_endpoints", "line_threshold": t,
+                                      "min_point_matches": k, **m}))
         return 0
     result = trainer.run()
     print(json.dumps({"step": result["step"], "best_score": result["best_score"], "val": result["val"]}, indent=1))

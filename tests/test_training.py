@@ -312,13 +312,17 @@ def test_learning_rate_warms_up_then_follows_a_cosine(tmp_path):
 def test_threshold_sweep_on_the_validation_pools(tmp_path):
     t = Trainer(tiny_conf(tmp_path), progress=False)
     t.setup()
-    recs = t.sweep_thresholds([0.0, 0.2, 0.9], [0.0, 0.5])
-    assert [(r["kind"], r["threshold"]) for r in recs] == [("points", 0.0), ("points", 0.2), ("points", 0.9),
-                                                          ("lines", 0.0), ("lines", 0.5)]
-    recall = [r["recall"] for r in recs if r["kind"] == "points"]
+    recs = t.sweep_thresholds([0.0, 0.2, 0.9], [0.0, 0.5], [0, 10**6])
+    assert [(r["point_threshold"], r["line_threshold"], r["min_point_matches"]) for r in recs][:4] == [
+        (0.0, 0.0, 0), (0.0, 0.0, 10**6), (0.0, 0.5, 0), (0.0, 0.5, 10**6)]
+    base = [r for r in recs if r["min_point_matches"] == 0 and r["line_threshold"] == 0.0]
+    recall = [r["point_recall"] for r in base]
     assert recall == sorted(recall, reverse=True)  # a higher threshold never adds matches
     assert recall[0] > recall[-1]  # and the thresholds are applied
-    assert all(0.0 <= r["ap"] <= 1.0 for r in recs if r["kind"] == "lines")
+    assert all(0.0 <= r["line_ap"] <= 1.0 for r in recs)
+    # minimum support: no pair has a million matches, so everything abstains
+    assert all(r["points_per_pair"] == 0 and r["lines_per_pair"] == 0 for r in recs if r["min_point_matches"])
+    assert any(r["points_per_pair"] > 0 for r in base)
 
 
 def test_depth_labels_without_the_ignore_ring(tmp_path):
@@ -464,3 +468,23 @@ def test_shallower_model_starts_from_the_first_blocks_of_the_shipped_one(tmp_pat
     export_model(t.model.state_dict(), t.model_conf, tmp_path / "two.pt")
     with pytest.raises(ValueError, match=r"missing keys: gnn\.layers\.4\."):
         GlueStickMatcher({**shipped, "weights": str(tmp_path / "two.pt"), "device": "cpu"})
+
+
+def test_glue_stick_matcher_abstains_below_the_minimum_support():
+    from gluestick_loc.models.gluestick import GlueStickMatcher
+
+    asset = REPO / "gluestick_loc" / "assets" / "gluestick_sift_small.pt"
+    shipped = json.loads(asset.with_name("gluestick_sift_small_conf.json").read_text())
+    ext = SIFTWireframe({"max_num_keypoints": 256, "max_n_lines": 64})
+    s = tdata.homography_sample(0, 1, {"procedural_fraction": 1.0, "crop_size": [240, 180]}, [], seed=4)
+    f0, f1 = ext(s["image0"]), ext(s["image1"])
+    conf = {**shipped, "weights": str(asset), "device": "cpu", "line_filter_threshold": 0.05}
+    plain = GlueStickMatcher(conf)(f0, f1)
+    n = int((plain["matches0"] >= 0).sum())
+    assert n > 5 and (plain["line_matches0"] >= 0).sum() > 0
+    same = GlueStickMatcher({**conf, "min_point_matches": n})(f0, f1)
+    assert all(np.array_equal(same[k], plain[k]) for k in ("matches0", "line_matches0", "line_matching_scores0"))
+    none = GlueStickMatcher({**conf, "min_point_matches": n + 1})(f0, f1)
+    assert (none["matches0"] == -1).all() and (none["matches1"] == -1).all()
+    assert (none["line_matches0"] == -1).all() and (none["line_matches1"] == -1).all()
+    assert not none["matching_scores0"].any() and not none["line_matching_scores1"].any()

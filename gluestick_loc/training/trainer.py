@@ -525,46 +525,47 @@ class Trainer:
         return out
 
     @torch.no_grad()
-    def sweep_thresholds(self, points: list[float], lines: list[float]) -> list[dict[str, Any]]:
-        """Validation metrics of the current model for each point / line matching threshold.
+    def sweep_thresholds(self, points: list[float], lines: list[float], min_points: Sequence[int] = (0,)
+                         ) -> list[dict[str, Any]]:
+        """Validation metrics of the current model over a grid of matching thresholds.
 
         The network runs once per pair; matches are re-derived from its assignments (mutual
-        nearest neighbours above the threshold), so a sweep costs one validation. Returns one
-        record per (pool, kind, threshold): point precision / recall for point thresholds, line
-        AP / precision / recall for line thresholds, and the matches per pair (``per_pair``; on a
-        negative pool every one is wrong). Thresholds are chosen here, on the validation pools,
-        never on the evaluation pairs.
+        nearest neighbours above the point / line threshold, then the minimum-support rule: a
+        pair with fewer than ``k`` point matches gets none, nor any line match), so a sweep costs
+        one validation. Returns one record per (pool, point threshold, line threshold, k): point
+        precision / recall, line AP / precision / recall and the matches per pair
+        (``points_per_pair``, ``lines_per_pair``; on a negative pool every one is wrong).
+        Thresholds are chosen here, on the validation pools, never on the evaluation pairs.
         """
         from ..models.gluestick import mutual_matches
 
         self.model.eval()
+        grid = [(tp, tl, int(k)) for tp in points for tl in lines for k in min_points]
         out = []
         for name, entries in self.val_pools.items():
-            by_p = {t: PairScores() for t in points}
-            by_l = {t: PairScores() for t in lines}
+            scores = {g: PairScores() for g in grid}
             for f0, f1, lab, _, pred in self._predict(entries):
                 g = (lab["gt_matches0"], lab["gt_matches1"])
                 lg = (lab["gt_line_matches0"], lab["gt_line_matches1"])
                 n_lines0, n_lines1 = len(f0["lines"]), len(f1["lines"])
-                no_lines = (np.full(n_lines0, -1), np.zeros(n_lines0))
-                for t, sc in by_p.items():
-                    m0 = mutual_matches(pred["log_assignment"], float(t))[0][0].cpu().numpy()
-                    sc.add(m0, *g, *no_lines, *lg, f0["lines"])
-                for t, sc in by_l.items():
-                    lm = no_lines
+                pts = {tp: mutual_matches(pred["log_assignment"], float(tp))[0][0].cpu().numpy() for tp in points}
+                lns = {}
+                for tl in lines:
+                    lns[tl] = (np.full(n_lines0, -1), np.zeros(n_lines0))
                     if n_lines0 and n_lines1:  # else no line assignment (no dustbins)
-                        m0, _, s0, _ = mutual_matches(pred["line_log_assignment"], float(t))
-                        lm = (m0[0].cpu().numpy(), s0[0].cpu().numpy())
-                    sc.add(pred["matches0"][0].cpu().numpy(), *g, *lm, *lg, f0["lines"])
-            for t, sc in by_p.items():
+                        m0, _, s0, _ = mutual_matches(pred["line_log_assignment"], float(tl))
+                        lns[tl] = (m0[0].cpu().numpy(), s0[0].cpu().numpy())
+                for (tp, tl, k), sc in scores.items():
+                    m0, lm = pts[tp], lns[tl]
+                    if int((m0 >= 0).sum()) < k:  # abstain on the pair
+                        m0, lm = np.full_like(m0, -1), (np.full(n_lines0, -1), np.zeros(n_lines0))
+                    sc.add(m0, *g, *lm, *lg, f0["lines"])
+            for (tp, tl, k), sc in scores.items():
                 m = sc.summary()
-                out.append({"pool": name, "kind": "points", "threshold": t, "precision": m["point_precision"],
-                            "recall": m["point_recall"], "per_pair": m["points_per_pair"]})
-            for t, sc in by_l.items():
-                m = sc.summary()
-                out.append({"pool": name, "kind": "lines", "threshold": t, "ap": m["line_ap"],
-                            "precision": m["line_precision"], "recall": m["line_recall"],
-                            "per_pair": m["lines_per_pair"]})
+                out.append({"pool": name, "point_threshold": tp, "line_threshold": tl, "min_point_matches": k,
+                            **{key: m[key] for key in ("point_precision", "point_recall", "points_per_pair",
+                                                       "line_ap", "line_precision", "line_recall",
+                                                       "lines_per_pair")}})
         self.model.train()
         return out
 
