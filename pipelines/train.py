@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.sweep:
         from gluestick_loc.models.gluestick import load_checkpoint
 
-        trainer.setup(initialise=False)  # the weights come from model.pt
+        trainer.setup(initialise=False, training_pools=False)  # the weights come from model.pt
         trainer.model.load_state_dict(load_checkpoint(args.weights or trainer.out / "model.pt"))
         points, lines = ([float(x) for x in a.split(",")] for a in args.sweep)
         min_points = [int(x) for x in args.min_points.split(",")]

@@ -418,7 +418,9 @@ def test_training_with_negatives_and_bf16_autocast_then_resume_checks(tmp_path):
     conf = tiny_conf(tmp_path, steps=10)
     conf["autocast"] = "bfloat16"
     conf["data"]["neg"] = {"kind": "negative", "sources": ["hom"], "num_pairs": 8, "weight": 0.5}
-    conf["val"]["pools"]["neg_val"] = {"kind": "negative", "sources": ["hom_val"], "num_pairs": 2, "seed": 5}
+    conf["val"]["pools"]["hom_src"] = {**conf["val"]["pools"]["hom_val"], "score": False, "seed": 13}
+    conf["val"]["pools"]["neg_val"] = {"kind": "negative", "sources": ["hom_val", "hom_src"], "num_pairs": 2,
+                                       "seed": 5}
     conf["val"]["every"] = 10
     threads = torch.get_num_threads()
     try:
@@ -426,6 +428,7 @@ def test_training_with_negatives_and_bf16_autocast_then_resume_checks(tmp_path):
     finally:
         torch.set_num_threads(threads)
     assert result["step"] == 10
+    assert set(result["val"]) == {"hom_val", "neg_val"}  # hom_src only feeds the negative pool
     neg = result["val"]["neg_val"]
     assert neg["point_recall"] == 0.0 and neg["points_per_pair"] >= 0  # no GT match exists on negatives
     recs = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]

@@ -34,16 +34,10 @@ data:
     # room seed 0 (matching evaluation, localization) and room seed 5 (validation) are held out
     scenes: [{name: room, seed: 1}, {name: room, seed: 2}, {name: room, seed: 3}, {name: room, seed: 4},
              {name: room, seed: 6}, {name: room, seed: 7}, {name: room, seed: 8}, {name: room, seed: 9},
-             {name: room, seed: 10}, {name: room, seed: 11}, {name: room, seed: 12}, {name: room, seed: 13},
-             {name: room, seed: 14}, {name: room, seed: 15}, {name: room, seed: 16}, {name: room, seed: 17},
-             {name: room, seed: 18}, {name: room, seed: 19}, {name: room, seed: 20}, {name: room, seed: 21},
-             {name: room, seed: 22}, {name: room, seed: 23}, {name: room, seed: 24}, {name: room, seed: 25},
-             {name: room, seed: 26}, {name: room, seed: 27}, {name: room, seed: 28}, {name: room, seed: 29},
-             {name: stairs, seed: 1}, {name: stairs, seed: 2}, {name: stairs, seed: 3}, {name: stairs, seed: 4},
-             {name: stairs, seed: 6}, {name: stairs, seed: 7}, {name: stairs, seed: 8}, {name: stairs, seed: 9}]
+             {name: room, seed: 10}, {name: room, seed: 11}, {name: stairs, seed: 1}, {name: stairs, seed: 2}]
     num_frames: 24
     scale: 0.75
-    pairs_per_scene: 30
+    pairs_per_scene: 12
     min_overlap: 0.02          # tiny overlaps too: most features there are UNMATCHED
     max_overlap: 0.9
   homography:
@@ -83,10 +77,20 @@ val:
       pairs_per_scene: 18
       min_overlap: 0.1
       max_overlap: 0.9
+    photos_for_negatives:      # not scored: crops of the training photos, so that negative_val
+      kind: homography         # also pairs photos of two different places
+      score: false
+      images: gluestick_loc/assets/train_images
+      select: [2, 7]
+      procedural_fraction: 0.0
+      num_pairs: 10
+      crop_size: [384, 288]
+      difficulty: [0.3, 0.8]
+      seed: 1002
     negative_val:
       kind: negative
-      sources: [homography_val, depth_val]
-      num_pairs: 24
+      sources: [homography_val, depth_val, photos_for_negatives]
+      num_pairs: 30
       seed: 1001
 train:
   steps: 6000

@@ -509,11 +509,17 @@ class Trainer:
             data, gt = to_batch(f0, f1, lab, self.device)
             yield f0, f1, lab, gt, self.model(data)
 
+    def scored_val_pools(self) -> dict[str, list[dict]]:
+        """The validation pools that are scored (``score: false`` marks a pool that only feeds a
+        negative pool, e.g. photos of another place than the validation photos)."""
+        pools = (self.conf.get("val") or {}).get("pools", {}) or {}
+        return {n: e for n, e in self.val_pools.items() if pools.get(n, {}).get("score", True)}
+
     @torch.no_grad()
     def validate(self) -> dict[str, dict[str, float]]:
         self.model.eval()
         out = {}
-        for name, entries in self.val_pools.items():
+        for name, entries in self.scored_val_pools().items():
             scores = PairScores()
             for f0, f1, lab, gt, pred in self._predict(entries):
                 scores.losses.append(float(gluestick_loss(pred, gt, self.train_conf["loss_balancing"])["total"]))
@@ -542,7 +548,7 @@ class Trainer:
         self.model.eval()
         grid = [(tp, tl, int(k)) for tp in points for tl in lines for k in min_points]
         out = []
-        for name, entries in self.val_pools.items():
+        for name, entries in self.scored_val_pools().items():
             scores = {g: PairScores() for g in grid}
             for f0, f1, lab, _, pred in self._predict(entries):
                 g = (lab["gt_matches0"], lab["gt_matches1"])
@@ -575,7 +581,7 @@ class Trainer:
 
         matcher = NNEndpointsMatcher(matcher_conf)
         out = {}
-        for name, entries in self.val_pools.items():
+        for name, entries in self.scored_val_pools().items():
             scores = PairScores()
             for e in entries:
                 f0, f1, lab = unpack_pair(e)
@@ -586,9 +592,10 @@ class Trainer:
         return out
 
     # -------------------------------------------------------------------------------------------
-    def setup(self, initialise: bool = True) -> None:
+    def setup(self, initialise: bool = True, training_pools: bool = True) -> None:
         """Model, optimizer and pools (built or read from the cache). ``initialise=False`` skips
-        ``init: nn`` (for callers that load weights themselves or only need the caches)."""
+        ``init: nn`` (for callers that load weights themselves or only need the caches);
+        ``training_pools=False`` builds the validation pools only (threshold sweeps)."""
         torch.manual_seed(self.seed)
         self.model = GlueStick(self.model_conf).to(self.device)
         init = self.conf.get("init_from")
@@ -601,7 +608,7 @@ class Trainer:
         self.model.train()
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=float(self.train_conf["lr"]))
         self.out.mkdir(parents=True, exist_ok=True)
-        self.pools = load_pools(self.conf["data"], self.conf)
+        self.pools = load_pools(self.conf["data"], self.conf) if training_pools else {}
         for name, pool in self.pools.items():
             if not pool:
                 raise tdata.MissingDataError(f"training pool {name!r} is empty")
