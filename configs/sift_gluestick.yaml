@@ -17,5 +17,9 @@ matcher:
   descriptor_dim: 128
   keypoint_encoder: [32, 64, 128]
   GNN_layers: [self, cross, self, cross, self, cross, self, cross]
-  filter_threshold: 0.2         # points (the paper's eta)
-  line_filter_threshold: 0.05   # lines: chosen on the validation pools (docs/model_card.md)
+  # Thresholds chosen on the validation pools only (`pipelines.train --sweep`, docs/model_card.md):
+  # the lowest point threshold at which the validation pairs of different places get at most one
+  # point and one line match per pair (0.2, the paper's eta, let 14 points and 22 lines through)
+  filter_threshold: 0.4         # points
+  line_filter_threshold: 0.05   # lines
+  min_point_matches: 15         # minimum support: a pair with fewer point matches gets no match at all
