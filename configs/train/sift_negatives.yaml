@@ -1,8 +1,11 @@
 # Second training stage of the shipped model: the first stage's weights (init_from) fine-tuned on
-# many more synthetic RGB-D scenes (tiny overlaps included), homography pairs from every training
-# photo and procedural images (some heavily occluded), and negative pairs (different scenes /
-# photos, every feature labelled UNMATCHED) so that the dustbins learn to reject.
+# synthetic RGB-D pairs (tiny overlaps included), homography pairs from the training photos and
+# procedural images (a quarter of them heavily occluded), and negative pairs (different scenes /
+# photos, every feature labelled UNMATCHED) so that the dustbins learn to reject. The pool sizes
+# are what a shared 2-core CPU extracted in the time available; a longer run wants far more.
 #   python -m pipelines.train --config configs/train/sift_negatives.yaml [key=value ...]
+# The 2-block model of the model card (its first two blocks taken from the shipped model):
+#   ... output_dir=outputs/train/sift_negatives_2blocks init_from_prefix=true 'model.GNN_layers=[self,cross,self,cross]'
 # See docs/model_card.md for the data split and the results.
 seed: 0
 device: auto
@@ -22,7 +25,8 @@ model:
   descriptor_dim: 128
   keypoint_encoder: [32, 64, 128]
   GNN_layers: [self, cross, self, cross, self, cross, self, cross]
-  filter_threshold: 0.2
+  filter_threshold: 0.4        # validation at the shipped thresholds
+  line_filter_threshold: 0.05
 init: random                   # then overwritten by init_from
 init_from: gluestick_loc/assets/gluestick_sift_small.pt
 data:
@@ -57,7 +61,7 @@ data:
     sources: [depth, homography]
     num_pairs: 3000
 val:
-  every: 250
+  every: 100
   pools:
     homography_val:
       kind: homography
@@ -93,15 +97,15 @@ val:
       num_pairs: 30
       seed: 1001
 train:
-  steps: 6000
-  lr: 5.0e-5
+  steps: 2000
+  lr: 1.0e-4
   lr_schedule: cosine
   lr_min_factor: 0.2
-  warmup_steps: 200
+  warmup_steps: 50
   clip_grad: 1.0
   curriculum: null
   loss_balancing: null
   swap_prob: 0.5
   log_every: 25
-  checkpoint_every: 100
-  max_minutes: 50
+  checkpoint_every: 50
+  max_minutes: 32              # what the shared CPU allowed before the deadline; resumable
