@@ -491,3 +491,19 @@ def test_glue_stick_matcher_abstains_below_the_minimum_support():
     assert (none["matches0"] == -1).all() and (none["matches1"] == -1).all()
     assert (none["line_matches0"] == -1).all() and (none["line_matches1"] == -1).all()
     assert not none["matching_scores0"].any() and not none["line_matching_scores1"].any()
+
+
+def test_a_finished_cache_is_read_while_another_run_holds_its_lock(tmp_path):
+    from gluestick_loc.utils.h5 import H5Store
+
+    def entries(i):
+        return {**pack_pair(*(2 * [{"keypoints": np.zeros((1, 2)), "scores": np.ones(1), "descriptors": np.zeros((4, 1)),
+                                    "lines": np.zeros((0, 2, 2)), "line_scores": np.zeros(0),
+                                    "lines_junc_idx": np.zeros((0, 2)), "image_size": np.array([4, 4])}]),
+                            {"gt_matches0": [i], "gt_matches1": [0], "gt_line_matches0": [], "gt_line_matches1": []})}
+
+    path = tmp_path / "pool.h5"
+    first = build_cache(path, 3, lambda: entries)
+    with H5Store(path):  # another run writing to (or merging into) the same output holds the lock
+        again = build_cache(path, 3, lambda: entries)
+    assert [int(e["gt_matches0"][0]) for e in again] == [int(e["gt_matches0"][0]) for e in first] == [0, 1, 2]

@@ -27,7 +27,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from ..utils.h5 import CorruptH5Error, H5Store, list_entries, open_h5
+from ..utils.h5 import CorruptH5Error, H5Store, list_entries, open_h5, parts_dir_of
 
 FEATURE_KEYS = ("keypoints", "scores", "descriptors", "lines", "line_scores", "lines_junc_idx", "image_size")
 LABEL_KEYS = ("gt_matches0", "gt_matches1", "gt_line_matches0", "gt_line_matches1")
@@ -135,6 +135,15 @@ def build_cache(path: str | Path, num: int, make_fn: Callable[[], Callable[[int]
     """
     path = Path(path)
     names = [f"{i:06d}" for i in range(num)]
+    if path.is_file() and not parts_dir_of(path).is_dir():
+        # a finished cache is only read (no writer's lock), so several runs can share it
+        try:
+            with open_h5(path) as h5:
+                complete = all(n in h5 for n in names)
+        except CorruptH5Error:
+            complete = False
+        if complete:
+            return read_cache(path, names)
     try:
         store = H5Store(path, flush_every=16)
     except CorruptH5Error as err:
