@@ -11,6 +11,8 @@ from __future__ import annotations
 from collections.abc import Iterable
 from pathlib import Path
 
+from ..utils.fs import atomic_write_text
+
 Pair = tuple[str, str]
 
 
@@ -46,7 +48,8 @@ def parse_pairs(path: str | Path) -> list[Pair]:
 
 
 def write_pairs(path: str | Path, pairs: Iterable[Pair]) -> Path:
-    """Write ``(query, db)`` pairs, one ``query db`` line each, in the given order.
+    """Write ``(query, db)`` pairs, one ``query db`` line each, in the given order (atomically:
+    a reader sees the old file or the whole new one).
 
     Raises:
         ValueError: a name is empty or contains whitespace (it could not be read back).
@@ -60,10 +63,7 @@ def write_pairs(path: str | Path, pairs: Iterable[Pair]) -> Path:
             if not name or any(c.isspace() for c in name):
                 raise ValueError(f"Pair {i} for {path}: image name {name!r} is empty or has whitespace")
         lines.append(f"{pair[0]} {pair[1]}\n")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", encoding="utf-8") as f:
-        f.writelines(lines)
-    return path
+    return atomic_write_text(path, "".join(lines))
 
 
 def unique_pairs(pairs: Iterable[Pair]) -> list[Pair]:

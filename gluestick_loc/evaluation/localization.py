@@ -106,10 +106,9 @@ def _jsonable(x):
 
 def write_metrics(path: str | Path, metrics: Mapping) -> Path:
     """metrics.json; infinite errors are written as null."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_jsonable(dict(metrics)), indent=2) + "\n")
-    return path
+    from ..utils.fs import atomic_write_text
+
+    return atomic_write_text(Path(path), json.dumps(_jsonable(dict(metrics)), indent=2) + "\n")
 
 
 def format_metrics(metrics: Mapping) -> str:

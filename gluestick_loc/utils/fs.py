@@ -1,14 +1,26 @@
-"""Atomic file writes: a file either keeps its old content or has the whole new one.
+"""Durable file writes: the one rule for every file a rerun reads.
 
-Write to ``<path>.tmp``, fsync, rename over ``path`` (atomic on POSIX), fsync the folder so
-the rename itself survives a power cut. Readers never trust a ``*.tmp`` file.
+A file either keeps its old content or has the whole new one: write to ``<path>.tmp``, fsync,
+rename over ``path`` (atomic on POSIX), fsync the folder so the rename itself survives a power
+cut. Readers never trust a ``*.tmp`` file. Settings, pairs, results, metrics, provenance
+records, summaries and the HDF5 stores' parts all go through :func:`replace_durably`.
+
+The one exception is an append-only journal (:class:`Journal`, a localization's per-query
+``logs.jsonl`` while it runs): rewriting it per entry would cost O(n^2), so entries are appended
+and fsynced, and a rerun trusts only complete lines; a torn tail is cut off (by an atomic
+rewrite) before anything is appended after it.
 """
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
-from typing import IO, Callable
+from typing import IO, Any, Callable, Iterable
+
+
+class CorruptFileError(ValueError):
+    """A file a rerun needs that cannot be parsed (cut short, or not what it should be)."""
 
 
 def fsync_path(path: str | os.PathLike) -> None:
@@ -41,14 +53,90 @@ def replace_durably(tmp: str | os.PathLike, path: str | os.PathLike) -> None:
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) -> Path:
-    """Call ``write(binary file)`` on ``<path>.tmp``, then replace ``path`` with it."""
+    """Call ``write(binary file)`` on ``<path>.tmp``, then replace ``path`` with it.
+
+    On an error (e.g. a full disk) the temporary file is removed and ``path`` keeps its old
+    content."""
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        write(fh)
-    replace_durably(tmp, path)
+    try:
+        with open(tmp, "wb") as fh:
+            write(fh)
+        replace_durably(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return path
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     return atomic_write(path, lambda fh: fh.write(text.encode()))
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
+    """``obj`` as indented JSON with sorted keys (the same object gives the same bytes)."""
+    return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+def read_json(path: str | os.PathLike, what: str = "file") -> Any:
+    """Parse a JSON file; :class:`CorruptFileError` naming the file when it cannot be parsed."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise CorruptFileError(f"Cannot parse {what} {path} ({err}); it was cut short or overwritten") from None
+
+
+class Journal:
+    """An append-only file of JSON lines that survives being killed mid-write.
+
+    >>> with Journal(path) as j:
+    ...     done = j.entries                # complete lines of earlier (killed) runs
+    ...     j.append({"name": ..., ...})   # written, flushed and fsynced
+
+    Opening cuts off a torn last line (atomically) so that new lines never glue onto it.
+    """
+
+    def __init__(self, path: str | os.PathLike, fsync: bool = True):
+        self.path = Path(path)
+        self.fsync = fsync
+        self.entries: list[dict] = []
+        complete = b""
+        if self.path.exists():
+            raw = self.path.read_bytes()
+            good: list[bytes] = []
+            for line in raw.split(b"\n")[:-1]:  # the part after the last newline is torn
+                try:
+                    entry = json.loads(line)
+                except (UnicodeDecodeError, json.JSONDecodeError):
+                    continue  # a line torn and glued to a later one by an older version
+                if isinstance(entry, dict):
+                    self.entries.append(entry)
+                    good.append(line + b"\n")
+            complete = b"".join(good)
+            if complete != raw:
+                atomic_write(self.path, lambda fh: fh.write(complete))
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = open(self.path, "ab")
+
+    def append(self, entry: dict) -> None:
+        self._fh.write((json.dumps(entry) + "\n").encode())
+        self._fh.flush()
+        if self.fsync:
+            os.fsync(self._fh.fileno())
+        self.entries.append(entry)
+
+    def close(self) -> None:
+        self._fh.close()
+
+    def __enter__(self) -> "Journal":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def write_jsonl(path: str | os.PathLike, entries: Iterable[dict]) -> Path:
+    """Replace ``path`` atomically with one JSON line per entry."""
+    return atomic_write_text(path, "".join(json.dumps(e) + "\n" for e in entries))
