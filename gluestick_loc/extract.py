@@ -18,7 +18,7 @@ from pathlib import Path
 from dataclasses import dataclass
 from typing import Any, Sequence
 
-from . import executors
+from . import executors, provenance
 from .config import DEFAULT_CONFIG, load_config, to_dict
 from .features import to_storage
 from .models import build_extractor
@@ -69,6 +69,8 @@ def main(conf, image_dir: str | Path, export_path: str | Path, image_list: Seque
 
     ``conf`` is the full configuration (its ``extractor`` section is used; its ``executor``
     section, or ``executor``, says where the images are processed). Returns the path.
+    An existing file made with other extractor settings (see :mod:`gluestick_loc.provenance`)
+    is recomputed.
     """
     conf = load_config(conf)
     ex = executors.from_conf(conf, executor)
@@ -77,15 +79,27 @@ def main(conf, image_dir: str | Path, export_path: str | Path, image_list: Seque
     names = list_images(Path(image_dir), image_list, glob)
     export_path = Path(export_path)
     executors.connect(ex)
+    prov = provenance_of(conf)
+    overwrite = provenance.overwrite_flag(export_path, prov, overwrite, ex.shard)
     with H5Store(export_path, overwrite=overwrite, shard=ex.shard) as store:
         todo = executors.plan(names, store, ex)
-        if not todo:
-            logger.info("All %d images%s already in %s.", len(names), " of this shard" if ex.shard else "", export_path)
-            return export_path
-        work = ExtractWork(to_dict(conf.extractor), str(image_dir), extractor)
-        executors.run(work, todo, store, ex, desc="extract", unit="img")
-    logger.info("Wrote features of %d images to %s.", len(todo), export_path)
+        if todo:
+            provenance.begin(export_path, prov)
+            work = ExtractWork(to_dict(conf.extractor), str(image_dir), extractor)
+            executors.run(work, todo, store, ex, desc="extract", unit="img")
+    if ex.shard is None:  # a shard leaves its parts to the merging run
+        provenance.record(export_path, prov)
+    if todo:
+        logger.info("Wrote features of %d images to %s.", len(todo), export_path)
+    else:
+        logger.info("All %d images%s already in %s.", len(names), " of this shard" if ex.shard else "", export_path)
     return export_path
+
+
+def provenance_of(conf) -> provenance.Provenance:
+    """What makes a features file: the extractor settings (images are units, by name)."""
+    return provenance.Provenance("extract", {"extractor": to_dict(load_config(conf).extractor)},
+                                 versions=provenance.code_versions(("numpy", "torch", "opencv", "pytlsd")))
 
 
 def parse_args(argv=None):

@@ -21,7 +21,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from . import executors
+from . import executors, provenance
 from .config import DEFAULT_CONFIG, load_config, to_dict
 from .datasets.pairs import parse_pairs, unique_pairs
 from .features import from_storage
@@ -96,6 +96,10 @@ def main(conf, pairs_path: str | Path, features_path: str | Path, export_path: s
     turns) and the node set the indices refer to: ``keypoints1`` and ``lines1`` in the
     coordinates of the unrotated image (``read_matches`` returns them). ``conf.executor`` or
     ``executor`` says where the pairs are matched (``gluestick_loc.executors``).
+
+    Matches index the features they were computed from: an existing matches file made from
+    another features file (another ``features_path``, or the same path re-extracted with other
+    settings) or with other matcher settings is recomputed (:mod:`gluestick_loc.provenance`).
     """
     conf = load_config(conf)
     ex = executors.from_conf(conf, executor)
@@ -115,18 +119,36 @@ def main(conf, pairs_path: str | Path, features_path: str | Path, export_path: s
         raise KeyError(f"{len(unknown)} images of pairs file {pairs_path} are not in features file "
                        f"{features_path}, e.g. {unknown[:3]}. Run gluestick_loc.extract on them first.")
     executors.connect(ex)
+    prov = provenance_of(conf, features_path)
+    overwrite = provenance.overwrite_flag(export_path, prov, overwrite, ex.shard)
     with H5Store(export_path, overwrite=overwrite, shard=ex.shard) as store:
         todo = executors.plan(pairs, store, ex, key=pair_key,
                               done=lambda p: names_to_pair(*p) in store or names_to_pair(p[1], p[0]) in store)
-        if not todo:
-            logger.info("All %d pairs%s already in %s.", len(pairs), " of this shard" if ex.shard else "", export_path)
-            return export_path
-        work = MatchWork({"matcher": to_dict(conf.matcher), "extractor": to_dict(conf.extractor),
-                          "rotations": rotations}, str(features_path),
-                         None if image_dir is None else str(image_dir), matcher)
-        executors.run(work, todo, store, ex, desc="match", unit="pair")
-    logger.info("Wrote matches of %d pairs to %s.", len(todo), export_path)
+        if todo:
+            provenance.begin(export_path, prov)
+            work = MatchWork({"matcher": to_dict(conf.matcher), "extractor": to_dict(conf.extractor),
+                              "rotations": rotations}, str(features_path),
+                             None if image_dir is None else str(image_dir), matcher)
+            executors.run(work, todo, store, ex, desc="match", unit="pair")
+    if ex.shard is None:  # a shard leaves its parts to the merging run
+        provenance.record(export_path, prov)
+    if todo:
+        logger.info("Wrote matches of %d pairs to %s.", len(todo), export_path)
+    else:
+        logger.info("All %d pairs%s already in %s.", len(pairs), " of this shard" if ex.shard else "", export_path)
     return export_path
+
+
+def provenance_of(conf, features_path: str | Path) -> provenance.Provenance:
+    """What makes a matches file: the matcher settings and the features it indexes (pairs are
+    units, by name). With ``rotations`` > 1 the extractor re-extracts rotated images: it counts."""
+    conf = load_config(conf)
+    rotations = int(conf.get("rotations", 1))
+    settings = {"matcher": to_dict(conf.matcher), "rotations": rotations,
+                "extractor": to_dict(conf.extractor) if rotations > 1 else None}
+    packages = ("numpy", "torch") + (("opencv", "pytlsd") if rotations > 1 else ())
+    return provenance.Provenance("match", settings, {"features": provenance.input_digest(features_path)},
+                                 provenance.code_versions(packages))
 
 
 def read_matches(matches_h5, name0: str, name1: str) -> dict[str, np.ndarray]:

@@ -12,12 +12,15 @@ looks only at its pixels (never at any pose, so query ground truth cannot leak i
 4. both parts are L2-normalised, weighted by ``tiny_weight`` / ``1 - tiny_weight`` and the
    result L2-normalised again. Similarity is the dot product.
 
-Pairs are written best first (``query db`` lines), the order localization relies on.
+Pairs are written best first (``query db`` lines), the order localization relies on. The
+pairs file and the descriptor cache are recomputed when the settings or the image lists they
+were made with change (:mod:`gluestick_loc.provenance`); the pairs file is written atomically.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import logging
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -27,6 +30,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from . import provenance
 from .datasets.pairs import write_pairs
 from .utils.h5 import H5Store, open_h5
 from .utils.io import read_image
@@ -97,12 +101,20 @@ def compute_descriptors(image_dir: str | Path, names: Sequence[str], conf=None,
     """
     conf = RetrievalConfig.make(conf)
     image_dir = Path(image_dir)
+    prov = provenance.Provenance("retrieval-descriptors", {"retrieval": asdict(conf)},
+                                 versions=provenance.code_versions(("numpy", "opencv")))
+    if cache_path is not None:
+        keep = provenance.prepare(cache_path, prov)
+        with H5Store(cache_path, overwrite=not keep) as store:
+            todo = [n for n in names if n not in store]
+            if todo:
+                provenance.begin(cache_path, prov)
+            for n in tqdm(todo, desc="retrieval", unit="img"):
+                store.write(n, {"global_descriptor": global_descriptor(read_image(image_dir / n), conf)})
+        provenance.record(cache_path, prov)
     if cache_path is None:
         return np.stack([global_descriptor(read_image(image_dir / n), conf)
                          for n in tqdm(names, desc="retrieval", unit="img")]) if names else np.zeros((0, 0), np.float32)
-    with H5Store(cache_path) as store:
-        for n in tqdm([n for n in names if n not in store], desc="retrieval", unit="img"):
-            store.write(n, {"global_descriptor": global_descriptor(read_image(image_dir / n), conf)})
     with open_h5(cache_path) as h5:
         return np.stack([h5[n]["global_descriptor"][()] for n in names]) if names else np.zeros((0, 0), np.float32)
 
@@ -120,9 +132,12 @@ def main(image_dir: str | Path, query_names: Sequence[str], db_names: Sequence[s
          k: int = 10, conf=None, cache_path: str | Path | None = None, overwrite: bool = False) -> Path:
     """Write the pairs file ``export_path``: each query with its top-``k`` database images.
 
-    Skipped when the file exists (unless ``overwrite``)."""
+    Skipped when the file exists with a provenance record of the same settings and image lists
+    (unless ``overwrite``); written atomically, recorded after."""
     export_path = Path(export_path)
-    if export_path.exists() and not overwrite:
+    prov = provenance_of(query_names, db_names, k, conf)
+    if provenance.prepare(export_path, prov) and export_path.exists() and not overwrite:
+        provenance.record(export_path, prov)
         logger.info("Retrieval pairs %s exist; skipping.", export_path)
         return export_path
     if not db_names:
@@ -132,8 +147,21 @@ def main(image_dir: str | Path, query_names: Sequence[str], db_names: Sequence[s
     idx = top_k(q, d, k)
     pairs = [(qn, db_names[j]) for qn, row in zip(query_names, idx) for j in row]
     write_pairs(export_path, pairs)
+    provenance.record(export_path, prov)
     logger.info("Wrote %d retrieval pairs (top %d) to %s.", len(pairs), idx.shape[1], export_path)
     return export_path
+
+
+def names_digest(names: Sequence[str]) -> str:
+    """SHA-256 of a list of image names (order counts)."""
+    return hashlib.sha256("\n".join(names).encode()).hexdigest()
+
+
+def provenance_of(query_names: Sequence[str], db_names: Sequence[str], k: int, conf=None) -> provenance.Provenance:
+    """What makes a retrieval pairs file: the settings, ``k`` and both image lists."""
+    settings = {"retrieval": asdict(RetrievalConfig.make(conf)), "k": int(k),
+                "queries": names_digest(list(query_names)), "db": names_digest(list(db_names))}
+    return provenance.Provenance("retrieval", settings, versions=provenance.code_versions(("numpy", "opencv")))
 
 
 @cli_errors

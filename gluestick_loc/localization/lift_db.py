@@ -40,6 +40,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from .. import provenance
 from ..features import from_storage
 from ..lifting import lift_lines, lift_lines_xyz, lift_points, lift_points_xyz
 from ..utils.h5 import H5Store, open_h5, read_group
@@ -132,19 +133,27 @@ def empty_entry(feats: Mapping[str, np.ndarray], error: str) -> dict[str, np.nda
 
 def main(features_path: str | Path, export_path: str | Path, names: Sequence[str],
          load_geometry: Callable[[str], Mapping], line_conf=None, overwrite: bool = False,
-         line_fill_px: int = 0) -> dict:
+         line_fill_px: int = 0, geometry_id: Mapping | None = None) -> dict:
     """Lift the database images ``names`` (all in ``features_path``) into ``export_path``.
+
+    ``geometry_id``: what ``load_geometry`` reads (e.g. the dataset settings), recorded in the
+    provenance with the lifting settings and the features' digest: an existing file made from
+    other features or settings is recomputed (:mod:`gluestick_loc.provenance`).
 
     Returns statistics over all ``names`` (also the ones lifted by an earlier run):
     ``num_images``, ``num_failed_images``, ``points``/``points_lifted``, line counts by
     ``LINE_STAT_KEYS`` and ``errors`` {name: message}.
     """
     export_path = Path(export_path)
+    prov = provenance_of(features_path, line_conf, line_fill_px, geometry_id)
+    overwrite = not provenance.prepare(export_path, prov) or overwrite
     with open_h5(features_path) as fh, H5Store(export_path, overwrite=overwrite) as store:
         todo = [n for n in names if n not in store]
         missing = [n for n in todo if n not in fh]
         if missing:
             raise KeyError(f"{len(missing)} database images are not in {features_path}, e.g. {missing[:3]}")
+        if todo:
+            provenance.begin(export_path, prov)
         for name in tqdm(todo, desc="lift db", unit="img"):
             feats = from_storage(read_group(fh, name, features_path), f"{features_path}:{name}")
             try:
@@ -155,6 +164,7 @@ def main(features_path: str | Path, export_path: str | Path, names: Sequence[str
                 logger.warning("Database image %s is skipped for lifting: %s", name, err)
                 entry = empty_entry(feats, str(err))
             store.write(name, entry)
+    provenance.record(export_path, prov)
     stats = summarize(export_path, names)
     logger.info("Lifted %d/%d points and %d/%d lines of %d database images (%d unusable) into %s.",
                 stats["points_lifted"], stats["points"], stats["num_lifted"], stats["num_lines"],
@@ -162,6 +172,14 @@ def main(features_path: str | Path, export_path: str | Path, names: Sequence[str
     dropped = {k: stats[k] for k in LINE_STAT_KEYS if k.startswith("dropped")}
     logger.info("Dropped lines: %s", dropped)
     return stats
+
+
+def provenance_of(features_path: str | Path, line_conf=None, line_fill_px: int = 0,
+                  geometry_id: Mapping | None = None) -> provenance.Provenance:
+    """What makes a lifted file: the features, the lifting settings, the geometry's source."""
+    settings = {"lifting": line_conf, "line_fill_px": int(line_fill_px), "geometry": geometry_id}
+    return provenance.Provenance("lift", settings, {"features": provenance.input_digest(features_path)},
+                                 provenance.code_versions(("numpy", "scipy", "opencv")))
 
 
 def summarize(lifted_path: str | Path, names: Sequence[str]) -> dict:

@@ -1,0 +1,238 @@
+"""Provenance: what made each output, so that a rerun redoes exactly what changed.
+
+Every stage output ``X`` (``features.h5``, ``pairs.txt``, ``matches.h5``, ``lifted.h5``, a
+localization's ``logs.jsonl``, the retrieval descriptor cache) has a record next to it,
+``X.provenance.json``::
+
+    {"stage": "match", "digest": "9f2c...", "complete": true,
+     "settings": {...}, "inputs": {"features": "<digest of features.h5>"}, "versions": {...}}
+
+``digest`` is the SHA-256 of the canonical JSON of stage, settings, inputs and versions. An
+input made by a stage of this project contributes its own recorded digest, so a change
+anywhere upstream changes every digest downstream: new extractor settings give new features,
+hence new digests of the matches, the lifted database and every localization. An input from
+elsewhere (a given pairs file, hloc's features) contributes the SHA-256 of its content.
+
+Units (images, pairs, queries) are still skipped by name inside an output; the digest says how
+every unit of the output was made, not which units it holds.
+
+A stage follows three steps (``executors`` call the same functions)::
+
+    prov = Provenance("lift", settings, {"features": input_digest(features_path)})
+    keep = prepare(out, prov)   # False: the record is gone, recompute `out` from scratch
+    ... remove `out` unless keep; begin(out, prov)   # the parts written next belong to prov
+    ... compute the missing units, merge them into `out` atomically
+    record(out, prov)           # complete: downstream stages may vouch for `out`
+
+``prepare`` says (in the log) why an existing output is not trusted: no record (made by an
+older version or by hand), a record it cannot parse (named), or a record of other settings,
+inputs or versions (the keys that changed are named). The record of new settings is written
+only once the old output is gone, and marked complete only once the new one is.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import sys
+from dataclasses import dataclass, field
+from functools import lru_cache
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+from .utils.fs import CorruptFileError, atomic_write_json, read_json
+
+logger = logging.getLogger(__name__)
+
+SUFFIX = ".provenance.json"
+# Distributions whose code decides numbers in some stage (alternative names in one tuple).
+PACKAGES = {
+    "numpy": ("numpy",), "scipy": ("scipy",), "torch": ("torch",),
+    "opencv": ("opencv-python-headless", "opencv-python", "opencv-contrib-python-headless", "opencv-contrib-python"),
+    "pytlsd": ("pytlsd",), "pycolmap": ("pycolmap",), "poselib": ("poselib",),
+}
+
+
+@lru_cache(maxsize=None)
+def _version(key: str) -> str:
+    for dist in PACKAGES.get(key, (key,)):
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            continue
+    return "absent"
+
+
+def code_versions(packages: Iterable[str] = tuple(PACKAGES)) -> dict[str, str]:
+    """Versions of this project, Python and the given packages (keys of ``PACKAGES``)."""
+    from . import __version__
+
+    out = {"gluestick_loc": __version__, "python": "%d.%d" % sys.version_info[:2]}
+    out.update({k: _version(k) for k in packages})
+    return out
+
+
+def canonical(obj: Any) -> Any:
+    """``obj`` as plain JSON types (paths and other objects as strings, tuples as lists)."""
+    return json.loads(json.dumps(obj, sort_keys=True, default=str))
+
+
+@dataclass(frozen=True)
+class Provenance:
+    """What makes one output: its stage, its settings, the digests of its inputs
+    (:func:`input_digest`) and the versions of the code that computes it."""
+
+    stage: str
+    settings: Mapping[str, Any]
+    inputs: Mapping[str, str] = field(default_factory=dict)
+    versions: Mapping[str, str] = field(default_factory=code_versions)
+
+    def body(self) -> dict:
+        return canonical({"stage": self.stage, "settings": self.settings, "inputs": self.inputs,
+                          "versions": self.versions})
+
+    @property
+    def digest(self) -> str:
+        text = json.dumps(self.body(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()
+
+
+def record_path(output: str | os.PathLike) -> Path:
+    output = Path(output)
+    return output.with_name(output.name + SUFFIX)
+
+
+def read_record(output: str | os.PathLike) -> dict | None:
+    """The record of ``output``; None when there is none; CorruptFileError naming the record
+    file when it cannot be parsed."""
+    path = record_path(output)
+    if not path.exists():
+        return None
+    rec = read_json(path, "provenance record")
+    if not isinstance(rec, dict) or not isinstance(rec.get("digest"), str):
+        raise CorruptFileError(f"Provenance record {path} has no digest")
+    return rec
+
+
+def file_digest(path: str | os.PathLike) -> str:
+    """``sha256:<hex>`` of a file's content."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return "sha256:" + h.hexdigest()
+
+
+def input_digest(path: str | os.PathLike, content: bool = False) -> str:
+    """What a stage records of one of its input files: the digest of the file's provenance
+    record when it has a readable one (and not ``content``), else the SHA-256 of its content."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"Input file not found: {path}")
+    if not content:
+        try:
+            rec = read_record(path)
+        except CorruptFileError as err:
+            logger.warning("%s; using the content of %s instead.", err, path)
+            rec = None
+        if rec is not None:
+            return rec["digest"]
+    return file_digest(path)
+
+
+def _changes(old: Mapping, new: Mapping, prefix: str = "") -> list[str]:
+    keys = []
+    for k in sorted(set(old) | set(new)):
+        a, b = old.get(k, "<unset>"), new.get(k, "<unset>")
+        if isinstance(a, Mapping) and isinstance(b, Mapping):
+            keys += _changes(a, b, f"{prefix}{k}.")
+        elif a != b:
+            keys.append(f"{prefix}{k}")
+    return keys
+
+
+def discard(output: str | os.PathLike) -> None:
+    """Remove the record of ``output`` (the output can then no longer be vouched for)."""
+    record_path(output).unlink(missing_ok=True)
+
+
+def prepare(output: str | os.PathLike, prov: Provenance) -> bool:
+    """May the existing content of ``output`` (and the parts an interrupted run left) be kept?
+
+    True when its record holds ``prov``'s digest (complete or not: a resumed run continues).
+    Otherwise the reason is logged, the record is removed, and False says the stage must
+    recompute ``output`` from scratch (an absent output also gives False: nothing to keep).
+    """
+    output = Path(output)
+    try:
+        rec = read_record(output)
+    except CorruptFileError as err:
+        logger.warning("%s. Redoing the %s step: %s", err, prov.stage, output)
+        discard(output)
+        return False
+    if rec is None:
+        if output.exists():
+            logger.warning("%s has no provenance record (%s): it cannot be vouched for and is recomputed.",
+                           output, record_path(output).name)
+        return False
+    if rec["digest"] == prov.digest:
+        return True
+    body = prov.body()
+    changed = _changes({k: rec.get(k, {}) for k in ("settings", "inputs", "versions")},
+                       {k: body[k] for k in ("settings", "inputs", "versions")})
+    if rec.get("stage") != prov.stage:
+        changed.insert(0, "stage")
+    logger.info("%s was made with other %s; recomputing it.", output,
+                ", ".join(changed[:8]) + (" ..." if len(changed) > 8 else "") if changed else "settings")
+    discard(output)
+    return False
+
+
+def overwrite_flag(output: str | os.PathLike, prov: Provenance, overwrite: bool = False,
+                   shard: tuple[int, int] | None = None) -> bool:
+    """:func:`prepare` for an HDF5 store: the ``overwrite`` to open it with. A shard of a job
+    array cannot remove the output of other settings (the other shards' parts are in it): it
+    stops with a message instead."""
+    keep = prepare(output, prov)
+    if keep or shard is None:
+        return overwrite or not keep
+    from .utils.h5 import list_parts, parts_dir_of
+
+    parts = parts_dir_of(output)
+    if Path(output).exists() or list_parts(parts):
+        raise ValueError(f"{output} (or its parts in {parts}) was made with other settings or inputs and a shard "
+                         f"cannot remove it: delete {output} and {parts}, or run once without --shard.")
+    return False
+
+
+def begin(output: str | os.PathLike, prov: Provenance) -> None:
+    """Record, before any new part is written, that the content of ``output`` is made by
+    ``prov`` (call once the content of other settings is gone)."""
+    _write(output, prov, complete=False)
+
+
+def record(output: str | os.PathLike, prov: Provenance) -> None:
+    """Record that ``output`` is complete and made by ``prov`` (call after the final merge)."""
+    _write(output, prov, complete=True)
+
+
+def _write(output: str | os.PathLike, prov: Provenance, complete: bool) -> None:
+    rec = {"digest": prov.digest, "complete": bool(complete), **prov.body()}
+    try:
+        if read_record(output) == rec:
+            return  # already recorded: a rerun that had nothing to do writes nothing
+    except CorruptFileError:
+        pass
+    atomic_write_json(record_path(output), rec)
+
+
+def is_complete(output: str | os.PathLike, prov: Provenance) -> bool:
+    """True when ``output`` exists with a complete record of ``prov``."""
+    try:
+        rec = read_record(output)
+    except CorruptFileError:
+        return False
+    return Path(output).exists() and rec is not None and rec["digest"] == prov.digest and bool(rec.get("complete"))
