@@ -97,7 +97,7 @@ def build_task(dataset: Path, conf, pairs: Path | None = None, gt_path: Path | N
         name="inloc", image_root=root, db_names=db_names, query_names=queries, query_camera=query_camera,
         db_pose=lambda n: cutout_pose(root, n), db_geometry=db_geometry, gt=gt,
         thresholds=[tuple(t) for t in conf.evaluation.thresholds] or INLOC_THRESHOLDS,
-        result_name=lambda n: Path(n).name)
+        result_name=lambda n: Path(n).name, geometry_id={"dataset": "inloc"})
 
 
 def run(dataset: Path, outputs: Path, pairs: Path | None = None, gt: Path | None = None,

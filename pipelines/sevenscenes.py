@@ -105,7 +105,8 @@ def build_task(dataset: Path, scene: str, conf) -> common.Task:
         name=f"7scenes/{scene}", image_root=root, db_names=db_names, query_names=queries,
         query_camera=lambda _n: dict(cam), db_pose=lambda n: Pose.from_world_from_cam(world_from_cam(n)),
         db_geometry=db_geometry, gt=gt, thresholds=[tuple(t) for t in conf.evaluation.thresholds]
-        or SEVENSCENES_THRESHOLDS, gt_errors=gt_errors)
+        or SEVENSCENES_THRESHOLDS, gt_errors=gt_errors,
+        geometry_id={**{k: v for k, v in common.to_dict(dconf).items() if k != "scenes"}, "scene": scene, "camera": cam})
 
 
 def list_scenes(dataset: Path) -> list[str]:

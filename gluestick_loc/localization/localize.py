@@ -21,19 +21,47 @@ maps, or different ones when the matches disagree).
 
 2D coordinates handed to the estimators follow COLMAP (hloc keypoints + 0.5). Query lines use
 the detector's sub-pixel segments (``orig_lines``) by default.
+
+The stage, like hloc's ``localize_sfm.main``: :func:`main` localizes every query of a scene
+from files (features.h5, pairs, matches.h5, lifted.h5) into an output folder::
+
+    logs.jsonl     one JSON line per query (see :func:`localize`), query order
+    results.txt    hloc format, world-to-camera; a failed query gets its top-1 database pose
+    metrics.json   failures, timings, and with ground truth the errors and recalls
+    figures/       reprojection figures of a few localized queries
+
+It resumes an interrupted run (queries already in ``logs.jsonl`` are kept) and recomputes
+everything when the provenance of its inputs or settings changed
+(:mod:`gluestick_loc.provenance`).
+
+A resumed run gives the same bits as an uninterrupted one: each query's RANSAC is seeded by
+``ransac.seed`` alone, and so is the C library's ``rand()``, which PoseLib's line solvers
+(p2p1ll, p1p2ll, p3ll: the re3q3 rotation solver) use for a random preconditioning rotation.
+Without that reseed (:func:`seed_c_rand`) a query's pose depended, by 1-2 ulp, on how many
+solver calls the process had made before it.
 """
 
 from __future__ import annotations
 
+import logging
+import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
+from functools import lru_cache
+from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
+from tqdm import tqdm
 
+from .. import provenance
 from ..config import dataclass_from_conf
+from ..utils.fs import Journal, write_jsonl
 from ..utils.geometry import Pose
 from .hybrid_ransac import estimate_pose
+
+logger = logging.getLogger(__name__)
+METHODS = ("hybrid", "pycolmap")
 
 DEDUP_MODES = ("best", "none")
 
@@ -202,10 +230,38 @@ def deduplicate(corr: Correspondences, mode: str = "best") -> Correspondences:
         corr.db_names, corr.db_counts)
 
 
+@lru_cache(maxsize=1)
+def _libc():
+    import ctypes
+    import ctypes.util
+
+    for name in (None, ctypes.util.find_library("c"), "ucrtbase", "msvcrt"):
+        try:
+            lib = ctypes.CDLL(name)
+            lib.srand  # noqa: B018  (raises when the symbol is missing)
+            return lib
+        except (OSError, AttributeError, TypeError):
+            continue
+    return None
+
+
+def seed_c_rand(seed: int) -> bool:
+    """Seed the C library's ``rand()`` (process-wide), which PoseLib's re3q3-based line solvers
+    draw from. False where no C library could be reached (results then stay correct but may
+    differ by a few ulp between a resumed and an uninterrupted run)."""
+    lib = _libc()
+    if lib is None:
+        return False
+    lib.srand(int(seed) & 0xFFFFFFFF)
+    return True
+
+
 def estimate(corr: Correspondences, camera: Mapping, conf: LocalizeConfig | Mapping | None = None
              ) -> tuple[Pose | None, dict]:
-    """Hybrid RANSAC on gathered correspondences. Returns (pose or None on failure, info)."""
+    """Hybrid RANSAC on gathered correspondences. Returns (pose or None on failure, info).
+    Deterministic given ``ransac.seed`` (see :func:`seed_c_rand`)."""
     conf = LocalizeConfig.make(conf)
+    seed_c_rand(int(conf.ransac.get("seed", 0)))
     pts = corr.points2D + 0.5 if conf.use_points else np.zeros((0, 2))
     P3 = corr.points3D if conf.use_points else np.zeros((0, 3))
     lns = corr.lines2D + 0.5 if conf.use_lines else np.zeros((0, 2, 2))
@@ -266,3 +322,190 @@ def pose_from_log(log: Mapping) -> Pose | None:
     if not log.get("success") or "qvec" not in log:
         return None
     return Pose.from_qt(log["qvec"], log["tvec"])
+
+
+# ------------------------------------------------------------------------------- the stage
+
+
+class _LRU(dict):
+    """At most ``size`` values of ``load(key)``, the oldest dropped first."""
+
+    def __init__(self, load: Callable[[str], Any], size: int = 256):
+        super().__init__()
+        self.load, self.size = load, size
+
+    def __missing__(self, key):
+        if len(self) >= self.size:
+            self.pop(next(iter(self)))
+        self[key] = value = self.load(key)
+        return value
+
+
+def localize_query(name: str, dbs: Sequence[str], camera_of: Callable[[str], Mapping], fh, mh, lh,
+                   lifted_cache: Mapping, conf: LocalizeConfig, method: str = "hybrid"):
+    """Localize query ``name`` against its retrieved ``dbs`` (best first) from open features /
+    matches / lifted files. ``method``: ``hybrid`` (:func:`localize`) or ``pycolmap`` (the
+    points-only COLMAP baseline on the same correspondences).
+
+    Returns (log entry, pose or None, correspondences or None, estimator info)."""
+    from ..features import from_storage
+    from ..match import read_matches
+    from ..utils.h5 import read_group
+    from . import baseline
+
+    t0 = time.perf_counter()
+    base = {"name": name, "success": False, "num_db_retrieved": len(dbs), "num_db_used": 0,
+            "num_points": 0, "num_lines": 0, "num_inliers_points": 0, "num_inliers_lines": 0}
+    try:
+        q_feats = from_storage(read_group(fh, name, fh.filename), f"{fh.filename}:{name}")
+        camera = camera_of(name)
+    except (KeyError, OSError, ValueError) as err:
+        logger.warning("Query %s cannot be localized: %s", name, err)
+        return {**base, "reason": str(err)}, None, None, {}
+    items = []
+    for db in dbs[: conf.num_db]:
+        if db not in lh:
+            continue  # database image without lifted geometry (reported by the lift step)
+        try:
+            items.append((db, read_matches(mh, name, db), lifted_cache[db]))
+        except KeyError as err:
+            logger.warning("Query %s: no matches with %s (%s); skipped.", name, db, err)
+    if method == "hybrid":
+        pose, entry, corr, info = localize(name, q_feats, camera, items, conf)
+    else:
+        t1 = time.perf_counter()
+        corr = gather(q_feats, items, conf)
+        t2 = time.perf_counter()
+        ransac = conf.ransac
+        pose, info = baseline.estimate(corr, camera, max_error=float(ransac.get("point_threshold", 5.0)),
+                                       min_inliers=int(ransac.get("min_inliers", 6)), seed=int(ransac.get("seed", 0)))
+        entry = {**base, "success": pose is not None, "reason": info.get("reason", "") if pose is None else "",
+                 "num_db_used": len(corr.db_names), "db_counts": corr.db_counts, "num_points": corr.num_points,
+                 "num_inliers_points": int(info.get("num_inliers_points", 0)),
+                 "time_gather_ms": 1e3 * (t2 - t1), "time_ransac_ms": float(info.get("runtime_ms", 0.0))}
+        if pose is not None:
+            entry["qvec"], entry["tvec"] = [float(v) for v in pose.q], [float(v) for v in pose.t]
+    if not items and not entry.get("reason"):
+        entry["reason"] = "no retrieved database image with matches"
+    entry["time_total_ms"] = 1e3 * (time.perf_counter() - t0)
+    return entry, pose, corr, info
+
+
+def provenance_of(conf: LocalizeConfig, method: str, features: Path, matches: Path, lifted: Path, pairs: Path,
+                  scene_id: Mapping | None = None) -> provenance.Provenance:
+    """What makes a localization: its options and method, the digests of the features, matches
+    and lifted database, the pairs by content, and what the cameras come from (``scene_id``)."""
+    inputs = {"features": provenance.input_digest(features), "matches": provenance.input_digest(matches),
+              "lifted": provenance.input_digest(lifted), "pairs": provenance.input_digest(pairs, content=True)}
+    return provenance.Provenance("localize", {"localization": asdict(conf), "method": method, "scene": scene_id},
+                                 inputs, provenance.code_versions(("numpy", "scipy", "pycolmap", "poselib")))
+
+
+def main(conf: LocalizeConfig | Mapping | None, scene, pairs: str | Path, features: str | Path,
+         matches: str | Path, lifted: str | Path, outdir: str | Path, method: str = "hybrid",
+         figures: Mapping | None = None, overwrite: bool = False) -> dict:
+    """Localize every query of ``scene`` (a :class:`~gluestick_loc.localization.scene.Scene`)
+    from files into ``outdir`` (see the module doc). Returns the metrics.
+
+    ``conf``: :class:`LocalizeConfig` options; ``method``: ``hybrid`` or ``pycolmap``;
+    ``figures``: ``{"num_queries": N, "queries": [names]}`` of the figures to draw.
+    """
+    from ..datasets.pairs import pairs_by_query, parse_pairs
+    from ..utils.h5 import open_h5, read_group
+
+    if method not in METHODS:
+        raise ValueError(f"Unknown localization method {method!r} ({' or '.join(METHODS)})")
+    conf = LocalizeConfig.make(conf)
+    if method == "pycolmap":
+        conf = LocalizeConfig.make({**conf.__dict__, "use_lines": False, "use_points": True})
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    log_path, fig_dir = outdir / "logs.jsonl", outdir / "figures"
+    prov = provenance_of(conf, method, Path(features), Path(matches), Path(lifted), Path(pairs), scene.geometry_id)
+    if not provenance.prepare(log_path, prov) or overwrite:
+        log_path.unlink(missing_ok=True)
+        shutil.rmtree(fig_dir, ignore_errors=True)
+    retrieved = pairs_by_query(parse_pairs(pairs))
+    figures = dict(figures or {})
+    fig_names = set(figures.get("queries") or [])
+    num_figs = int(figures.get("num_queries", 0) or 0)
+    figs_done = len(list(fig_dir.glob("*.png"))) if fig_dir.is_dir() else 0
+
+    with Journal(log_path) as journal:
+        logs = {e["name"]: e for e in journal.entries if "name" in e}
+        todo = [q for q in scene.query_names if q not in logs]
+        if todo:
+            provenance.begin(log_path, prov)
+            with open_h5(features) as fh, open_h5(matches) as mh, open_h5(lifted) as lh:
+                lifted_cache = _LRU(lambda n: read_group(lh, n, lifted))
+                for q in tqdm(todo, desc=f"localize {outdir.name}", unit="query"):
+                    entry, pose, corr, info = localize_query(q, retrieved.get(q, []), scene.query_camera, fh, mh,
+                                                             lh, lifted_cache, conf, method)
+                    journal.append(entry)
+                    logs[q] = entry
+                    if pose is not None and (q in fig_names or figs_done < num_figs):
+                        _figure(scene, q, pose, corr, info, fig_dir)
+                        figs_done += 1
+        ordered = [logs[q] for q in scene.query_names if q in logs]
+        rewrite = todo or [e for e in journal.entries] != ordered
+    if rewrite:  # the journal of a resumed run, in query order
+        write_jsonl(log_path, ordered)
+    provenance.record(log_path, prov)
+    return finish(scene, outdir, logs, retrieved)
+
+
+def _figure(scene, q: str, pose, corr, info, fig_dir: Path) -> None:
+    from ..utils.io import read_image
+    from ..viz_localization import save_reprojection
+
+    try:
+        image = read_image(scene.image_root / q, grayscale=False)[..., ::-1]
+        save_reprojection(fig_dir / (Path(q).with_suffix("").as_posix().replace("/", "_") + ".png"),
+                          np.ascontiguousarray(image), pose, scene.query_camera(q), corr, info)
+    except (OSError, ValueError) as err:
+        logger.warning("No figure for %s: %s", q, err)
+
+
+def finish(scene, outdir: Path, logs: Mapping[str, dict], retrieved: Mapping[str, list[str]]) -> dict:
+    """results.txt (with fallbacks) and metrics.json of a localization from its logs."""
+    from ..evaluation.localization import evaluate, format_metrics, write_metrics
+    from .results import fill_fallback, write_results
+
+    estimates = {q: pose_from_log(logs[q]) if q in logs else None for q in scene.query_names}
+    # Fallback of a failed query: the pose of its best-ranked database image with a usable pose.
+    top1: dict[str, str] = {}
+    db_poses: dict[str, Pose] = {}
+    bad_db: set[str] = set()
+    for q in scene.query_names:
+        if estimates[q] is not None:
+            continue
+        for db in retrieved.get(q, []):
+            if db not in db_poses and db not in bad_db:
+                try:
+                    db_poses[db] = Pose.from_any(scene.db_pose(db))
+                except (OSError, ValueError, KeyError) as err:
+                    bad_db.add(db)
+                    logger.warning("Database image %s gives no fallback pose: %s", db, err)
+            if db in db_poses:
+                top1[q] = db
+                break
+    poses, fallbacks = fill_fallback(estimates, scene.query_names, top1, db_poses)
+    named = {scene.result_name(q): p for q, p in poses.items()}
+    write_results(outdir / "results.txt", named, [scene.result_name(q) for q in scene.query_names])
+    failures = [scene.result_name(q) for q in fallbacks]
+    logs_list = [logs[q] for q in scene.query_names if q in logs]
+    timing = [e.get("time_ransac_ms", 0.0) for e in logs_list]
+    metrics: dict[str, Any] = {"task": scene.name, "variant": outdir.name, "num_queries": len(scene.query_names),
+                               "num_failed": len(failures), "failures": failures,
+                               "fallback_from": {scene.result_name(q): top1.get(q) for q in fallbacks},
+                               "mean_ransac_ms": float(np.mean(timing)) if timing else 0.0,
+                               "mean_inliers_points": float(np.mean([e.get("num_inliers_points", 0) for e in logs_list] or [0])),
+                               "mean_inliers_lines": float(np.mean([e.get("num_inliers_lines", 0) for e in logs_list] or [0]))}
+    if scene.gt:
+        m = evaluate(named, scene.gt, failures, scene.thresholds)
+        metrics.update({k: v for k, v in m.items() if k not in ("num_failed", "num_queries")})
+        metrics["num_evaluated"] = m["num_queries"]  # queries with usable ground truth
+        metrics["gt_errors"] = scene.gt_errors
+        logger.info("%s %s: %s", scene.name, outdir.name, format_metrics(m))
+    write_metrics(outdir / "metrics.json", metrics)
+    return metrics
