@@ -1,0 +1,149 @@
+"""Provenance records: digests that cascade, outputs that cannot be vouched for are redone."""
+
+import json
+import logging
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+
+from gluestick_loc import extract, match, provenance
+from gluestick_loc.config import load_config
+from gluestick_loc.utils.fs import CorruptFileError, Journal, atomic_write_text, read_json
+from gluestick_loc.utils.h5 import list_entries, names_to_pair
+
+CONF = ["extractor.resize_max=320"]
+
+
+def test_digest_changes_with_settings_inputs_and_versions():
+    p = provenance.Provenance("match", {"matcher": {"a": 1}}, {"features": "d1"}, {"numpy": "2"})
+    assert p.digest == provenance.Provenance("match", {"matcher": {"a": 1}}, {"features": "d1"}, {"numpy": "2"}).digest
+    others = [provenance.Provenance("match", {"matcher": {"a": 2}}, {"features": "d1"}, {"numpy": "2"}),
+              provenance.Provenance("match", {"matcher": {"a": 1}}, {"features": "d2"}, {"numpy": "2"}),
+              provenance.Provenance("match", {"matcher": {"a": 1}}, {"features": "d1"}, {"numpy": "3"}),
+              provenance.Provenance("lift", {"matcher": {"a": 1}}, {"features": "d1"}, {"numpy": "2"})]
+    assert len({p.digest, *(o.digest for o in others)}) == 5
+
+
+def test_prepare_begin_record_and_the_reasons_it_gives(tmp_path, caplog):
+    out = tmp_path / "out.h5"
+    p = provenance.Provenance("stage", {"k": 1}, versions={})
+    assert not provenance.prepare(out, p)  # nothing there: nothing to keep
+    out.write_bytes(b"x")
+    with caplog.at_level(logging.INFO):
+        assert not provenance.prepare(out, p)
+    assert "no provenance record" in caplog.text  # made by hand or by an older version
+    provenance.begin(out, p)
+    rec = json.loads(provenance.record_path(out).read_text())
+    assert rec["digest"] == p.digest and rec["complete"] is False
+    assert provenance.prepare(out, p)  # an interrupted run of the same settings resumes
+    provenance.record(out, p)
+    assert provenance.is_complete(out, p)
+    caplog.clear()
+    q = provenance.Provenance("stage", {"k": 2}, versions={})
+    with caplog.at_level(logging.INFO):
+        assert not provenance.prepare(out, q)
+    assert "settings.k" in caplog.text
+    assert not provenance.record_path(out).exists()  # gone before the old output is removed
+    provenance.record(out, p)
+    provenance.record_path(out).write_text('{"digest": "ab')  # cut short
+    caplog.clear()
+    with caplog.at_level(logging.INFO):
+        assert not provenance.prepare(out, p)
+    assert str(provenance.record_path(out)) in caplog.text
+
+
+def test_input_digest_is_the_record_or_the_content(tmp_path):
+    f = tmp_path / "pairs.txt"
+    f.write_text("a b\n")
+    by_content = provenance.input_digest(f)
+    assert by_content.startswith("sha256:")
+    p = provenance.Provenance("retrieval", {"k": 1}, versions={})
+    provenance.record(f, p)
+    assert provenance.input_digest(f) == p.digest
+    assert provenance.input_digest(f, content=True) == by_content
+    with pytest.raises(FileNotFoundError, match="missing.h5"):
+        provenance.input_digest(tmp_path / "missing.h5")
+
+
+def test_json_that_cannot_be_parsed_is_named(tmp_path):
+    f = tmp_path / "settings.json"
+    f.write_text('{"extract": {')
+    with pytest.raises(CorruptFileError, match="settings.json"):
+        read_json(f, "settings")
+
+
+def test_atomic_write_keeps_the_old_content_on_error(tmp_path):
+    f = atomic_write_text(tmp_path / "a.txt", "old\n")
+
+    def fail(fh):
+        fh.write(b"new, half")
+        raise OSError(28, "No space left on device")
+
+    from gluestick_loc.utils.fs import atomic_write
+
+    with pytest.raises(OSError):
+        atomic_write(f, fail)
+    assert f.read_text() == "old\n" and not (tmp_path / "a.txt.tmp").exists()
+
+
+def test_journal_cuts_a_torn_tail_before_appending(tmp_path):
+    f = tmp_path / "logs.jsonl"
+    f.write_text('{"name": "a"}\n{"name": "b"}\n{"name": "c", "succ')
+    with Journal(f) as j:
+        assert [e["name"] for e in j.entries] == ["a", "b"]
+        j.append({"name": "c"})
+    assert [json.loads(x)["name"] for x in f.read_text().splitlines()] == ["a", "b", "c"]
+
+
+# ---------------------------------------------------------------------- the stages
+
+
+@pytest.fixture(scope="module")
+def images(tmp_path_factory, data_dir):
+    root = tmp_path_factory.mktemp("images")
+    for p in sorted((data_dir / "sacre_coeur").glob("*.jpg"))[:3]:
+        shutil.copy(p, root / p.name)
+    return root
+
+
+def read_matches0(path):
+    with h5py.File(path, "r") as h5:
+        return {k: h5[k]["matches0"][()] for k in list_entries(h5)}
+
+
+def test_standalone_match_with_another_features_file_recomputes(images, tmp_path):
+    """Finding 5: existing pairs were kept by name when --features pointed to another file."""
+    names = sorted(p.name for p in images.iterdir())
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text(f"{names[0]} {names[1]}\n{names[0]} {names[2]}\n")
+    fa, fb = tmp_path / "a.h5", tmp_path / "b.h5"
+    extract.main(load_config("weightfree", CONF + ["extractor.max_num_keypoints=400"]), images, fa)
+    extract.main(load_config("weightfree", CONF + ["extractor.max_num_keypoints=150"]), images, fb)
+    conf = load_config("weightfree", CONF)
+    match.main(conf, pairs, fa, tmp_path / "matches.h5")
+    old = read_matches0(tmp_path / "matches.h5")
+    match.main(conf, pairs, fb, tmp_path / "matches.h5")  # same export, other features
+    match.main(conf, pairs, fb, tmp_path / "fresh.h5")
+    got, want = read_matches0(tmp_path / "matches.h5"), read_matches0(tmp_path / "fresh.h5")
+    key = names_to_pair(names[0], names[1])
+    assert got.keys() == want.keys() and len(got[key]) != len(old[key])
+    assert all(np.array_equal(got[k], want[k]) for k in want)
+
+
+def test_features_reextracted_in_place_invalidate_matches(images, tmp_path):
+    names = sorted(p.name for p in images.iterdir())
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text(f"{names[0]} {names[1]}\n")
+    feats = tmp_path / "features.h5"
+    extract.main(load_config("weightfree", CONF + ["extractor.max_num_keypoints=400"]), images, feats)
+    match.main(load_config("weightfree", CONF), pairs, feats, tmp_path / "matches.h5")
+    extract.main(load_config("weightfree", CONF + ["extractor.max_num_keypoints=150"]), images, feats)
+    with h5py.File(feats, "r") as h5:
+        n0 = len(h5[names[0]]["keypoints"])
+    match.main(load_config("weightfree", CONF), pairs, feats, tmp_path / "matches.h5")
+    m0 = read_matches0(tmp_path / "matches.h5")[names_to_pair(names[0], names[1])]
+    assert len(m0) == n0
+    rec = json.loads(provenance.record_path(tmp_path / "matches.h5").read_text())
+    assert rec["inputs"]["features"] == json.loads(provenance.record_path(feats).read_text())["digest"]
