@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test benchmark clean
+.PHONY: install demo test benchmark soak clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -28,6 +28,10 @@ test: $(STAMP)
 
 benchmark: $(STAMP)
 	$(BIN)/python -m gluestick_loc.benchmark
+
+# Crash-safety soak (minutes): 50 kills at chosen file operations, each rerun compared bit for bit.
+soak: $(STAMP)
+	$(BIN)/python -m tests.soak
 
 clean:
 	rm -rf outputs .pytest_cache

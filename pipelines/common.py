@@ -1,7 +1,8 @@
-"""Shared steps of the localization pipelines (one way to do each thing).
+"""What the dataset adapters share: config loading and the stages in order (no library logic).
 
-A dataset module (``pipelines.sevenscenes``, ``pipelines.inloc``) turns its files into a
-:class:`Task`; :func:`run_task` then runs, each step resumable (a rerun skips finished work):
+A dataset adapter (``pipelines.sevenscenes``, ``pipelines.inloc``) builds a
+:class:`~gluestick_loc.localization.scene.Scene`; :func:`run_task` then calls the library's
+stages, each resumable and redone when its provenance changed (:mod:`gluestick_loc.provenance`):
 
 1. ``extract``  database + query features -> ``features.h5`` (``gluestick_loc.extract``)
 2. ``pairs``    the given retrieval pairs (checked: pairs naming images that do not exist are
@@ -9,9 +10,8 @@ A dataset module (``pipelines.sevenscenes``, ``pipelines.inloc``) turns its file
                 -> ``pairs.txt``
 3. ``match``    -> ``matches.h5`` (``gluestick_loc.match``)
 4. ``lift``     database features to 3D -> ``lifted.h5`` (``gluestick_loc.localization.lift_db``)
-5. ``localize`` per method variant -> ``<variant>/logs.jsonl`` (one JSON line per query),
-                ``<variant>/results.txt`` (hloc format, world-to-camera; failed queries get
-                their top-1 database pose), ``<variant>/metrics.json``, ``<variant>/figures/``.
+5. ``localize`` per method variant -> ``<variant>/`` (``gluestick_loc.localization.localize``):
+                logs.jsonl, results.txt (hloc format), metrics.json, figures/.
 
 Variants (config ``variants``): ``method: hybrid`` (the point+line hybrid RANSAC with the
 ``localization`` options, ``use_points`` / ``use_lines`` select points+lines, points-only or
@@ -20,9 +20,7 @@ lines-only) or ``method: pycolmap`` (the points-only COLMAP baseline on the same
 
 from __future__ import annotations
 
-import json
 import logging
-import math
 import time
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -34,13 +32,10 @@ from gluestick_loc.cli import cli_errors  # noqa: F401  (the entry points' error
 from gluestick_loc.config import DEFAULT_CONFIG, load_config, to_dict
 from gluestick_loc.localization import lift_db, localize
 from gluestick_loc.localization.localize import LocalizeConfig
-from gluestick_loc.localization.scene import Scene, check_pairs, scene_pairs  # noqa: F401  (re-exported)
+from gluestick_loc.localization.scene import Scene, scene_pairs
 from gluestick_loc.utils.fs import atomic_write_json, atomic_write_text
 
 logger = logging.getLogger("pipelines")
-
-
-Task = Scene  # the name the dataset adapters used
 
 
 # ---------------------------------------------------------------------------------- config
@@ -126,50 +121,3 @@ def run_task(task: Scene, conf: DictConfig, out: Path, pairs_path: Path | None =
     atomic_write_json(out / "timing.json", timing)
     logger.info("%s done in %.1f s: %s", task.name, time.time() - t0, timing)
     return results
-
-
-# ---------------------------------------------------------------------------------- summaries
-
-
-def summary_rows(all_results: Mapping[str, Mapping[str, dict]], variants_conf: Mapping | None = None) -> list[dict]:
-    rows = []
-    for task_name, per_variant in all_results.items():
-        for v, m in per_variant.items():
-            label = (variants_conf or {}).get(v, {}).get("label", v) if variants_conf else v
-            rows.append({"task": task_name, "variant": v, "label": label,
-                         "num_queries": m.get("num_queries"), "num_failed": m.get("num_failed"),
-                         "median_t_cm": m.get("median_t_cm"), "median_r_deg": m.get("median_r_deg"),
-                         "recall": m.get("recall", {}), "mean_ransac_ms": m.get("mean_ransac_ms")})
-    return rows
-
-
-def _num(x, fmt: str) -> str:
-    if x is None or (isinstance(x, float) and not math.isfinite(x)):
-        return "inf"
-    return format(x, fmt)
-
-
-def summary_markdown(rows: Sequence[Mapping]) -> str:
-    keys = list(dict.fromkeys(k for r in rows for k in r["recall"]))
-    head = ["task", "method", "queries", "failed", "median t (cm)", "median R (deg)", *[f"recall {k}" for k in keys],
-            "RANSAC ms"]
-    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in rows:
-        rec = [(_num(100 * r["recall"][k], ".1f") + " %") if k in r["recall"] else "-" for k in keys]
-        out.append("| " + " | ".join([r["task"], r["label"], str(r["num_queries"]), str(r["num_failed"]),
-                                      _num(r["median_t_cm"], ".1f"), _num(r["median_r_deg"], ".2f"), *rec,
-                                      _num(r["mean_ransac_ms"], ".1f")]) + " |")
-    return "\n".join(out) + "\n"
-
-
-def write_summary(out: Path, all_results: Mapping[str, Mapping[str, dict]], variants_conf: Mapping | None = None) -> str:
-    """Print and write ``summary.md`` + ``summary.json`` of ``{task: {variant: metrics}}``."""
-    from gluestick_loc.evaluation.localization import _jsonable
-
-    rows = summary_rows(all_results, variants_conf)
-    md = summary_markdown(rows)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "summary.md", md)
-    atomic_write_text(out / "summary.json", json.dumps(_jsonable(rows), indent=2) + "\n")
-    print(md)
-    return md

@@ -16,7 +16,7 @@ ground truth the results are written but not evaluated.
 SIMPLE_PINHOLE, f = 4032 * 28 / 36 px scaled to the image size, c = image centre. Thresholds
 12 / 12 px (config). ``results.txt`` names queries by their basename (``IMG_0801.JPG``), as hloc.
 A failed query gets the pose of its top-1 cutout, recovered by PnP between the cutout's pixels
-and its XYZcut with the cutout camera (60 degree field of view).
+and its XYZcut (:func:`gluestick_loc.localization.scene.cutout_pose`).
 """
 
 from __future__ import annotations
@@ -26,78 +26,14 @@ import logging
 from pathlib import Path
 from typing import Sequence
 
-import numpy as np
-
-from gluestick_loc.datasets import inloc
-from gluestick_loc.datasets.pairs import parse_pairs
-from gluestick_loc.evaluation.localization import INLOC_THRESHOLDS
-from gluestick_loc.localization.baseline import estimate_points_only
-from gluestick_loc.utils.geometry import Pose
-from gluestick_loc.localization.results import read_results
+from gluestick_loc.cli import cli_errors
+from gluestick_loc.localization.scene import inloc_scene
+from gluestick_loc.localization.summary import write_summary
 
 from . import common
 
 logger = logging.getLogger("pipelines.inloc")
 DEFAULT_CONFIG = "localization/inloc"
-
-
-def cutout_pose(root: Path, name: str, grid: int = 24) -> Pose:
-    """World-to-camera pose of a cutout from its own XYZcut: PnP of a pixel grid with the cutout
-    camera (:func:`gluestick_loc.datasets.inloc.cutout_camera`)."""
-    xyz = inloc.cutout_world_points(root, name)
-    H, W = xyz.shape[:2]
-    v, u = np.meshgrid(np.linspace(0, H - 1, grid).round().astype(int), np.linspace(0, W - 1, grid).round().astype(int),
-                       indexing="ij")
-    X = xyz[v.ravel(), u.ravel()]
-    ok = np.isfinite(X).all(axis=1)
-    x = np.stack([u.ravel(), v.ravel()], axis=1)[ok] + 0.5
-    pose, info = estimate_points_only(x, X[ok], inloc.cutout_camera(W, H), max_error=4.0)
-    if pose is None:
-        raise ValueError(f"Cannot recover the pose of cutout {name} from its XYZcut: {info['reason']}")
-    return pose
-
-
-def build_task(dataset: Path, conf, pairs: Path | None = None, gt_path: Path | None = None) -> common.Task:
-    root = Path(dataset)
-    if not root.is_dir():
-        raise FileNotFoundError(f"InLoc dataset folder not found: {root}")
-    if pairs is not None:
-        given = parse_pairs(pairs)
-        queries = list(dict.fromkeys(q for q, _ in given))
-        db_names = sorted({r for _, r in given if (root / r).is_file()})
-        if not db_names:
-            raise FileNotFoundError(f"None of the database images of {pairs} exists below {root}")
-    else:
-        queries, db_names = inloc.list_queries(root), inloc.list_cutouts(root)
-    queries = [q for q in queries if (root / q).is_file()] or queries
-    if gt_path is None and (root / inloc.GT_POSES_FILE).is_file():
-        gt_path = root / inloc.GT_POSES_FILE
-    gt = None
-    if gt_path is not None:
-        gt = read_results(gt_path)
-        basenames = {Path(q).name for q in queries}
-        gt = {n: p for n, p in gt.items() if n in basenames}
-        missing = basenames - set(gt)
-        if missing:
-            logger.warning("%d queries have no ground truth in %s and are not evaluated, e.g. %s",
-                           len(missing), gt_path, sorted(missing)[:3])
-    cameras: dict[str, dict] = {}
-
-    def query_camera(name: str) -> dict:
-        if name not in cameras:
-            cameras[name] = inloc.query_camera_from_image(root / name)
-        return cameras[name]
-
-    def db_geometry(name: str) -> dict:
-        mat = inloc.xyz_path(root, name)
-        return {"xyz": inloc.read_xyz(mat), "T": inloc.read_alignment(inloc.alignment_path(root, name)),
-                "source": str(mat)}
-
-    return common.Task(
-        name="inloc", image_root=root, db_names=db_names, query_names=queries, query_camera=query_camera,
-        db_pose=lambda n: cutout_pose(root, n), db_geometry=db_geometry, gt=gt,
-        thresholds=[tuple(t) for t in conf.evaluation.thresholds] or INLOC_THRESHOLDS,
-        result_name=lambda n: Path(n).name, geometry_id={"dataset": "inloc"})
 
 
 def run(dataset: Path, outputs: Path, pairs: Path | None = None, gt: Path | None = None,
@@ -107,11 +43,11 @@ def run(dataset: Path, outputs: Path, pairs: Path | None = None, gt: Path | None
 
     ``conf``: an already loaded pipeline config (``config`` and ``overrides`` are then unused)."""
     conf = conf if conf is not None else common.load_pipeline_config(config, overrides)
-    task = build_task(dataset, conf, pairs, gt)
+    task = inloc_scene(dataset, pairs, gt, conf.evaluation.thresholds)
     logger.info("InLoc: %d database cutouts, %d queries.", len(task.db_names), len(task.query_names))
     results = {task.name: common.run_task(task, conf, Path(outputs), pairs, variants)}
     if summary:
-        common.write_summary(Path(outputs), results, common.to_dict(conf.variants))
+        write_summary(Path(outputs), results, common.to_dict(conf.variants))
     return results
 
 
@@ -127,7 +63,7 @@ def parse_args(argv=None):
     return common.split_overrides(p.parse_args(argv))
 
 
-@common.cli_errors
+@cli_errors
 def main(argv=None) -> None:
     common.setup_logging()
     a = parse_args(argv)

@@ -22,6 +22,8 @@ from omegaconf import OmegaConf
 
 from gluestick_loc.config import load_config, to_dict
 
+from gluestick_loc.localization.summary import write_summary
+
 from . import common, inloc, sevenscenes
 
 logger = logging.getLogger("pipelines.run")
@@ -71,7 +73,7 @@ def run_batch(batch_conf, outputs: Path | None = None) -> dict:
             raise ValueError(f"Batch entry {name}: unknown type {entry.type!r} (sevenscenes or inloc)")
         # Tasks are named '<entry>/<scene>' (7-Scenes) or '<entry>' (InLoc: one scene).
         all_results.update({f"{name}/{k.split('/', 1)[1]}" if "/" in k else name: v for k, v in res.items()})
-    common.write_summary(outputs, all_results, to_dict(variants) if variants else None)
+    write_summary(outputs, all_results, to_dict(variants) if variants else None)
     logger.info("Batch done in %.1f s; summary in %s", time.time() - t0, outputs / "summary.md")
     return all_results
 

@@ -216,3 +216,25 @@ def test_kill_between_new_settings_and_removing_the_old_output(data, ref, ref_ch
     shutil.copytree(ref, out)
     killed_then_rerun(data, out, ["--kind", "*/room/features.h5", "--mode", "kill-before-unlink"], *CHANGED)
     assert_same(out, ref_changed)
+
+
+# ------------------------------------------------------------------ the library, from files
+
+
+def test_localize_main_runs_a_scene_from_files_like_the_pipeline(data, ref, tmp_path):
+    """hloc's localize_sfm shape: the library function alone, on the pipeline's files, gives the
+    pipeline's results bit for bit (in this process, after other queries ran: no hidden state)."""
+    from gluestick_loc.config import load_config, to_dict
+    from gluestick_loc.localization import localize
+    from gluestick_loc.localization.scene import sevenscenes_scene
+    from pipelines.common import variant_localize_conf
+
+    room = ref / "room"
+    conf = load_config(room / "config.yaml")
+    scene = sevenscenes_scene(data, "room", to_dict(conf.dataset), conf.evaluation.thresholds)
+    for v in ("points_colmap", "points_lines"):
+        variant = conf.variants[v]
+        metrics = localize.main(variant_localize_conf(conf, variant), scene, room / "pairs.txt", room / "features.h5",
+                                room / "matches.h5", room / "lifted.h5", tmp_path / v, variant.method)
+        assert (tmp_path / v / "results.txt").read_bytes() == (room / v / "results.txt").read_bytes()
+        assert metrics["num_queries"] == 3

@@ -17,6 +17,7 @@ import scipy.io
 from gluestick_loc.datasets import inloc, synthetic
 from gluestick_loc.datasets.pairs import parse_pairs, write_pairs
 from gluestick_loc.localization.results import read_results
+from gluestick_loc.localization.scene import cutout_pose
 from pipelines import inloc as inloc_pipeline
 from pipelines import run as batch
 from pipelines import sevenscenes
@@ -157,7 +158,7 @@ def test_inloc_fallback_pose_of_a_cutout_comes_from_its_xyzcut(tmp_path):
     root = synthetic.generate("inloc", "room", tmp_path, seed=1, num_db=2, num_query=1, scale=0.25)
     cutout = sorted(p.relative_to(root).as_posix() for p in (root / "database/cutouts").rglob("*.jpg"))[0]
     P = inloc.read_alignment(inloc.alignment_path(root, cutout))
-    pose = inloc_pipeline.cutout_pose(root, cutout)
+    pose = cutout_pose(root, cutout)
     np.testing.assert_allclose(pose.center, P[:3, 3], atol=1e-3)  # the scanner sits at the scan origin
 
 

@@ -8,10 +8,15 @@ import h5py
 import numpy as np
 import pytest
 
-from gluestick_loc import extract, match, provenance
+from gluestick_loc import extract, match
 from gluestick_loc.config import load_config
-from gluestick_loc.utils.fs import CorruptFileError, Journal, atomic_write_text, read_json
 from gluestick_loc.utils.h5 import list_entries, names_to_pair
+
+try:  # the stage tests below also run (and fail) on a checkout without provenance
+    from gluestick_loc import provenance
+    from gluestick_loc.utils.fs import CorruptFileError, Journal, atomic_write, atomic_write_text, read_json
+except ImportError:
+    provenance = None
 
 CONF = ["extractor.resize_max=320"]
 
@@ -80,8 +85,6 @@ def test_atomic_write_keeps_the_old_content_on_error(tmp_path):
     def fail(fh):
         fh.write(b"new, half")
         raise OSError(28, "No space left on device")
-
-    from gluestick_loc.utils.fs import atomic_write
 
     with pytest.raises(OSError):
         atomic_write(f, fail)
