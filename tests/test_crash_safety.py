@@ -149,6 +149,7 @@ def test_kill_in_the_localization_journal_resumes_bit_identically(data, ref, tmp
 
 @pytest.mark.parametrize("kind,mode,stage", [
     ("*/points_lines/results.txt", "kill-before-rename", "localize"),
+    ("*/points_colmap/logs.jsonl", "kill-before-rename", "localize"),  # the journal's final rewrite
     ("*/matches.h5.parts/part-*.h5", "kill-before-rename", "match"),
     ("*/room/lifted.h5", "kill-after-rename", "lift"),
 ])

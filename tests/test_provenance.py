@@ -94,10 +94,12 @@ def test_atomic_write_keeps_the_old_content_on_error(tmp_path):
 def test_journal_cuts_a_torn_tail_before_appending(tmp_path):
     f = tmp_path / "logs.jsonl"
     f.write_text('{"name": "a"}\n{"name": "b"}\n{"name": "c", "succ')
+    (tmp_path / "logs.jsonl.tmp").write_text('{"name": "a"}\n')  # a rewrite killed before its rename
     with Journal(f) as j:
         assert [e["name"] for e in j.entries] == ["a", "b"]
         j.append({"name": "c"})
     assert [json.loads(x)["name"] for x in f.read_text().splitlines()] == ["a", "b", "c"]
+    assert not (tmp_path / "logs.jsonl.tmp").exists()
 
 
 # ---------------------------------------------------------------------- the stages

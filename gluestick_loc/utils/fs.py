@@ -102,6 +102,8 @@ class Journal:
         self.path = Path(path)
         self.fsync = fsync
         self.entries: list[dict] = []
+        # A rewrite killed before its rename (never trusted, see the module doc).
+        self.path.with_name(self.path.name + ".tmp").unlink(missing_ok=True)
         complete = b""
         if self.path.exists():
             raw = self.path.read_bytes()
