@@ -32,12 +32,19 @@ RENAMED = ["*.parts/part-*.h5", "*/features.h5", "*/matches.h5", "*/lifted.h5", 
 REMOVED = ["*/features.h5", "*/matches.h5", "*/lifted.h5", "*.provenance.json", "*/logs.jsonl"]
 
 
+# The last stage a run may start from and still write a file of the kind (others: any stage).
+LAST_STAGE = {"*/pairs.txt": "pairs", "*/global-descriptors.h5": "pairs", "*/features.h5": "extract",
+              "*/matches.h5": "match", "*/lifted.h5": "lift", "*/lift_stats.json": "lift"}
+
+
 def cases(rng: random.Random, n: int):
+    stages = list(STAGE_OUTPUTS)
     for _ in range(n):
         mode = rng.choice(["kill"] * 4 + ["kill-before-rename"] * 2 + ["kill-after-rename"] * 2
                           + ["kill-before-unlink", "enospc"])
-        kinds = {"kill": TORN, "enospc": TORN, "kill-before-unlink": REMOVED}.get(mode, RENAMED)
-        yield rng.choice(kinds), mode, rng.randint(1, 3), rng.choice(list(STAGE_OUTPUTS)), rng.random() < 0.1
+        kind = rng.choice({"kill": TORN, "enospc": TORN, "kill-before-unlink": REMOVED}.get(mode, RENAMED))
+        last = stages.index(LAST_STAGE.get(kind, stages[-1]))
+        yield kind, mode, rng.randint(1, 2), rng.choice(stages[: last + 1]), rng.random() < 0.1
 
 
 def main(argv=None) -> int:
