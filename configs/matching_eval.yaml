@@ -16,8 +16,9 @@ depth:
 homography:
   images: tests/data/sacre_coeur   # folder of .jpg, relative to the repository root
   skip_images: 5                   # leave out the first photos (sorted by name): the first 5 are
-                                   # training photos; the last 5 are the held-out split, never used
-                                   # for training or threshold tuning (docs/model_card.md)
+                                   # training photos; the last 5 are the held-out split, used for no
+                                   # training and no threshold (the first training stage chose its
+                                   # checkpoint on them, docs/model_card.md)
   num_images: null                 # null = all photos (sorted by name)
   max_size: 512                    # photos downscaled to this longer side
   num_warps: 2                     # upright warps per photo
