@@ -1,5 +1,6 @@
 # Two entry points for a fresh machine: `make demo` and `make test`.
-# Both create .venv if missing and install everything the project needs.
+# Both create .venv if missing and install everything the project needs, at the versions of
+# constraints.txt (those the README's figures were measured with).
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -12,10 +13,11 @@ $(BIN)/python:
 
 # torch first, pinned to the local CPU build, and only when it is missing:
 # an unpinned `torch` from a dependency resolver would pull a multi-GB CUDA build.
-$(STAMP): pyproject.toml | $(BIN)/python
+# Editable, so that gluestick_loc/configs/*.yaml stay editable in the checkout.
+$(STAMP): pyproject.toml constraints.txt | $(BIN)/python
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e ".[test]"
+	$(BIN)/python -m pip install -q -c constraints.txt -e ".[test,dask]"
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -1,4 +1,4 @@
-"""Configurations: OmegaConf YAML files from ``configs/`` with dotlist overrides."""
+"""Configurations: OmegaConf YAML files in ``gluestick_loc/configs/`` (package data) with dotlist overrides."""
 
 from __future__ import annotations
 
@@ -8,23 +8,42 @@ from typing import Iterable
 
 from omegaconf import DictConfig, OmegaConf
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+PACKAGE_DIR = Path(__file__).resolve().parent
+CONFIG_DIR = PACKAGE_DIR / "configs"
 # The default extractor + matcher of every entry point: RootSIFT + LSD wireframe matched by the
 # GlueStick this project trained and ships (no download). ``weightfree`` is the network-free
 # heuristic, ``gluestick`` the authors' SuperPoint + GlueStick.
 DEFAULT_CONFIG = "sift_gluestick"
 
 
+def resolve_path(path: str | os.PathLike) -> Path:
+    """``path`` as given when it exists or is absolute, else relative to the folder holding the
+    package (the checkout's root, or site-packages for an installed wheel), where config values
+    such as ``gluestick_loc/assets/train_images`` point."""
+    p = Path(path).expanduser()
+    if p.is_absolute() or p.exists():
+        return p
+    alt = PACKAGE_DIR.parent / p
+    return alt if alt.exists() else p
+
+
+def known_configs() -> list[str]:
+    """Names of the shipped configs, e.g. ``sift_gluestick``, ``localization/inloc``."""
+    return sorted(q.relative_to(CONFIG_DIR).with_suffix("").as_posix() for q in CONFIG_DIR.rglob("*.yaml"))
+
+
 def find_config(name_or_path: str | os.PathLike) -> Path:
-    """A path as given, else ``configs/<name>.yaml`` of the project."""
+    """A YAML path as given, else the shipped ``configs/<name>.yaml`` (the ``configs/`` prefix and
+    the ``.yaml`` suffix are optional: ``batch``, ``configs/batch.yaml``)."""
     p = Path(name_or_path)
     if p.is_file():
         return p
-    for cand in (CONFIG_DIR / p, CONFIG_DIR / f"{p}.yaml"):
+    rel = Path(*p.parts[1:]) if len(p.parts) > 1 and p.parts[0] == "configs" else p
+    for cand in (CONFIG_DIR / rel, CONFIG_DIR / f"{rel}.yaml"):
         if cand.is_file():
             return cand
-    known = sorted(str(q.relative_to(CONFIG_DIR).with_suffix("")) for q in CONFIG_DIR.rglob("*.yaml"))
-    raise FileNotFoundError(f"Config '{name_or_path}' not found (not a file, not in {CONFIG_DIR}). Known: {known}")
+    raise FileNotFoundError(f"Config '{name_or_path}' not found (not a file, not in {CONFIG_DIR}). "
+                            f"Known: {known_configs()}")
 
 
 def load_config(name_or_path: str | os.PathLike | DictConfig | dict | None = None,

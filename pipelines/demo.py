@@ -16,20 +16,22 @@ import logging
 from pathlib import Path
 
 from gluestick_loc import match_pair
+from gluestick_loc.config import PACKAGE_DIR
 from gluestick_loc.datasets import synthetic
 
 from . import sevenscenes
 from .common import cli_errors, setup_logging
 
-ROOT = Path(__file__).resolve().parent.parent
-PAIR = ROOT / "tests" / "data" / "gluestick_pair"
+# The facade pair shipped with the package (640 px versions of tests/data/gluestick_pair).
+PAIR = PACKAGE_DIR / "assets" / "train_images"
 logger = logging.getLogger("pipelines.demo")
 
 
 def run(outputs: Path, skip_pair: bool = False) -> str:
     outputs = Path(outputs)
     if not skip_pair:
-        s = match_pair.main(PAIR / "img1.jpg", PAIR / "img2.jpg", outputs / "demo" / "pair")
+        s = match_pair.main(PAIR / "gluestick_pair_img1.jpg", PAIR / "gluestick_pair_img2.jpg",
+                           outputs / "demo" / "pair")
         logger.info("Facade pair: %d point and %d line matches -> %s", s["num_point_matches"],
                     s["num_line_matches"], outputs / "demo" / "pair" / "matches.png")
     data = outputs / "data" / "7scenes"
@@ -45,7 +47,7 @@ def run(outputs: Path, skip_pair: bool = False) -> str:
 def main(argv=None) -> None:
     setup_logging()
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--outputs", type=Path, default=ROOT / "outputs")
+    p.add_argument("--outputs", type=Path, default=Path("outputs"), help="default: ./outputs")
     p.add_argument("--skip-pair", action="store_true")
     a = p.parse_args(argv)
     run(a.outputs, a.skip_pair)

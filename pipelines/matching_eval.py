@@ -352,7 +352,7 @@ def _jsonable(x):
 
 
 def load_eval_config(path: str | Path | None, quick: bool, sets: list[str]):
-    conf = load_config(path or ROOT / "configs" / "matching_eval.yaml")
+    conf = load_config(path or "matching_eval")
     quick_block = conf.pop("quick", None)
     if quick and quick_block is not None:
         conf = OmegaConf.merge(conf, quick_block)
@@ -442,9 +442,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--configs", nargs="+", default=[DEFAULT_CONFIG, "weightfree", "gluestick", SIFT_BASELINE],
                    help=f"configurations (names in configs/ or YAML paths; {SIFT_BASELINE}: the OpenCV baseline)")
     p.add_argument("--evals", nargs="+", default=list(EVALS), choices=EVALS)
-    p.add_argument("--out", type=Path, default=ROOT / "outputs" / "matching_eval")
+    p.add_argument("--out", type=Path, default=Path("outputs") / "matching_eval")
     p.add_argument("--quick", action="store_true", help="smoke-test sizes (the quick block of the eval config)")
-    p.add_argument("--eval-config", type=Path, default=None, help="default: configs/matching_eval.yaml")
+    p.add_argument("--eval-config", type=Path, default=None, help="default: the shipped matching_eval config")
     p.add_argument("--set", dest="sets", nargs="*", default=[], help="eval config overrides KEY=VALUE")
     p.add_argument("--override", dest="overrides", nargs="*", default=[],
                    help="configuration overrides CONFIG:KEY=VALUE (CONFIG may be 'all')")

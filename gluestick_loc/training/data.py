@@ -67,7 +67,9 @@ class MissingDataError(FileNotFoundError):
 
 def list_images(folder: str | Path) -> list[Path]:
     """Sorted image files of ``folder``; a clear error when the folder is missing or empty."""
-    folder = Path(folder)
+    from ..config import resolve_path
+
+    folder = resolve_path(folder)  # relative paths of shipped configs also work from an installed wheel
     if not folder.is_dir():
         raise MissingDataError(f"Training image folder not found: {folder} (check the 'images' entry "
                                f"of the training configuration)")
