@@ -1,12 +1,43 @@
-"""Configurations: OmegaConf YAML files in ``gluestick_loc/configs/`` (package data) with dotlist overrides."""
+"""Configurations: YAML files in ``gluestick_loc/configs/`` (package data), checked against a schema.
+
+    conf = load_config("sift_gluestick", ["matcher.filter_threshold=0.1"])        # kind "features"
+    conf = load_config("localization/sevenscenes", overrides, kind="localization")
+
+A config is a name (``sift_gluestick``, ``localization/inloc``; ``configs/x.yaml`` works too), a YAML
+path or a dict, plus ``key=value`` overrides (OmegaConf dotlist). It is merged into a structured
+OmegaConf config in struct mode: an unknown key (a typo), a key of another variant, a value of the
+wrong type or an unknown variant name (``extractor.name``, ``matcher.name``) raises
+:class:`ConfigError` naming the key, where it came from (file or override) and the valid keys,
+before any work starts.
+
+Where keys are declared -- adding one is a one-line change in one place:
+
+* ``extractor.*`` / ``matcher.*``: the ``default_conf`` dict of the model class (registries in
+  ``gluestick_loc/models/__init__.py``); a key's type is the type of its default (``None``: any).
+* ``retrieval.*``: ``RetrievalConfig`` (retrieval.py) and ``num_pairs`` here; ``lifting.*``:
+  ``LineLiftConfig`` (lifting.py); ``localization.*``: ``LocalizeConfig`` (localization/localize.py),
+  ``localization.ransac.*``: ``DEFAULT_CONF`` of localization/hybrid_ransac.py.
+* every other key: the dataclasses below (``FeaturesConf`` for what the stages read, e.g. an
+  executor's settings; ``PipelineConf`` for the localization pipelines; ``BatchConf``).
+
+``allow_pickle`` is not a config key: pickled checkpoints load only with a command line's
+``--allow-pickle`` flag (see :func:`gluestick_loc.cli.allow_pickle`).
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import importlib
 import os
+from dataclasses import dataclass, field, make_dataclass
 from pathlib import Path
-from typing import Iterable
+from typing import Any, Dict, Iterable, List, Mapping, Optional
 
-from omegaconf import DictConfig, OmegaConf
+import yaml  # omegaconf's own YAML reader
+from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from .cli import BadInput
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 CONFIG_DIR = PACKAGE_DIR / "configs"
@@ -14,6 +45,18 @@ CONFIG_DIR = PACKAGE_DIR / "configs"
 # GlueStick this project trained and ships (no download). ``weightfree`` is the network-free
 # heuristic, ``gluestick`` the authors' SuperPoint + GlueStick.
 DEFAULT_CONFIG = "sift_gluestick"
+# Keys that no config file may set, and why.
+FORBIDDEN_KEYS = {
+    "allow_pickle": "pickled checkpoints can run arbitrary code; they load only with the command "
+                    "line's --allow-pickle flag, never from a config",
+}
+
+
+class ConfigError(BadInput):
+    """A config names an unknown key or variant, or gives a value of the wrong type."""
+
+
+# ---------------------------------------------------------------------------------- files
 
 
 def resolve_path(path: str | os.PathLike) -> Path:
@@ -33,8 +76,7 @@ def known_configs() -> list[str]:
 
 
 def find_config(name_or_path: str | os.PathLike) -> Path:
-    """A YAML path as given, else the shipped ``configs/<name>.yaml`` (the ``configs/`` prefix and
-    the ``.yaml`` suffix are optional: ``batch``, ``configs/batch.yaml``)."""
+    """A YAML path as given, else the shipped ``configs/<name>.yaml`` (``configs/`` prefix optional)."""
     p = Path(name_or_path)
     if p.is_file():
         return p
@@ -42,24 +84,343 @@ def find_config(name_or_path: str | os.PathLike) -> Path:
     for cand in (CONFIG_DIR / rel, CONFIG_DIR / f"{rel}.yaml"):
         if cand.is_file():
             return cand
-    raise FileNotFoundError(f"Config '{name_or_path}' not found (not a file, not in {CONFIG_DIR}). "
-                            f"Known: {known_configs()}")
+    raise ConfigError(f"Config '{name_or_path}' not found (not a file, not in {CONFIG_DIR}). "
+                      f"Known: {known_configs()}")
+
+
+def _read(source, what: str) -> DictConfig:
+    """A config file or mapping as a plain DictConfig; YAML errors name the file."""
+    if isinstance(source, DictConfig):
+        return OmegaConf.create(OmegaConf.to_container(source))
+    if isinstance(source, Mapping):
+        return OmegaConf.create(dict(source))
+    path = find_config(source)
+    try:
+        conf = OmegaConf.load(path)
+    except (OmegaConfBaseException, yaml.YAMLError, ValueError, OSError) as err:
+        raise ConfigError(f"Cannot read config {path}: {' '.join(str(err).split())}") from None
+    if not isinstance(conf, DictConfig):
+        raise ConfigError(f"Config {path} must be a mapping of keys, not a {type(conf).__name__}")
+    return conf
+
+
+def _dotlist(overrides: Iterable[str]) -> list[tuple[str, DictConfig]]:
+    layers = []
+    for o in overrides:
+        if "=" not in o or not o.split("=", 1)[0].strip():
+            raise ConfigError(f"Override {o!r} must look like key=value")
+        try:
+            layers.append((f"override '{o}'", OmegaConf.from_dotlist([o])))
+        except OmegaConfBaseException as err:
+            raise ConfigError(f"Override {o!r}: {' '.join(str(err).split())}") from None
+    return layers
+
+
+# ---------------------------------------------------------------------------------- schemas
+
+
+def _type_of(value) -> Any:
+    """OmegaConf field type of a default value (every field also accepts null)."""
+    if isinstance(value, bool):
+        return Optional[bool]
+    if isinstance(value, int):
+        return Optional[int]
+    if isinstance(value, float):
+        return Optional[float]
+    if isinstance(value, str):
+        return Optional[str]
+    if isinstance(value, (list, tuple)):
+        kinds = {type(v) for v in value}
+        if kinds and kinds <= {int, float} and kinds != {bool}:
+            return Optional[List[float if float in kinds else int]]
+        if kinds == {str}:
+            return Optional[List[str]]
+        return Optional[List[Any]]
+    return Any
+
+
+def schema(name: str, defaults: Mapping[str, Any] | Any, nested: Mapping[str, Any] | None = None) -> type:
+    """A structured-config dataclass with the keys, types and defaults of ``defaults`` (a dict or a
+    dataclass instance). Non-empty dict defaults become nested schemas; ``nested`` replaces the schema
+    of some keys (a dataclass or a dict of defaults)."""
+    if dataclasses.is_dataclass(defaults):
+        defaults = {f.name: getattr(defaults, f.name) for f in dataclasses.fields(defaults)}
+    nested = dict(nested or {})
+    fields = []
+    for key, value in defaults.items():
+        if key in FORBIDDEN_KEYS:
+            continue
+        if key in nested or (isinstance(value, Mapping) and value):
+            sub = nested.get(key, value)
+            sub = sub if isinstance(sub, type) else schema(f"{name}_{key}", sub)
+            fields.append((key, sub, field(default_factory=sub)))
+        elif isinstance(value, Mapping):
+            fields.append((key, Dict[str, Any], field(default_factory=dict)))
+        elif isinstance(value, (list, tuple)):
+            fields.append((key, _type_of(value), field(default_factory=lambda v=value: list(v))))
+        else:
+            fields.append((key, _type_of(value), field(default=value)))
+    return make_dataclass(name, fields)
+
+
+def _variant_schema(kind: str, name) -> type:
+    from .models import EXTRACTORS, MATCHERS
+
+    registry = {"extractor": EXTRACTORS, "matcher": MATCHERS}[kind]
+    if name not in registry:
+        raise ConfigError(f"{kind}.name: unknown {kind} {name!r}; choose one of {sorted(registry)}")
+    module, cls = registry[name]
+    defaults = {**getattr(importlib.import_module(module), cls).default_conf, "name": name}
+    return schema(f"{kind}_{name}", defaults)
+
+
+@dataclass
+class LiftDbConf:
+    line_fill_px: int = 0  # lines only: fill depth holes this close to valid depth with the foreground depth
+
+
+@dataclass
+class DatasetConf:  # read by pipelines/sevenscenes.py and pipelines/inloc.py (null: the layout's default)
+    scenes: Optional[List[str]] = None
+    camera: Optional[Dict[str, Any]] = None
+    depth_dir: Optional[str] = None
+    sfm_model: Optional[str] = None
+    test_list: Optional[str] = None
+
+
+@dataclass
+class VariantConf:  # one method variant of a localization pipeline; null: the localization setting
+    label: Optional[str] = None
+    method: str = "hybrid"  # hybrid | pycolmap
+    use_points: Optional[bool] = None
+    use_lines: Optional[bool] = None
+    dedup: Optional[str] = None
+    num_db: Optional[int] = None
+    min_matches: Optional[int] = None
+    ransac: Dict[str, Any] = field(default_factory=dict)
+
+
+VARIANT_METHODS = ("hybrid", "pycolmap")
+
+
+@dataclass
+class EvaluationConf:
+    thresholds: List[List[float]] = field(default_factory=list)  # ((metres, degrees), ...)
+
+
+@dataclass
+class FiguresConf:
+    num_queries: int = 0  # reprojection figures of the first N localized queries per variant
+    queries: List[str] = field(default_factory=list)  # and of these query names
+
+
+@dataclass
+class BatchDatasetConf:
+    name: Optional[str] = None
+    type: str = "sevenscenes"  # sevenscenes | inloc
+    path: str = "???"
+    generate: Optional[Dict[str, Any]] = None
+    scenes: Optional[List[str]] = None
+    config: Optional[str] = None
+    pairs: Optional[str] = None
+    gt: Optional[str] = None
+    overrides: List[str] = field(default_factory=list)
+
+
+@dataclass
+class BatchConf:
+    outputs: Optional[str] = None
+    variants: Dict[str, Dict[str, Any]] = field(default_factory=dict)  # checked: VariantConf; {}: each config's
+    datasets: List[BatchDatasetConf] = field(default_factory=list)
+
+
+def _features_fields(extractor: type, matcher: type) -> list:
+    """FeaturesConf: what the extract and match stages read."""
+    return [
+        ("extractor", extractor, field(default_factory=extractor)),
+        ("matcher", matcher, field(default_factory=matcher)),
+        ("rotations", int, field(default=1)),  # 1, or 4: also match image 1 turned by 90/180/270 degrees
+    ]
+
+
+def _pipeline_fields() -> list:
+    """PipelineConf: the localization pipelines' keys on top of FeaturesConf."""
+    from .localization.hybrid_ransac import DEFAULT_CONF as RANSAC_DEFAULTS
+    from .lifting import LineLiftConfig
+    from .localization.localize import LocalizeConfig
+    from .retrieval import RetrievalConfig
+
+    retrieval = schema("RetrievalConf", {**dataclasses.asdict(RetrievalConfig()), "num_pairs": 10})
+    localization = schema("LocalizationConf", LocalizeConfig(), nested={"ransac": RANSAC_DEFAULTS})
+    lifting = schema("LiftingConf", LineLiftConfig())
+    return [
+        ("features", Optional[str], field(default=DEFAULT_CONFIG)),  # the extractor + matcher config
+        ("dataset", DatasetConf, field(default_factory=DatasetConf)),
+        ("retrieval", retrieval, field(default_factory=retrieval)),
+        ("lifting", lifting, field(default_factory=lifting)),
+        ("lift_db", LiftDbConf, field(default_factory=LiftDbConf)),
+        ("localization", localization, field(default_factory=localization)),
+        ("variants", Dict[str, Dict[str, Any]], field(default_factory=dict)),  # checked: VariantConf
+        ("evaluation", EvaluationConf, field(default_factory=EvaluationConf)),
+        ("figures", FiguresConf, field(default_factory=FiguresConf)),
+    ]
+
+
+KINDS = ("features", "localization", "batch", None)  # None: no schema (e.g. training configs)
+
+
+def _schema_of(kind: str | None, layers: list[tuple[str, DictConfig]]) -> type | None:
+    if kind is None:
+        return None
+    if kind == "batch":
+        return BatchConf
+    merged = OmegaConf.merge(*[c for _, c in layers]) if layers else OmegaConf.create()
+    names = {}
+    for part in ("extractor", "matcher"):
+        section = merged.get(part)
+        names[part] = section.get("name") if isinstance(section, DictConfig) else None
+        if names[part] is None:
+            raise ConfigError(f"{part}.name is missing; the config must name its {part}")
+    fields = _features_fields(_variant_schema("extractor", names["extractor"]),
+                              _variant_schema("matcher", names["matcher"]))
+    if kind == "localization":
+        fields += _pipeline_fields()
+    elif kind != "features":
+        raise ValueError(f"Unknown config kind {kind!r}; one of {KINDS}")
+    return make_dataclass("PipelineConf" if kind == "localization" else "FeaturesConf", fields)
+
+
+def _valid_keys(conf: DictConfig, full_key: str) -> tuple[str, list[str]]:
+    """The section holding ``full_key`` and its valid keys."""
+    parts = [p for p in str(full_key).replace("[", ".").replace("]", "").split(".") if p]
+    node = conf
+    path = []
+    for p in parts[:-1]:
+        try:
+            child = node[int(p)] if isinstance(node, ListConfig) else node.get(p)
+        except (ValueError, IndexError, OmegaConfBaseException):
+            break
+        if not isinstance(child, (DictConfig, ListConfig)):
+            break
+        node, path = child, path + [p]
+    keys = sorted(str(k) for k in node.keys()) if isinstance(node, DictConfig) else []
+    return ".".join(path) or "the top level", keys
+
+
+def _explain(err: OmegaConfBaseException, conf: DictConfig, source: str) -> ConfigError:
+    key = getattr(err, "full_key", None) or getattr(err, "key", None) or "?"
+    last = str(key).split(".")[-1]
+    if last in FORBIDDEN_KEYS:
+        return ConfigError(f"{key} ({source}) is not allowed in a config: {FORBIDDEN_KEYS[last]}")
+    where, valid = _valid_keys(conf, key)
+    msg = str(err).split("\n")[0]
+    if "not in" in msg or "Key '" in msg and "not" in msg:
+        return ConfigError(f"Unknown config key '{key}' ({source}); valid keys of {where}: {valid}")
+    return ConfigError(f"Config key '{key}' ({source}): {' '.join(msg.split())}")
+
+
+def _check_variants(variants: DictConfig | None, source: str) -> None:
+    """Each variant against VariantConf (the config keeps only the keys a variant sets)."""
+    from .localization.hybrid_ransac import DEFAULT_CONF as RANSAC_DEFAULTS
+    from .localization.localize import DEDUP_MODES
+
+    ransac = schema("VariantRansacConf", RANSAC_DEFAULTS)
+    for name, given in (variants or {}).items():
+        v = OmegaConf.structured(VariantConf)
+        OmegaConf.set_struct(v, True)
+        try:
+            v = OmegaConf.merge(v, given)
+            r = OmegaConf.structured(ransac)
+            OmegaConf.set_struct(r, True)
+            OmegaConf.merge(r, v.ransac)
+        except OmegaConfBaseException as err:
+            key = getattr(err, "full_key", "") or ""
+            if "not in" in str(err):
+                valid = sorted(RANSAC_DEFAULTS) if key.startswith("ransac") or "Ransac" in str(err) \
+                    else [f.name for f in dataclasses.fields(VariantConf)]
+                raise ConfigError(f"Unknown config key 'variants.{name}.{key}' ({source}); valid keys: {valid}") from None
+            raise ConfigError(f"Config key 'variants.{name}.{key}' ({source}): {' '.join(str(err).split())}") from None
+        if v.method not in VARIANT_METHODS:
+            raise ConfigError(f"variants.{name}.method: unknown method {v.method!r}; one of {VARIANT_METHODS}")
+        if v.dedup is not None and v.dedup not in DEDUP_MODES:
+            raise ConfigError(f"variants.{name}.dedup: {v.dedup!r} is not one of {DEDUP_MODES}")
+
+
+def _check_values(conf: DictConfig) -> None:
+    """Checks a type cannot express: enumerated values, each variant's keys."""
+    from .localization.localize import DEDUP_MODES
+
+    if "variants" in conf:
+        _check_variants(conf.variants, "config")
+    if "localization" in conf and conf.localization.dedup not in DEDUP_MODES:
+        raise ConfigError(f"localization.dedup: {conf.localization.dedup!r} is not one of {DEDUP_MODES}")
+    if "rotations" in conf and conf.rotations not in (1, 4):
+        raise ConfigError(f"rotations must be 1 or 4, got {conf.rotations}")
+
+
+def _refuse_forbidden(node, source: str, prefix: str = "") -> None:
+    """FORBIDDEN_KEYS at any depth, whatever the kind (training configs have no schema)."""
+    if isinstance(node, DictConfig):
+        for key in node:
+            if str(key) in FORBIDDEN_KEYS:
+                raise ConfigError(f"{prefix}{key} ({source}) is not allowed in a config: {FORBIDDEN_KEYS[str(key)]}")
+            _refuse_forbidden(node._get_node(key), source, f"{prefix}{key}.")
+    elif isinstance(node, ListConfig):
+        for i in range(len(node)):
+            _refuse_forbidden(node._get_node(i), source, f"{prefix}{i}.")
+
+
+def _open_dicts(node: DictConfig) -> None:
+    """Struct mode for the schema's sections, not for its free-form ``Dict`` fields (e.g. variants)."""
+    for key in node:
+        child = node._get_node(key)
+        if isinstance(child, DictConfig) and not child._is_none():
+            if OmegaConf.get_type(child) is dict:
+                OmegaConf.set_struct(child, False)
+            else:
+                _open_dicts(child)
 
 
 def load_config(name_or_path: str | os.PathLike | DictConfig | dict | None = None,
-                overrides: Iterable[str] = (), base: dict | DictConfig | None = None) -> DictConfig:
-    """Load a YAML config (or take a dict), merge it over ``base``, apply ``key=value`` overrides."""
-    parts = [OmegaConf.create(base or {})]
-    if isinstance(name_or_path, (dict, DictConfig)):
-        parts.append(OmegaConf.create(name_or_path))
-    elif name_or_path is not None:
-        parts.append(OmegaConf.load(find_config(name_or_path)))
+                overrides: Iterable[str] = (), kind: str | None = "features") -> DictConfig:
+    """The config ``name_or_path`` (a shipped name, a YAML path, a dict) with ``key=value`` overrides,
+    checked against the schema of ``kind`` and returned in struct mode (see the module docstring).
+
+    ``kind="localization"``: the file's ``features`` config (default ``sift_gluestick``) is merged
+    first. ``kind=None``: no schema, a plain merge. Raises :class:`ConfigError`.
+    """
     overrides = list(overrides)
-    bad = [o for o in overrides if "=" not in o]
-    if bad:
-        raise ValueError(f"Overrides must look like key=value, got {bad}")
-    parts.append(OmegaConf.from_dotlist(overrides))
-    return OmegaConf.merge(*parts)
+    if isinstance(name_or_path, DictConfig) and OmegaConf.is_struct(name_or_path) and not overrides:
+        return name_or_path  # checked already
+    layers: list[tuple[str, DictConfig]] = []
+    if name_or_path is not None:
+        label = "dict" if isinstance(name_or_path, (Mapping, DictConfig)) else str(find_config(name_or_path))
+        layers.append((label, _read(name_or_path, label)))
+    layers += _dotlist(overrides)
+    for source, layer in layers:
+        _refuse_forbidden(layer, source)
+    if kind == "localization":
+        plain = OmegaConf.merge(*[c for _, c in layers]) if layers else OmegaConf.create()
+        features = plain.get("features") or DEFAULT_CONFIG
+        layers.insert(0, (str(find_config(features)), _read(features, str(features))))
+    cls = _schema_of(kind, layers)
+    if cls is None:
+        return OmegaConf.merge(OmegaConf.create(), *[c for _, c in layers])
+    try:
+        conf = OmegaConf.structured(cls)
+    except OmegaConfBaseException as err:  # a model's default_conf that OmegaConf cannot type
+        raise TypeError(f"Config schema {cls.__name__}: {err}") from None
+    OmegaConf.set_struct(conf, True)
+    _open_dicts(conf)
+    for source, layer in layers:
+        try:
+            conf = OmegaConf.merge(conf, layer)
+        except OmegaConfBaseException as err:
+            raise _explain(err, conf, source) from None
+        except TypeError as err:  # e.g. a mapping given where the schema has a list
+            raise ConfigError(f"Config {source}: {err} (a mapping where a list is expected, or the reverse)") from None
+    _check_values(conf)
+    return conf
 
 
 def to_dict(conf: DictConfig | dict | None) -> dict:
@@ -73,7 +434,7 @@ def to_dict(conf: DictConfig | dict | None) -> dict:
 def dataclass_from_conf(cls, conf, what: str):
     """An options dataclass from None (defaults), an instance, or a mapping of its fields.
 
-    Unknown keys raise a ValueError naming ``what`` and the valid keys.
+    Unknown keys raise a ConfigError naming ``what`` and the valid keys.
     """
     from dataclasses import fields
 
@@ -85,5 +446,5 @@ def dataclass_from_conf(cls, conf, what: str):
     names = {f.name for f in fields(cls)}
     unknown = set(conf) - names
     if unknown:
-        raise ValueError(f"Unknown {what} options {sorted(unknown)}; valid: {sorted(names)}")
+        raise ConfigError(f"Unknown {what} options {sorted(unknown)}; valid: {sorted(names)}")
     return cls(**conf)

@@ -24,7 +24,7 @@ from .features import to_storage
 from .models import build_extractor
 from .utils.h5 import H5Store
 from .utils.io import read_image
-from .cli import cli_errors
+from .cli import add_common_flags, cli_errors
 
 logger = logging.getLogger(__name__)
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".ppm", ".bmp", ".tif", ".tiff", ".webp")
@@ -60,6 +60,14 @@ class ExtractWork:
         extractor = self.extractor or executors.cached("extractor", self.extractor_conf, build_extractor)
         for name in names:
             yield name, to_storage(extractor(read_image(Path(self.image_dir) / name)))
+
+
+def read_list(path: Path) -> list[str]:
+    """Image names of a text file, one a line (UTF-8)."""
+    try:
+        return [ln.strip() for ln in Path(path).read_text(encoding="utf-8").splitlines() if ln.strip()]
+    except UnicodeDecodeError as err:
+        raise ValueError(f"Image list {path} is not UTF-8 text (byte {err.start}: {err.reason})") from None
 
 
 def main(conf, image_dir: str | Path, export_path: str | Path, image_list: Sequence[str] | None = None,
@@ -110,6 +118,7 @@ def parse_args(argv=None):
     p.add_argument("--list", type=Path, help="text file of image names relative to the root")
     p.add_argument("--glob", help="glob below the root, e.g. '**/*.jpg'")
     p.add_argument("--overwrite", action="store_true")
+    add_common_flags(p)
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
     executors.add_cli_options(p)
     return p.parse_intermixed_args(argv)
@@ -119,10 +128,8 @@ def parse_args(argv=None):
 def cli(argv=None) -> None:
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s] %(message)s")
     args = parse_args(argv)
-    names = None
-    if args.list:
-        names = [ln.strip() for ln in args.list.read_text().splitlines() if ln.strip()]
-    conf = load_config(args.config, args.overrides)
+    conf = load_config(args.config, args.overrides)  # checked before any work
+    names = read_list(args.list) if args.list else None
     main(conf, args.images, args.export, names, args.glob, args.overwrite,
          executor=executors.from_conf(conf, None, **executors.cli_overrides(args)))
 

@@ -29,7 +29,7 @@ from .api import match_rotations
 from .models import build_extractor, build_matcher
 from .utils.h5 import H5Store, find_pair, list_entries, names_to_pair, open_h5, read_group
 from .utils.io import read_image
-from .cli import cli_errors
+from .cli import add_common_flags, cli_errors
 
 logger = logging.getLogger(__name__)
 MATCH_KEYS = ("matches0", "matching_scores0", "line_matches0", "line_matching_scores0")
@@ -180,6 +180,7 @@ def parse_args(argv=None):
     p.add_argument("--config", default=DEFAULT_CONFIG)
     p.add_argument("--images", type=Path, help="image root, needed with rotations=4")
     p.add_argument("--overwrite", action="store_true")
+    add_common_flags(p)
     p.add_argument("overrides", nargs="*")
     executors.add_cli_options(p)
     return p.parse_intermixed_args(argv)

@@ -19,7 +19,7 @@ from .api import Matcher
 from .config import DEFAULT_CONFIG
 from .utils.io import read_image
 from .viz import draw_matches
-from .cli import cli_errors
+from .cli import add_common_flags, cli_errors
 
 logger = logging.getLogger(__name__)
 
@@ -61,6 +61,7 @@ def cli(argv=None) -> None:
     p.add_argument("--config", default=DEFAULT_CONFIG)
     p.add_argument("--rotations", type=int, choices=(1, 4), default=None,
                    help="4: also try image 1 rotated by 90/180/270 degrees")
+    add_common_flags(p)
     p.add_argument("overrides", nargs="*")
     args = p.parse_intermixed_args(argv)
     summary = main(args.image0, args.image1, args.out, args.config, args.overrides, args.rotations)

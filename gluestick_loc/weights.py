@@ -19,6 +19,11 @@ Command line::
 
 ``download`` streams to ``<file>.part`` and resumes it with an HTTP Range request when run
 again after an interruption; the final name only ever holds a complete, checked file.
+
+Checks: ``superpoint_v1.pth`` is verified by its git blob id (the SHA-1 of ``b"blob <size>\\0"`` +
+content, as ``git hash-object`` computes it), the id of the file in the authors' repository; both
+``download`` and ``where`` check it. For ``checkpoint_GlueStick_MD.tar`` no hash or size is known:
+``download`` prints its sha256 and size, to be pinned here once reported.
 """
 
 from __future__ import annotations
@@ -50,10 +55,12 @@ class WeightFile:
     description: str
     sha256: str | None = None  # checked after download when known
     size: int | None = None  # bytes, checked after download when known
+    git_blob: str | None = None  # git blob id (SHA-1 of b"blob <size>\0" + content), checked when known
 
 
-# No public source states the sha256 or byte size of these files, so none are pinned here:
-# `download` prints the sha256 it computed so that a user can pin it (expected_sha256 / --sha256).
+# superpoint_v1.pth: the git blob id of resources/weights/superpoint_v1.pth in the authors' repository.
+# checkpoint_GlueStick_MD.tar (a release asset, not in git): no hash or size is known; `download`
+# prints the sha256 it computed so that a user can pin it (expected_sha256 / --sha256).
 KNOWN_WEIGHTS: dict[str, WeightFile] = {
     "gluestick_md": WeightFile(
         key="gluestick_md",
@@ -66,6 +73,7 @@ KNOWN_WEIGHTS: dict[str, WeightFile] = {
         filename="superpoint_v1.pth",
         url="https://github.com/cvg/GlueStick/raw/main/resources/weights/superpoint_v1.pth",
         description="SuperPoint detector/descriptor (Magic Leap superpoint_v1.pth)",
+        git_blob="107a444ca318d487390137d619d49f2f0a3b1ad8",
     ),
 }
 
@@ -76,6 +84,10 @@ class MissingWeightsError(FileNotFoundError):
 
 class WeightsDownloadError(RuntimeError):
     """A weight file could not be downloaded or failed its size / sha256 check."""
+
+
+class WeightsMismatchError(ValueError):
+    """A weight file on disk is not the known file (its git blob id differs)."""
 
 
 def cache_dir() -> Path:
@@ -147,6 +159,33 @@ def sha256_of(path: str | os.PathLike) -> str:
     return digest.hexdigest()
 
 
+def git_blob_id(path: str | os.PathLike) -> str:
+    """git's object id of a file: SHA-1 of ``b"blob <size>\\0"`` + content (``git hash-object``)."""
+    path = Path(path)
+    digest = hashlib.sha1(b"blob %d\0" % path.stat().st_size)
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(CHUNK_SIZE), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def verify(key: str, path: str | os.PathLike) -> str | None:
+    """Check ``path`` against the known git blob id of weights ``key``.
+
+    Returns the id checked, or None when none is known for ``key``; raises WeightsMismatchError
+    naming the file, both ids and what to do.
+    """
+    info = _info(key)
+    if info.git_blob is None:
+        return None
+    got = git_blob_id(path)
+    if got != info.git_blob:
+        raise WeightsMismatchError(
+            f"{path} is not {info.filename} of {info.url}: its git blob id is {got}, expected {info.git_blob}. "
+            f"Delete it and run: python -m gluestick_loc.weights download {key}")
+    return got
+
+
 def download(
     key: str,
     dest_dir: str | os.PathLike | None = None,
@@ -184,6 +223,10 @@ def download(
             raise WeightsDownloadError(
                 f"{final} exists but its sha256 is not {sha}; rerun with --force to download it again."
             )
+        try:
+            verify(key, final)
+        except WeightsMismatchError as err:
+            raise WeightsDownloadError(f"{err} (or rerun with --force)") from None
         print(f"{info.filename}: already present at {final}", file=sys.stderr)
         return final
     if force and part.exists():
@@ -212,6 +255,13 @@ def download(
             f"sha256 mismatch for {url}: got {digest}, expected {sha}. The download was deleted; "
             "check the URL (or the expected hash) and try again."
         )
+    if info.git_blob is not None:  # a mirror (--url) must serve the same file
+        blob = git_blob_id(part)
+        if blob != info.git_blob:
+            part.unlink()
+            raise WeightsDownloadError(
+                f"git blob id mismatch for {url}: got {blob}, expected {info.git_blob}. The download was "
+                "deleted; check the URL and try again.")
     if sha is None:
         print(f"{info.filename}: sha256 {digest} ({got} bytes); pin it with --sha256 {digest}", file=sys.stderr)
     replace_durably(part, final)
@@ -333,13 +383,24 @@ def _content_range_total(value: str | None) -> int | None:
 # ----------------------------------------------------------------------------------------------
 
 
-def _where() -> str:
+def _where(bad: list[str] | None = None) -> str:
+    """Where each known file is, verified when its hash is known; keys of mismatching files go to ``bad``."""
+    bad = [] if bad is None else bad
     lines = []
     for key, info in KNOWN_WEIGHTS.items():
         found, looked = locate(key)
         lines.append(f"{key}: {info.filename} ({info.description})")
         if found is not None:
             lines.append(f"  found: {found}")
+            try:
+                blob = verify(key, found)
+            except WeightsMismatchError as err:
+                lines.append(f"  MISMATCH: {err}")
+                bad.append(key)
+            else:
+                lines.append(f"  verified: git blob {blob}" if blob else
+                             f"  not verified: no hash is known for this file (sha256 {sha256_of(found)}, "
+                             f"{found.stat().st_size} bytes)")
         else:
             lines.append("  missing; looked at:")
             lines.extend(f"    - {p}" for p in looked)
@@ -361,8 +422,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     if args.command == "where":
-        print(_where())
-        return 0
+        bad: list[str] = []
+        print(_where(bad))
+        return 2 if bad else 0
     keys = args.keys or list(KNOWN_WEIGHTS)
     unknown = [k for k in keys if k not in KNOWN_WEIGHTS]
     if unknown:

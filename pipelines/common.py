@@ -44,9 +44,7 @@ logger = logging.getLogger("pipelines")
 def load_pipeline_config(config: str | Path, overrides: Sequence[str] = ()) -> DictConfig:
     """A localization config (``configs/localization/*.yaml``) over its ``features`` config
     (extractor + matcher, default ``sift_gluestick``), with ``key=value`` overrides applied last."""
-    loc = load_config(config, overrides)
-    base = load_config(loc.get("features") or DEFAULT_CONFIG)
-    return OmegaConf.merge(base, loc)
+    return load_config(config, overrides, kind="localization")  # checked whole, before any work
 
 
 def split_overrides(args):

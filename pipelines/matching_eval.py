@@ -352,7 +352,7 @@ def _jsonable(x):
 
 
 def load_eval_config(path: str | Path | None, quick: bool, sets: list[str]):
-    conf = load_config(path or "matching_eval")
+    conf = load_config(path or "matching_eval", kind=None)
     quick_block = conf.pop("quick", None)
     if quick and quick_block is not None:
         conf = OmegaConf.merge(conf, quick_block)

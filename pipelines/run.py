@@ -86,7 +86,7 @@ def main(argv=None) -> None:
     p.add_argument("overrides", nargs="*", help="batch config overrides key=value")
     a = p.parse_args(argv)
     common.setup_logging()
-    run_batch(load_config(a.config, a.overrides), a.outputs)
+    run_batch(load_config(a.config, a.overrides, kind="batch"), a.outputs)
 
 
 if __name__ == "__main__":

@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from gluestick_loc.training.trainer import Trainer
 
-    conf = to_dict(load_config(args.config, args.overrides))
+    conf = to_dict(load_config(args.config, args.overrides, kind=None))
     trainer = Trainer(conf, progress=not args.no_progress)
     if args.prepare_only:
         trainer.setup(initialise=False)

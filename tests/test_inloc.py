@@ -126,6 +126,26 @@ def test_cameras():
     np.testing.assert_allclose(cut["params"], [800 / np.tan(np.pi / 6)] * 2 + [800, 600])
 
 
+def test_query_camera_follows_exif_orientation(tmp_path):
+    """A phone photo stored landscape with EXIF orientation 6 is portrait to the features, so its
+    camera must be portrait too (a landscape camera put the error of such a query at 23 cm)."""
+    import struct
+
+    import cv2
+
+    from gluestick_loc.utils.io import read_image
+
+    ok, buf = cv2.imencode(".jpg", np.zeros((756, 1008), np.uint8))  # stored 1008 x 756
+    tiff = b"II*\x00" + struct.pack("<IH", 8, 1) + struct.pack("<HHIHH", 0x0112, 3, 1, 6, 0) + b"\x00" * 4
+    app1 = b"Exif\x00\x00" + tiff
+    data = buf.tobytes()
+    (tmp_path / "query.jpg").write_bytes(data[:2] + b"\xff\xe1" + struct.pack(">H", len(app1) + 2) + app1 + data[2:])
+    h, w = read_image(tmp_path / "query.jpg").shape
+    cam = inloc.query_camera_from_image(tmp_path / "query.jpg")
+    assert (w, h) == (756, 1008) and (cam["width"], cam["height"]) == (w, h)
+    np.testing.assert_allclose(cam["params"], inloc.query_camera(756, 1008)["params"])
+
+
 def test_quaternion_conventions():
     # 90 degrees about z: x -> y.
     q = np.array([np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)])

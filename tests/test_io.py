@@ -2,7 +2,8 @@ import cv2
 import numpy as np
 import pytest
 
-from gluestick_loc.utils.io import ImageReadError, read_image, resize_max
+from gluestick_loc.utils.io import (MAX_PIXELS_ENV, ImageReadError, ImageTooLargeError, image_size, read_image,
+                                 resize_max)
 
 
 def test_grayscale_decode_matches_reference_decoder(data_dir):
@@ -62,3 +63,40 @@ def test_resize_max_maps_back_with_pixel_centres():
     np.testing.assert_allclose(scale, [2.0, 2.0])
     same, s1 = resize_max(image, 1000)
     assert same is image and (s1 == 1).all()
+
+
+def test_truncated_jpeg_is_refused_not_read_as_a_partly_grey_image(tmp_path, data_dir):
+    data = (data_dir / "gluestick_pair" / "img1.jpg").read_bytes()
+    (tmp_path / "cut.jpg").write_bytes(data[: len(data) * 2 // 3])
+    with pytest.raises(ImageReadError, match="Truncated JPEG.*cut.jpg"):
+        read_image(tmp_path / "cut.jpg")
+    _jpeg_with_orientation(tmp_path / "exif.jpg", np.full((40, 80), 128, np.uint8), orientation=6)
+    assert read_image(tmp_path / "exif.jpg").shape == (80, 40)  # an EXIF block (markers, ends) is fine
+
+
+def test_image_over_the_size_limit_is_refused_from_its_header(tmp_path, monkeypatch):
+    import struct
+
+    ok, png = cv2.imencode(".png", np.zeros((8, 8), np.uint8))
+    png = bytearray(png.tobytes())
+    png[16:24] = struct.pack(">II", 20000, 20000)  # what a 20000 x 20000 PNG says about itself
+    (tmp_path / "huge.png").write_bytes(bytes(png))
+    with pytest.raises(ImageTooLargeError, match=r"huge.png is 20000x20000 = 400 megapixels"):
+        read_image(tmp_path / "huge.png")
+    with pytest.raises(ImageTooLargeError, match="huge.png"):
+        image_size(tmp_path / "huge.png")
+    cv2.imwrite(str(tmp_path / "small.jpg"), np.zeros((40, 80), np.uint8))
+    assert read_image(tmp_path / "small.jpg").shape == (40, 80)
+    monkeypatch.setenv(MAX_PIXELS_ENV, "3000")  # the limit is configurable
+    with pytest.raises(ImageTooLargeError, match="small.jpg"):
+        read_image(tmp_path / "small.jpg")
+    assert read_image(tmp_path / "small.jpg", max_pixels=4000).shape == (40, 80)
+
+
+@pytest.mark.parametrize("orientation, shape", [(1, (40, 80)), (3, (40, 80)), (6, (80, 40)), (8, (80, 40))])
+def test_image_size_is_the_size_read_image_returns(tmp_path, orientation, shape):
+    _jpeg_with_orientation(tmp_path / "o.jpg", np.zeros((40, 80), np.uint8), orientation=orientation)
+    assert read_image(tmp_path / "o.jpg").shape == shape
+    assert image_size(tmp_path / "o.jpg") == (shape[1], shape[0])  # (width, height)
+    cv2.imwrite(str(tmp_path / "o.png"), np.zeros((40, 80), np.uint8))
+    assert image_size(tmp_path / "o.png") == (80, 40)

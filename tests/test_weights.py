@@ -24,8 +24,9 @@ from gluestick_loc.weights import (
     resolve_weights,
 )
 
-KEY = "superpoint_v1"
+KEY = "gluestick_md"  # no hash is known for it: downloads of a test payload are checked by sha256 only
 FILENAME = KNOWN_WEIGHTS[KEY].filename
+SUPERPOINT = KNOWN_WEIGHTS["superpoint_v1"]
 PAYLOAD = np.random.default_rng(0).integers(0, 256, 2 * weights.CHUNK_SIZE + 12345, np.uint8).tobytes()
 PAYLOAD_SHA = hashlib.sha256(PAYLOAD).hexdigest()
 
@@ -268,8 +269,48 @@ def test_where_lists_found_and_missing(tmp_path, monkeypatch):
                          capture_output=True, text=True, check=True,
                          cwd=Path(__file__).resolve().parents[1]).stdout
     assert f"found: {env_dir / FILENAME}" in out
-    assert str(tmp_path / "xdg" / "gluestick_loc" / "checkpoint_GlueStick_MD.tar") in out
-    assert "download gluestick_md" in out
+    assert "not verified: no hash is known" in out  # the GlueStick checkpoint
+    assert str(tmp_path / "xdg" / "gluestick_loc" / SUPERPOINT.filename) in out
+    assert "download superpoint_v1" in out
+
+
+# ---------------------------------------------------------------------------------------------
+# git blob ids
+# ---------------------------------------------------------------------------------------------
+
+
+def test_git_blob_id_is_what_git_hash_object_gives(tmp_path):
+    empty, hello = tmp_path / "empty", tmp_path / "hello"
+    empty.write_bytes(b"")
+    hello.write_bytes(b"hello\n")
+    assert weights.git_blob_id(empty) == "e69de29bb2d1d6434b8b29ae775ad8c2e48c5391"
+    assert weights.git_blob_id(hello) == "ce013625030ba8dba906f756967f9e9ca394464a"
+    big = tmp_path / "big"
+    big.write_bytes(PAYLOAD)  # several read chunks
+    assert weights.git_blob_id(big) == hashlib.sha1(b"blob %d\0" % len(PAYLOAD) + PAYLOAD).hexdigest()
+
+
+def test_superpoint_is_pinned_by_its_blob_id_and_where_flags_another_file(tmp_path, monkeypatch):
+    assert SUPERPOINT.git_blob == "107a444ca318d487390137d619d49f2f0a3b1ad8"
+    env_dir = tmp_path / "env"
+    env_dir.mkdir()
+    (env_dir / SUPERPOINT.filename).write_bytes(b"not the SuperPoint weights")
+    monkeypatch.setenv(ENV_VAR, str(env_dir))
+    with pytest.raises(weights.WeightsMismatchError, match="107a444c"):
+        weights.verify("superpoint_v1", env_dir / SUPERPOINT.filename)
+    proc = subprocess.run([sys.executable, "-m", "gluestick_loc.weights", "where"], capture_output=True,
+                          text=True, cwd=Path(__file__).resolve().parents[1])
+    assert proc.returncode == 2 and "MISMATCH" in proc.stdout and str(env_dir / SUPERPOINT.filename) in proc.stdout
+
+
+def test_download_refuses_a_superpoint_file_with_another_blob_id(tmp_path, server):
+    with pytest.raises(WeightsDownloadError, match="git blob id mismatch"):
+        download("superpoint_v1", tmp_path / "w", url=server.url, progress=False)
+    assert not (tmp_path / "w" / SUPERPOINT.filename).exists()
+    assert not list((tmp_path / "w").glob("*.part"))
+    (tmp_path / "w" / SUPERPOINT.filename).write_bytes(PAYLOAD)  # an existing wrong file is not kept quietly
+    with pytest.raises(WeightsDownloadError, match="git blob id"):
+        download("superpoint_v1", tmp_path / "w", url=server.url, progress=False)
 
 
 def test_local_mirror_file_url(tmp_path):

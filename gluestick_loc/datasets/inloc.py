@@ -175,13 +175,11 @@ def query_camera(width: int, height: int) -> dict:
 
 
 def query_camera_from_image(path: str | Path) -> dict:
-    """:func:`query_camera` for the size of the image file at ``path``."""
-    import cv2
+    """:func:`query_camera` for the image at ``path`` as the features see it: the size after its EXIF
+    orientation (a portrait photo stored landscape with an orientation tag is portrait here too)."""
+    from ..utils.io import image_size
 
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise FileNotFoundError(f"Cannot read query image {path}")
-    return query_camera(img.shape[1], img.shape[0])
+    return query_camera(*image_size(path))
 
 
 def cutout_camera(width: int = CUTOUT_SIZE[0], height: int = CUTOUT_SIZE[1],

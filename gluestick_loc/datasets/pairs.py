@@ -32,18 +32,22 @@ def parse_pairs(path: str | Path) -> list[Pair]:
     if not path.is_file():
         raise FileNotFoundError(f"Pairs file not found: {path}")
     pairs: list[Pair] = []
-    with open(path, encoding="utf-8") as f:
-        for lineno, line in enumerate(f, start=1):
-            stripped = line.strip()
-            if not stripped or stripped.startswith("#"):
-                continue
-            fields = stripped.split()
-            if len(fields) != 2:
-                raise PairsFormatError(
-                    f"{path}:{lineno}: expected 'query db' (2 names), got {len(fields)} "
-                    f"field(s): {stripped!r}"
-                )
-            pairs.append((fields[0], fields[1]))
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as err:
+        raise PairsFormatError(f"{path}: not UTF-8 text (byte {err.start}: {err.reason}); "
+                               "save the pairs file as UTF-8") from None
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        stripped = line.strip()
+        if not stripped or stripped.startswith("#"):
+            continue
+        fields = stripped.split()
+        if len(fields) != 2:
+            raise PairsFormatError(
+                f"{path}:{lineno}: expected 'query db' (2 names), got {len(fields)} "
+                f"field(s): {stripped!r}"
+            )
+        pairs.append((fields[0], fields[1]))
     return pairs
 
 

@@ -67,7 +67,7 @@ DEFAULT_CONF: dict[str, Any] = {
         "inter_supervision": [0.3, 0.6],
     },
     # additions of this project
-    "allow_pickle": False,  # let load_checkpoint unpickle arbitrary objects (trusted files only)
+    "allow_pickle": False,  # Python callers only (configs refuse it; CLIs: --allow-pickle): full unpickling
     "mixed_precision": None,  # None | "bf16": bf16 autocast for the GNN GEMMs (inference only)
     # 1x1 conv input_dim -> descriptor_dim before the GNN: None = only when the two differ (the
     # reference has none); True = always (training from init: nn uses it to rescale the input)
@@ -103,9 +103,12 @@ def load_checkpoint(path: str | Path, allow_pickle: bool = False) -> dict[str, T
         raise ValueError(
             f"{path} could not be loaded with torch.load(weights_only=True): it contains objects "
             f"other than tensors and plain containers (e.g. a config or optimizer state), or it is "
-            f"not a torch file. If you trust this file, pass allow_pickle=True (conf "
-            f"'allow_pickle: true') to unpickle it fully. Original error: {str(err)[:300]}"
+            f"not a torch file. If you trust this file, run the command with --allow-pickle (or call "
+            f"load_checkpoint(..., allow_pickle=True)) to unpickle it fully. Original error: {str(err)[:300]}"
         ) from err
+    except (EOFError, RuntimeError, OSError) as err:  # empty, truncated or not a torch file
+        reason = "empty file" if path.stat().st_size == 0 else str(err).split(". ")[0]
+        raise ValueError(f"{path} is not a readable torch checkpoint (truncated or corrupt?): {reason}") from None
     if isinstance(obj, dict) and "model" in obj:
         model = obj["model"]
         if not isinstance(model, dict):
@@ -491,7 +494,9 @@ class GlueStick(nn.Module):
 
     def load_weights(self, path: str | Path) -> None:
         """Load a checkpoint (either on-disk layout) with strict key and shape checking."""
-        state = load_checkpoint(path, allow_pickle=bool(self.conf["allow_pickle"]))
+        from ..cli import pickle_allowed  # configs cannot allow it, only a command-line flag
+
+        state = load_checkpoint(path, allow_pickle=bool(self.conf["allow_pickle"]) or pickle_allowed())
         check_state_dict(self, state, source=f"Checkpoint {path}")
         self.load_state_dict(state, strict=True)
 
