@@ -55,11 +55,16 @@ def run_batch(batch_conf, outputs: Path | None = None) -> dict:
     all_results: dict = {}
     variants = batch_conf.get("variants")
     t0 = time.time()
+    confs = []  # every entry's config is checked before any dataset is generated or run
     for entry in batch_conf.datasets:
+        if entry.type not in ("sevenscenes", "inloc"):
+            raise ValueError(f"Batch entry {entry.get('name') or entry.type}: unknown type {entry.type!r} "
+                             "(sevenscenes or inloc)")
+        default = sevenscenes.DEFAULT_CONFIG if entry.type == "sevenscenes" else inloc.DEFAULT_CONFIG
+        confs.append(common.load_pipeline_config(entry.get("config") or default, list(entry.get("overrides") or [])))
+    for entry, conf in zip(batch_conf.datasets, confs):
         name = entry.get("name") or entry.type
         root = ensure_dataset(entry)
-        default = sevenscenes.DEFAULT_CONFIG if entry.type == "sevenscenes" else inloc.DEFAULT_CONFIG
-        conf = common.load_pipeline_config(entry.get("config") or default, list(entry.get("overrides") or []))
         if variants:
             conf.variants = OmegaConf.create(to_dict(variants))
         out = outputs / name

@@ -22,6 +22,7 @@ import pytest
 from gluestick_loc import extract, match, match_pair, weights
 from gluestick_loc.config import PACKAGE_DIR
 from pipelines import inloc as inloc_pipeline
+from pipelines import run as batch
 from pipelines import sevenscenes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -67,6 +68,10 @@ def scratch(tmp_path_factory) -> Path:
     (d / "pickle_allowed.yaml").write_text(
         "extractor: {name: sift_wireframe}\nmatcher: {name: gluestick, allow_pickle: true}\n")
     (d / "not_yaml.yaml").write_text("extractor: [unclosed\n")
+    (d / "batch_typo.yaml").write_text(  # the second entry's mistake stops the batch before the first runs
+        f"outputs: {d / 'out' / 'batch'}\ndatasets:\n"
+        f"  - {{name: a, type: sevenscenes, path: {d / 'no_dataset'}}}\n"
+        f"  - {{name: b, type: sevenscenes, path: {d / 'no_dataset'}, overrides: [lifting.sample_spacingg=2]}}\n")
     return d
 
 
@@ -135,6 +140,8 @@ CASES = [
     ("inloc-wrong-type", lambda d: (inloc_pipeline.main, ["--dataset", str(d / "no_dataset"), "--outputs",
                                                           str(d / "out" / "inloc"), "retrieval.num_pairs=many"]),
      "retrieval.num_pairs"),
+    ("batch-typo-in-second-entry", lambda d: (batch.main, ["--config", str(d / "batch_typo.yaml")]),
+     "lifting.sample_spacingg"),
     ("weights-unknown-key", lambda d: (weights.main, ["download", "superpoint_v2"]), "superpoint_v2"),
 ]
 
