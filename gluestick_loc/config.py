@@ -75,6 +75,19 @@ def known_configs() -> list[str]:
     return sorted(q.relative_to(CONFIG_DIR).with_suffix("").as_posix() for q in CONFIG_DIR.rglob("*.yaml"))
 
 
+def kind_of(name: str) -> str | None:
+    """The schema kind of a shipped config: ``localization/*`` -> "localization", ``batch`` -> "batch",
+    ``train/*`` and ``matching_eval`` -> None (no schema yet), any other -> "features"."""
+    name = Path(name).with_suffix("").as_posix().removeprefix("configs/")
+    if name.startswith("localization/"):
+        return "localization"
+    if name == "batch":
+        return "batch"
+    if name.startswith("train/") or name == "matching_eval":
+        return None
+    return "features"
+
+
 def find_config(name_or_path: str | os.PathLike) -> Path:
     """A YAML path as given, else the shipped ``configs/<name>.yaml`` (``configs/`` prefix optional)."""
     p = Path(name_or_path)

@@ -3,17 +3,14 @@
 import pytest
 from omegaconf import OmegaConf
 
-from gluestick_loc.config import CONFIG_DIR, ConfigError, find_config, known_configs, load_config
+from gluestick_loc.config import CONFIG_DIR, ConfigError, find_config, kind_of, known_configs, load_config
 
 
 def test_every_shipped_config_loads_and_is_struct():
-    kinds = {"batch": "batch", "matching_eval": None}
     for name in known_configs():
-        kind = "localization" if name.startswith("localization/") else None if name.startswith("train/") \
-            else kinds.get(name, "features")
+        kind = kind_of(name)
         conf = load_config(name, kind=kind)
-        if kind is not None:
-            assert OmegaConf.is_struct(conf), name
+        assert bool(OmegaConf.is_struct(conf)) == (kind is not None), name
 
 
 def test_configs_prefix_and_yaml_suffix_find_the_shipped_file():
