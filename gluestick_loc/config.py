@@ -17,8 +17,9 @@ Where keys are declared -- adding one is a one-line change in one place:
 * ``retrieval.*``: ``RetrievalConfig`` (retrieval.py) and ``num_pairs`` here; ``lifting.*``:
   ``LineLiftConfig`` (lifting.py); ``localization.*``: ``LocalizeConfig`` (localization/localize.py),
   ``localization.ransac.*``: ``DEFAULT_CONF`` of localization/hybrid_ransac.py.
-* every other key: the dataclasses below (``FeaturesConf`` for what the stages read, e.g. an
-  executor's settings; ``PipelineConf`` for the localization pipelines; ``BatchConf``).
+* ``executor.*``: ``ExecutorConfig`` (executors.py);
+* every other key: the dataclasses and field lists below (``_features_fields``: what the extract
+  and match stages read; ``_pipeline_fields``: the localization pipelines; ``BatchConf``).
 
 ``allow_pickle`` is not a config key: pickled checkpoints load only with a command line's
 ``--allow-pickle`` flag (see :func:`gluestick_loc.cli.allow_pickle`).
@@ -249,10 +250,14 @@ class BatchConf:
 
 def _features_fields(extractor: type, matcher: type) -> list:
     """FeaturesConf: what the extract and match stages read."""
+    from .executors import ExecutorConfig
+
+    executor = schema("ExecutorConf", ExecutorConfig())
     return [
         ("extractor", extractor, field(default_factory=extractor)),
         ("matcher", matcher, field(default_factory=matcher)),
         ("rotations", int, field(default=1)),  # 1, or 4: also match image 1 turned by 90/180/270 degrees
+        ("executor", executor, field(default_factory=executor)),  # gluestick_loc.executors.ExecutorConfig
     ]
 
 
