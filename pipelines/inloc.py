@@ -26,7 +26,7 @@ import logging
 from pathlib import Path
 from typing import Sequence
 
-from gluestick_loc.cli import cli_errors
+from gluestick_loc.cli import add_common_flags, cli_errors
 from gluestick_loc.localization.scene import inloc_scene
 from gluestick_loc.localization.summary import write_summary
 
@@ -60,6 +60,7 @@ def parse_args(argv=None):
     p.add_argument("--config", default=DEFAULT_CONFIG, help="localization config name or YAML path")
     p.add_argument("--variants", nargs="+", help="method variants of the config to run (default: all)")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
+    add_common_flags(p)
     return common.split_overrides(p.parse_args(argv))
 
 
