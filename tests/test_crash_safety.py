@@ -231,7 +231,7 @@ def test_localize_main_runs_a_scene_from_files_like_the_pipeline(data, ref, tmp_
     from pipelines.common import variant_localize_conf
 
     room = ref / "room"
-    conf = load_config(room / "config.yaml")
+    conf = load_config(room / "config.yaml", kind="localization")
     scene = sevenscenes_scene(data, "room", to_dict(conf.dataset), conf.evaluation.thresholds)
     for v in ("points_colmap", "points_lines"):
         variant = conf.variants[v]
