@@ -1,6 +1,7 @@
 """GlueStick matcher against the reference's golden outputs (tests/data/gluestick_small*.pt)."""
 
 import argparse
+import copy
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,7 @@ from gluestick_loc.benchmark import random_pair, time_matcher
 from gluestick_loc.models.gluestick import (
     GlueStick,
     GlueStickMatcher,
+    conv_rows,
     endpoint_inputs,
     load_checkpoint,
     normalize_keypoints,
@@ -45,16 +47,22 @@ def small_model() -> GlueStick:
     return GlueStick({**SMALL_CONF, "weights": str(CKPT)}).eval()
 
 
-# "fused": the inference path (both images concatenated, folded weights);
-# "plain": the module-by-module path used with gradients / in training.
-PATHS = {"fused": torch.inference_mode, "plain": torch.enable_grad}
+@pytest.fixture(scope="module")
+def fused_model(small_model) -> GlueStick:
+    return copy.deepcopy(small_model).fuse()
+
+
+# one model definition, run three ways: unfused without and with autograd, and fused
+PATHS = {"inference": (torch.inference_mode, False), "autograd": (torch.enable_grad, False),
+         "fused": (torch.inference_mode, True)}
 
 
 @pytest.mark.parametrize("path", PATHS)
 @pytest.mark.parametrize("case", list(CASES))
-def test_golden_outputs(small_model, case, path):
-    with PATHS[path]():
-        out = small_model(CASES[case]["inputs"])
+def test_golden_outputs(small_model, fused_model, case, path):
+    context, fused = PATHS[path]
+    with context():
+        out = (fused_model if fused else small_model)(CASES[case]["inputs"])
     assert_matches_golden({k: v.detach() for k, v in out.items()}, CASES[case]["outputs"])
 
 
@@ -70,32 +78,32 @@ def test_edge_case_shapes(small_model):
     assert (out["line_matches0"] == -1).all()
 
 
+@pytest.mark.parametrize("fused", [False, True], ids=["unfused", "fused"])
 @pytest.mark.parametrize("case", ["ordinary", "batch2"])
-def test_intermediates(small_model, case):
+def test_intermediates(small_model, fused_model, case, fused):
+    """Encoders, GNN and final projection on rows [B, N, D] against the reference's [B, D, N]."""
     inp, ref = CASES[case]["inputs"], CASES[case]["intermediates"]
-    m = small_model
+    m = fused_model if fused else small_model
     tol = {"atol": 1e-4, "rtol": 1e-4}
-    kp, ln, enc = {}, {}, {}
+    kp, ln, enc, desc = {}, {}, {}, {}
     with torch.no_grad():
         for i in range(2):
             size = inp[f"image_size{i}"]
             kp[i] = normalize_keypoints(inp[f"keypoints{i}"], size)
             b, n_lines = inp[f"lines{i}"].shape[:2]
             ln[i] = normalize_keypoints(inp[f"lines{i}"].flatten(1, 2), size).reshape(b, n_lines, 2, 2)
-            torch.testing.assert_close(m.kenc(kp[i], inp[f"keypoint_scores{i}"]), ref[f"kenc{i}"], **tol)
-            enc[i] = m.lenc(ln[i], inp[f"line_scores{i}"])
-            torch.testing.assert_close(enc[i], ref[f"lenc{i}"], **tol)
+            kenc = m.kenc((kp[i],), (inp[f"keypoint_scores{i}"],))  # [B, N_i, D]
+            torch.testing.assert_close(kenc.transpose(1, 2), ref[f"kenc{i}"], **tol)
+            enc[i] = m.lenc((ln[i],), (inp[f"line_scores{i}"],))  # [B, 2L_i, D]
+            torch.testing.assert_close(enc[i].transpose(1, 2), ref[f"lenc{i}"], **tol)
+            desc[i] = (inp[f"descriptors{i}"] + ref[f"kenc{i}"]).transpose(1, 2)
         junc = [inp[f"lines_junc_idx{i}"].flatten(1) for i in range(2)]
-        desc = [inp[f"descriptors{i}"] + ref[f"kenc{i}"] for i in range(2)]
-        out0, out1 = m.gnn(desc[0], desc[1], enc[0], enc[1], junc[0], junc[1])
-        torch.testing.assert_close(out0, ref["gnn_out0"], **tol)
-        torch.testing.assert_close(out1, ref["gnn_out1"], **tol)
-        torch.testing.assert_close(m.final_proj(out0), ref["final_proj0"], **tol)
-        # the fused GNN on the concatenated nodes gives the same descriptors
-        x = torch.cat(desc, 2).transpose(1, 2).contiguous()
-        lenc = torch.cat([enc[0], enc[1]], 2).transpose(1, 2)
-        fused = m._gnn_fused(x, desc[0].shape[2], lenc, junc[0], junc[1]).transpose(1, 2)
-        torch.testing.assert_close(fused, torch.cat([ref["gnn_out0"], ref["gnn_out1"]], 2), **tol)
+        n0 = desc[0].shape[1]
+        out = m.gnn(torch.cat([desc[0], desc[1]], 1), (n0, desc[1].shape[1]),
+                    torch.cat([enc[0], enc[1]], 1), junc[0], junc[1])
+        torch.testing.assert_close(out[:, :n0].transpose(1, 2), ref["gnn_out0"], **tol)
+        torch.testing.assert_close(out[:, n0:].transpose(1, 2), ref["gnn_out1"], **tol)
+        torch.testing.assert_close(conv_rows(m.final_proj, out[:, :n0]).transpose(1, 2), ref["final_proj0"], **tol)
 
 
 def test_endpoint_score_tiling_quirk():
@@ -206,7 +214,7 @@ def test_unknown_conf_key():
         GlueStick({"descriptor_dims": 128})
 
 
-def test_fused_path_equals_plain_path_full_model():
+def test_fuse_keeps_the_function_full_model():
     torch.manual_seed(0)
     model = GlueStick().eval()
     with torch.no_grad():  # sharper similarities, as for the golden weights, so that matches pass 0.2
@@ -216,18 +224,59 @@ def test_fused_path_equals_plain_path_full_model():
     # image 1 = a copy of image 0, so that even random weights give matches
     for key in ("keypoints", "keypoint_scores", "descriptors", "lines", "lines_junc_idx", "line_scores"):
         data[f"{key}1"] = data[f"{key}0"].clone()
+    fused_model = copy.deepcopy(model).fuse()
+    assert fused_model.is_fused and not model.is_fused
     with torch.inference_mode():
-        fused = model(data)
-    with torch.enable_grad():  # no parameter needs grad: the plain path without a graph
-        for p in model.parameters():
-            p.requires_grad_(False)
-        plain = model(data)
+        plain, fused = model(data), fused_model(data)
     for key, ref in plain.items():
         if ref.dtype == torch.int64:
             assert torch.equal(fused[key], ref), key
         else:
             torch.testing.assert_close(fused[key], ref, **tolerance(key), msg=key)
     assert (plain["matches0"] >= 0).sum() > 0 and (plain["line_matches0"] >= 0).sum() > 0
+    # fusing folded every BatchNorm into its conv (torch.nn.utils.fusion)
+    assert not any(isinstance(m, torch.nn.BatchNorm1d) for m in fused_model.modules())
+    assert sum(isinstance(m, torch.nn.BatchNorm1d) for m in model.modules()) == 2 * 4 + 18 + 9  # encoders, GNN, line layers
+
+
+def test_fused_model_is_inference_only(small_model):
+    fused = copy.deepcopy(small_model).fuse()
+    with pytest.raises(RuntimeError, match="inference-only"):
+        fused.train()
+    fused.eval()  # fine
+    assert not any("running_mean" in k for k in fused.state_dict())
+    assert not any(k.startswith("gnn.") and "fused_" in k for k in fused.state_dict())  # not persistent
+    with pytest.raises(RuntimeError, match="eval mode"):
+        GlueStick(SMALL_CONF).train().fuse()
+    assert fused.fuse() is fused  # idempotent
+
+
+def test_training_batch_norm_statistics_are_per_image():
+    """The reference runs each MLP once per image: in training mode, BatchNorm's batch statistics
+    (and running-statistics updates) are per image, also on the joint node axis."""
+    torch.manual_seed(0)
+    joint, separate = GlueStick(SMALL_CONF).train(), GlueStick(SMALL_CONF).train()
+    separate.load_state_dict(joint.state_dict())
+    kp = [torch.rand(2, n, 2) - 0.5 for n in (7, 12)]
+    sc = [torch.rand(2, n) for n in (7, 12)]
+    out = joint.kenc(kp, sc)  # [2, 19, D]
+    parts = [separate.kenc((k,), (s,)) for k, s in zip(kp, sc)]  # image by image
+    torch.testing.assert_close(out, torch.cat(parts, 1))
+    for a, b in zip(joint.kenc.encoder, separate.kenc.encoder):
+        if isinstance(a, torch.nn.BatchNorm1d):
+            torch.testing.assert_close(a.running_mean, b.running_mean)
+            torch.testing.assert_close(a.running_var, b.running_var)
+
+
+def test_gradients_reach_every_folded_parameter():
+    """The derived GEMM weights are differentiable: the attention merge conv, folded into the
+    update MLP, still gets gradients."""
+    model = GlueStick({**SMALL_CONF, "weights": str(CKPT)}).train()
+    out = model(CASES["ordinary"]["inputs"])
+    (out["log_assignment"].sum() + out["line_log_assignment"].sum()).backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
+    assert model.gnn.layers[0].update.attn.merge.weight.grad.abs().sum() > 0
 
 
 # ------------------------------------------------------------------------------------------
@@ -315,10 +364,10 @@ def test_bf16_mode_agrees_with_golden_matches():
             assert agree >= 0.9, (case, key, agree)
 
 
-def test_fused_weight_cache_follows_parameter_updates():
+def test_unfused_model_follows_parameter_updates():
     model = GlueStick(SMALL_CONF)  # random weights
     before = run_ordinary(model)["log_assignment"]
-    model.load_state_dict(official_state())  # in-place copies: the folded weights must be rebuilt
+    model.load_state_dict(official_state())  # in-place copies: the derived weights follow
     after = run_ordinary(model)
     assert not torch.allclose(before, after["log_assignment"], atol=1e-3)
     assert_matches_golden(after, CASES["ordinary"]["outputs"])

@@ -9,21 +9,17 @@ Conventions
   ``lines_junc_idx`` value is ``< 2 * L``. Coordinates are pixels (x, y).
 * Image sizes are ``(w, h)`` when given as a ``[B, 2]`` tensor, and a *shape* (last two entries
   ``(h, w)``) when given as a tuple / ``torch.Size`` (as the reference does).
-* Descriptors are ``[B, D, N]`` at the interface (reference layout). Inside the fast inference
-  path the network works on ``[B, N, D]`` rows so every 1x1 convolution is one GEMM.
+* Descriptors are ``[B, D, N]`` at the interface (reference layout). Inside, the network works
+  on node *rows*: both images' nodes concatenated along one axis, ``[B, N0 + N1, D]`` (image 0
+  first). Every 1x1 convolution is then one GEMM for both images (exact: 1x1 convs and eval
+  BatchNorm act per node); attention and the training-mode BatchNorm statistics stay per image.
 
-Two execution paths compute the same function (``forward`` picks one):
-* plain: the reference layout, module by module (``AttentionalGNN.forward``), one image at a
-  time. Used whenever gradients are enabled or the model is in training mode (BatchNorm batch
-  statistics are per image there, so the two images cannot share a BatchNorm call).
-* fused (``GlueStick._gnn_fused``): inference only (eval mode and grad disabled, e.g. under
-  ``torch.inference_mode()``). The nodes of both images are concatenated along the node axis
-  (exact: eval BatchNorm and 1x1 convs act per node), BatchNorm is folded into the preceding
-  convolution, the attention ``merge`` conv is folded into the first layer of the update MLP,
-  q/k/v and the node half of that MLP are one GEMM, attention runs through
-  ``scaled_dot_product_attention``, and the interleaved heads become contiguous by permuting
-  weight rows once. Folded weights are cached and rebuilt when a parameter changes. Outputs
-  agree with the plain path to float32 rounding (~1e-6 on log assignments).
+One definition, for training and inference. Each GNN layer runs the reference function in fewer
+GEMMs (q/k/v with the node half of the update MLP, the merge conv folded into the MLP, heads
+made contiguous by permuting weight rows; see ``AttentionalPropagation``), with weights derived
+from the parameters on every call. ``GlueStick.fuse()`` is the explicit inference opt-in: it
+folds every BatchNorm into its conv (``torch.nn.utils.fusion``) and stores the derived weights
+once. Fused and unfused agree to float32 rounding (~1e-6 on log assignments).
 """
 
 from __future__ import annotations
@@ -31,12 +27,13 @@ from __future__ import annotations
 import copy
 import pickle
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 NUM_HEADS = 4  # hard-coded in the reference, not configurable
 BN_EPS = 1e-5
@@ -68,7 +65,7 @@ DEFAULT_CONF: dict[str, Any] = {
     },
     # additions of this project
     "allow_pickle": False,  # Python callers only (configs refuse it; CLIs: --allow-pickle): full unpickling
-    "mixed_precision": None,  # None | "bf16": bf16 autocast for the GNN GEMMs (inference only)
+    "mixed_precision": None,  # None | "bf16": the GNN's GEMMs and attention in bfloat16
     # 1x1 conv input_dim -> descriptor_dim before the GNN: None = only when the two differ (the
     # reference has none); True = always (training from init: nn uses it to rescale the input)
     "input_projection": None,
@@ -158,17 +155,6 @@ def check_state_dict(model: nn.Module, state: dict[str, Any], source: str = "sta
 # --------------------------------------------------------------------------------------------
 # Small helpers (reference semantics)
 # --------------------------------------------------------------------------------------------
-def MLP(channels: list[int]) -> nn.Sequential:
-    """Conv1d(k=1)/BatchNorm1d/ReLU triples, last Conv1d alone (Sequential indices step by 3)."""
-    layers: list[nn.Module] = []
-    for i in range(1, len(channels)):
-        layers.append(nn.Conv1d(channels[i - 1], channels[i], kernel_size=1, bias=True))
-        if i < len(channels) - 1:
-            layers.append(nn.BatchNorm1d(channels[i], eps=BN_EPS))
-            layers.append(nn.ReLU())
-    return nn.Sequential(*layers)
-
-
 def image_size_wh(data: dict[str, Any], i: int, ref: Tensor) -> Tensor:
     """[B, 2] (w, h) size of image ``i`` from ``image_size{i}`` or ``image{i}`` (see module doc)."""
     size = data.get(f"image_size{i}")
@@ -260,8 +246,57 @@ def line_scores_from_nodes(t: Tensor, junc0: Tensor, junc1: Tensor) -> Tensor:
 
 
 # --------------------------------------------------------------------------------------------
-# Modules (names mirror the reference state dict; forward = plain reference-layout path)
+# Modules (names mirror the reference state dict; every forward works on node rows [B, M, C])
 # --------------------------------------------------------------------------------------------
+def conv_rows(conv: nn.Conv1d, x: Tensor) -> Tensor:
+    """A 1x1 Conv1d applied to rows: [B, M, C_in] -> [B, M, C_out] (one GEMM)."""
+    return F.linear(x, conv.weight[..., 0], conv.bias)
+
+
+def norm_rows(layer: nn.Module, x: Tensor, sizes: Sequence[int] | None = None) -> Tensor:
+    """A BatchNorm1d (or the Identity left by ``fuse``) on rows [B, M, C].
+
+    In training mode the batch statistics are taken per image, as in the reference (which runs
+    every MLP once per image): ``sizes`` splits the M rows into images, normalised one after the
+    other so the running statistics see the same updates in the same order.
+    """
+    if not isinstance(layer, nn.BatchNorm1d):
+        return layer(x)
+    b, m, c = x.shape
+    if layer.training and sizes is not None and len(sizes) > 1:
+        parts = x.split(list(sizes), 1)
+        return torch.cat([layer(p.reshape(-1, c)).view(b, -1, c) for p in parts], 1)
+    return layer(x.reshape(-1, c)).view(b, m, c)
+
+
+class MLP(nn.Sequential):
+    """Conv1d(k=1)/BatchNorm1d/ReLU triples, last Conv1d alone (Sequential indices step by 3).
+
+    ``forward(x [B, M, C_in], sizes) -> [B, M, C_out]`` on rows; ``sizes`` as in ``norm_rows``.
+    """
+
+    def __init__(self, channels: list[int]):
+        layers: list[nn.Module] = []
+        for i in range(1, len(channels)):
+            layers.append(nn.Conv1d(channels[i - 1], channels[i], kernel_size=1, bias=True))
+            if i < len(channels) - 1:
+                layers.append(nn.BatchNorm1d(channels[i], eps=BN_EPS))
+                layers.append(nn.ReLU())
+        super().__init__(*layers)
+
+    def forward(self, x: Tensor, sizes: Sequence[int] | None = None) -> Tensor:
+        for layer in self:
+            x = conv_rows(layer, x) if isinstance(layer, nn.Conv1d) else norm_rows(layer, x, sizes)
+        return x
+
+    def fold_batch_norms(self) -> None:
+        """Eval BatchNorm folded into the conv before it (torch's fuse_conv_bn_eval); BN -> Identity."""
+        for i, layer in enumerate(self):
+            if isinstance(layer, nn.BatchNorm1d):
+                self[i - 1] = fuse_conv_bn_eval(self[i - 1], layer)
+                self[i] = nn.Identity()
+
+
 class KeypointEncoder(nn.Module):
     """[x, y, score] per node -> D channels. MLP [3, *layers, D]."""
 
@@ -270,8 +305,10 @@ class KeypointEncoder(nn.Module):
         self.encoder = MLP([3, *layers, dim])
         nn.init.constant_(self.encoder[-1].bias, 0.0)
 
-    def forward(self, kpts: Tensor, scores: Tensor) -> Tensor:  # [B,N,2], [B,N] -> [B,D,N]
-        return self.encoder(torch.cat([kpts.transpose(1, 2), scores[:, None]], 1))
+    def forward(self, kpts: Sequence[Tensor], scores: Sequence[Tensor]) -> Tensor:
+        """Per image [B, N_i, 2] normalised keypoints and [B, N_i] scores -> rows [B, sum N_i, D]."""
+        x = torch.cat([torch.cat([k, s[..., None]], 2) for k, s in zip(kpts, scores)], 1)
+        return self.encoder(x, [k.shape[1] for k in kpts])
 
 
 class EndPtEncoder(nn.Module):
@@ -282,12 +319,28 @@ class EndPtEncoder(nn.Module):
         self.encoder = MLP([5, *layers, dim])
         nn.init.constant_(self.encoder[-1].bias, 0.0)
 
-    def forward(self, lines: Tensor, scores: Tensor) -> Tensor:  # [B,L,2,2], [B,L] -> [B,D,2L]
-        return self.encoder(endpoint_inputs(lines, scores))
+    def forward(self, lines: Sequence[Tensor], scores: Sequence[Tensor]) -> Tensor:
+        """Per image [B, L_i, 2, 2] normalised lines and [B, L_i] scores -> rows [B, sum 2L_i, D].
+
+        The endpoint inputs are built per image, so the score tiling quirk stays per image.
+        """
+        x = torch.cat([endpoint_inputs(l, s) for l, s in zip(lines, scores)], 2).transpose(1, 2)
+        return self.encoder(x, [2 * l.shape[1] for l in lines])
+
+
+def heads_first(t: Tensor, heads: int, dim: int = 0) -> Tensor:
+    """Reorder channels along ``dim`` from the reference's interleaved heads (channel
+    j * heads + h) to contiguous heads (channel h * d + j). A strided copy."""
+    shape = t.shape
+    t = t.unflatten(dim, (shape[dim] // heads, heads)).transpose(dim, dim + 1)
+    return t.reshape(shape)
 
 
 class MultiHeadedAttention(nn.Module):
-    """Reference attention: heads are INTERLEAVED, channel c -> (head c % 4, dim c // 4)."""
+    """Reference attention weights: heads are INTERLEAVED, channel c -> (head c % 4, dim c // 4).
+
+    Its projections are applied by ``AttentionalPropagation`` (one GEMM with the MLP's node half).
+    """
 
     def __init__(self, num_heads: int, dim: int):
         super().__init__()
@@ -295,24 +348,98 @@ class MultiHeadedAttention(nn.Module):
         self.merge = nn.Conv1d(dim, dim, kernel_size=1)
         self.proj = nn.ModuleList([copy.deepcopy(self.merge) for _ in range(3)])
 
-    def forward(self, query: Tensor, key: Tensor, value: Tensor) -> Tensor:  # [B,D,N] -> [B,D,N]
-        b = query.shape[0]
-        # [B, D, N] -> view [B, d, h, N] -> [B, h, N, d]
-        q, k, v = (p(x).view(b, self.dim, self.h, -1).permute(0, 2, 3, 1)
-                   for p, x in zip(self.proj, (query, key, value)))
-        msg = F.scaled_dot_product_attention(q, k, v)  # scale 1/sqrt(d), softmax over sources
-        return self.merge(msg.permute(0, 3, 1, 2).reshape(b, self.dim * self.h, -1))
+
+class DerivedWeights(nn.Module):
+    """A module whose forward runs on GEMM weights derived from its parameters (``derive``).
+
+    Unfused they are derived on every call (differentiable, cheap next to the GEMMs);
+    ``freeze`` (via ``GlueStick.fuse``) stores them once as non-persistent buffers, which move
+    with ``.to()`` and stay out of the state dict.
+    """
+
+    KEYS: tuple[str, ...] = ()
+    frozen = False
+
+    def derive(self) -> dict[str, Tensor]:
+        raise NotImplementedError
+
+    def weights(self, dtype: torch.dtype) -> dict[str, Tensor]:
+        w = {k: getattr(self, "fused_" + k) for k in self.KEYS} if self.frozen else self.derive()
+        return {k: v.to(dtype) for k, v in w.items()}
+
+    def freeze(self, dtype: torch.dtype) -> None:
+        with torch.no_grad():
+            w = self.derive()
+        for k, v in w.items():
+            self.register_buffer("fused_" + k, v.detach().to(dtype).clone(), persistent=False)
+        self.frozen = True
 
 
-class AttentionalPropagation(nn.Module):
+def eval_bn_fold(conv: nn.Conv1d, bn: nn.Module) -> tuple[Tensor, Tensor]:
+    """Weight [out, in] and bias of ``conv`` followed by ``bn`` where that BatchNorm is a fixed
+    affine map (eval mode, running statistics); otherwise the conv's own. Differentiable."""
+    w, b = conv.weight[..., 0], conv.bias
+    if isinstance(bn, nn.BatchNorm1d) and not bn.training and bn.running_mean is not None:
+        s = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+        w, b = w * s[:, None], (b - bn.running_mean) * s + bn.bias
+    return w, b
+
+
+def batch_norm_in_forward(layer: nn.Module) -> bool:
+    """True where a BatchNorm must run as such (training: batch statistics), not folded."""
+    return isinstance(layer, nn.BatchNorm1d) and not (not layer.training and layer.running_mean is not None)
+
+
+class AttentionalPropagation(DerivedWeights):
+    """delta = MLP([x ; merge(attention(q(x), k(src), v(src)))]), MLP [2D, 2D, D].
+
+    The same function in fewer GEMMs on the joint node axis: q, k, v are one [3D, D] GEMM
+    whose rows are permuted so heads are contiguous (no copy before or after attention); the
+    merge conv is folded into the MLP's message half (``w_msg = W1m @ W_merge``); an eval
+    BatchNorm is folded into the MLP's first conv. See ``DerivedWeights``.
+    """
+
+    KEYS = ("w_qkv", "b_qkv", "w_x", "b_x", "w_msg", "w2", "b2")
+
     def __init__(self, dim: int, num_heads: int):
         super().__init__()
         self.attn = MultiHeadedAttention(num_heads, dim)
         self.mlp = MLP([2 * dim, 2 * dim, dim])
         nn.init.constant_(self.mlp[-1].bias, 0.0)
 
-    def forward(self, x: Tensor, source: Tensor) -> Tensor:  # -> delta [B, D, N]
-        return self.mlp(torch.cat([x, self.attn(x, source, source)], 1))
+    def derive(self) -> dict[str, Tensor]:
+        attn, mlp = self.attn, self.mlp
+        dim = attn.merge.weight.shape[0]
+        w1, b1 = eval_bn_fold(mlp[0], mlp[1])  # [2D, 2D] on [x ; merged message]
+        w1x, w1m = w1[:, :dim], w1[:, dim:]
+        return {
+            "w_qkv": torch.cat([heads_first(p.weight[..., 0], attn.h) for p in attn.proj]),  # [3D, D]
+            "b_qkv": torch.cat([heads_first(p.bias, attn.h) for p in attn.proj]),
+            "w_x": w1x,  # [2D, D]
+            "b_x": b1 + w1m @ attn.merge.bias,
+            "w_msg": w1m @ heads_first(attn.merge.weight[..., 0], attn.h, 1),  # [2D, D], heads first
+            "w2": mlp[3].weight[..., 0],
+            "b2": mlp[3].bias,
+        }
+
+    def forward(self, x: Tensor, sizes: tuple[int, int], cross: bool, dtype: torch.dtype) -> Tensor:
+        """x [B, N0+N1, D] (image 0 rows, then image 1) -> delta [B, N0+N1, D] (float ``dtype``)."""
+        w = self.weights(dtype)
+        b, n, dim = x.shape
+        heads, d = self.attn.h, self.attn.dim
+        xd = x.to(dtype)
+        q, k, v = (F.linear(xd, w["w_qkv"], w["b_qkv"]).view(b, n, 3, heads, d)
+                   .permute(2, 0, 3, 1, 4))  # each [B, h, N, d], views
+        hidden = F.linear(xd, w["w_x"], w["b_x"])  # [B, N, 2D]: the x half of the MLP's first conv
+        img = (slice(0, sizes[0]), slice(sizes[0], n))
+        w_msg = w["w_msg"].t().expand(b, dim, 2 * dim)
+        for i, src in ((0, 1 if cross else 0), (1, 0 if cross else 1)):
+            # softmax over the sources, scale 1/sqrt(d); the output is laid out [B, N_i, h, d]
+            msg = F.scaled_dot_product_attention(q[:, :, img[i]], k[:, :, img[src]], v[:, :, img[src]])
+            hidden[:, img[i]].baddbmm_(msg.transpose(1, 2).reshape(b, -1, dim), w_msg)
+        if batch_norm_in_forward(self.mlp[1]):
+            hidden = norm_rows(self.mlp[1], hidden, sizes)
+        return F.linear(torch.relu_(hidden), w["w2"], w["b2"])
 
 
 class GNNLayer(nn.Module):
@@ -323,15 +450,15 @@ class GNNLayer(nn.Module):
         self.type = layer_type
         self.update = AttentionalPropagation(dim, NUM_HEADS)
 
-    def forward(self, desc0: Tensor, desc1: Tensor) -> tuple[Tensor, Tensor]:
-        src0, src1 = (desc1, desc0) if self.type == "cross" else (desc0, desc1)
-        # both deltas from the descriptors before either update
-        delta0, delta1 = self.update(desc0, src0), self.update(desc1, src1)
-        return desc0 + delta0, desc1 + delta1
+    def forward(self, x: Tensor, sizes: tuple[int, int], dtype: torch.dtype) -> Tensor:
+        # both images' deltas come from x before either update (reference rule for cross layers)
+        return x + self.update(x, sizes, self.type == "cross", dtype)
 
 
-class LineLayer(nn.Module):
+class LineLayer(DerivedWeights):
     """Line message passing: MLP [3D, 2D, D] on (this node, other endpoint's node, edge encoding)."""
+
+    KEYS = ("w_nodes", "w_enc", "b1", "w2", "b2")
 
     def __init__(self, dim: int, line_attention: bool = False):
         super().__init__()
@@ -340,16 +467,28 @@ class LineLayer(nn.Module):
         self.dim = dim
         self.mlp = MLP([3 * dim, 2 * dim, dim])
 
-    def forward(self, desc: Tensor, line_enc: Tensor, junc: Tensor) -> Tensor:
-        """desc [B, D, N], line_enc [B, D, 2L], junc [B, 2L] -> updated desc [B, D, N]."""
-        b = desc.shape[0]
-        idx = junc[:, None].expand(b, self.dim, -1)
-        this = desc.gather(2, idx)  # [B, D, 2L]
-        other = this.reshape(b, self.dim, -1, 2).flip(-1).flatten(2)  # the line's other endpoint
-        message = self.mlp(torch.cat([this, other, line_enc], 1))
-        # mean of the messages pointing to each node; nodes without lines get 0
-        update = torch.zeros_like(desc).scatter_reduce_(2, idx, message, "mean", include_self=False)
-        return desc + update
+    def derive(self) -> dict[str, Tensor]:
+        w1, b1 = eval_bn_fold(self.mlp[0], self.mlp[1])  # [2D, 3D] on [this ; other ; encoding]
+        return {"w_nodes": w1[:, : 2 * self.dim], "w_enc": w1[:, 2 * self.dim:], "b1": b1,
+                "w2": self.mlp[3].weight[..., 0], "b2": self.mlp[3].bias}
+
+    def forward(self, x: Tensor, enc: Tensor, pair: Tensor, inv_count: Tensor,
+                sizes: tuple[int, int], dtype: torch.dtype) -> Tensor:
+        """Updated x [B, N, D].
+
+        enc [B, E, 2D]: this layer's edge-encoding term W_enc e + b1 (E = 2L0 + 2L1 endpoints);
+        pair [B, E, 2]: node of each endpoint and of the other endpoint of its line;
+        inv_count [B, E, 1]: 1 / number of endpoints on the endpoint's node.
+        """
+        w = self.weights(dtype)
+        b, e = pair.shape[:2]
+        nodes = x[torch.arange(b, device=x.device)[:, None, None], pair].to(dtype).view(b, e, 2 * self.dim)
+        hidden = F.linear(nodes, w["w_nodes"]).add_(enc)  # [B, E, 2D]
+        if batch_norm_in_forward(self.mlp[1]):
+            hidden = norm_rows(self.mlp[1], hidden, sizes)
+        msg = F.linear(torch.relu_(hidden), w["w2"], w["b2"]).to(x.dtype) * inv_count  # [B, E, D]
+        # mean of the messages pointing at each node; nodes without lines get 0
+        return x.scatter_add(1, pair[..., :1].expand(b, e, self.dim), msg)
 
 
 class AttentionalGNN(nn.Module):
@@ -361,85 +500,31 @@ class AttentionalGNN(nn.Module):
             [LineLayer(dim, line_attention) for _ in range(len(layer_types) // 2)])
         self.num_line_iterations = num_line_iterations
 
-    def forward(self, desc0, desc1, line_enc0, line_enc1, junc0, junc1):
-        with_lines = junc0.shape[1] > 0 and junc1.shape[1] > 0
+    def forward(self, x: Tensor, sizes: tuple[int, int], line_enc: Tensor | None, junc0: Tensor,
+                junc1: Tensor, dtype: torch.dtype = torch.float32) -> Tensor:
+        """x [B, N0+N1, D] rows of both images -> [B, N0+N1, D].
+
+        line_enc [B, 2L0+2L1, D] endpoint encodings (None: no line layers, as when an image has
+        no lines); junc_i [B, 2L_i] node of every endpoint of image i. ``dtype``: the GEMMs' and
+        attention's dtype (bf16 for mixed precision); the residual stream keeps x's dtype.
+        """
+        if line_enc is not None:
+            b, n0 = x.shape[0], sizes[0]
+            junc = torch.cat([junc0, junc1 + n0], 1)  # [B, E] endpoint -> row of the joint node axis
+            pair = torch.stack([junc, junc.view(b, -1, 2).flip(-1).reshape(b, -1)], -1)  # [B, E, 2]
+            count = x.new_zeros(b, x.shape[1]).scatter_add_(1, junc, x.new_ones(junc.shape))
+            inv_count = count.gather(1, junc).reciprocal()[..., None]  # [B, E, 1]
+            line_sizes = (junc0.shape[1], junc1.shape[1])
+            # the edge encodings are the same for every line layer: one GEMM for all of them
+            lw = [ll.weights(dtype) for ll in self.line_layers]
+            enc = F.linear(line_enc.to(dtype), torch.cat([w["w_enc"] for w in lw]),
+                           torch.cat([w["b1"] for w in lw])).chunk(len(lw), -1)  # per layer [B, E, 2D]
         for i, layer in enumerate(self.layers):
-            desc0, desc1 = layer(desc0, desc1)
-            if layer.type == "self" and with_lines:  # after every self layer, before the cross layer
-                line_layer = self.line_layers[i // 2]
+            x = layer(x, sizes, dtype)
+            if layer.type == "self" and line_enc is not None:  # after every self layer
                 for _ in range(self.num_line_iterations):
-                    desc0, desc1 = (line_layer(desc0, line_enc0, junc0),
-                                    line_layer(desc1, line_enc1, junc1))
-        return desc0, desc1
-
-
-# --------------------------------------------------------------------------------------------
-# Fused inference weights
-# --------------------------------------------------------------------------------------------
-def _bn_fold(bn: nn.BatchNorm1d) -> tuple[Tensor, Tensor]:
-    """Eval BatchNorm as y = s * x + t."""
-    s = bn.weight / torch.sqrt(bn.running_var + bn.eps)
-    return s, bn.bias - bn.running_mean * s
-
-
-def _w(conv: nn.Conv1d) -> Tensor:
-    return conv.weight[..., 0]  # [out, in, 1] -> [out, in]
-
-
-def _conv_rows(conv: nn.Conv1d, x: Tensor) -> Tensor:
-    """A 1x1 Conv1d applied to rows: [B, N, C_in] -> [B, N, C_out]."""
-    return F.linear(x, _w(conv), conv.bias)
-
-
-def _mlp_rows(mlp: nn.Sequential, x: Tensor) -> Tensor:
-    """An eval-mode Conv1d/BatchNorm1d/ReLU MLP applied to rows [B, N, C_in] -> [B, N, C_out]."""
-    for layer in mlp:
-        if isinstance(layer, nn.Conv1d):
-            x = _conv_rows(layer, x)
-        elif isinstance(layer, nn.BatchNorm1d):
-            s, t = _bn_fold(layer)
-            x = torch.addcmul(t, x, s)
-        else:
-            x = layer(x)
-    return x
-
-
-def _head_major(dim: int, heads: int, device) -> Tensor:
-    """perm such that new channel h * d + j is reference channel j * heads + h."""
-    d = dim // heads
-    return torch.arange(dim, device=device).view(d, heads).t().reshape(-1)
-
-
-def _fuse_gnn_layer(layer: GNNLayer) -> dict[str, Tensor]:
-    attn, mlp = layer.update.attn, layer.update.mlp
-    dim = attn.merge.weight.shape[0]
-    perm = _head_major(dim, attn.h, attn.merge.weight.device)
-    s, t = _bn_fold(mlp[1])
-    w1 = _w(mlp[0]) * s[:, None]  # [2D, 2D], BN folded
-    w1x, w1m = w1[:, :dim], w1[:, dim:]
-    w_qkv = torch.cat([_w(p)[perm] for p in attn.proj])  # [3D, D], heads now contiguous
-    b_qkv = torch.cat([p.bias[perm] for p in attn.proj])
-    b1 = mlp[0].bias * s + t + w1m @ attn.merge.bias
-    return {
-        "w_in": torch.cat([w_qkv, w1x]),  # [3D + 2D, D]: q, k, v and the node half of the MLP
-        "b_in": torch.cat([b_qkv, b1]),
-        "w_msg": w1m @ _w(attn.merge)[:, perm],  # [2D, D]: merge folded into the MLP
-        "w2": _w(mlp[3]),
-        "b2": mlp[3].bias,
-    }
-
-
-def _fuse_line_layer(layer: LineLayer) -> dict[str, Tensor]:
-    dim, mlp = layer.dim, layer.mlp
-    s, t = _bn_fold(mlp[1])
-    w1 = _w(mlp[0]) * s[:, None]  # [2D, 3D]
-    return {
-        "w_nodes": w1[:, : 2 * dim],  # on [this ; other] node descriptors
-        "w_enc": w1[:, 2 * dim:],  # on the edge encoding
-        "b1": mlp[0].bias * s + t,
-        "w2": _w(mlp[3]),
-        "b2": mlp[3].bias,
-    }
+                    x = self.line_layers[i // 2](x, enc[i // 2], pair, inv_count, line_sizes, dtype)
+        return x
 
 
 # --------------------------------------------------------------------------------------------
@@ -487,7 +572,7 @@ class GlueStick(nn.Module):
         nn.init.orthogonal_(self.final_line_proj.weight, gain=1)
         self.bin_score = nn.Parameter(torch.tensor(1.0))
         self.line_bin_score = nn.Parameter(torch.tensor(1.0))
-        self._fused: tuple[tuple, dict] | None = None
+        self._is_fused = False
         if conf["weights"] is not None:
             self.load_weights(conf["weights"])
         self.eval()
@@ -523,104 +608,52 @@ class GlueStick(nn.Module):
         junc0 = data["lines_junc_idx0"].flatten(1, 2)  # [B, 2L0]
         junc1 = data["lines_junc_idx1"].flatten(1, 2)
 
-        desc0, desc1 = data["descriptors0"], data["descriptors1"]
+        desc = torch.cat([data["descriptors0"], data["descriptors1"]], 2).transpose(1, 2)  # [B, N, C]
         if hasattr(self, "input_proj"):
-            desc0, desc1 = self.input_proj(desc0), self.input_proj(desc1)
-
-        if not self.training and not torch.is_grad_enabled():
-            # Inference: both images' nodes as one [B, N0+N1, C] row matrix, so every per-node op
-            # (1x1 conv, eval BatchNorm) runs once. The endpoint inputs are built per image so the
-            # score tiling quirk stays per image.
-            desc = torch.cat([desc0, desc1], 2).transpose(1, 2)  # [B, N, D]
-            kin = torch.cat([torch.cat([kpts0, kpts1], 1),
-                             torch.cat([data["keypoint_scores0"], data["keypoint_scores1"]], 1)[..., None]], 2)
-            x = desc + _mlp_rows(self.kenc.encoder, kin)  # [B, N, D]
-            lenc = None
-            if with_lines:
-                ein = torch.cat([endpoint_inputs(lines0, data["line_scores0"]),
-                                 endpoint_inputs(lines1, data["line_scores1"])], 2)  # [B, 5, E]
-                lenc = _mlp_rows(self.lenc.encoder, ein.transpose(1, 2))  # [B, E, D], E = 2L0 + 2L1
-            x = self._gnn_fused(x, n0, lenc, junc0, junc1)
-            rows0, rows1 = x[:, :n0], x[:, n0:]
-        else:
-            desc0 = desc0 + self.kenc(kpts0, data["keypoint_scores0"])
-            desc1 = desc1 + self.kenc(kpts1, data["keypoint_scores1"])
-            dim = self.conf["descriptor_dim"]
-            if with_lines:
-                line_enc0 = self.lenc(lines0, data["line_scores0"])
-                line_enc1 = self.lenc(lines1, data["line_scores1"])
-            else:
-                line_enc0 = desc0.new_zeros(b, dim, 2 * n_lines0)
-                line_enc1 = desc1.new_zeros(b, dim, 2 * n_lines1)
-            desc0, desc1 = self.gnn(desc0, desc1, line_enc0, line_enc1, junc0, junc1)
-            rows0, rows1 = desc0.transpose(1, 2), desc1.transpose(1, 2)
-        return self._match(rows0, rows1, junc0, junc1, with_lines)
+            desc = conv_rows(self.input_proj, desc)
+        sizes = (n0, n1)
+        x = desc + self.kenc((kpts0, kpts1), (data["keypoint_scores0"], data["keypoint_scores1"]))
+        lenc = self.lenc((lines0, lines1), (data["line_scores0"], data["line_scores1"])) if with_lines else None
+        x = self.gnn(x, sizes, lenc, junc0, junc1, self.compute_dtype)
+        return self._match(x[:, :n0], x[:, n0:], junc0, junc1, with_lines)
 
     # ---------------------------------------------------------------------------------------
-    def _fused_weights(self, dtype: torch.dtype) -> dict[str, Any]:
-        """Inference weights derived from the parameters, cached until a parameter changes."""
-        tensors = [*self.gnn.parameters(), *self.gnn.buffers()]
-        # inference tensors (a model built under torch.inference_mode) have no version counter
-        key = (dtype, *((t.data_ptr(), -1 if t.is_inference() else t._version, t.dtype) for t in tensors))
-        if self._fused is None or self._fused[0] != key:
-            with torch.no_grad():
-                lines = [_fuse_line_layer(l) for l in self.gnn.line_layers]
-                fused = {
-                    "layers": [_fuse_gnn_layer(l) for l in self.gnn.layers],
-                    "lines": lines,
-                    # the edge encodings are fixed across layers: one GEMM for every line layer
-                    "w_enc": torch.cat([f["w_enc"] for f in lines]) if lines else None,
-                    "b_enc": torch.cat([f["b1"] for f in lines]) if lines else None,
-                }
-                cast = lambda t: t.to(dtype) if isinstance(t, Tensor) else t  # noqa: E731
-                fused = {k: [{kk: cast(vv) for kk, vv in d.items()} for d in v] if isinstance(v, list)
-                         else cast(v) for k, v in fused.items()}
-            self._fused = (key, fused)
-        return self._fused[1]
+    @property
+    def compute_dtype(self) -> torch.dtype:
+        """dtype of the GNN's GEMMs and attention: bfloat16 with ``mixed_precision: bf16``, else
+        the parameters' dtype."""
+        return torch.bfloat16 if self.conf["mixed_precision"] == "bf16" else self.bin_score.dtype
 
-    def _gnn_fused(self, x: Tensor, n0: int, lenc: Tensor | None, junc0: Tensor,
-                   junc1: Tensor) -> Tensor:
-        """x [B, N0+N1, D] (image 0 nodes, then image 1), lenc [B, 2L0+2L1, D] or None -> [B, N, D].
+    @property
+    def is_fused(self) -> bool:
+        return self._is_fused
 
-        With ``mixed_precision: bf16`` the GEMMs and attention run in bfloat16 while the residual
-        stream x stays float32.
+    def fuse(self) -> "GlueStick":
+        """Fuse the model for inference, in place; returns self (explicit opt-in, like ``compile``).
+
+        Folds every eval BatchNorm into the 1x1 conv before it (``torch.nn.utils.fusion
+        .fuse_conv_bn_eval``; the BatchNorm becomes an Identity) and stores each GNN layer's
+        derived GEMM weights once, in the compute dtype (see ``DerivedWeights``). Same function
+        up to float rounding. A fused model is inference-only: ``train()`` refuses, and its
+        state dict lacks the BatchNorm entries (save the unfused model to keep a checkpoint).
         """
-        dt = torch.bfloat16 if self.conf["mixed_precision"] == "bf16" else x.dtype
-        w = self._fused_weights(dt)
-        b, n, dim = x.shape
-        heads, d = NUM_HEADS, dim // NUM_HEADS
-        if lenc is not None:
-            junc = torch.cat([junc0, junc1 + n0], 1)  # [B, E] endpoint -> node in the joint node axis
-            pair = torch.stack([junc, junc.view(b, -1, 2).flip(-1).reshape(b, -1)], -1)  # [B, E, 2]
-            bidx = torch.arange(b, device=x.device)[:, None, None]
-            idx = junc[..., None].expand(b, junc.shape[1], dim)
-            count = x.new_zeros(b, n).scatter_add_(1, junc, x.new_ones(junc.shape))
-            inv_count = count.gather(1, junc).reciprocal()[..., None]  # [B, E, 1]
-            enc = F.linear(lenc.to(dt), w["w_enc"], w["b_enc"])  # [B, E, n_line_layers * 2D]
-            enc = enc.reshape(-1, enc.shape[-1]).chunk(len(w["lines"]), -1)  # per layer [B*E, 2D]
-        img0, img1 = slice(0, n0), slice(n0, n)
-        for i, (layer, lw) in enumerate(zip(self.gnn.layers, w["layers"])):
-            y = F.linear(x.to(dt), lw["w_in"], lw["b_in"])  # [B, N, 5D]
-            q, k, v, x_part = y.split([dim, dim, dim, 2 * dim], -1)
-            q, k, v = (t.view(b, n, heads, d).transpose(1, 2) for t in (q, k, v))  # [B, h, N, d]
-            src0, src1 = (img1, img0) if layer.type == "cross" else (img0, img1)
-            msg0 = F.scaled_dot_product_attention(q[:, :, img0], k[:, :, src0], v[:, :, src0])
-            msg1 = F.scaled_dot_product_attention(q[:, :, img1], k[:, :, src1], v[:, :, src1])
-            msg = torch.cat([msg0.transpose(1, 2), msg1.transpose(1, 2)], 1)  # [B, N, h, d], head-major
-            hidden = torch.relu_(torch.addmm(x_part.reshape(b * n, 2 * dim), msg.view(b * n, dim),
-                                             lw["w_msg"].t()))  # [B*N, 2D]: BN(W1 [x ; merge(msg)])
-            # both images' deltas come from the same x: the cross layer's "before update" rule holds
-            x = x + F.linear(hidden, lw["w2"], lw["b2"]).view(b, n, dim)
-            if layer.type == "self" and lenc is not None:
-                ll = w["lines"][i // 2]
-                for _ in range(self.conf["num_line_iterations"]):
-                    nodes = x[bidx, pair].to(dt).view(-1, 2 * dim)  # [B*E, 2D]: [this ; other end]
-                    hidden = torch.relu_(torch.addmm(enc[i // 2], nodes, ll["w_nodes"].t()))
-                    msg = F.linear(hidden, ll["w2"], ll["b2"]).view(b, -1, dim)  # [B, E, D]
-                    # mean over the endpoints pointing at each node; untouched nodes get 0
-                    x = x.scatter_add(1, idx, msg.to(x.dtype) * inv_count)
-        return x
+        if self.training:
+            raise RuntimeError("GlueStick.fuse() needs eval mode: call .eval() first")
+        if self._is_fused:
+            return self
+        for m in self.modules():
+            if isinstance(m, MLP):
+                m.fold_batch_norms()
+        for m in self.modules():
+            if isinstance(m, DerivedWeights):
+                m.freeze(self.compute_dtype)
+        self._is_fused = True
+        return self
 
+    def train(self, mode: bool = True) -> "GlueStick":
+        if mode and getattr(self, "_is_fused", False):
+            raise RuntimeError("a fused GlueStick is inference-only; build an unfused one to train")
+        return super().train(mode)
     def _match(self, rows0: Tensor, rows1: Tensor, junc0: Tensor, junc1: Tensor,
                with_lines: bool) -> dict[str, Tensor]:
         """Final GNN descriptors as rows [B, N_i, D] -> point and line assignments.
@@ -635,7 +668,7 @@ class GlueStick(nn.Module):
                     with_lines: bool) -> dict[str, Tensor]:
         dim, thr = self.conf["descriptor_dim"], self.conf["filter_threshold"]
         b, n_lines0, n_lines1 = rows0.shape[0], junc0.shape[1] // 2, junc1.shape[1] // 2
-        m0, m1 = _conv_rows(self.final_proj, rows0), _conv_rows(self.final_proj, rows1)
+        m0, m1 = conv_rows(self.final_proj, rows0), conv_rows(self.final_proj, rows1)
         scores = m0 @ m1.transpose(1, 2) / dim**0.5  # [B, N0, N1]
         log_assignment = log_double_softmax(scores, self.bin_score)
         pred = {"log_assignment": log_assignment}
@@ -643,8 +676,8 @@ class GlueStick(nn.Module):
             mutual_matches(log_assignment, thr)
         if with_lines:
             # a different projection, on the junction nodes only (rows 0 .. 2L_i - 1)
-            l0 = _conv_rows(self.final_line_proj, rows0[:, : 2 * n_lines0])
-            l1 = _conv_rows(self.final_line_proj, rows1[:, : 2 * n_lines1])
+            l0 = conv_rows(self.final_line_proj, rows0[:, : 2 * n_lines0])
+            l1 = conv_rows(self.final_line_proj, rows1[:, : 2 * n_lines1])
             t = l0 @ l1.transpose(1, 2) / dim**0.5  # [B, 2L0, 2L1] node similarities
             raw = line_scores_from_nodes(t, junc0, junc1)
             line_log_assignment = log_double_softmax(raw, self.line_bin_score)
@@ -734,7 +767,7 @@ class GlueStickMatcher:
         self.conf = {**conf, "device": device, "allow_random_weights": allow_random,
                      "min_point_matches": self.min_point_matches}
         self.device = torch.device(device)
-        self.model = GlueStick(conf).eval().to(self.device)
+        self.model = GlueStick(conf).eval().to(self.device).fuse()  # inference only
 
     def _to_batch(self, feats: dict[str, Any], i: int) -> dict[str, Tensor]:
         for key in ("keypoints", "scores", "descriptors", "image_size"):
