@@ -390,3 +390,26 @@ def test_image_tensors_instead_of_sizes(small_model):
     with torch.inference_mode():
         out = small_model(inputs)
     assert_matches_golden(out, CASES["ordinary"]["outputs"])
+
+
+# ------------------------------------------------------------------------------------------
+# mixed_precision
+# ------------------------------------------------------------------------------------------
+def test_mixed_precision_auto_follows_the_cpu(caplog, monkeypatch):
+    import gluestick_loc.models.gluestick as gs
+
+    native, why = gs.native_bf16("cpu")
+    with caplog.at_level("INFO", logger="gluestick_loc.models.gluestick"):
+        model = GlueStick({**SMALL_CONF, "mixed_precision": "auto"})
+    assert model.compute_dtype == (torch.bfloat16 if native else torch.float32)
+    assert f"mixed_precision auto: {'bf16' if native else 'fp32'} ({why})" in caplog.text
+    # a CPU without native bf16: auto is fp32, an explicit bf16 is refused with one clear message
+    monkeypatch.setattr(gs, "native_bf16", lambda device="cpu": (False, "CPU has neither AMX nor AVX512-BF16"))
+    assert GlueStick({**SMALL_CONF, "mixed_precision": "auto"}).compute_dtype == torch.float32
+    with pytest.raises(ValueError, match="bf16 needs native bfloat16 .*neither AMX"):
+        GlueStick({**SMALL_CONF, "mixed_precision": "bf16"})
+
+
+def test_unknown_mixed_precision_is_refused():
+    with pytest.raises(ValueError, match="mixed_precision must be one of null, 'bf16', 'auto'; got 'fp16'"):
+        GlueStick({**SMALL_CONF, "mixed_precision": "fp16"})

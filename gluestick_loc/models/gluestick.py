@@ -25,6 +25,7 @@ once. Fused and unfused agree to float32 rounding (~1e-6 on log assignments).
 from __future__ import annotations
 
 import copy
+import logging
 import pickle
 from pathlib import Path
 from typing import Any, Sequence
@@ -34,6 +35,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+logger = logging.getLogger(__name__)
 
 NUM_HEADS = 4  # hard-coded in the reference, not configurable
 BN_EPS = 1e-5
@@ -65,13 +68,58 @@ DEFAULT_CONF: dict[str, Any] = {
     },
     # additions of this project
     "allow_pickle": False,  # Python callers only (configs refuse it; CLIs: --allow-pickle): full unpickling
-    "mixed_precision": None,  # None | "bf16": the GNN's GEMMs and attention in bfloat16
+    # None (fp32) | "bf16": the GNN's GEMMs and attention in bfloat16 (needs native bf16 on a
+    # CPU) | "auto": bf16 where the device has native bf16, else fp32 (see resolve_mixed_precision)
+    "mixed_precision": None,
     # 1x1 conv input_dim -> descriptor_dim before the GNN: None = only when the two differ (the
     # reference has none); True = always (training from init: nn uses it to rescale the input)
     "input_projection": None,
     # line matches: mutual and above this score; None = filter_threshold (the reference's one threshold)
     "line_filter_threshold": None,
 }
+
+
+MIXED_PRECISION = (None, "bf16", "auto")
+
+
+def native_bf16(device: str | torch.device = "cpu") -> tuple[bool, str]:
+    """Whether ``device`` runs bfloat16 matrix products natively, and what says so.
+
+    CPU: AMX-BF16 or AVX512-BF16 (torch's CPU capability probes, else /proc/cpuinfo flags);
+    without them bf16 is emulated and slower than fp32. CUDA: ``torch.cuda.is_bf16_supported``.
+    """
+    device = torch.device(device)
+    if device.type == "cuda":
+        ok = torch.cuda.is_bf16_supported()
+        return ok, f"CUDA device {'supports' if ok else 'does not support'} bf16"
+    if device.type != "cpu":
+        return False, f"no bf16 probe for device type {device.type!r}"
+    try:
+        amx, avx = torch.cpu._is_amx_tile_supported(), torch.cpu._is_avx512_bf16_supported()
+    except AttributeError:  # older torch: the kernel's CPU flags
+        try:
+            flags = set(Path("/proc/cpuinfo").read_text().split())
+        except OSError:
+            flags = set()
+        amx, avx = "amx_bf16" in flags, "avx512_bf16" in flags
+    found = [name for name, ok in (("AMX", amx), ("AVX512-BF16", avx)) if ok]
+    return bool(found), ("CPU has " + " and ".join(found)) if found else "CPU has neither AMX nor AVX512-BF16"
+
+
+def resolve_mixed_precision(value: Any, device: str | torch.device = "cpu") -> str | None:
+    """The conf's ``mixed_precision`` -> None (fp32) or "bf16" for ``device``; logs the choice
+    of "auto". Raises ValueError for an unknown value or "bf16" on a device without native bf16."""
+    if value not in MIXED_PRECISION:
+        raise ValueError(f"mixed_precision must be one of null, 'bf16', 'auto'; got {value!r}")
+    if value is None:
+        return None
+    ok, why = native_bf16(device)
+    if value == "bf16" and not ok:
+        raise ValueError(f"mixed_precision: bf16 needs native bfloat16 and this device has none ({why}); "
+                         f"use 'auto' (bf16 only where native) or null (fp32)")
+    if value == "auto":
+        logger.info("GlueStick mixed_precision auto: %s (%s)", "bf16" if ok else "fp32", why)
+    return "bf16" if ok else None
 
 
 # --------------------------------------------------------------------------------------------
@@ -540,6 +588,7 @@ class GlueStick(nn.Module):
     [B,L0+1,L1+1], line_matches0/1, line_match_scores0/1, raw_line_scores [B,L0,L1]
     (edge cases: see ``_empty_prediction`` and ``_match``).
 
+    ``device``: where the model will run, for ``mixed_precision`` (see ``resolve_mixed_precision``).
     ``conf`` (dict or OmegaConf) is merged over ``default_conf``; ``weights`` (a path) loads a
     checkpoint at construction, ``weights: None`` keeps the random init. The model is returned
     in eval mode (BatchNorm running statistics); call ``.train()`` to train it.
@@ -547,14 +596,14 @@ class GlueStick(nn.Module):
 
     default_conf = DEFAULT_CONF
 
-    def __init__(self, conf: dict[str, Any] | None = None):
+    def __init__(self, conf: dict[str, Any] | None = None, device: str | torch.device = "cpu"):
         super().__init__()
         self.conf = conf = merge_conf(self.default_conf, conf)
         dim = conf["descriptor_dim"]
         if conf["bottleneck_dim"] is not None:
             raise NotImplementedError("bottleneck_dim is not supported (reference default: None)")
-        if conf["mixed_precision"] not in (None, "bf16"):
-            raise ValueError(f"mixed_precision must be None or 'bf16', got {conf['mixed_precision']!r}")
+        # None or "bf16" from here on, decided for the device the model will run on
+        self.mixed_precision = resolve_mixed_precision(conf["mixed_precision"], device)
         if conf["input_projection"] is False and conf["input_dim"] != dim:
             raise ValueError("input_projection: false needs input_dim == descriptor_dim")
         if conf["input_dim"] != dim or conf["input_projection"]:
@@ -622,7 +671,7 @@ class GlueStick(nn.Module):
     def compute_dtype(self) -> torch.dtype:
         """dtype of the GNN's GEMMs and attention: bfloat16 with ``mixed_precision: bf16``, else
         the parameters' dtype."""
-        return torch.bfloat16 if self.conf["mixed_precision"] == "bf16" else self.bin_score.dtype
+        return torch.bfloat16 if self.mixed_precision == "bf16" else self.bin_score.dtype
 
     @property
     def is_fused(self) -> bool:
@@ -767,7 +816,7 @@ class GlueStickMatcher:
         self.conf = {**conf, "device": device, "allow_random_weights": allow_random,
                      "min_point_matches": self.min_point_matches}
         self.device = torch.device(device)
-        self.model = GlueStick(conf).eval().to(self.device).fuse()  # inference only
+        self.model = GlueStick(conf, device=self.device).eval().to(self.device).fuse()  # inference only
 
     def _to_batch(self, feats: dict[str, Any], i: int) -> dict[str, Tensor]:
         for key in ("keypoints", "scores", "descriptors", "image_size"):
