@@ -279,3 +279,57 @@ def test_outlier_free_input_keeps_sampling_until_min_iterations():
     pose, info = estimate_pose(q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera, {"min_iterations": 300})
     assert info["success"] and info["iterations"] == 300
     assert info["num_inliers_points"] == 100 and info["num_inliers_lines"] == 30
+
+
+# ------------------------------------------------------------------------------------------
+# Batched loop (default) against the sequential reference loop (batch_size: 1)
+# ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("num_points,num_lines,outlier_ratio,seed", [(400, 100, 0.5, 21), (300, 60, 0.85, 22)])
+def test_batched_loop_agrees_with_the_sequential_reference(num_points, num_lines, outlier_ratio, seed):
+    q = make_synthetic_query(np.random.default_rng(seed), num_points, num_lines, outlier_ratio)
+    args = (q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera)
+    ref_pose, ref = estimate_pose(*args, {"batch_size": 1})
+    pose, info = estimate_pose(*args)
+    assert ref["success"] and info["success"]
+    for key in ("inliers_points", "inliers_lines"):
+        assert np.mean(info[key] != ref[key]) <= 0.01, key
+    (rot, trans), (ref_rot, ref_trans) = _errors(pose, q), _errors(ref_pose, q)
+    assert rot < 0.5 and trans < 0.05
+    assert abs(rot - ref_rot) < 0.05 and abs(trans - ref_trans) < 0.005
+    assert info["score"] <= 1.01 * ref["score"]
+    # the batched loop stops at the same rule, at most one round later
+    assert info["iterations"] <= max(ref["iterations"], 100) + 64
+    assert sum(info["solver_counts"].values()) == info["iterations"]
+
+
+def test_sample_distinct_rows():
+    from gluestick_loc.localization.solvers import sample_distinct
+
+    rng = np.random.default_rng(0)
+    idx = sample_distinct(rng, 4, 3, 500)  # small n: many rows need a redraw
+    assert idx.shape == (500, 3) and idx.min() >= 0 and idx.max() < 4
+    assert all(len(set(r)) == 3 for r in idx.tolist())
+    assert sample_distinct(rng, 10, 0, 7).shape == (7, 0)
+    with pytest.raises(ValueError, match="3 distinct"):
+        sample_distinct(rng, 2, 3, 1)
+
+
+@pytest.mark.parametrize("solver", ["p3p", "p2p1l", "p1p2l", "p3l"])
+def test_solve_minimal_batch_equals_one_sample_at_a_time(solver):
+    from gluestick_loc.localization.solvers import SOLVER_SPECS, sample_distinct, solve_minimal_batch
+
+    q = make_synthetic_query(np.random.default_rng(23), num_points=50, num_lines=30, outlier_ratio=0.3)
+    xn = normalize_pixels(q.points2D, (500.0, 500.0, 320.5, 240.5))
+    ln = normalize_pixels(q.lines2D, (500.0, 500.0, 320.5, 240.5))
+    lX, lV = point_direction_from_endpoints(q.lines3D)
+    inputs = SolverInputs(bearings_from_normalized(xn), q.points3D, homogeneous_lines_from_normalized(ln),
+                          q.lines3D, lX, lV)
+    spec, rng = SOLVER_SPECS[solver], np.random.default_rng(0)
+    ip, il = sample_distinct(rng, 50, spec.num_points, 40), sample_distinct(rng, 30, spec.num_lines, 40)
+    R, t = solve_minimal_batch(solver, inputs, ip, il)
+    one = [solve_minimal(solver, inputs, ip[i], il[i]) for i in range(40)]
+    Rt = np.concatenate([R.reshape(-1, 9), t], 1)
+    ref = np.concatenate([np.concatenate([r.reshape(-1, 9), t_], 1) for r, t_ in one])
+    # PoseLib's line solvers may order (and round) their solutions differently from call to call
+    assert len(Rt) == len(ref) > 0
+    assert np.abs(Rt[:, None] - ref[None]).max(-1).min(1).max() < 1e-6

@@ -44,7 +44,9 @@ from .solvers import (
     bearings_from_normalized,
     homogeneous_lines_from_normalized,
     point_direction_from_endpoints,
+    sample_distinct,
     solve_minimal,
+    solve_minimal_batch,
 )
 
 DEFAULT_CONF: dict = {
@@ -58,6 +60,9 @@ DEFAULT_CONF: dict = {
     "success_prob": 0.9999,
     "initial_inlier_ratio": 0.1,  # used for solver selection / stopping until a model exists
     "seed": 0,
+    # hypotheses drawn, solved and scored together per round (solver choice and stopping are
+    # updated between rounds); 1 = the sequential reference loop, one sample at a time
+    "batch_size": 64,
     "min_inliers": 10,  # points + lines supporting the final pose (pure outliers reach ~7)
     "local_optimization": True,
     "lo_max_iterations": 25,
@@ -371,52 +376,97 @@ def estimate_pose(
     min_iters, max_iters = int(cfg["min_iterations"]), int(cfg["max_iterations"])
     iterations = 0
 
-    while iterations < max_iters:
-        # Adaptive solver choice: P_s (1 - P_s)^(k_s - 1) prior_s.
-        # In log space: (1 - P_s)^(k_s - 1) underflows within a few dozen iterations when
-        # P_s is close to 1.
-        log_w = []
+    def local_optimization(cost, R, t, pe, le):
+        """Re-estimate on the grown inlier set while it lowers the cost."""
+        if cfg["local_optimization"]:
+            for _ in range(3):
+                inl_p, inl_l = inlier_masks(pe, le, msac)
+                R_lo, t_lo = refine(R, t, inl_p, inl_l, int(cfg["lo_max_iterations"]))
+                c_lo, pe_lo, le_lo = evaluate(R_lo, t_lo)
+                if not c_lo < cost:
+                    break
+                cost, R, t, pe, le = c_lo, R_lo, t_lo, pe_lo, le_lo
+        return cost, R, t, pe, le
+
+    def inlier_ratios(pe, le):
+        inl_p, inl_l = inlier_masks(pe, le, msac)
+        return (inl_p.sum() / n_p if n_p else 0.0), (inl_l.sum() / n_l if n_l else 0.0)
+
+    def solver_log_weights():
+        # Adaptive solver choice: P_s (1 - P_s)^(k_s - 1) prior_s, in log space:
+        # (1 - P_s)^(k_s - 1) underflows within a few dozen iterations when P_s is close to 1.
+        out = []
         for s in solvers:
             p = min(p_good(s), 1.0 - 1e-9)
-            log_w.append(math.log(p) + (counts[s] - 1) * math.log1p(-p) + log_priors[s] if p > 0 else -math.inf)
-        top = max(log_w)
-        if top == -math.inf:
-            break  # no solver can draw an all-inlier sample under the current ratios
-        weights = [math.exp(v - top) for v in log_w]
-        total = sum(weights)
-        u = rng.random() * total
-        s = solvers[-1]
-        acc = 0.0
-        for name, w in zip(solvers, weights):
-            acc += w
-            if u < acc:
-                s = name
-                break
-        spec = SOLVER_SPECS[s]
-        ip = _sample(rng, n_p, spec.num_points)
-        il = _sample(rng, n_l, spec.num_lines)
-        counts[s] += 1
-        iterations += 1
+            out.append(math.log(p) + (counts[s] - 1) * math.log1p(-p) + log_priors[s] if p > 0 else -math.inf)
+        return out
 
-        R, t = solve_minimal(s, inputs, ip, il)
-        hit = best_hypothesis(R, t, data, msac, best_cost) if len(R) else None
-        if hit is not None:
-            j, best_cost, best_pe, best_le = hit
-            best_R, best_t = R[j], t[j]
-            if cfg["local_optimization"]:
-                for _ in range(3):  # re-estimate on the grown inlier set while it helps
-                    inl_p, inl_l = inlier_masks(best_pe, best_le, msac)
-                    R_lo, t_lo = refine(best_R, best_t, inl_p, inl_l, int(cfg["lo_max_iterations"]))
-                    c_lo, pe_lo, le_lo = evaluate(R_lo, t_lo)
-                    if not c_lo < best_cost:
-                        break
-                    best_cost, best_R, best_t, best_pe, best_le = c_lo, R_lo, t_lo, pe_lo, le_lo
-            inl_p, inl_l = inlier_masks(best_pe, best_le, msac)
-            ratio_p = inl_p.sum() / n_p if n_p else 0.0
-            ratio_l = inl_l.sum() / n_l if n_l else 0.0
-            required = {name: _required_iterations(p_good(name), log_fail) for name in solvers}
-        if iterations >= min_iters and any(counts[name] >= required[name] for name in solvers):
-            break
+    batch_size = int(cfg["batch_size"])
+    if batch_size <= 1:  # the sequential reference loop: one sample, then its score, at a time
+        while iterations < max_iters:
+            log_w = solver_log_weights()
+            top = max(log_w)
+            if top == -math.inf:
+                break  # no solver can draw an all-inlier sample under the current ratios
+            weights = [math.exp(v - top) for v in log_w]
+            total = sum(weights)
+            u = rng.random() * total
+            s = solvers[-1]
+            acc = 0.0
+            for name, w in zip(solvers, weights):
+                acc += w
+                if u < acc:
+                    s = name
+                    break
+            spec = SOLVER_SPECS[s]
+            ip = _sample(rng, n_p, spec.num_points)
+            il = _sample(rng, n_l, spec.num_lines)
+            counts[s] += 1
+            iterations += 1
+
+            R, t = solve_minimal(s, inputs, ip, il)
+            hit = best_hypothesis(R, t, data, msac, best_cost) if len(R) else None
+            if hit is not None:
+                j, best_cost, best_pe, best_le = hit
+                best_R, best_t = R[j], t[j]
+                best_cost, best_R, best_t, best_pe, best_le = local_optimization(
+                    best_cost, best_R, best_t, best_pe, best_le)
+                ratio_p, ratio_l = inlier_ratios(best_pe, best_le)
+                required = {name: _required_iterations(p_good(name), log_fail) for name in solvers}
+            if iterations >= min_iters and any(counts[name] >= required[name] for name in solvers):
+                break
+    else:  # batched: draw, solve and score up to batch_size samples per round
+        while iterations < max_iters:
+            log_w = np.array(solver_log_weights())
+            if log_w.max() == -math.inf:
+                break
+            k = min(batch_size, max_iters - iterations)
+            if iterations < min_iters:  # don't overshoot the first stopping check by much
+                k = min(k, min_iters - iterations)
+            w = np.exp(log_w - log_w.max())
+            chosen = rng.choice(len(solvers), size=k, p=w / w.sum())
+            R, t = [], []
+            for si in np.unique(chosen):
+                s = solvers[si]
+                m = int((chosen == si).sum())
+                spec = SOLVER_SPECS[s]
+                Rs, ts = solve_minimal_batch(s, inputs, sample_distinct(rng, n_p, spec.num_points, m),
+                                             sample_distinct(rng, n_l, spec.num_lines, m))
+                counts[s] += m
+                R.append(Rs)
+                t.append(ts)
+            iterations += k
+            R, t = np.concatenate(R), np.concatenate(t)
+            hit = best_hypothesis(R, t, data, msac, best_cost) if len(R) else None
+            if hit is not None:
+                j, best_cost, best_pe, best_le = hit
+                best_R, best_t = R[j], t[j]
+                best_cost, best_R, best_t, best_pe, best_le = local_optimization(
+                    best_cost, best_R, best_t, best_pe, best_le)
+                ratio_p, ratio_l = inlier_ratios(best_pe, best_le)
+                required = {name: _required_iterations(p_good(name), log_fail) for name in solvers}
+            if iterations >= min_iters and any(counts[name] >= required[name] for name in solvers):
+                break
 
     solver_counts = dict(counts)
     if best_R is None:

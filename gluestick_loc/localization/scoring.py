@@ -49,11 +49,17 @@ class ScoringData:
         self._q2 = tuple(np.ascontiguousarray(c) for c in self.ln[:, 1].T)
 
 
+def _transform(R: np.ndarray, t: np.ndarray, XT: np.ndarray) -> np.ndarray:
+    """R (H,3,3), t (H,3), XT (3,N) -> R @ X + t (H,3,N) as one (3H,3) @ (3,N) product (numpy's
+    stacked matmul runs H tiny products instead)."""
+    return (R.reshape(-1, 3) @ XT).reshape(len(R), 3, -1) + t[:, :, None]
+
+
 def point_errors(R: np.ndarray, t: np.ndarray, data: ScoringData) -> np.ndarray:
     """Squared point reprojection errors in pixels, (H,N); inf behind the camera."""
     if len(data.X) == 0:
         return np.zeros((len(R), 0))
-    Y = R @ data._XT + t[:, :, None]  # (H,3,N) camera coordinates
+    Y = _transform(R, t, data._XT)  # (H,3,N) camera coordinates
     z = Y[:, 2]
     valid = z > 0
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -70,8 +76,8 @@ def line_errors(R: np.ndarray, t: np.ndarray, data: ScoringData) -> np.ndarray:
     """Summed squared endpoint-to-projected-line distances in pixels, (H,M); inf if invalid."""
     if len(data.L) == 0:
         return np.zeros((len(R), 0))
-    a = R @ data._AT + t[:, :, None]  # (H,3,M)
-    b = R @ data._BT + t[:, :, None]
+    a = _transform(R, t, data._AT)  # (H,3,M)
+    b = _transform(R, t, data._BT)
     ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
     bx, by, bz = b[:, 0], b[:, 1], b[:, 2]
     # Normal of the viewing plane in camera coordinates. It is the image line in calibrated

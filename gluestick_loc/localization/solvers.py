@@ -175,3 +175,79 @@ def solve_minimal(
         inputs.lines3d[line_idx] if len(line_idx) else None,
     )
     return R[ok], t[ok]
+
+
+def sample_distinct(rng: np.random.Generator, n: int, k: int, m: int) -> np.ndarray:
+    """(m, k) indices in [0, n), distinct within each row: m minimal samples at once.
+
+    Rows with a repeated index are redrawn (rejection, as for one sample); for k <= 3 and
+    n >> k few rows need it. k > n is a caller error.
+    """
+    if k > n:
+        raise ValueError(f"cannot draw {k} distinct indices from {n}")
+    out = rng.integers(0, n, size=(m, k))
+    if k < 2:
+        return out
+    while True:
+        s = np.sort(out, axis=1)
+        bad = np.flatnonzero((s[:, 1:] == s[:, :-1]).any(axis=1))
+        if not len(bad):
+            return out
+        out[bad] = rng.integers(0, n, size=(len(bad), k))
+
+
+def solve_minimal_batch(
+    name: str, inputs: SolverInputs, point_idx: np.ndarray, line_idx: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``solve_minimal`` for m samples at once: point_idx (m, k_p), line_idx (m, k_l).
+
+    One PoseLib call per sample (the solvers themselves), then one array conversion and one
+    vectorised cheirality test for all hypotheses. Returns R (H,3,3), t (H,3), H <= 8 m.
+    """
+    fn = _SOLVER_FNS[name]
+    m = max(len(point_idx), len(line_idx))
+    poses, owner = [], []
+    for i in range(m):
+        sols = fn(inputs, point_idx[i] if point_idx.shape[1] else point_idx[0][:0],
+                  line_idx[i] if line_idx.shape[1] else line_idx[0][:0])
+        poses += sols
+        owner += [i] * len(sols)
+    if not poses:
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
+    Rt = np.array([p.Rt for p in poses], dtype=np.float64)  # (H,3,4)
+    owner = np.asarray(owner)
+    ok = np.isfinite(Rt).all(axis=(1, 2))
+    R, t = Rt[:, :, :3], Rt[:, :, 3]
+    if name != "p3p":  # PoseLib's P3P only returns solutions with positive depths already
+        ok &= cheirality_mask_per_hypothesis(
+            R, t,
+            inputs.points3d[point_idx[owner]] if point_idx.shape[1] else None,
+            inputs.lines3d[line_idx[owner]] if line_idx.shape[1] else None,
+        )
+    return R[ok], t[ok]
+
+
+def cheirality_mask_per_hypothesis(
+    R: np.ndarray, t: np.ndarray, points3d: np.ndarray | None = None, lines3d: np.ndarray | None = None
+) -> np.ndarray:
+    """``cheirality_mask`` where every hypothesis has its own structure.
+
+    points3d (H,P,3), lines3d (H,L,2,3) -> (H,) bool.
+    """
+    P = 0 if points3d is None else points3d.shape[1]
+    L = 0 if lines3d is None else lines3d.shape[1]
+    if P + L == 0:
+        return np.ones(len(R), dtype=bool)
+    parts = ([points3d] if P else []) + ([lines3d[:, :, 0], lines3d[:, :, 1]] if L else [])
+    Y = np.einsum("hij,hkj->hik", R, np.concatenate(parts, axis=1)) + t[:, :, None]  # (H,3,P+2L)
+    ok = (Y[:, 2] > 0).all(axis=1)
+    if L:
+        a, b = Y[:, :, P : P + L], Y[:, :, P + L :]
+        n2 = (
+            (a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]) ** 2
+            + (a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]) ** 2
+            + (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) ** 2
+        )
+        ab2 = (a * a).sum(axis=1) * (b * b).sum(axis=1)
+        ok &= (n2 > MIN_VIEWING_PLANE_SINE**2 * ab2).all(axis=1)
+    return ok
