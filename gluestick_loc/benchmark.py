@@ -1,7 +1,8 @@
-"""Speed of the matcher network and of the front-end, on synthetic but realistic inputs.
+"""Speed of the matcher network, the front-end and one localization query.
 
     python -m gluestick_loc.benchmark [--repeats 5] [--threads 2] [--bf16] [--fused] [--json FILE]
         [--matcher-config sift_gluestick]
+    python -m gluestick_loc.benchmark --localization [--outputs outputs] [--queries 5]
 
 Prints median milliseconds and peak resident memory for
 
@@ -15,6 +16,12 @@ Prints median milliseconds and peak resident memory for
 
 and torch's thread count. Peak memory is the process's peak resident set (VmHWM, reset before
 the timed runs where Linux allows it), so it includes the ~300 MB of torch itself.
+
+``--localization`` times single queries end to end against a built database: the synthetic
+stairs scene of ``python -m pipelines.demo`` (its ``{outputs}/demo/stairs/stairs`` folder:
+config.yaml, features.h5 of the database, lifted.h5, pairs.txt), with the demo's (default)
+configuration: extract the query image, match it with its top ``num_db`` retrieved database
+images, gather the 2D-3D correspondences, hybrid RANSAC. Each step's median over the queries.
 """
 
 from __future__ import annotations
@@ -172,11 +179,82 @@ def time_frontend(repeats: int = 5, image: np.ndarray | None = None, num_threads
     }
 
 
+def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5) -> dict:
+    """Time ``num_queries`` queries end to end against the database built in ``scene_out``.
+
+    scene_out: a scene folder of ``pipelines.sevenscenes`` (config.yaml, features.h5, lifted.h5,
+    pairs.txt); scene_data: its dataset folder (the query images, synthetic.json's camera).
+    Returns per-step median ms (extract, read_db, match, gather, ransac, total), the per-query
+    rows and the peak resident memory during the timed queries.
+    """
+    from omegaconf import OmegaConf
+
+    from .datasets.pairs import pairs_by_query, parse_pairs
+    from .features import from_storage
+    from .localization.lift_db import read_lifted
+    from .localization.localize import LocalizeConfig, estimate, gather
+    from .models import build_extractor, build_matcher
+    from .utils.h5 import open_h5, read_group
+    from .utils.io import read_image
+
+    need = ["config.yaml", "features.h5", "lifted.h5", "pairs.txt"]
+    missing = [n for n in need if not (scene_out / n).is_file()]
+    if missing:
+        raise FileNotFoundError(f"{scene_out} lacks {missing}: build the demo database first "
+                                f"(python -m pipelines.demo --outputs <dir>)")
+    meta = scene_data / "synthetic.json"
+    if not meta.is_file():
+        raise FileNotFoundError(f"{meta} not found: --localization times the demo's synthetic scene")
+    camera = json.loads(meta.read_text())["camera"]
+    from .datasets.sevenscenes import camera_from_config
+
+    camera = camera_from_config(camera)
+    conf = OmegaConf.load(scene_out / "config.yaml")
+    extractor, matcher = build_extractor(conf.extractor), build_matcher(conf.matcher)
+    lconf = LocalizeConfig.make(OmegaConf.to_container(conf.localization, resolve=True))
+    retrieved = pairs_by_query(parse_pairs(scene_out / "pairs.txt"))
+    queries = sorted(retrieved)[:num_queries]
+    if not queries:
+        raise ValueError(f"{scene_out / 'pairs.txt'} has no pairs")
+    rows = []
+    with open_h5(scene_out / "features.h5") as fh, open_h5(scene_out / "lifted.h5") as lh:
+        def one(q: str) -> dict:
+            t = [time.perf_counter()]
+            feats = extractor(read_image(scene_data / q, grayscale=True))
+            t.append(time.perf_counter())
+            dbs = [d for d in retrieved[q][: lconf.num_db] if d in lh]
+            db = [(d, from_storage(read_group(fh, d, fh.filename), d), read_lifted(lh, d)) for d in dbs]
+            t.append(time.perf_counter())
+            items = [(d, matcher(feats, f), lifted) for d, f, lifted in db]
+            t.append(time.perf_counter())
+            corr = gather(feats, items, lconf)
+            t.append(time.perf_counter())
+            pose, info = estimate(corr, camera, lconf)
+            t.append(time.perf_counter())
+            ms = np.diff(t) * 1e3
+            return {"query": q, "num_db": len(dbs), "success": pose is not None,
+                    **dict(zip(("extract", "read_db", "match", "gather", "ransac"), ms.tolist())),
+                    "total": float(ms.sum())}
+
+        one(queries[0])  # warm-up: weights, allocator, helper processes
+        _reset_peak_rss()
+        rows = [one(q) for q in queries]
+        peak = _rss_mb("VmHWM")
+    steps = ("extract", "read_db", "match", "gather", "ransac", "total")
+    return {"median_ms": {k: float(np.median([r[k] for r in rows])) for k in steps}, "queries": rows,
+            "peak_mem_mb": peak, "threads": torch.get_num_threads(),
+            "extractor": str(conf.extractor.name), "matcher": str(conf.matcher.name)}
+
+
 @cli_errors
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--localization", action="store_true",
+                   help="time single queries end to end against the demo's built stairs database")
+    p.add_argument("--outputs", type=Path, default=Path("outputs"), help="--localization: the demo's --outputs")
+    p.add_argument("--queries", type=int, default=5, help="--localization: number of queries timed")
     p.add_argument("--bf16", action="store_true", help="also time mixed_precision=bf16")
     p.add_argument("--fused", action="store_true", help="also time the model after GlueStick.fuse()")
     p.add_argument("--json", type=Path, help="write the results here")
@@ -184,6 +262,26 @@ def main(argv=None) -> dict:
                    help="time the GlueStick of this config instead of the full model (e.g. sift_gluestick; "
                         "random weights of its size)")
     a = p.parse_args(argv)
+    if a.threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {a.threads}")
+    if a.repeats < 1:
+        raise ValueError(f"--repeats must be >= 1, got {a.repeats}")
+    if a.localization:
+        if a.queries < 1:
+            raise ValueError(f"--queries must be >= 1, got {a.queries}")
+        torch.set_num_threads(a.threads)
+        r = time_localization(a.outputs / "demo" / "stairs" / "stairs", a.outputs / "data" / "7scenes" / "stairs",
+                              a.queries)
+        m = r["median_ms"]
+        print(f"torch {torch.__version__}, {r['threads']} threads; {r['extractor']} + {r['matcher']}, "
+              f"{len(r['queries'])} queries, {sum(q['success'] for q in r['queries'])} localized")
+        print("| step | median ms |\n|---|---|")
+        for k in ("extract", "read_db", "match", "gather", "ransac", "total"):
+            print(f"| {k} | {m[k]:.0f} |")
+        print(f"| peak MB (process) | {r['peak_mem_mb'] or float('nan'):.0f} |")
+        if a.json:
+            a.json.write_text(json.dumps(r, indent=2))
+        return r
     base, title = {}, "full model"
     if a.matcher_config:
         from .config import load_config, to_dict

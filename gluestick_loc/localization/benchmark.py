@@ -1,11 +1,15 @@
 """Synthetic benchmark: hybrid point+line RANSAC vs PoseLib's union-sampling PnPL RANSAC.
 
-    python -m gluestick_loc.localization.benchmark [--trials 10] [--out results.json]
+    python -m gluestick_loc.localization.benchmark [--trials 10] [--cases default,low_inlier]
+        [--out results.json]
 
-Each trial draws a random world-to-camera pose, ~1000 point and ~200 line correspondences at
-~5 m depth in front of a 640x480 PINHOLE camera (f = 500 px), 1 px Gaussian noise on every 2D
-observation and 50 % outliers (observations replaced by uniform random pixels). Both estimators
-get the same correspondences and the same pixel thresholds; the table reports medians over trials.
+Each trial draws a random world-to-camera pose, point and line correspondences at ~5 m depth in
+front of a 640x480 PINHOLE camera (f = 500 px), 1 px Gaussian noise on every 2D observation and
+a share of outliers (observations replaced by uniform random pixels). Cases (``CASES``):
+``default`` 1000 points + 200 lines, 50 % outliers; ``low_inlier`` 300 points + 60 lines, 85 %
+outliers (15 % inliers). Both estimators get the same correspondences and the same pixel
+thresholds, one after the other per trial; the table reports medians over trials and the
+process's peak resident memory after each case.
 """
 
 from __future__ import annotations
@@ -25,6 +29,10 @@ from .hybrid_ransac import estimate_pose
 from ..cli import cli_errors
 
 CAMERA = {"model": "PINHOLE", "width": 640, "height": 480, "params": [500.0, 500.0, 320.5, 240.5]}
+CASES = {
+    "default": {"num_points": 1000, "num_lines": 200, "outlier_ratio": 0.5},
+    "low_inlier": {"num_points": 300, "num_lines": 60, "outlier_ratio": 0.85},
+}
 
 
 @dataclass
@@ -170,6 +178,7 @@ def benchmark(trials: int = 10, seed: int = 0, threshold: float = 5.0, num_point
         name: {f"median_{k}": float(np.median(v)) for k, v in r.items()} for name, r in rows.items()
     }
     summary["hybrid"]["median_iterations"] = float(np.median(iters))
+    summary["peak_mem_mb"] = _peak_rss_mb()
     return {
         "setup": {"trials": trials, "seed": seed, "threshold_px": threshold, "num_points": num_points,
                   "num_lines": num_lines, "outlier_ratio": outlier_ratio, "noise_px": noise_px,
@@ -179,17 +188,29 @@ def benchmark(trials: int = 10, seed: int = 0, threshold: float = 5.0, num_point
     }
 
 
+def _peak_rss_mb() -> float | None:
+    """Peak resident memory of this process so far (VmHWM), MB; None without /proc."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
+
+
 def to_markdown(result: dict) -> str:
+    peak = result["results"].get("peak_mem_mb")
     lines = [
         "| method | median ms / query (wall) | median CPU ms / query | median rot. err. (deg) "
-        "| median transl. err. (m) |",
-        "| --- | ---: | ---: | ---: | ---: |",
+        "| median transl. err. (m) | peak MB (process) |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
     ]
     for name, label in (("hybrid", "hybrid RANSAC (ours)"), ("poselib", "poselib.estimate_absolute_pose_pnpl")):
         r = result["results"][name]
         lines.append(
             f"| {label} | {r['median_ms']:.1f} | {r['median_cpu_ms']:.1f} | {r['median_rot_deg']:.4f} "
-            f"| {r['median_trans_m']:.4f} |"
+            f"| {r['median_trans_m']:.4f} | {peak if peak is None else round(peak)} |"
         )
     return "\n".join(lines)
 
@@ -200,16 +221,26 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--trials", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threshold", type=float, default=5.0, help="point and line threshold, px")
+    parser.add_argument("--cases", default=",".join(CASES), help=f"comma-separated, of {list(CASES)}")
     parser.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     args = parser.parse_args(argv)
-    result = benchmark(trials=args.trials, seed=args.seed, threshold=args.threshold)
-    s = result["setup"]
-    print(f"{s['num_points']} points + {s['num_lines']} lines, {s['outlier_ratio']:.0%} outliers, "
-          f"{s['noise_px']} px noise, {s['trials']} trials, threshold {s['threshold_px']} px")
-    print(to_markdown(result))
+    cases = [c for c in args.cases.split(",") if c]
+    unknown = [c for c in cases if c not in CASES]
+    if unknown or not cases:
+        raise ValueError(f"unknown --cases {unknown or args.cases!r}; valid: {list(CASES)}")
+    if args.trials < 1:
+        raise ValueError(f"--trials must be >= 1, got {args.trials}")
+    results = {}
+    for case in cases:
+        result = results[case] = benchmark(trials=args.trials, seed=args.seed, threshold=args.threshold,
+                                           **CASES[case])
+        s = result["setup"]
+        print(f"\n{case}: {s['num_points']} points + {s['num_lines']} lines, {s['outlier_ratio']:.0%} outliers, "
+              f"{s['noise_px']} px noise, {s['trials']} trials, threshold {s['threshold_px']} px")
+        print(to_markdown(result))
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=2))
+        args.out.write_text(json.dumps(results, indent=2))
 
 
 if __name__ == "__main__":

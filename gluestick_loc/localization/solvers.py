@@ -204,14 +204,22 @@ def solve_minimal_batch(
     One PoseLib call per sample (the solvers themselves), then one array conversion and one
     vectorised cheirality test for all hypotheses. Returns R (H,3,3), t (H,3), H <= 8 m.
     """
-    fn = _SOLVER_FNS[name]
     m = max(len(point_idx), len(line_idx))
-    poses, owner = [], []
-    for i in range(m):
-        sols = fn(inputs, point_idx[i] if point_idx.shape[1] else point_idx[0][:0],
-                  line_idx[i] if line_idx.shape[1] else line_idx[0][:0])
-        poses += sols
-        owner += [i] * len(sols)
+    # gather every sample's inputs once; the loop hands PoseLib views
+    x, X = inputs.bearings[point_idx], inputs.points3d[point_idx]  # (m, k_p, 3)
+    l, lX, lV = inputs.lines2d_h[line_idx], inputs.line_X[line_idx], inputs.line_V[line_idx]  # (m, k_l, 3)
+    if name == "p3p":
+        sols = [poselib.p3p(x[i], X[i]) for i in range(m)]
+    elif name == "p2p1l":
+        sols = [poselib.p2p1ll(x[i], X[i], l[i], lX[i], lV[i]) for i in range(m)]
+    elif name == "p1p2l":
+        sols = [poselib.p1p2ll(x[i], X[i], l[i], lX[i], lV[i]) for i in range(m)]
+    elif name == "p3l":
+        sols = [poselib.p3ll(l[i], lX[i], lV[i]) for i in range(m)]
+    else:
+        raise ValueError(f"unknown solver {name!r}; valid: {list(SOLVER_SPECS)}")
+    owner = [i for i, ps in enumerate(sols) for _ in ps]
+    poses = [p for ps in sols for p in ps]
     if not poses:
         return np.zeros((0, 3, 3)), np.zeros((0, 3))
     Rt = np.array([p.Rt for p in poses], dtype=np.float64)  # (H,3,4)
