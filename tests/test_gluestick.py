@@ -364,6 +364,16 @@ def test_bf16_mode_agrees_with_golden_matches():
             assert agree >= 0.9, (case, key, agree)
 
 
+def test_training_step_under_bf16_autocast():
+    """Training with a bf16 autocast region runs through the same code (in-place GEMMs included)."""
+    model = GlueStick({**SMALL_CONF, "weights": str(CKPT)}).train()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(CASES["ordinary"]["inputs"])
+    (out["log_assignment"].float().sum() + out["line_log_assignment"].float().sum()).backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
+
+
 def test_unfused_model_follows_parameter_updates():
     model = GlueStick(SMALL_CONF)  # random weights
     before = run_ordinary(model)["log_assignment"]

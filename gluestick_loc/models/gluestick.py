@@ -301,6 +301,9 @@ def conv_rows(conv: nn.Conv1d, x: Tensor) -> Tensor:
     return F.linear(x, conv.weight[..., 0], conv.bias)
 
 
+_conv_rows = conv_rows  # the name earlier versions used
+
+
 def norm_rows(layer: nn.Module, x: Tensor, sizes: Sequence[int] | None = None) -> Tensor:
     """A BatchNorm1d (or the Identity left by ``fuse``) on rows [B, M, C].
 
@@ -480,11 +483,12 @@ class AttentionalPropagation(DerivedWeights):
                    .permute(2, 0, 3, 1, 4))  # each [B, h, N, d], views
         hidden = F.linear(xd, w["w_x"], w["b_x"])  # [B, N, 2D]: the x half of the MLP's first conv
         img = (slice(0, sizes[0]), slice(sizes[0], n))
-        w_msg = w["w_msg"].t().expand(b, dim, 2 * dim)
+        # in-place below: operands in hidden's dtype (bf16 under a training autocast region)
+        w_msg = w["w_msg"].t().to(hidden.dtype).expand(b, dim, 2 * dim)
         for i, src in ((0, 1 if cross else 0), (1, 0 if cross else 1)):
             # softmax over the sources, scale 1/sqrt(d); the output is laid out [B, N_i, h, d]
             msg = F.scaled_dot_product_attention(q[:, :, img[i]], k[:, :, img[src]], v[:, :, img[src]])
-            hidden[:, img[i]].baddbmm_(msg.transpose(1, 2).reshape(b, -1, dim), w_msg)
+            hidden[:, img[i]].baddbmm_(msg.transpose(1, 2).reshape(b, -1, dim).to(hidden.dtype), w_msg)
         if batch_norm_in_forward(self.mlp[1]):
             hidden = norm_rows(self.mlp[1], hidden, sizes)
         return F.linear(torch.relu_(hidden), w["w2"], w["b2"])
@@ -531,7 +535,8 @@ class LineLayer(DerivedWeights):
         w = self.weights(dtype)
         b, e = pair.shape[:2]
         nodes = x[torch.arange(b, device=x.device)[:, None, None], pair].to(dtype).view(b, e, 2 * self.dim)
-        hidden = F.linear(nodes, w["w_nodes"]).add_(enc)  # [B, E, 2D]
+        hidden = F.linear(nodes, w["w_nodes"])  # [B, E, 2D]
+        hidden.add_(enc.to(hidden.dtype))
         if batch_norm_in_forward(self.mlp[1]):
             hidden = norm_rows(self.mlp[1], hidden, sizes)
         msg = F.linear(torch.relu_(hidden), w["w2"], w["b2"]).to(x.dtype) * inv_count  # [B, E, D]
