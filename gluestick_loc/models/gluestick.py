@@ -821,7 +821,8 @@ class GlueStickMatcher:
         self.conf = {**conf, "device": device, "allow_random_weights": allow_random,
                      "min_point_matches": self.min_point_matches}
         self.device = torch.device(device)
-        self.model = GlueStick(conf, device=self.device).eval().to(self.device).fuse()  # inference only
+        # unfused: callers (training tools, tests) read this model's state dict; fuse() is opt-in
+        self.model = GlueStick(conf, device=self.device).eval().to(self.device)
 
     def _to_batch(self, feats: dict[str, Any], i: int) -> dict[str, Tensor]:
         for key in ("keypoints", "scores", "descriptors", "image_size"):
