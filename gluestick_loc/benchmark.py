@@ -3,6 +3,7 @@
     python -m gluestick_loc.benchmark [--repeats 5] [--threads 2] [--bf16] [--fused] [--json FILE]
         [--matcher-config sift_gluestick]
     python -m gluestick_loc.benchmark --localization [--outputs outputs] [--queries 5]
+    python -m gluestick_loc.benchmark --scale [--sizes 100 300 1000] ...   (gluestick_loc.benchmark_scale)
 
 Prints median milliseconds and peak resident memory for
 
@@ -248,6 +249,13 @@ def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5) -
 
 @cli_errors
 def main(argv=None) -> dict:
+    import sys
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if "--scale" in argv:  # the scale-out benchmark has its own options
+        from . import benchmark_scale
+
+        return benchmark_scale.main(argv)
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--threads", type=int, default=2)

@@ -47,7 +47,7 @@ import time
 import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 from tqdm import tqdm
 
@@ -150,8 +150,11 @@ def cached(kind: str, conf: Mapping, build: Callable[[Any], Any]) -> Any:
 
 
 def peak_rss_mb() -> float:
-    """Peak resident memory of this process so far (MB)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    """Peak resident memory (MB) of this process so far, plus the largest of its finished child
+    processes (the LSD helper interpreter): an upper bound of what one worker needed at once."""
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return (own + child) / 1024.0
 
 
 @dataclass
@@ -283,6 +286,54 @@ def run(work: Callable[[list], Iterable[tuple[str, Mapping]]], units: Sequence, 
         logger.info("Shard %d/%d of %s: %d %ss in part files under %s; run without --shard to merge.",
                     i, n, store.path, stats.units, unit, store.parts_dir)
     return stats
+
+
+def _run_chunk_results(work, units: list, threads: int) -> dict:
+    """A Dask task of :func:`imap`: compute ``units``; their (small) results go back to the client."""
+    import torch
+
+    if torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
+    return {"results": list(work(units)), "pid": os.getpid(), "peak_rss_mb": peak_rss_mb()}
+
+
+def imap(work: Callable[[list], Iterable[tuple[str, Any]]], units: Sequence, conf: ExecutorConfig | None = None,
+         desc: str = "units", unit: str = "unit", stats: RunStats | None = None) -> Iterator[tuple[str, Any]]:
+    """``(name, result)`` of every unit, in completion order, for stages whose results are small
+    (e.g. a query's log entry) and are recorded by the caller (a journal), not in part files."""
+    conf = conf or ExecutorConfig()
+    units = list(units)
+    stats = stats if stats is not None else RunStats()
+    if not units:
+        return
+    t0 = time.perf_counter()
+    if conf.kind == "local":
+        for name, res in tqdm(work(units), total=len(units), desc=desc, unit=unit):
+            stats.units += 1
+            yield name, res
+        stats.peak_rss_mb[str(os.getpid())] = peak_rss_mb()
+    else:
+        distributed = _import_distributed()
+        client = get_client(conf)
+        size = int(conf.chunk_size)
+        chunks = [units[i:i + size] for i in range(0, len(units), size)]
+        futures = client.map(_run_chunk_results, [work] * len(chunks), chunks, threads=int(conf.threads_per_worker),
+                             pure=False)
+        try:
+            with tqdm(total=len(units), desc=f"{desc} (dask)", unit=unit) as bar:
+                for fut in distributed.as_completed(futures, loop=client.loop):
+                    res = fut.result()
+                    pid = str(res["pid"])
+                    stats.peak_rss_mb[pid] = max(stats.peak_rss_mb.get(pid, 0.0), res["peak_rss_mb"])
+                    for name, value in res["results"]:
+                        stats.units += 1
+                        bar.update()
+                        yield name, value
+        except distributed.KilledWorker as err:
+            raise RuntimeError(f"{desc}: a task killed its Dask worker repeatedly ({err}); rerun to go on.") from None
+        finally:
+            client.cancel([f for f in futures if not f.done()])
+    stats.seconds = time.perf_counter() - t0
 
 
 def plan(units: Sequence, store: H5Store, conf: ExecutorConfig, key: Callable[[Any], str] = unit_key,

@@ -106,7 +106,7 @@ def run_task(task: Scene, conf: DictConfig, out: Path, pairs_path: Path | None =
     lift_conf = conf.get("lift_db") or {}
     stats = timed("lift", lift_db.main, features, out / "lifted.h5", task.db_names, task.db_geometry,
                   to_dict(conf.get("lifting")) or None, line_fill_px=int(lift_conf.get("line_fill_px", 0) or 0),
-                  geometry_id=task.geometry_id)
+                  geometry_id=task.geometry_id, executor=to_dict(conf.get("executor")) or None)
     atomic_write_json(out / "lift_stats.json", stats)
     results = {}
     for v in names:

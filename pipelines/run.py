@@ -6,7 +6,8 @@ The batch config lists ``datasets`` (each: ``type`` sevenscenes | inloc, ``path`
 ``generate`` to create a synthetic dataset there when it is absent, ``scenes``, ``pairs``,
 ``gt``, ``config``, ``overrides``) and ``variants`` (method variants applied to every dataset,
 replacing the dataset config's own; e.g. points+lines, points-only, lines-only, the pycolmap
-baseline). Every step is resumable, so rerunning a batch only computes what is missing. The
+baseline). A top-level ``executor`` section (``kind: dask``, ``workers``, ``scheduler``; see
+``gluestick_loc.executors``) runs the units of every dataset's stages there. Every step is resumable, so rerunning a batch only computes what is missing. The
 summary table (one row per dataset / scene / variant) is printed and written to
 ``{outputs}/summary.md`` and ``{outputs}/summary.json``.
 """
@@ -67,6 +68,8 @@ def run_batch(batch_conf, outputs: Path | None = None) -> dict:
         root = ensure_dataset(entry)
         if variants:
             conf.variants = OmegaConf.create(to_dict(variants))
+        if batch_conf.get("executor"):
+            conf.executor = OmegaConf.create(to_dict(batch_conf.executor))
         out = outputs / name
         if entry.type == "sevenscenes":
             res = sevenscenes.run(root, out, entry.get("scenes"), entry.get("pairs"), summary=False, conf=conf)

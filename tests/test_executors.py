@@ -20,6 +20,7 @@ import pytest
 
 from gluestick_loc import executors, extract, match
 from gluestick_loc.config import load_config
+from gluestick_loc.localization import lift_db
 from gluestick_loc.executors import ExecutorConfig, SchedulerError, select_shard
 from gluestick_loc.utils.h5 import H5Store, ShardError, list_entries
 from gluestick_loc.utils.lock import LockedError
@@ -190,6 +191,16 @@ def test_dask_run_equals_the_local_run(cluster, images, pairs_file, reference, t
     matches = match.main(CONF, pairs_file, reference[0], tmp_path / "matches.h5", executor=ex)
     assert_same(matches, reference[1], rtol=1e-5)
 
+    def plane(name):  # a closure: Dask ships it by value, as it does a dataset's geometry loader
+        K = np.array([[150.0, 0, 96], [0, 150, 72], [0, 0, 1]])
+        return {"depth": np.full((144, 192), 2.0 + int(name[-6:-4]) / 10), "K": K, "world_from_cam": np.eye(4)}
+
+    db = [n for n in extract.list_images(images) if n.startswith("db/")]
+    local = lift_db.main(reference[0], tmp_path / "lifted_local.h5", db, plane)
+    dask = lift_db.main(reference[0], tmp_path / "lifted_dask.h5", db, plane, executor=ex)
+    assert local == dask and local["points_lifted"] > 0
+    assert_same(tmp_path / "lifted_dask.h5", tmp_path / "lifted_local.h5")
+
 
 def _kill_one_worker_when(pid: int, parts: Path, delay: float, killed: list):
     t0 = time.time()
@@ -219,3 +230,18 @@ def test_worker_killed_mid_run_changes_nothing(cluster, images, pairs_file, refe
     assert killed, "no worker was killed"
     assert_same(out, undisturbed)
     client.wait_for_workers(2, timeout=120)  # the nanny restarts the killed worker
+
+
+def test_imap_returns_small_results_locally_and_on_dask(cluster):
+    def work(units):  # e.g. localization: a log entry per query
+        for u in units:
+            yield u, {"name": u, "pid": os.getpid()}
+
+    units = [f"query/{i}.jpg" for i in range(7)]
+    local = dict(executors.imap(work, units))
+    stats = executors.RunStats()
+    dask = dict(executors.imap(work, units, ExecutorConfig.make({"scheduler": cluster[0].scheduler_address,
+                                                                 "chunk_size": 3}), stats=stats))
+    assert sorted(local) == sorted(dask) == units
+    assert {v["pid"] for v in local.values()} == {os.getpid()}
+    assert os.getpid() not in {v["pid"] for v in dask.values()} and stats.units == 7

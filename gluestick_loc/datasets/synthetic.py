@@ -45,6 +45,7 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import cv2
 import numpy as np
@@ -400,12 +401,14 @@ def _scan_from_cutout(yaw_deg: float, pitch_deg: float) -> np.ndarray:
 
 
 def generate_inloc(spec: SceneSpec, root: Path, seed: int, num_db: int, num_query: int,
-                   scale: float = 1.0) -> Path:
-    """Write ``root`` = ``{out}`` in the InLoc layout (see the module docstring)."""
+                   scale: float = 1.0, yaw_step: int = 30, pitches: Sequence[int] = (0,)) -> Path:
+    """Write ``root`` = ``{out}`` in the InLoc layout (see the module docstring). Every scan gets
+    the cutouts of yaws ``0, yaw_step, ...`` at each of ``pitches`` (degrees; the real InLoc uses
+    yaw step 30 at pitches -30, 0, 30); as many scans as ``num_db`` needs."""
     floor = {"room": "DUC1", "stairs": "DUC2"}[spec.name]
     bldg = "DUC"
-    yaws = list(range(0, 360, 30))
-    num_scans = max(1, -(-num_db // len(yaws)))
+    views = [(yaw, int(p)) for p in pitches for yaw in range(0, 360, int(yaw_step))]
+    num_scans = max(1, -(-num_db // len(views)))
     cw, ch = int(round(CUTOUT_SIZE_INLOC[0] * scale)), int(round(CUTOUT_SIZE_INLOC[1] * scale))
     cut_cam = inloc.cutout_camera(cw, ch)
     cfx, cfy, ccx, ccy = cut_cam["params"]
@@ -425,13 +428,13 @@ def generate_inloc(spec: SceneSpec, root: Path, seed: int, num_db: int, num_quer
         cdir = root / "database" / "cutouts" / floor / scan
         cdir.mkdir(parents=True, exist_ok=True)
         scan_from_world = np.linalg.inv(P_after)
-        for yaw in yaws:
+        for yaw, pitch in views:
             if written >= num_db:
                 break
-            pitch = 0
             T = P_after @ _scan_from_cutout(yaw, pitch)  # world_from_cam
             view = render.render_view(spec.scene, T, cw, ch, cfx, cfy, ccx, ccy)
-            rng = _frame_rng(seed, spec.name, 1000 + s, yaw)
+            rng = _frame_rng(seed, spec.name, 1000 + s, yaw) if pitch == 0 else \
+                _frame_rng(seed, spec.name, 1000 + s, yaw, 1000 + pitch)
             name = f"{bldg}_cutout_{scan}_{yaw}_{pitch}.jpg"
             rgb = photometric(view.rgb, rng, blur_sigma=0.5 * max(scale, 0.5))
             cv2.imwrite(str(cdir / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
@@ -466,7 +469,8 @@ def generate_inloc(spec: SceneSpec, root: Path, seed: int, num_db: int, num_quer
         "layout": "inloc", "scene": spec.name, "seed": seed, "num_db": num_db, "num_query": num_query,
         "floor": floor, "cutout_camera": cut_cam, "query_camera": q_cam,
         "query_poses": "query_poses_gt.txt: name qw qx qy qz tx ty tz, world-to-camera",
-        "cutouts": "yaw 0..330 step 30, pitch 0; XYZcut in the scan frame, world = P_after_GICP @ scan",
+        "cutouts": f"yaw 0..359 step {int(yaw_step)}, pitch {', '.join(map(str, pitches))}; XYZcut in the scan frame, "
+                   "world = P_after_GICP @ scan",
     })
     return root
 
@@ -480,7 +484,8 @@ def read_metadata(root: str | Path) -> dict:
 
 
 def generate(layout: str, scene: str, out_dir: str | Path, seed: int = 0, num_db: int = 40,
-             num_query: int = 20, *, scale: float = 1.0) -> Path:
+             num_query: int = 20, *, scale: float = 1.0, cutout_yaw_step: int = 30,
+             cutout_pitches: Sequence[int] = (0,)) -> Path:
     """Generate one synthetic dataset and return its root.
 
     Args:
@@ -491,6 +496,8 @@ def generate(layout: str, scene: str, out_dir: str | Path, seed: int = 0, num_db
         num_query: query frames (7-Scenes: split over 2 test sequences) or query images (InLoc).
         scale: image size factor (1.0 = 640x480 7-Scenes frames); intrinsics scale with it.
             Small values make miniature datasets for tests.
+        cutout_yaw_step, cutout_pitches: InLoc only, the cutouts of each scan (degrees); the
+            default 30 / (0,) gives 12 per scan, InLoc's own 30 / (-30, 0, 30) gives 36.
     """
     if layout not in LAYOUTS:
         raise ValueError(f"Unknown layout {layout!r}; choose from {LAYOUTS}")
@@ -500,7 +507,7 @@ def generate(layout: str, scene: str, out_dir: str | Path, seed: int = 0, num_db
     out_dir = Path(out_dir)
     if layout == "7scenes":
         return generate_7scenes(spec, out_dir / scene, seed, num_db, num_query, scale)
-    return generate_inloc(spec, out_dir, seed, num_db, num_query, scale)
+    return generate_inloc(spec, out_dir, seed, num_db, num_query, scale, cutout_yaw_step, tuple(cutout_pitches))
 
 
 @cli_errors
@@ -513,10 +520,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--num-db", type=int, default=40)
     parser.add_argument("--num-query", type=int, default=20)
     parser.add_argument("--scale", type=float, default=1.0, help="image size factor")
+    parser.add_argument("--cutout-yaw-step", type=int, default=30, help="InLoc: degrees between cutout yaws")
+    parser.add_argument("--cutout-pitches", type=int, nargs="+", default=[0], help="InLoc: cutout pitches (degrees)")
     args = parser.parse_args(argv)
     start = time.time()
     root = generate(args.layout, args.scene, args.out, args.seed, args.num_db, args.num_query,
-                    scale=args.scale)
+                    scale=args.scale, cutout_yaw_step=args.cutout_yaw_step, cutout_pitches=args.cutout_pitches)
     print(f"Wrote {args.layout} scene {args.scene!r} to {root} in {time.time() - start:.1f} s")
 
 

@@ -28,19 +28,22 @@ plus optionally ``"source"``: the file it came from, named in messages. A databa
 geometry cannot be loaded or does not match the image size (missing or mis-sized depth, a
 ``.mat`` without ``XYZcut``, a non-rigid pose) is logged with the file named, stored with nothing
 lifted, and the stage goes on. Resumable and crash-safe (:class:`~gluestick_loc.utils.h5.H5Store`).
+The units (database images) run in this process, on Dask or as one shard of a job array
+(:mod:`gluestick_loc.executors`); each reads its features and geometry from the files itself, so
+memory per worker does not grow with the database.
 """
 
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
-from .. import provenance
+from .. import executors, provenance
 from ..features import from_storage
 from ..lifting import lift_lines, lift_lines_xyz, lift_points, lift_points_xyz
 from ..utils.h5 import H5Store, open_h5, read_group
@@ -131,39 +134,63 @@ def empty_entry(feats: Mapping[str, np.ndarray], error: str) -> dict[str, np.nda
     }
 
 
+@dataclass
+class LiftWork:
+    """Lifted entries of database images (what a worker gets: paths, the geometry loader, settings)."""
+
+    features_path: str
+    load_geometry: Callable[[str], Mapping]
+    line_conf: Any = None
+    line_fill_px: int = 0
+
+    def __call__(self, names: Sequence[str]):
+        with open_h5(self.features_path) as fh:
+            for name in names:
+                feats = from_storage(read_group(fh, name, self.features_path), f"{self.features_path}:{name}")
+                try:
+                    entry = lift_image(feats, self.load_geometry(name), self.line_conf, self.line_fill_px)
+                    if not entry["points_valid"].any() and not entry["lines_valid"].any():
+                        logger.warning("Database image %s: nothing lifted (all depth invalid?)", name)
+                except (GeometryError, FileNotFoundError, OSError, ValueError, KeyError) as err:
+                    logger.warning("Database image %s is skipped for lifting: %s", name, err)
+                    entry = empty_entry(feats, str(err))
+                yield name, entry
+
+
 def main(features_path: str | Path, export_path: str | Path, names: Sequence[str],
          load_geometry: Callable[[str], Mapping], line_conf=None, overwrite: bool = False,
-         line_fill_px: int = 0, geometry_id: Mapping | None = None) -> dict:
+         line_fill_px: int = 0, geometry_id: Mapping | None = None,
+         executor: executors.ExecutorConfig | Mapping | None = None) -> dict | None:
     """Lift the database images ``names`` (all in ``features_path``) into ``export_path``.
 
     ``geometry_id``: what ``load_geometry`` reads (e.g. the dataset settings), recorded in the
     provenance with the lifting settings and the features' digest: an existing file made from
     other features or settings is recomputed (:mod:`gluestick_loc.provenance`).
+    ``load_geometry`` must be picklable for the Dask executor (a module-level function or a
+    closure over paths).
 
     Returns statistics over all ``names`` (also the ones lifted by an earlier run):
     ``num_images``, ``num_failed_images``, ``points``/``points_lifted``, line counts by
-    ``LINE_STAT_KEYS`` and ``errors`` {name: message}.
+    ``LINE_STAT_KEYS`` and ``errors`` {name: message}; None for a shard (the statistics come
+    with the final, merging run).
     """
     export_path = Path(export_path)
+    ex = executors.ExecutorConfig.make(executor)
+    with open_h5(features_path) as fh:
+        missing = [n for n in names if n not in fh]
+    if missing:
+        raise KeyError(f"{len(missing)} database images are not in {features_path}, e.g. {missing[:3]}")
+    executors.connect(ex)
     prov = provenance_of(features_path, line_conf, line_fill_px, geometry_id)
-    overwrite = not provenance.prepare(export_path, prov) or overwrite
-    with open_h5(features_path) as fh, H5Store(export_path, overwrite=overwrite) as store:
-        todo = [n for n in names if n not in store]
-        missing = [n for n in todo if n not in fh]
-        if missing:
-            raise KeyError(f"{len(missing)} database images are not in {features_path}, e.g. {missing[:3]}")
+    overwrite = provenance.overwrite_flag(export_path, prov, overwrite, ex.shard)
+    with H5Store(export_path, overwrite=overwrite, shard=ex.shard) as store:
+        todo = executors.plan(names, store, ex)
         if todo:
             provenance.begin(export_path, prov)
-        for name in tqdm(todo, desc="lift db", unit="img"):
-            feats = from_storage(read_group(fh, name, features_path), f"{features_path}:{name}")
-            try:
-                entry = lift_image(feats, load_geometry(name), line_conf, line_fill_px)
-                if not entry["points_valid"].any() and not entry["lines_valid"].any():
-                    logger.warning("Database image %s: nothing lifted (all depth invalid?)", name)
-            except (GeometryError, FileNotFoundError, OSError, ValueError, KeyError) as err:
-                logger.warning("Database image %s is skipped for lifting: %s", name, err)
-                entry = empty_entry(feats, str(err))
-            store.write(name, entry)
+            work = LiftWork(str(features_path), load_geometry, line_conf, int(line_fill_px))
+            executors.run(work, todo, store, ex, desc="lift db", unit="img")
+    if ex.shard:
+        return None
     provenance.record(export_path, prov)
     stats = summarize(export_path, names)
     logger.info("Lifted %d/%d points and %d/%d lines of %d database images (%d unusable) into %s.",

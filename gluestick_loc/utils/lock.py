@@ -19,8 +19,8 @@ import socket
 from pathlib import Path
 
 
-class LockedError(RuntimeError):
-    """Another run holds the lock of an output."""
+class LockedError(BlockingIOError):
+    """Another run holds the lock of an output (an OSError: the CLIs report it in one line)."""
 
 
 class FileLock:
