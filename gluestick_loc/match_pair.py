@@ -18,7 +18,7 @@ from pathlib import Path
 from .api import Matcher
 from .config import DEFAULT_CONFIG
 from .utils.io import read_image
-from .viz import draw_matches
+from .viz.matches import draw_matches
 from .cli import add_common_flags, cli_errors
 
 logger = logging.getLogger(__name__)

@@ -45,7 +45,8 @@ from omegaconf import OmegaConf
 from gluestick_loc.config import DEFAULT_CONFIG, load_config
 from gluestick_loc.evaluation import depth_pairs, homography, rotation, unrelated
 from gluestick_loc.evaluation.sift_baseline import NAME as SIFT_BASELINE, SIFTRatioMatcher
-from gluestick_loc.evaluation.matching import LENGTH_BINS, OVERLAP_BINS, draw_pr_curves, strip_curves
+from gluestick_loc.evaluation.matching import LENGTH_BINS, OVERLAP_BINS, strip_curves
+from gluestick_loc.viz.pr_curves import draw_pr_curves
 from gluestick_loc.cli import cli_errors
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -142,12 +143,10 @@ def prepare_rotation(conf) -> dict:
 def run_depth(matcher, data: dict, out: Path, name: str, example: dict) -> dict:
     def on_pair(img0, img1, res, info):
         if "depth" not in example:  # one GT figure per run (the first pair of the first config)
-            from gluestick_loc.viz_gt import render_line_gt
-            import cv2
+            from gluestick_loc.viz.line_gt import draw_line_gt
 
-            canvas = render_line_gt(img0, img1, res.features0["lines"], res.features1["lines"],
-                                    info["gt_lines"], info["gt_lines1"])
-            cv2.imwrite(str(out / "gt_depth_example.png"), cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR))
+            draw_line_gt(img0, img1, res.features0["lines"], res.features1["lines"],
+                         info["gt_lines"], info["gt_lines1"], out / "gt_depth_example.png")
             example["depth"] = True
 
     r = depth_pairs.evaluate(matcher, data["root"], data["pairs"], on_pair=on_pair)

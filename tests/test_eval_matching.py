@@ -13,7 +13,6 @@ from gluestick_loc.evaluation.matching import (
     MatchRecord,
     average_precision,
     classify_matches,
-    draw_pr_curves,
     error_auc,
     pr_curve,
     precision_recall,
@@ -96,13 +95,6 @@ def test_error_auc_matches_the_trapezoid_by_hand():
     assert auc[2.0] == pytest.approx((0.5 + 2 / 3) / 2)
     assert auc[0.5] == pytest.approx(1 / 3)  # recall held at 1/3 until the next error
     assert error_auc([0.0, 0.0], [1.0])[1.0] == pytest.approx(1.0)
-
-
-def test_pr_figure_is_drawn(tmp_path):
-    p, r, _ = pr_curve(np.array([0.9, 0.5]), np.array([True, False]), 2)
-    canvas = draw_pr_curves([("a", r, p), ("empty", np.zeros(0), np.zeros(0))], tmp_path / "pr.png", title="t")
-    assert (tmp_path / "pr.png").is_file()
-    assert canvas.shape == (520, 640, 3) and (canvas != 255).any()
 
 
 # ---------------------------------------------------------------------------------------------- depth pairs

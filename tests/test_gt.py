@@ -19,7 +19,7 @@ from gluestick_loc.gt import (
     point_gt_homography,
     segment_distances,
 )
-from gluestick_loc.viz_gt import draw_line_gt
+from gluestick_loc.viz.line_gt import draw_line_gt
 
 W, H = 320, 240
 F = 250.0

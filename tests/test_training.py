@@ -258,7 +258,8 @@ def test_bad_inputs_fail_before_any_work(tmp_path):
         Trainer(bad_depth, progress=False)
     Trainer(conf, progress=False).run()
     # the run's curves: one validation row per validation, and a drawn figure
-    from gluestick_loc.training.report import draw_curves, join_runs, val_table
+    from gluestick_loc.training.report import join_runs, val_table
+    from gluestick_loc.viz.curves import draw_curves
 
     recs = join_runs([tmp_path / "run"])
     assert [r["gstep"] for r in val_table(recs)] == [0, 5]

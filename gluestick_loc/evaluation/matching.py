@@ -248,64 +248,6 @@ def error_auc(errors: Sequence[float] | np.ndarray, thresholds: Iterable[float])
 # Figures (OpenCV only)
 # ----------------------------------------------------------------------------------------------
 
-_CURVE_COLORS_BGR = [(200, 80, 0), (0, 140, 255), (40, 160, 40), (40, 40, 220), (180, 60, 180),
-                     (0, 0, 0), (150, 150, 0), (90, 90, 90)]
-
-
-def draw_pr_curves(curves: Sequence[tuple[str, np.ndarray, np.ndarray]], path=None, title: str | None = None,
-                   size: tuple[int, int] = (640, 520), xlabel: str = "recall") -> np.ndarray:
-    """Precision (y) against recall (x) in [0, 1]^2, one polyline per curve, legend with labels.
-
-    ``xlabel`` names the x axis (any quantity in [0, 1], e.g. the share of matches abstained).
-
-    ``curves``: (label, recall (K,), precision (K,)); empty curves are listed in the legend only.
-    Returns the BGR canvas (H, W, 3) and writes it as PNG to ``path`` when given.
-    """
-    import cv2
-
-    W, H = size
-    left, right, top, bottom = 60, 20, 40 if title else 20, 50
-    canvas = np.full((H, W, 3), 255, np.uint8)
-    pw, ph = W - left - right, H - top - bottom
-
-    def to_px(r, p):
-        return np.stack([left + np.asarray(r) * pw, top + (1 - np.asarray(p)) * ph], -1)
-
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    for k in range(11):
-        v = k / 10
-        x, y = int(round(left + v * pw)), int(round(top + (1 - v) * ph))
-        cv2.line(canvas, (x, top), (x, top + ph), (225, 225, 225), 1)
-        cv2.line(canvas, (left, y), (left + pw, y), (225, 225, 225), 1)
-        if k % 2 == 0:
-            cv2.putText(canvas, f"{v:.1f}", (x - 12, top + ph + 18), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-            cv2.putText(canvas, f"{v:.1f}", (left - 32, y + 4), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.rectangle(canvas, (left, top), (left + pw, top + ph), (0, 0, 0), 1)
-    cv2.putText(canvas, xlabel, (left + pw // 2 - 4 * len(xlabel), H - 12), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(canvas, "precision", (4, top - 6), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    if title:
-        cv2.putText(canvas, title, (left, 24), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
-    for i, (label, recall, precision) in enumerate(curves):
-        color = _CURVE_COLORS_BGR[i % len(_CURVE_COLORS_BGR)]
-        recall, precision = np.asarray(recall, np.float64), np.asarray(precision, np.float64)
-        if recall.size:
-            pts = np.round(to_px(recall, precision) * 16).astype(np.int32)
-            if len(pts) == 1:
-                cv2.circle(canvas, tuple(int(v) for v in pts[0]), 3 * 16, color, -1, cv2.LINE_AA, shift=4)
-            else:
-                cv2.polylines(canvas, [pts.reshape(-1, 1, 2)], False, color, 2, cv2.LINE_AA, shift=4)
-        y = top + 18 + 18 * i
-        cv2.line(canvas, (left + pw - 230, y - 4), (left + pw - 205, y - 4), color, 2, cv2.LINE_AA)
-        cv2.putText(canvas, label[:34], (left + pw - 200, y), font, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
-    if path is not None:
-        from pathlib import Path
-
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        if not cv2.imwrite(str(path), canvas):
-            raise OSError(f"Could not write figure {path}")
-    return canvas
-
-
 def ransac_iterations(inlier_ratio: float, sample_size: int, confidence: float, max_iters: int) -> int:
     """Iterations for ``confidence`` of drawing one all-inlier sample; ``max_iters`` at zero inliers."""
     p_good = float(inlier_ratio) ** sample_size

@@ -177,7 +177,7 @@ def abstention_curve(scores: np.ndarray, correct: np.ndarray, unrelated_scores: 
 
 def draw_abstention(curves: dict[str, dict], path: str | Path, title: str) -> None:
     """Homography precision (y) against the share of matches abstained (x), one curve per config."""
-    from .matching import draw_pr_curves
+    from ..viz.pr_curves import draw_pr_curves
 
     out = []
     for name, c in curves.items():

@@ -456,12 +456,12 @@ def main(conf: LocalizeConfig | Mapping | None, scene, pairs: str | Path, featur
 
 def _figure(scene, q: str, pose, corr, info, fig_dir: Path) -> None:
     from ..utils.io import read_image
-    from ..viz_localization import save_reprojection
+    from ..viz.reprojection import save_reprojection
 
     try:
-        image = read_image(scene.image_root / q, grayscale=False)[..., ::-1]
+        image = read_image(scene.image_root / q, grayscale=False)  # RGB
         save_reprojection(fig_dir / (Path(q).with_suffix("").as_posix().replace("/", "_") + ".png"),
-                          np.ascontiguousarray(image), pose, scene.query_camera(q), corr, info)
+                          image, pose, scene.query_camera(q), corr, info)
     except (OSError, ValueError) as err:
         logger.warning("No figure for %s: %s", q, err)
 

@@ -7,7 +7,7 @@
   :mod:`gluestick_loc.gt`.
 * :mod:`.cache`: the HDF5 feature cache of a pool of pairs.
 * :mod:`.trainer`: the loop (Adam, clipping, curriculum, validation, atomic checkpoints, resume).
-* :mod:`.report`: curves from ``metrics.jsonl`` as numbers and an OpenCV PNG.
+* :mod:`.report`: curves from ``metrics.jsonl`` as numbers and a PNG (drawn by :mod:`gluestick_loc.viz.curves`).
 
 Entry point: ``python -m pipelines.train --config configs/train/homography.yaml``.
 """

@@ -1,4 +1,4 @@
-"""Reprojection figure of a localized query, like the paper's Fig. 11 (OpenCV, no matplotlib).
+"""Inliers of a localized query reprojected with its pose, like the paper's Fig. 11.
 
 Detected 2D points and line segments of the inlier correspondences are drawn in green, their 3D
 points and lines projected with the estimated pose in red; a short header gives the inlier
@@ -14,11 +14,11 @@ from typing import Mapping
 import cv2
 import numpy as np
 
-from .utils.geometry import Pose
+from ..utils.geometry import Pose
+from .canvas import SHIFT, fixed, put_text, to_bgr, write_png
 
 GREEN = (40, 200, 40)  # BGR
 RED = (40, 40, 230)
-_SHIFT = 4  # OpenCV fixed-point bits for sub-pixel drawing
 
 
 def pinhole_K(camera: Mapping) -> np.ndarray:
@@ -43,37 +43,33 @@ def project(X: np.ndarray, pose: Pose, camera: Mapping) -> tuple[np.ndarray, np.
     return uv, front
 
 
-def _pt(p) -> tuple[int, int]:
-    return int(round(p[0] * (1 << _SHIFT))), int(round(p[1] * (1 << _SHIFT)))
-
-
 def draw_reprojection(image: np.ndarray, pose: Pose, camera: Mapping,
                       points2D: np.ndarray, points3D: np.ndarray,
                       lines2D: np.ndarray, lines3D: np.ndarray, title: str = "") -> np.ndarray:
-    """BGR uint8 figure. ``points2D`` (N, 2) / ``lines2D`` (M, 2, 2) hloc pixels of the detected
-    query features, ``points3D`` (N, 3) / ``lines3D`` (M, 2, 3) their world structure."""
-    img = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    """BGR uint8 figure of an RGB or grayscale ``image``. ``points2D`` (N, 2) / ``lines2D`` (M, 2, 2)
+    hloc pixels of the detected query features, ``points3D`` (N, 3) / ``lines3D`` (M, 2, 3) their
+    world structure."""
     # Dim the photo so that the overlay reads.
-    canvas = (0.6 * np.asarray(img, np.float32)).astype(np.uint8).copy()
+    canvas = (0.6 * to_bgr(image).astype(np.float32)).astype(np.uint8)
     h, w = canvas.shape[:2]
     s = max(1, int(round(max(h, w) / 640)))
     for seg in np.asarray(lines2D, np.float64).reshape(-1, 2, 2):
-        cv2.line(canvas, _pt(seg[0]), _pt(seg[1]), GREEN, 2 * s, cv2.LINE_AA, _SHIFT)
+        cv2.line(canvas, fixed(seg[0]), fixed(seg[1]), GREEN, 2 * s, cv2.LINE_AA, SHIFT)
     if len(lines3D):
         uv, front = project(np.asarray(lines3D).reshape(-1, 2, 3), pose, camera)
         for seg, ok in zip(uv, front.all(axis=1)):
             if ok and np.abs(seg).max() < 10 * max(h, w):
-                cv2.line(canvas, _pt(seg[0]), _pt(seg[1]), RED, s, cv2.LINE_AA, _SHIFT)
+                cv2.line(canvas, fixed(seg[0]), fixed(seg[1]), RED, s, cv2.LINE_AA, SHIFT)
     for p in np.asarray(points2D, np.float64).reshape(-1, 2):
-        cv2.circle(canvas, _pt(p), (3 * s) << _SHIFT, GREEN, s, cv2.LINE_AA, _SHIFT)
+        cv2.circle(canvas, fixed(p), (3 * s) << SHIFT, GREEN, s, cv2.LINE_AA, SHIFT)
     if len(points3D):
         uv, front = project(np.asarray(points3D).reshape(-1, 3), pose, camera)
         for p in uv[front]:
             if np.abs(p).max() < 10 * max(h, w):
-                cv2.circle(canvas, _pt(p), (1 * s + 1) << _SHIFT, RED, -1, cv2.LINE_AA, _SHIFT)
+                cv2.circle(canvas, fixed(p), (1 * s + 1) << SHIFT, RED, -1, cv2.LINE_AA, SHIFT)
     if title:
         cv2.rectangle(canvas, (0, 0), (w, 22 * s), (0, 0, 0), -1)
-        cv2.putText(canvas, title, (6 * s, 16 * s), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * s, (255, 255, 255), s, cv2.LINE_AA)
+        put_text(canvas, title, (6 * s, 16 * s), 0.5 * s, (255, 255, 255), thickness=s)
     return canvas
 
 
@@ -90,8 +86,4 @@ def save_reprojection(path: str | Path, image: np.ndarray, pose: Pose, camera: M
         title = f"{int(ip.sum())} point / {int(il.sum())} line inliers (green: detected, red: projected)"
     fig = draw_reprojection(image, pose, camera, corr.points2D[ip], corr.points3D[ip],
                             corr.lines2D[il], corr.lines3D[il], title)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), fig):
-        raise OSError(f"Cannot write figure {path}")
-    return path
+    return write_png(path, fig)

@@ -1,4 +1,4 @@
-"""Figures of ground-truth line labels (as the paper's supplementary Fig. 12), drawn with OpenCV.
+"""Ground-truth line labels of an image pair (as the paper's supplementary Fig. 12).
 
 Colours: MATCHED green (or one colour per matched pair), UNMATCHED red, IGNORE blue.
 Images are (H, W) grayscale or (H, W, 3) RGB arrays (uint8, or float in [0, 1]); coordinates
@@ -12,9 +12,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .gt import IGNORE, MATCHED, UNMATCHED
-from .lifting import as_lines2d
-from .viz import match_colors
+from ..gt import IGNORE, MATCHED, UNMATCHED
+from ..lifting import as_lines2d
+from .canvas import SHIFT, fixed, match_colors, side_by_side, write_png
 
 # RGB
 GREEN = (0, 200, 0)
@@ -22,21 +22,8 @@ RED = (230, 0, 0)
 BLUE = (0, 90, 255)
 
 
-def _to_rgb_uint8(image: np.ndarray) -> np.ndarray:
-    image = np.asarray(image)
-    if image.ndim == 2:
-        image = np.repeat(image[..., None], 3, axis=-1)
-    if image.ndim != 3 or image.shape[2] not in (3, 4):
-        raise ValueError(f"image must be (H, W) or (H, W, 3), got shape {image.shape}")
-    image = image[..., :3]
-    if image.dtype != np.uint8:
-        scale = 255.0 if image.max(initial=0) <= 1.0 else 1.0
-        image = np.clip(image.astype(np.float64) * scale, 0, 255).astype(np.uint8)
-    return np.ascontiguousarray(image)
-
-
 def pair_colors(n: int, seed: int = 0) -> np.ndarray:
-    """(n, 3) uint8 RGB colours: the palette of :func:`gluestick_loc.viz.match_colors`."""
+    """(n, 3) uint8 RGB colours: the palette of :func:`gluestick_loc.viz.canvas.match_colors`."""
     return np.ascontiguousarray(match_colors(n, seed)[:, ::-1]).astype(np.uint8).reshape(n, 3)
 
 
@@ -68,16 +55,12 @@ def render_line_gt(
     ``gt0`` (L0,) / ``gt1`` (L1,) are labels from :mod:`gluestick_loc.gt`. With
     ``color_pairs`` each matched pair (i, gt0[i]) gets its own colour in both images.
     """
-    im0, im1 = _to_rgb_uint8(image0), _to_rgb_uint8(image1)
     lines0, lines1 = as_lines2d(lines0, "lines0"), as_lines2d(lines1, "lines1")
     gt0, gt1 = np.asarray(gt0, np.int64).reshape(-1), np.asarray(gt1, np.int64).reshape(-1)
     if gt0.shape[0] != lines0.shape[0] or gt1.shape[0] != lines1.shape[0]:
         raise ValueError("gt0 / gt1 must have one label per line of lines0 / lines1")
-    H = max(im0.shape[0], im1.shape[0])
-    W0 = im0.shape[1]
-    canvas = np.full((H, W0 + gap + im1.shape[1], 3), 255, np.uint8)
-    canvas[: im0.shape[0], :W0] = im0
-    canvas[: im1.shape[0], W0 + gap :] = im1
+    canvas, (_, (_, dx1)) = side_by_side(image0, image1, max_height=None, gap=gap)
+    canvas = np.ascontiguousarray(canvas[..., ::-1])  # this figure is RGB
 
     c0 = c1 = None
     if color_pairs:
@@ -90,17 +73,15 @@ def render_line_gt(
     # Draw ignored first, so matched/unmatched lines stay visible where they overlap.
     for lines, gt, colors, dx in (
         (lines0, gt0, _line_colors(gt0, c0), 0),
-        (lines1, gt1, _line_colors(gt1, c1), W0 + gap),
+        (lines1, gt1, _line_colors(gt1, c1), dx1),
     ):
         order = np.argsort(gt != IGNORE, kind="stable")
         for k in order:
             p, q = lines[k]
             if not (np.isfinite(p).all() and np.isfinite(q).all()):
                 continue
-            # 4 fractional bits: sub-pixel accurate endpoints.
-            pt0 = tuple(int(round((v + o) * 16)) for v, o in zip(p, (dx, 0)))
-            pt1 = tuple(int(round((v + o) * 16)) for v, o in zip(q, (dx, 0)))
-            cv2.line(canvas, pt0, pt1, colors[k], thickness, cv2.LINE_AA, shift=4)
+            cv2.line(canvas, fixed((p[0] + dx, p[1])), fixed((q[0] + dx, q[1])), colors[k], thickness,
+                     cv2.LINE_AA, shift=SHIFT)
     return canvas
 
 
@@ -117,8 +98,5 @@ def draw_line_gt(
 ) -> np.ndarray:
     """Render :func:`render_line_gt` and write it to ``path`` (PNG). Returns the RGB canvas."""
     canvas = render_line_gt(image0, image1, lines0, lines1, gt0, gt1, color_pairs, thickness)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"could not write figure {path}")
+    write_png(path, cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR))
     return canvas
