@@ -1,46 +1,179 @@
-"""Use gluestick_loc's matchers from hloc's ``match_features``.
+"""Use gluestick_loc's matchers from hloc, keeping the line matches.
 
-hloc finds a matcher by module name under ``hloc.matchers`` and takes the ``BaseModel``
-subclass *defined in that module*. To plug ours in, create ``hloc/matchers/gluestick_loc.py``:
+Two ways, both writing hloc's matches layout plus the line datasets:
 
-.. code-block:: python
+1. :func:`match_features`, with the signature of hloc's ``match_features.main``: it runs
+   :mod:`gluestick_loc.match` on the same files (features from ``gluestick_loc.extract``)::
 
-    from ..utils.base_model import BaseModel
-    from gluestick_loc.hloc_adapter import HlocMatcherMixin
+       from gluestick_loc import hloc_adapter
+       conf = {"output": "matches-gluestick_loc", "model": {"name": "gluestick_loc", "config": "sift_gluestick"}}
+       matches = hloc_adapter.match_features(conf, pairs, features="features", export_dir=outputs)
 
-    class GlueStickLoc(HlocMatcherMixin, BaseModel):
-        pass
+2. hloc's own ``match_features.main`` with the matcher registered as a plug-in. hloc finds a
+   matcher by module name under ``hloc.matchers`` and takes the ``BaseModel`` subclass *defined
+   in that module*; create ``hloc/matchers/gluestick_loc.py``:
 
-and name it in a match conf (features from ``gluestick_loc.extract``, which hloc reads as is)::
+   .. code-block:: python
 
-    conf = {"output": "matches-gluestick_loc",
-            "model": {"name": "gluestick_loc", "config": "sift_gluestick"}}
-    match_features.main(conf, pairs, features="features", export_dir=outputs)
+       from ..utils.base_model import BaseModel
+       from gluestick_loc.hloc_adapter import HlocMatcherMixin
 
-hloc passes each image's datasets with a ``0``/``1`` suffix as batched tensors; the mixin
-rebuilds FeatureDicts, runs the configured matcher and returns batched tensors with the
-names hloc and other joint matchers use (``matches0``, ``matching_scores0``,
-``line_matches0``, ``line_matching_scores0``).
+       class GlueStickLoc(HlocMatcherMixin, BaseModel):
+           pass
+
+   hloc's writer keeps ``matches0`` and ``matching_scores0`` only, so the matcher installs a
+   writer in ``hloc.match_features`` that also stores the line matches (and the reverse
+   direction) of its own predictions; predictions of other matchers go to hloc's writer.
+
+Features without lines (hloc's extractors, e.g. its SIFT: float16, points only) get one error
+naming the file and what to do, from both ways. hloc starts its writer threads before the first
+pair and never stops them when the matcher raises, which would leave the process hanging: the
+plug-in stops them before it raises.
+
+Readers: :func:`get_line_matches` is hloc's ``get_matches`` for lines; hloc's ``get_matches``
+and ``get_keypoints`` read the point matches as they are. Pairs matched with a rotated image
+(``rotations: 4``) are stored so that hloc's ``get_matches`` refuses them (see
+:mod:`gluestick_loc.match`).
 """
 
 from __future__ import annotations
 
+import sys
+from functools import partial
+from pathlib import Path
+
+import h5py
 import numpy as np
 import torch
 
 from .config import DEFAULT_CONFIG, load_config
 from .features import FEATURE_KEYS, to_storage
+from .match import STORED_KEYS, ForeignFeaturesError, foreign_features_message, read_matches, to_stored
 from .models import build_matcher
+from .utils.h5 import open_h5
+
+POINT_INPUTS = ["keypoints0", "keypoints1", "descriptors0", "descriptors1"]
+
+
+def _hloc_paths(conf: dict, pairs: Path, features, export_dir, matches, features_ref) -> tuple[Path, Path]:
+    """hloc's rules: ``features`` is a file path, or a name under ``export_dir`` whose matches
+    file is then named ``{features}_{output}_{pairs.stem}.h5``."""
+    if isinstance(features, Path) or Path(features).exists():
+        if matches is None:
+            raise ValueError("Either provide both features and matches as Path or both as names.")
+        features_q = Path(features)
+    else:
+        if export_dir is None:
+            raise ValueError(f"Provide an export_dir if features is not a file path: {features}.")
+        features_q = Path(export_dir, features + ".h5")
+        if matches is None:
+            matches = Path(export_dir, f"{features}_{conf['output']}_{Path(pairs).stem}.h5")
+    if features_ref is not None and Path(features_ref).resolve() != features_q.resolve():
+        raise ValueError(f"features_ref {features_ref}: gluestick_loc matches pairs within one features file; "
+                         f"extract the query and reference images into {features_q}.")
+    return features_q, Path(matches)
+
+
+def match_features(conf: dict, pairs: Path, features: Path | str, export_dir: Path | None = None,
+                   matches: Path | None = None, features_ref: Path | None = None, overwrite: bool = False,
+                   image_dir: Path | None = None) -> Path:
+    """hloc's ``match_features.main``, run by :mod:`gluestick_loc.match`: points *and* lines.
+
+    ``conf["model"]`` names the gluestick_loc config (``config``, default the shipped one) and
+    ``overrides`` (``key=value`` strings); ``image_dir`` is needed for ``rotations=4``. Returns
+    the matches path. Pairs already matched with lines are skipped; pairs that hold points only
+    (written by hloc) are matched again.
+    """
+    from . import match as match_stage
+
+    model = dict(conf.get("model", {}))
+    features_q, matches = _hloc_paths(conf, pairs, features, export_dir, matches, features_ref)
+    if not features_q.exists():
+        raise FileNotFoundError(f"Query feature file {features_q}.")
+    full = load_config(model.get("config", DEFAULT_CONFIG), list(model.get("overrides", [])))
+    return match_stage.main(full, pairs, features_q, matches, overwrite=overwrite, image_dir=image_dir)
+
+
+def get_line_matches(path: Path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
+    """Line matches of a pair as hloc's ``get_matches`` gives point matches: (K, 2) int indices
+    (name0's line, name1's line) into the ``lines`` of the features file, and (K,) scores.
+
+    Raises :class:`gluestick_loc.match.PointsOnlyMatchesError` for a pair written by hloc's own
+    writer (points only) and KeyError for a pair that is not in the file.
+    """
+    with open_h5(path) as h5:
+        m = read_matches(h5, name0, name1)
+    if "keypoints0" in m or "keypoints1" in m:
+        raise ValueError(f"Matches file {path}: pair ({name0}, {name1}) was matched with a rotated image; its "
+                         "indices refer to the nodes stored with the pair: use gluestick_loc.match.read_matches.")
+    idx = np.flatnonzero(m["line_matches0"] >= 0)
+    return np.stack([idx, m["line_matches0"][idx]], -1), m["line_matching_scores0"][idx]
+
+
+# ------------------------------------------------------------------------------------ hloc plug-in
+
+
+def _hloc_frame():
+    """The frame of hloc's ``match_from_paths`` that is calling the matcher, or None."""
+    frame = sys._getframe(1)
+    while frame is not None:
+        if frame.f_code.co_name == "match_from_paths" and frame.f_globals.get("__name__") == "hloc.match_features":
+            return frame
+        frame = frame.f_back
+    return None
+
+
+def _stop_hloc_writers() -> dict:
+    """Let hloc's writer threads finish and exit (hloc stops them only after the last pair).
+    Returns the local variables of hloc's ``match_from_paths`` (file paths for messages)."""
+    frame = _hloc_frame()
+    if frame is None:
+        return {}
+    local = frame.f_locals
+    queue = local.get("writer_queue")
+    if queue is not None and hasattr(queue, "join"):
+        queue.join()  # one stop signal per thread, then wait for the pending writes
+    return local
+
+
+def hloc_writer(inp, match_path, hloc_writer_fn=None) -> None:
+    """Write one prediction of hloc's loop. Ours (with ``line_matches0``): every stored key, as
+    :mod:`gluestick_loc.match` writes them; any other matcher's: hloc's own writer."""
+    pair, pred = inp
+    if "line_matches0" not in pred:
+        return hloc_writer_fn(inp, match_path)
+    data = to_stored({k: pred[k][0].cpu().numpy() for k in STORED_KEYS})
+    with h5py.File(str(match_path), "a", libver="latest") as fd:
+        if pair in fd:
+            del fd[pair]
+        grp = fd.create_group(pair)
+        for k, v in data.items():
+            grp.create_dataset(k, data=v)
+
+
+def install_hloc_writer() -> bool:
+    """Make hloc's ``match_features`` (when imported) store our line matches too. Idempotent."""
+    module = sys.modules.get("hloc.match_features")
+    if module is None or not hasattr(module, "writer_fn"):
+        return False
+    current = module.writer_fn
+    if getattr(current, "func", None) is hloc_writer:
+        return True
+    module.writer_fn = partial(hloc_writer, hloc_writer_fn=current)
+    return True
 
 
 class HlocMatcherMixin:
+    """The ``_init`` / ``_forward`` of an hloc ``BaseModel`` running a gluestick_loc matcher."""
+
     default_conf = {"config": DEFAULT_CONFIG, "overrides": []}
-    required_inputs = ["keypoints0", "keypoints1", "descriptors0", "descriptors1", "lines0", "lines1",
-                       "lines_junc_idx0", "lines_junc_idx1"]
+    # Lines are checked by _forward, which can say what is wrong and stop hloc's writer threads.
+    required_inputs = POINT_INPUTS
 
     def _init(self, conf):
         full = load_config(conf["config"], list(conf.get("overrides", [])))
         self.net = build_matcher(full.matcher)
+        install_hloc_writer()
 
     @staticmethod
     def _features(data: dict, i: int) -> dict:
@@ -50,13 +183,30 @@ class HlocMatcherMixin:
             if value is None and key == "image_size" and f"image{i}" in data:
                 h, w = data[f"image{i}"].shape[-2:]  # hloc's dummy image tensor
                 value = torch.tensor([[w, h]])
-            if value is None:
-                raise KeyError(f"hloc input lacks '{key}{i}': extract the features with gluestick_loc.extract")
             value = value.detach().cpu().numpy() if torch.is_tensor(value) else np.asarray(value)
             group[key] = value[0]  # hloc's DataLoader adds a batch dimension (and casts to float)
         return to_storage(group)
 
+    def _check(self, data: dict) -> None:
+        """Raise ForeignFeaturesError (after stopping hloc's writers) for features without lines."""
+        for i in (0, 1):
+            missing = [k for k in FEATURE_KEYS if f"{k}{i}" not in data and k != "image_size"]
+            if not missing:
+                continue
+            local = _stop_hloc_writers()
+            path = local.get("feature_path_q" if i == 0 else "feature_path_ref", "(features file)")
+            pairs, idx = local.get("pairs"), local.get("idx")
+            name = pairs[idx][i] if pairs is not None and idx is not None else f"image{i}"
+            keys = sorted(k[:-1] for k in data if k.endswith(str(i)) and not k.startswith("image"))
+            dtype = "float32 (as hloc's loader casts them)"
+            if Path(str(path)).is_file():
+                with open_h5(path) as fh:
+                    if name in fh and "keypoints" in fh[name]:
+                        keys, dtype = sorted(fh[name].keys()), fh[name]["keypoints"].dtype
+            raise ForeignFeaturesError(foreign_features_message(path, name, keys, missing, dtype))
+
     def _forward(self, data: dict) -> dict:
+        self._check(data)
         pred = self.net(self._features(data, 0), self._features(data, 1))
         out = {}
         for k in ("matches0", "matches1", "line_matches0", "line_matches1"):

@@ -6,9 +6,16 @@
 
 One group per pair, named ``names_to_pair(query, db)``, with ``matches0`` (index into the
 db image's keypoints or -1), ``matching_scores0``, ``line_matches0`` (index into the db
-image's lines or -1) and ``line_matching_scores0``. Pairs are deduplicated over order;
-pairs already in the file are skipped; writing is crash-safe. The units (pairs) run in this
-process, on Dask or as one shard of a job array (``gluestick_loc.executors``).
+image's lines or -1) and ``line_matching_scores0``, and the same four with ``1`` for the other
+direction. Pairs are deduplicated over order; pairs already in the file are skipped, except
+those that hold point matches only (as hloc's ``match_features`` writes them): they are matched
+again, with a warning. Writing is crash-safe. The units (pairs) run in this process, on Dask or
+as one shard of a job array (``gluestick_loc.executors``).
+
+A pair matched with a rotated image (``rotations: 4``) stores its matches under
+``rotated_matches0`` ... (indices into the ``keypoints1`` / ``lines1`` stored in the group, not
+into features.h5), so that hloc's ``get_matches`` refuses the pair instead of pairing them with
+the wrong keypoints; :func:`read_matches` reads both.
 """
 
 from __future__ import annotations
@@ -24,10 +31,10 @@ import numpy as np
 from . import executors, provenance
 from .config import DEFAULT_CONFIG, load_config, to_dict
 from .datasets.pairs import parse_pairs, unique_pairs
-from .features import from_storage
+from .features import FEATURE_KEYS, from_storage
 from .api import match_rotations
 from .models import build_extractor, build_matcher
-from .utils.h5 import H5Store, find_pair, list_entries, names_to_pair, open_h5, read_group
+from .utils.h5 import H5Store, find_pair, list_entries, names_to_pair, names_to_pair_old, open_h5, read_group
 from .utils.io import read_image
 from .cli import add_common_flags, cli_errors
 
@@ -37,9 +44,98 @@ MATCH_KEYS = ("matches0", "matching_scores0", "line_matches0", "line_matching_sc
 STORED_KEYS = MATCH_KEYS + tuple(k.replace("0", "1") for k in MATCH_KEYS)
 
 
-def to_stored(pred: dict) -> dict[str, np.ndarray]:
-    """A MatchDict cast to the stored keys and dtypes."""
-    return {k: np.asarray(pred[k], dtype=np.int64 if "matches" in k else np.float32) for k in STORED_KEYS}
+ROTATED = "rotated_"  # prefix of the match datasets of a pair matched with a rotated image
+LINE_KEYS = ("lines", "lines_junc_idx", "num_junctions")
+
+
+class PointsOnlyMatchesError(ValueError):
+    """A matches file holds point matches only where line matches were asked for."""
+
+
+class ForeignFeaturesError(ValueError):
+    """A features file was written by another extractor: no lines (e.g. hloc's SIFT)."""
+
+
+def to_stored(pred: dict, rotation: int = 0, feats1: dict | None = None) -> dict[str, np.ndarray]:
+    """A MatchDict cast to the stored keys and dtypes.
+
+    With ``rotation`` k != 0 (image 1 extracted rotated by k quarter turns), the indices of the
+    ``*0`` datasets refer to ``feats1``'s nodes, not to features.h5: they are stored under
+    ``rotated_*`` names with ``rotation1``, ``keypoints1`` (N1, 2) and ``lines1`` (L1, 2, 2) in
+    the coordinates of the unrotated image.
+    """
+    out = {k: np.asarray(pred[k], dtype=np.int64 if "matches" in k else np.float32) for k in STORED_KEYS}
+    if not rotation:
+        return out
+    out = {ROTATED + k: v for k, v in out.items()}
+    out.update(rotation1=np.int64(rotation), keypoints1=np.asarray(feats1["keypoints"], np.float32),
+               lines1=np.asarray(feats1["lines"], np.float32))
+    return out
+
+
+def group_state(keys) -> str:
+    """What a stored pair group holds, from its dataset names: ``"lines"`` (points and lines,
+    readable as is), ``"points_only"`` (hloc's writer: no line matches) or ``"legacy_rotated"``
+    (an older rotation-searched layout whose ``matches0`` hloc would misread)."""
+    keys = set(keys)
+    if ROTATED + "line_matches0" in keys:
+        return "lines"
+    if "line_matches0" not in keys:
+        return "points_only"
+    return "legacy_rotated" if "keypoints1" in keys else "lines"
+
+
+def stored_pairs(pairs: list[tuple[str, str]], store: H5Store, export_path: Path
+                 ) -> tuple[list[tuple[str, str]], set[tuple[str, str]]]:
+    """``pairs`` in the order the matches file stores them, and those it holds with lines.
+
+    A pair stored in either order (or under hloc's older ``_`` name) is done, unless its group
+    holds point matches only or the old rotation layout: such a pair is to be matched again,
+    in the order of the stored group so that it is written over it, and a warning says how many.
+    """
+    stored = store.names
+    out, done, redo = [], set(), 0
+    h5 = open_h5(export_path) if export_path.exists() else None
+    try:
+        for a, b in pairs:
+            names = [(key, (x, y)) for x, y in ((a, b), (b, a)) for key in (names_to_pair(x, y), names_to_pair_old(x, y))]
+            hit = next(((key, order) for key, order in names if key in stored or (h5 is not None and key in h5)), None)
+            if hit is None:
+                out.append((a, b))
+                continue
+            key, order = hit
+            out.append(order)
+            if h5 is None or key not in h5 or group_state(h5[key].keys()) == "lines":
+                done.add(order)  # a part file holds only what this stage wrote
+            else:
+                redo += 1
+    finally:
+        if h5 is not None:
+            h5.close()
+    if redo:
+        logger.warning("%d of the %d pairs in %s hold point matches only (as hloc's match_features writes "
+                       "them) or an old rotation layout: matching them again with lines.", redo, len(pairs),
+                       export_path)
+    return out, done
+
+
+def check_features(fh, names, path) -> None:
+    """Raise ForeignFeaturesError when an image of ``names`` in the open features file has no lines."""
+    for name in names:
+        keys = set(fh[name].keys())
+        missing = [k for k in FEATURE_KEYS if k not in keys]
+        if missing:
+            dtype = fh[name]["keypoints"].dtype if "keypoints" in keys else "?"
+            raise ForeignFeaturesError(foreign_features_message(path, name, sorted(keys), missing, dtype))
+
+
+def foreign_features_message(path, name: str, keys, missing, dtype) -> str:
+    """The one-line explanation of a features group without gluestick_loc's line datasets."""
+    what = "no lines" if any(k in missing for k in LINE_KEYS) else "not gluestick_loc's layout"
+    return (f"Features file {path}: image '{name}' has {what} (missing {', '.join(missing)}; it holds "
+            f"{', '.join(keys)} with {dtype} keypoints), so it was written by another extractor, e.g. hloc's "
+            "extract_features (points only, float16). gluestick_loc matches points and lines: extract the "
+            "images with `python -m gluestick_loc.extract` and match that file.")
 
 
 def pair_key(pair: tuple[str, str]) -> str:
@@ -79,10 +175,7 @@ class MatchWork:
                 gray1 = read_image(Path(self.image_dir) / b)
                 k, feats1, pred = match_rotations(extractor, matcher, cache[a], gray1, rotations,
                                                   upright1=cache[b])
-                entry = to_stored(pred)
-                if k:
-                    entry.update(rotation1=np.int64(k), keypoints1=feats1["keypoints"], lines1=feats1["lines"])
-                yield names_to_pair(a, b), entry
+                yield names_to_pair(a, b), to_stored(pred, k, feats1)
 
 
 def main(conf, pairs_path: str | Path, features_path: str | Path, export_path: str | Path,
@@ -92,14 +185,16 @@ def main(conf, pairs_path: str | Path, features_path: str | Path, export_path: s
 
     With ``conf.rotations: 4`` (rotation-robust matching; needs ``image_dir``), the second
     image of each pair is also extracted rotated by 90/180/270 degrees and the rotation with
-    the most matches is kept. For such a pair the group also stores ``rotation1`` (quarter
-    turns) and the node set the indices refer to: ``keypoints1`` and ``lines1`` in the
-    coordinates of the unrotated image (``read_matches`` returns them). ``conf.executor`` or
-    ``executor`` says where the pairs are matched (``gluestick_loc.executors``).
+    the most matches is kept. For such a pair the group stores the matches under ``rotated_*``
+    names, with ``rotation1`` (quarter turns) and the node set the indices refer to:
+    ``keypoints1`` and ``lines1`` in the coordinates of the unrotated image
+    (:func:`read_matches` returns them; hloc's ``get_matches`` refuses the pair). ``conf.executor``
+    or ``executor`` says where the pairs are matched (``gluestick_loc.executors``).
 
     Matches index the features they were computed from: an existing matches file made from
     another features file (another ``features_path``, or the same path re-extracted with other
     settings) or with other matcher settings is recomputed (:mod:`gluestick_loc.provenance`).
+    Features without lines (another extractor's) raise ForeignFeaturesError before any work.
     """
     conf = load_config(conf)
     ex = executors.from_conf(conf, executor)
@@ -114,16 +209,18 @@ def main(conf, pairs_path: str | Path, features_path: str | Path, export_path: s
     export_path = Path(export_path)
     with open_h5(features_path) as fh:
         available = set(list_entries(fh))
-    unknown = sorted({n for p in pairs for n in p} - available)
-    if unknown:
-        raise KeyError(f"{len(unknown)} images of pairs file {pairs_path} are not in features file "
-                       f"{features_path}, e.g. {unknown[:3]}. Run gluestick_loc.extract on them first.")
+        needed = {n for p in pairs for n in p}
+        unknown = sorted(needed - available)
+        if unknown:
+            raise KeyError(f"{len(unknown)} images of pairs file {pairs_path} are not in features file "
+                           f"{features_path}, e.g. {unknown[:3]}. Run gluestick_loc.extract on them first.")
+        check_features(fh, sorted(needed), features_path)
     executors.connect(ex)
     prov = provenance_of(conf, features_path)
     overwrite = provenance.overwrite_flag(export_path, prov, overwrite, ex.shard)
     with H5Store(export_path, overwrite=overwrite, shard=ex.shard) as store:
-        todo = executors.plan(pairs, store, ex, key=pair_key,
-                              done=lambda p: names_to_pair(*p) in store or names_to_pair(p[1], p[0]) in store)
+        pairs, done = stored_pairs(pairs, store, export_path)
+        todo = executors.plan(pairs, store, ex, key=pair_key, done=lambda p: p in done)
         if todo:
             provenance.begin(export_path, prov)
             work = MatchWork({"matcher": to_dict(conf.matcher), "extractor": to_dict(conf.extractor),
@@ -151,24 +248,40 @@ def provenance_of(conf, features_path: str | Path) -> provenance.Provenance:
                                  provenance.code_versions(packages))
 
 
-def read_matches(matches_h5, name0: str, name1: str) -> dict[str, np.ndarray]:
+def read_matches(matches_h5, name0: str, name1: str, lines: bool = True) -> dict[str, np.ndarray]:
     """Matches of (name0, name1) from an open matches file, whichever order they were stored in.
 
-    Returns ``matches0``/``matching_scores0`` indexed by name0's nodes and
-    ``line_matches0``/``line_matching_scores0`` by name0's lines. For a pair matched with a
+    Returns ``matches0`` (int64) / ``matching_scores0`` (float32) indexed by name0's nodes and
+    ``line_matches0`` / ``line_matching_scores0`` by name0's lines. For a pair matched with a
     rotated image, the node set of that image is returned too (``keypoints0``/``lines0`` or
     ``keypoints1``/``lines1``): its indices refer to it, not to the features file.
+
+    A pair written by hloc's ``match_features`` holds points only: it raises
+    PointsOnlyMatchesError, unless ``lines=False`` (then only the point keys are returned).
+    A missing pair raises KeyError.
     """
     key, reverse = find_pair(matches_h5, name0, name1)
-    grp = read_group(matches_h5, key)
-    extra = {k: grp[k] for k in ("keypoints1", "lines1") if k in grp}
-    if not reverse:
-        return {**{k: grp[k] for k in MATCH_KEYS}, **extra}
-    if "matches1" not in grp:
-        raise KeyError(f"Pair {key} of {matches_h5.filename} is stored as ({name1}, {name0}) without the "
-                       "reverse direction (matches1); ask for it in the stored order.")
-    out = {k: grp[k.replace("0", "1")] for k in MATCH_KEYS}
-    out.update({k.replace("1", "0"): v for k, v in extra.items()})
+    grp = matches_h5[key]
+    state = group_state(grp.keys())
+    prefix = ROTATED if ROTATED + "matches0" in grp else ""
+    if state == "points_only" and lines:
+        raise PointsOnlyMatchesError(
+            f"Matches file {matches_h5.filename}: pair {key} holds point matches only (matches0, no "
+            "line_matches0), as hloc's match_features writes them. Match the pairs with gluestick_loc.match "
+            "(it matches such pairs again, with lines) or gluestick_loc.hloc_adapter.match_features, or read "
+            "points only (lines=False).")
+    keys = MATCH_KEYS if lines else MATCH_KEYS[:2]
+    if reverse:
+        if prefix + "matches1" not in grp:
+            raise KeyError(f"Pair {key} of {matches_h5.filename} is stored as ({name1}, {name0}) without the "
+                           "reverse direction (matches1); ask for it in the stored order.")
+        out = {k: grp[prefix + k.replace("0", "1")][()] for k in keys}
+        out.update({k.replace("1", "0"): grp[k][()] for k in ("keypoints1", "lines1") if k in grp})
+    else:
+        out = {k: grp[prefix + k][()] for k in keys}
+        out.update({k: grp[k][()] for k in ("keypoints1", "lines1") if k in grp})
+    for k in keys:  # hloc's writer stores int16 indices and float16 scores
+        out[k] = out[k].astype(np.int64 if "matches" in k else np.float32, copy=False)
     return out
 
 

@@ -1,13 +1,86 @@
-"""hloc is not on PyPI: this stand-in mirrors the parts of hloc that touch a matcher
+"""hloc is not on PyPI: these stand-ins mirror the parts of hloc that touch a matcher
 (``BaseModel`` merging conf and checking inputs, the pair dataset adding suffixes and a
-batch dimension and casting every dataset to float) so the adapter is tested the way hloc
-calls it."""
+batch dimension and casting every dataset to float; ``match_features.match_from_paths``
+building the model, then starting non-daemon writer threads that a ``None`` per thread stops,
+looking its module-level ``writer_fn`` up after the model is built and writing ``matches0``
+int16 / ``matching_scores0`` float16 only) so the adapter is tested the way hloc calls it."""
 
+import subprocess
+import sys
+import textwrap
+import types
+from pathlib import Path
+
+import h5py
 import numpy as np
+import pytest
 import torch
 
+from gluestick_loc import hloc_adapter, match
+from gluestick_loc.features import to_storage
 from gluestick_loc.hloc_adapter import HlocMatcherMixin
 from gluestick_loc.models.nn_endpoints import NNEndpointsMatcher
+from gluestick_loc.utils.h5 import H5Store, names_to_pair
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# hloc.match_features as far as a matcher sees it (written for these tests, not hloc's code)
+STAND_IN_MATCH_FEATURES = textwrap.dedent('''
+    import threading
+    from functools import partial
+    from queue import Queue
+
+    import h5py
+    import numpy as np
+    import torch
+
+
+    def writer_fn(inp, match_path):  # hloc keeps points only, as int16 / float16
+        pair, pred = inp
+        with h5py.File(str(match_path), "a") as fd:
+            grp = fd.create_group(pair)
+            grp.create_dataset("matches0", data=pred["matches0"][0].numpy().astype(np.int16))
+            grp.create_dataset("matching_scores0", data=pred["matching_scores0"][0].numpy().astype(np.float16))
+
+
+    class Writers:
+        def __init__(self, fn, n=3):
+            self.queue = Queue(n)
+            self.threads = [threading.Thread(target=self.run, args=(fn,)) for _ in range(n)]  # not daemons
+            for t in self.threads:
+                t.start()
+
+        def run(self, fn):
+            item = self.queue.get()
+            while item is not None:
+                fn(item)
+                item = self.queue.get()
+
+        def put(self, item):
+            self.queue.put(item)
+
+        def join(self):
+            for _ in self.threads:
+                self.queue.put(None)
+            for t in self.threads:
+                t.join()
+
+
+    def match_from_paths(Model, model_conf, pairs, batches, match_path, feature_path_q, feature_path_ref):
+        model = Model(model_conf)
+        writer_queue = Writers(partial(writer_fn, match_path=match_path))
+        for idx, data in enumerate(batches):
+            pred = model(data)
+            writer_queue.put(("/".join(n.replace("/", "-") for n in pairs[idx]), pred))
+        writer_queue.join()
+''')
+
+
+def stand_in_hloc():
+    """A module named hloc.match_features (so the adapter recognises its frames)."""
+    module = types.ModuleType("hloc.match_features")
+    exec(compile(STAND_IN_MATCH_FEATURES, "hloc/match_features.py", "exec"), module.__dict__)
+    return module
 
 
 class StandInBaseModel(torch.nn.Module):
@@ -64,3 +137,96 @@ def test_adapter_returns_the_same_matches_as_the_matcher():
     # the permuted copy must match node i of image 1 to its source perm[i] in image 0
     m1 = pred["matches1"][0].numpy()
     assert (m1 == perm).mean() > 0.9
+
+
+def hloc_batch_from_file(path, name0, name1):
+    """What hloc's FeaturePairsDataset gives for a pair: every dataset, float, batched, suffixed."""
+    data = {}
+    with h5py.File(path, "r") as fd:
+        for i, name in enumerate((name0, name1)):
+            for k, v in fd[name].items():
+                data[f"{k}{i}"] = torch.from_numpy(np.asarray(v[()])).float()[None]
+            data[f"image{i}"] = torch.empty((1,) + tuple(fd[name]["image_size"][()])[::-1])
+    return data
+
+
+def write_features(path, names, rng):
+    with H5Store(path) as store:
+        for name in names:
+            store.write(name, to_storage(toy_features(rng)))
+
+
+def test_plugin_installs_a_writer_that_keeps_the_line_matches(tmp_path, monkeypatch):
+    module = stand_in_hloc()
+    monkeypatch.setitem(sys.modules, "hloc.match_features", module)
+    names = ["q/a.png", "db/b.png"]
+    feats = tmp_path / "features.h5"
+    write_features(feats, names, np.random.default_rng(0))
+    out = tmp_path / "matches.h5"
+    module.match_from_paths(GlueStickLoc, {"config": "weightfree"}, [tuple(names)],
+                            [hloc_batch_from_file(feats, *names)], out, feats, feats)
+    with h5py.File(out, "r") as h5:
+        assert set(match.STORED_KEYS) <= set(h5[names_to_pair(*names)].keys())
+        m = match.read_matches(h5, *names)
+    lm, scores = hloc_adapter.get_line_matches(out, *names)
+    np.testing.assert_array_equal(lm[:, 1], m["line_matches0"][lm[:, 0]])
+    assert len(lm) == len(scores) == (m["line_matches0"] >= 0).sum()
+    # installing twice wraps hloc's writer once; other matchers' predictions still go to it
+    GlueStickLoc({"config": "weightfree"})
+    assert module.writer_fn.keywords["hloc_writer_fn"].__module__ == "hloc.match_features"
+    module.writer_fn(("x/y", {"matches0": torch.tensor([[1, -1]]), "matching_scores0": torch.tensor([[0.5, 0]])}),
+                     tmp_path / "other.h5")
+    with h5py.File(tmp_path / "other.h5", "r") as h5:
+        assert h5["x/y"]["matches0"].dtype == np.int16 and "line_matches0" not in h5["x/y"]
+
+
+HANGING_RUN = textwrap.dedent('''
+    import sys, types
+    sys.path.insert(0, {tests!r})
+    import h5py, numpy as np, torch
+    from test_hloc_adapter import GlueStickLoc, stand_in_hloc, hloc_batch_from_file
+    module = stand_in_hloc()
+    sys.modules["hloc.match_features"] = module
+    names = ["q/a.png", "db/b.png"]
+    feats = {feats!r}
+    module.match_from_paths(GlueStickLoc, {{"config": "weightfree"}}, [tuple(names)],
+                            [hloc_batch_from_file(feats, *names)], {out!r}, feats, feats)
+''')
+
+
+def test_plugin_names_features_without_lines_and_the_process_exits(tmp_path):
+    """hloc's SIFT features (float16, no lines): one error naming the file, and no hang."""
+    feats = tmp_path / "feats-sift.h5"
+    rng = np.random.default_rng(0)
+    with h5py.File(feats, "w") as fd:
+        for name in ("q/a.png", "db/b.png"):
+            grp = fd.create_group(name)
+            grp.create_dataset("keypoints", data=rng.uniform(0, 99, (30, 2)).astype(np.float16))
+            grp.create_dataset("descriptors", data=rng.uniform(0, 1, (32, 30)).astype(np.float16))
+            grp.create_dataset("scores", data=np.ones(30, np.float16))
+            grp.create_dataset("image_size", data=np.array([100, 100]))
+    code = HANGING_RUN.format(tests=str(ROOT / "tests"), feats=str(feats), out=str(tmp_path / "m.h5"))
+    try:
+        proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    except subprocess.TimeoutExpired:
+        pytest.fail("hloc's writer threads were left waiting: the process did not exit")
+    assert proc.returncode != 0
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("gluestick_loc.match.ForeignFeaturesError: Features file ")
+    assert "feats-sift.h5: image 'q/a.png' has no lines" in last and "float16 keypoints" in last
+
+
+def test_match_features_takes_hlocs_arguments_and_keeps_lines(tmp_path):
+    names = ["q/a.png", "db/b.png", "db/c.png"]
+    write_features(tmp_path / "feats-gl.h5", names, np.random.default_rng(1))
+    pairs = tmp_path / "pairs-loc.txt"
+    pairs.write_text("q/a.png db/b.png\nq/a.png db/c.png\n")
+    conf = {"output": "matches-gl", "model": {"name": "gluestick_loc", "config": "weightfree"}}
+    out = hloc_adapter.match_features(conf, pairs, "feats-gl", export_dir=tmp_path)
+    assert out == tmp_path / "feats-gl_matches-gl_pairs-loc.h5"  # hloc's name for it
+    with h5py.File(out, "r") as h5:
+        assert "line_matches0" in h5[names_to_pair("q/a.png", "db/c.png")]
+    with pytest.raises(ValueError, match="both features and matches as Path"):
+        hloc_adapter.match_features(conf, pairs, tmp_path / "feats-gl.h5")
+    with pytest.raises(ValueError, match="one features file"):
+        hloc_adapter.match_features(conf, pairs, "feats-gl", export_dir=tmp_path, features_ref=tmp_path / "other.h5")

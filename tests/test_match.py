@@ -1,0 +1,154 @@
+"""How the match stage stores and reads matches next to hloc: files hloc's writer left (points
+only, int16 / float16), features from hloc's extractors (no lines), rotation-searched pairs.
+
+hloc is not a dependency: its file conventions are written here with h5py the way hloc's
+``match_features.writer_fn`` and ``extract_features`` write them (group ``names_to_pair``,
+``matches0`` int16, ``matching_scores0`` float16; features ``keypoints`` / ``descriptors`` /
+``scores`` / ``image_size`` in float16), and hloc's ``get_matches`` reads ``matches0`` and
+``matching_scores0`` of that group.
+"""
+
+import logging
+
+import h5py
+import numpy as np
+import pytest
+
+from gluestick_loc import match
+from gluestick_loc.config import load_config
+from gluestick_loc.features import to_storage
+from gluestick_loc.models import build_matcher
+from gluestick_loc.utils.h5 import H5Store, names_to_pair
+
+NAMES = ["seq-01/frame-000000.color.png", "seq-01/frame-000001.color.png", "seq-02/frame-000000.color.png"]
+
+
+def toy_features(rng, n=40, num_lines=6):
+    kpts = rng.uniform(0, 100, size=(n, 2)).astype(np.float32)
+    desc = rng.normal(size=(128, n)).astype(np.float32)
+    idx = np.arange(2 * num_lines).reshape(num_lines, 2)
+    return to_storage({"keypoints": kpts, "scores": np.ones(n), "descriptors": desc / np.linalg.norm(desc, axis=0),
+                       "image_size": [100, 100], "lines": kpts[idx], "orig_lines": kpts[idx],
+                       "line_scores": np.ones(num_lines), "lines_junc_idx": idx, "num_junctions": 2 * num_lines})
+
+
+@pytest.fixture()
+def features(tmp_path):
+    """Three images: the second is a permuted copy of the first, the third unrelated."""
+    rng = np.random.default_rng(0)
+    f0 = toy_features(rng)
+    perm = rng.permutation(len(f0["keypoints"]))
+    f1 = {**f0, "keypoints": f0["keypoints"][perm], "scores": f0["scores"][perm],
+          "descriptors": f0["descriptors"][:, perm]}
+    inv = np.argsort(perm)
+    f1["lines_junc_idx"] = inv[f0["lines_junc_idx"]]
+    f1["num_junctions"] = np.int64(len(perm))
+    path = tmp_path / "features.h5"
+    with H5Store(path) as store:
+        for name, f in zip(NAMES, (f0, f1, toy_features(rng))):
+            store.write(name, f)
+    return path
+
+
+def write_like_hloc(path, name0, name1, matches0, scores0):
+    """A pair group as hloc's match_features writer leaves it: points only, int16 and float16."""
+    with h5py.File(path, "a") as fd:
+        grp = fd.create_group(names_to_pair(name0, name1))
+        grp.create_dataset("matches0", data=np.asarray(matches0).astype(np.int16))
+        grp.create_dataset("matching_scores0", data=np.asarray(scores0).astype(np.float16))
+
+
+def pairs_file(tmp_path, pairs):
+    path = tmp_path / "pairs.txt"
+    path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    return path
+
+
+def test_a_pair_written_by_hloc_is_reported_as_points_only(tmp_path):
+    path = tmp_path / "matches.h5"
+    write_like_hloc(path, NAMES[0], NAMES[1], [2, -1, 0], [0.9, 0.0, 0.5])
+    with h5py.File(path, "r") as h5:
+        with pytest.raises(match.PointsOnlyMatchesError, match=r"matches.h5: pair seq-01-frame-000000.color.png/"
+                                                                 r"seq-01-frame-000001.color.png holds point matches only"):
+            match.read_matches(h5, NAMES[0], NAMES[1])
+        points = match.read_matches(h5, NAMES[0], NAMES[1], lines=False)
+    assert sorted(points) == ["matches0", "matching_scores0"]
+    assert points["matches0"].dtype == np.int64 and points["matches0"].tolist() == [2, -1, 0]
+    assert points["matching_scores0"].dtype == np.float32
+
+
+def test_match_stage_matches_points_only_pairs_again_with_lines(features, tmp_path, caplog):
+    conf = load_config("weightfree")
+    out = tmp_path / "matches.h5"
+    match.main(conf, pairs_file(tmp_path, [(NAMES[0], NAMES[2])]), features, out)
+    # then hloc's match_features added (1, 0) to the same file, in that order and points only
+    write_like_hloc(out, NAMES[1], NAMES[0], np.full(40, -1), np.zeros(40))
+    with caplog.at_level(logging.WARNING, logger="gluestick_loc.match"):
+        match.main(conf, pairs_file(tmp_path, [(NAMES[0], NAMES[1]), (NAMES[0], NAMES[2])]), features, out)
+    assert "1 of the 2 pairs" in caplog.text and "point matches only" in caplog.text
+    with h5py.File(out, "r") as h5:
+        # rewritten under the name hloc gave it, so no stale points-only copy is left to be found
+        assert names_to_pair(NAMES[0], NAMES[1]) not in h5
+        assert "line_matches0" in h5[names_to_pair(NAMES[1], NAMES[0])]
+        m = match.read_matches(h5, NAMES[0], NAMES[1])
+    assert (m["matches0"] >= 0).mean() > 0.9 and (m["line_matches0"] >= 0).all()
+    # a second run has nothing left to do
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="gluestick_loc.match"):
+        match.main(conf, pairs_file(tmp_path, [(NAMES[0], NAMES[1]), (NAMES[0], NAMES[2])]), features, out)
+    assert "already in" in caplog.text and "point matches only" not in caplog.text
+
+
+def test_match_stage_refuses_hloc_features_without_lines_before_any_work(tmp_path):
+    """hloc's SIFT features: float16 keypoints and D x N descriptors, no lines."""
+    path = tmp_path / "feats-sift.h5"
+    rng = np.random.default_rng(0)
+    with h5py.File(path, "w") as fd:
+        for name in NAMES[:2]:
+            grp = fd.create_group(name)
+            grp.create_dataset("keypoints", data=rng.uniform(0, 640, (50, 2)).astype(np.float16))
+            grp.create_dataset("descriptors", data=rng.uniform(0, 1, (128, 50)).astype(np.float16))
+            grp.create_dataset("scores", data=np.ones(50, np.float16))
+            grp.create_dataset("image_size", data=np.array([640, 480]))
+    out = tmp_path / "matches.h5"
+    with pytest.raises(match.ForeignFeaturesError, match=r"feats-sift.h5: image 'seq-01/frame-000000.color.png' "
+                                                         r"has no lines .*float16 keypoints.*gluestick_loc.extract"):
+        match.main(load_config("weightfree"), pairs_file(tmp_path, [tuple(NAMES[:2])]), path, out)
+    assert not out.exists() and not out.with_name(out.name + ".parts").exists()
+
+
+def test_rotation_searched_pairs_are_stored_where_hloc_readers_refuse_them(features, tmp_path):
+    with h5py.File(features, "r") as fh:
+        f0, f1 = ({k: fh[n][k][()] for k in fh[n]} for n in NAMES[:2])
+    pred = build_matcher(load_config("weightfree").matcher)(f0, f1)
+    out = tmp_path / "matches.h5"
+    with H5Store(out) as store:
+        store.write(names_to_pair(*NAMES[:2]), match.to_stored(pred, 3, f1))
+    with h5py.File(out, "r") as h5:
+        grp = h5[names_to_pair(*NAMES[:2])]
+        # hloc's get_matches reads grp["matches0"]: there is none, so it fails instead of pairing the
+        # indices with the keypoints of features.h5
+        assert "matches0" not in grp and "matching_scores0" not in grp
+        assert int(grp["rotation1"][()]) == 3 and grp["keypoints1"].shape == (40, 2)
+        fwd = match.read_matches(h5, *NAMES[:2])
+        rev = match.read_matches(h5, NAMES[1], NAMES[0])
+    np.testing.assert_array_equal(fwd["matches0"], pred["matches0"])
+    np.testing.assert_array_equal(fwd["line_matches0"], pred["line_matches0"])
+    np.testing.assert_array_equal(fwd["keypoints1"], f1["keypoints"])
+    np.testing.assert_array_equal(rev["matches0"], pred["matches1"])
+    np.testing.assert_array_equal(rev["keypoints0"], f1["keypoints"])
+    assert match.group_state(["matches0", "line_matches0", "keypoints1", "rotation1"]) == "legacy_rotated"
+
+
+def test_old_rotation_layout_is_matched_again(features, tmp_path, caplog):
+    out = tmp_path / "matches.h5"
+    with h5py.File(features, "r") as fh:
+        f0, f1 = ({k: fh[n][k][()] for k in fh[n]} for n in NAMES[:2])
+    legacy = {**match.to_stored(build_matcher(load_config("weightfree").matcher)(f0, f1)),
+              "rotation1": np.int64(1), "keypoints1": f1["keypoints"], "lines1": f1["lines"]}
+    with H5Store(out) as store:
+        store.write(names_to_pair(*NAMES[:2]), legacy)
+    with H5Store(out) as store, caplog.at_level(logging.WARNING, logger="gluestick_loc.match"):
+        pairs, done = match.stored_pairs([(NAMES[1], NAMES[0]), (NAMES[0], NAMES[2])], store, out)
+    assert pairs == [tuple(NAMES[:2]), (NAMES[0], NAMES[2])] and not done  # in the stored order
+    assert "old rotation layout" in caplog.text
