@@ -115,6 +115,38 @@ def test_7scenes_layout_files(room7):
     assert first.count("\t") >= 3
 
 
+def test_7scenes_writes_what_hlocs_pipeline_reads(room7):
+    """hloc's 7-Scenes pipeline reads the model at 7scenes_sfm_triangulated/{scene}/triangulated
+    (images by name with cam_from_world poses, cameras), its list_test.txt, and the rendered depth
+    of the training frames as depth/7scenes_{scene}/train/depth/seq01_frame-000000.pose.depth.tiff."""
+    import pycolmap
+
+    out = room7.parent
+    model = out / "7scenes_sfm_triangulated" / "room" / "triangulated"
+    rec = pycolmap.Reconstruction(str(model))
+    train, test = sevenscenes.split_frames(room7, "train"), sevenscenes.split_frames(room7, "test")
+    assert sorted(img.name for img in rec.images.values()) == sorted(train + test)
+    assert rec.num_points3D() == 0 and len(rec.cameras) == 1
+    cam = rec.cameras[1]
+    assert cam.model == pycolmap.CameraModelId.PINHOLE and (cam.width, cam.height) == (160, 120)
+    np.testing.assert_allclose(cam.params, [525 * SCALE, 525 * SCALE, 80.0, 60.0])
+    for img in rec.images.values():
+        T = np.eye(4)
+        T[:3] = img.cam_from_world().matrix()
+        world_from_cam = sevenscenes.read_pose(sevenscenes.pose_path(room7, img.name))
+        np.testing.assert_allclose(T @ world_from_cam, np.eye(4), atol=1e-6)
+    assert (model / "list_test.txt").read_text().split("\n") == test + [""]
+    depth_dir = out / "depth" / "7scenes_room" / "train" / "depth"
+    assert sorted(p.name for p in depth_dir.iterdir()) == sorted(
+        n.replace("seq-", "seq").replace("/", "_").replace(".color.png", ".pose.depth.tiff") for n in train)
+    assert (depth_dir / "seq01_frame-000000.pose.depth.tiff").is_file()
+    rendered = sevenscenes.read_depth(train[0], depth_root=out / "depth" / "7scenes_room")
+    kinect = sevenscenes.read_depth(train[0], scene_root=room7)
+    assert np.isfinite(rendered).mean() > np.isfinite(kinect).mean()  # dense: no holes
+    both = np.isfinite(rendered) & np.isfinite(kinect)
+    assert np.abs(rendered[both] - kinect[both]).max() <= 1e-3  # the same millimetres
+
+
 def test_7scenes_depth_matches_direct_raycast(room7):
     """Depth back-projected with the pose lies on the scene surface seen through that pixel."""
     spec = synthetic.build_scene("room", 3)

@@ -19,6 +19,14 @@ World frame: metres, z up. Cameras use OpenCV axes and COLMAP pixel centres (+0.
     TrainSplit.txt / TestSplit.txt  ``sequence1`` ... lines (database / query sequences)
     synthetic.json                  generator settings and the camera (PINHOLE f=525 c=(320,240))
 
+and beside it, in ``{out}``, what hloc's 7-Scenes pipeline reads (``hloc=False`` skips them)::
+
+    7scenes_sfm_triangulated/{scene}/triangulated/   COLMAP model (pycolmap binary): one PINHOLE
+                                    camera, every frame with its known pose, no 3D points
+    7scenes_sfm_triangulated/{scene}/triangulated/list_test.txt   the query frames, one name a line
+    depth/7scenes_{scene}/train/depth/seq01_frame-000000.pose.depth.tiff   rendered z-depth of the
+                                    database frames, uint16 mm, dense (0 = no surface)
+
 InLoc layout (``--layout inloc``), root ``{out}``::
 
     database/cutouts/<floor>/<scan>/DUC_cutout_<scan>_<yaw>_<pitch>.jpg  perspective cutouts
@@ -51,7 +59,7 @@ import cv2
 import numpy as np
 import scipy.io
 
-from . import inloc, render
+from . import inloc, render, sevenscenes
 from .render import Material, Scene, look_at
 from ..cli import cli_errors
 
@@ -327,15 +335,56 @@ def _write_json(path: Path, data: dict) -> None:
     path.write_text(json.dumps(data, indent=2) + "\n")
 
 
+def hloc_model_dir(out_dir: str | Path, scene: str) -> Path:
+    """hloc's ``7scenes_sfm_triangulated/{scene}/triangulated`` below a dataset folder."""
+    return Path(out_dir) / "7scenes_sfm_triangulated" / scene / "triangulated"
+
+
+def hloc_depth_dir(out_dir: str | Path, scene: str) -> Path:
+    """hloc's ``depth/7scenes_{scene}`` (``train/depth/*.pose.depth.tiff`` below it)."""
+    return Path(out_dir) / "depth" / f"7scenes_{scene}"
+
+
+def write_rendered_depth(path: Path, depth: np.ndarray) -> None:
+    """(H, W) z-depth in metres (inf = no surface) as hloc's rendered depth: uint16 mm TIFF, 0 invalid."""
+    mm = np.zeros(depth.shape, np.uint16)
+    finite = np.isfinite(depth)
+    mm[finite] = np.clip(np.round(depth[finite] * 1000), 1, 65534).astype(np.uint16)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), mm):
+        raise OSError(f"Could not write depth {path}")
+
+
+def write_colmap_model(model_dir: Path, camera: tuple, frames: list[tuple[str, np.ndarray]]):
+    """A COLMAP model (binary, written by pycolmap) of ``frames`` = [(name, world_from_cam 4x4)]
+    with one PINHOLE ``camera`` = (w, h, fx, fy, cx, cy) (COLMAP pixel centres) and no 3D points.
+    Image ids follow the order of ``frames`` from 1. Returns the pycolmap Reconstruction."""
+    import pycolmap
+
+    w, h, fx, fy, cx, cy = camera
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=int(w), height=int(h),
+                                                    params=[fx, fy, cx, cy], camera_id=1))
+    for image_id, (name, world_from_cam) in enumerate(frames, start=1):
+        cam_from_world = np.linalg.inv(np.asarray(world_from_cam, np.float64))
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(cam_from_world[:3, :3]), cam_from_world[:3, 3])
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=name, camera_id=1, image_id=image_id), pose)
+    model_dir.mkdir(parents=True, exist_ok=True)
+    rec.write(str(model_dir))
+    return rec
+
+
 def generate_7scenes(spec: SceneSpec, root: Path, seed: int, num_db: int, num_query: int,
-                     scale: float = 1.0) -> Path:
-    """Write ``root`` = ``{out}/{scene}`` in the 7-Scenes layout (see the module docstring)."""
+                     scale: float = 1.0, *, hloc: bool = True) -> Path:
+    """Write ``root`` = ``{out}/{scene}`` in the 7-Scenes layout (see the module docstring), and
+    with ``hloc`` hloc's model, query list and rendered depth in ``{out}``."""
     w, h = int(round(SEVENSCENES_SIZE[0] * scale)), int(round(SEVENSCENES_SIZE[1] * scale))
     f = SEVENSCENES_FOCAL * scale
     cam = (w, h, f, f, w / 2, h / 2)
     n_train_seq = 2 if num_db >= 2 else 1
     n_test_seq = 2 if num_query >= 2 else 1
     split = {"train": [], "test": []}
+    frames: dict[str, list[tuple[str, np.ndarray]]] = {"train": [], "test": []}  # hloc's files
     seq_id = 0
     for kind, split_name, nseq, total in (("db", "train", n_train_seq, num_db),
                                           ("query", "test", n_test_seq, num_query)):
@@ -353,8 +402,17 @@ def generate_7scenes(spec: SceneSpec, root: Path, seed: int, num_db: int, num_qu
                 cv2.imwrite(f"{stem}.color.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
                 cv2.imwrite(f"{stem}.depth.png", depth_to_png16(view.depth, rng, MAX_DEPTH[spec.name]))
                 Path(f"{stem}.pose.txt").write_text(format_pose_7scenes(T))
+                name = f"seq-{seq_id:02d}/frame-{i:06d}.color.png"
+                frames[split_name].append((name, T))
+                if hloc and split_name == "train":
+                    write_rendered_depth(sevenscenes.rendered_depth_path(hloc_depth_dir(root.parent, spec.name), name),
+                                         view.depth)
     (root / "TrainSplit.txt").write_text("".join(f"sequence{i}\n" for i in split["train"]))
     (root / "TestSplit.txt").write_text("".join(f"sequence{i}\n" for i in split["test"]))
+    if hloc:
+        model = hloc_model_dir(root.parent, spec.name)
+        write_colmap_model(model, cam, frames["train"] + frames["test"])
+        (model / "list_test.txt").write_text("".join(f"{name}\n" for name, _ in frames["test"]))
     _write_json(root / "synthetic.json", {
         "layout": "7scenes", "scene": spec.name, "seed": seed, "num_db": num_db, "num_query": num_query,
         "camera": {"model": "PINHOLE", "width": w, "height": h, "params": [f, f, w / 2, h / 2]},
@@ -485,7 +543,7 @@ def read_metadata(root: str | Path) -> dict:
 
 def generate(layout: str, scene: str, out_dir: str | Path, seed: int = 0, num_db: int = 40,
              num_query: int = 20, *, scale: float = 1.0, cutout_yaw_step: int = 30,
-             cutout_pitches: Sequence[int] = (0,)) -> Path:
+             cutout_pitches: Sequence[int] = (0,), hloc: bool = True) -> Path:
     """Generate one synthetic dataset and return its root.
 
     Args:
@@ -498,6 +556,8 @@ def generate(layout: str, scene: str, out_dir: str | Path, seed: int = 0, num_db
             Small values make miniature datasets for tests.
         cutout_yaw_step, cutout_pitches: InLoc only, the cutouts of each scan (degrees); the
             default 30 / (0,) gives 12 per scan, InLoc's own 30 / (-30, 0, 30) gives 36.
+        hloc: 7-Scenes layout only: also write hloc's COLMAP model, ``list_test.txt`` and
+            rendered depth in ``out_dir`` (see the module docstring).
     """
     if layout not in LAYOUTS:
         raise ValueError(f"Unknown layout {layout!r}; choose from {LAYOUTS}")
@@ -506,7 +566,7 @@ def generate(layout: str, scene: str, out_dir: str | Path, seed: int = 0, num_db
     spec = build_scene(scene, seed)
     out_dir = Path(out_dir)
     if layout == "7scenes":
-        return generate_7scenes(spec, out_dir / scene, seed, num_db, num_query, scale)
+        return generate_7scenes(spec, out_dir / scene, seed, num_db, num_query, scale, hloc=hloc)
     return generate_inloc(spec, out_dir, seed, num_db, num_query, scale, cutout_yaw_step, tuple(cutout_pitches))
 
 
@@ -522,10 +582,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--scale", type=float, default=1.0, help="image size factor")
     parser.add_argument("--cutout-yaw-step", type=int, default=30, help="InLoc: degrees between cutout yaws")
     parser.add_argument("--cutout-pitches", type=int, nargs="+", default=[0], help="InLoc: cutout pitches (degrees)")
+    parser.add_argument("--no-hloc", dest="hloc", action="store_false",
+                        help="7-Scenes: skip hloc's COLMAP model, list_test.txt and rendered depth")
     args = parser.parse_args(argv)
     start = time.time()
     root = generate(args.layout, args.scene, args.out, args.seed, args.num_db, args.num_query,
-                    scale=args.scale, cutout_yaw_step=args.cutout_yaw_step, cutout_pitches=args.cutout_pitches)
+                    scale=args.scale, cutout_yaw_step=args.cutout_yaw_step, cutout_pitches=args.cutout_pitches,
+                    hloc=args.hloc)
     print(f"Wrote {args.layout} scene {args.scene!r} to {root} in {time.time() - start:.1f} s")
 
 
