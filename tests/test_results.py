@@ -76,3 +76,54 @@ def test_missing_pose_and_whitespace_names_are_rejected(tmp_path):
         write_results(tmp_path / "r.txt", {"a b": random_pose(0)})
     with pytest.raises(FileNotFoundError):
         read_results(tmp_path / "nope.txt")
+
+
+# ------------------------------------------------------------------------------ hloc's logs
+
+
+def test_hloc_logs_have_the_layout_hlocs_visualize_loc_reads(tmp_path):
+    """visualize_loc without a reconstruction reads, per query: db (names), PnP_ret['inlier_mask'],
+    keypoints_query, keypoints_db and indices_db (one entry per correspondence, COLMAP +0.5)."""
+    import pycolmap
+
+    from gluestick_loc.localization.localize import gather
+    from gluestick_loc.localization.results import hloc_loc_entry, read_hloc_logs, write_hloc_logs
+
+    rng = np.random.default_rng(0)
+    q = {"keypoints": rng.uniform(0, 100, (6, 2)), "lines": rng.uniform(0, 100, (2, 2, 2))}
+    dbs = {"db/a.png": rng.uniform(0, 100, (5, 2)), "db/b.png": rng.uniform(0, 100, (4, 2))}
+    m_a = {"matches0": np.array([3, -1, 0, -1, -1, -1]), "matching_scores0": np.ones(6),
+           "line_matches0": np.array([1, -1]), "line_matching_scores0": np.ones(2)}
+    m_b = {"matches0": np.array([-1, 2, -1, -1, 1, -1]), "matching_scores0": np.ones(6),
+           "line_matches0": np.array([-1, -1]), "line_matching_scores0": np.ones(2)}
+    lifted = {name: {"points3D": rng.normal(size=(len(k), 3)), "points_valid": np.ones(len(k), bool),
+                     "lines3D": rng.normal(size=(2, 2, 3)), "lines_valid": np.ones(2, bool)} for name, k in dbs.items()}
+    corr = gather(q, [("db/a.png", m_a, lifted["db/a.png"]), ("db/b.png", m_b, lifted["db/b.png"])],
+                  {"min_matches": 1, "query_line_key": "lines"})
+    assert corr.num_points == 4 and corr.num_lines == 1
+    info = {"inliers_points": np.array([True, False, True, True]), "inliers_lines": np.array([True])}
+    pose = random_pose(3)
+    entry = hloc_loc_entry(corr, info, pose, {"db/a.png": m_a, "db/b.png": m_b}, dbs)
+    assert entry["db"] == corr.db_names
+    for i, (qi, k) in enumerate(zip(corr.point_query_idx, entry["indices_db"])):
+        db = entry["db"][k]
+        m = (m_a if db == "db/a.png" else m_b)["matches0"][qi]
+        np.testing.assert_allclose(entry["keypoints_db"][i], dbs[db][m] + 0.5)
+        np.testing.assert_allclose(entry["keypoints_query"][i], q["keypoints"][qi] + 0.5)
+    np.testing.assert_array_equal(entry["PnP_ret"]["inlier_mask"], info["inliers_points"])
+    assert entry["PnP_ret"]["num_inliers"] == 4 and entry["lines_query"].shape == (1, 2, 2)
+    T = entry["PnP_ret"]["cam_from_world"]
+    assert isinstance(T, pycolmap.Rigid3d)
+    np.testing.assert_allclose(T.matrix(), np.c_[pose.R, pose.t], atol=1e-9)
+    # a failed query still has an entry visualize_loc can read
+    failed = hloc_loc_entry(corr, {}, None, {"db/a.png": m_a, "db/b.png": m_b}, dbs)
+    assert failed["PnP_ret"]["success"] is False and not failed["PnP_ret"]["inlier_mask"].any()
+
+    results = tmp_path / "results.txt"
+    path = write_hloc_logs(results, {"seq-03/frame-000000.color.png": entry}, "f.h5", "m.h5", "pairs.txt")
+    assert path.name == "results.txt_logs.pkl"
+    logs = read_hloc_logs(results)
+    assert sorted(logs) == ["features", "loc", "matches", "retrieval"]
+    loaded = logs["loc"]["seq-03/frame-000000.color.png"]
+    np.testing.assert_array_equal(loaded["keypoints_db"], entry["keypoints_db"])
+    assert str(loaded["PnP_ret"]["cam_from_world"]) == str(T)

@@ -15,7 +15,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from ..utils.fs import atomic_write_text
+from ..utils.fs import atomic_write, atomic_write_text
 from ..utils.geometry import Pose, qvec_to_rotmat, rotmat_to_qvec  # noqa: F401  (re-exported)
 
 
@@ -94,3 +94,92 @@ def fill_fallback(estimates: Mapping[str, object | None], queries: Iterable[str]
         db = top1.get(q)
         out[q] = Pose.from_any(db_poses[db]) if db is not None and db in db_poses else Pose(np.eye(3), np.zeros(3))
     return out, fallbacks
+
+
+# ------------------------------------------------------------------------------ hloc's logs
+
+LOGS_SUFFIX = "_logs.pkl"  # hloc: f"{results}_logs.pkl"
+
+
+def hloc_logs_path(results: str | Path) -> Path:
+    """Where hloc (and its ``visualize_loc``) looks for the logs of a results file."""
+    return Path(f"{results}{LOGS_SUFFIX}")
+
+
+def hloc_loc_entry(corr, info: Mapping, pose, matches: Mapping[str, Mapping[str, np.ndarray]],
+                   db_keypoints: Mapping[str, np.ndarray]) -> dict:
+    """One query's entry of ``logs["loc"]`` in the layout of hloc's ``localize_inloc`` (which
+    ``hloc.visualization.visualize_loc`` draws without a COLMAP reconstruction), plus the lines.
+
+    ``corr``: the query's :class:`~gluestick_loc.localization.localize.Correspondences`;
+    ``info``: the estimator's info (``inliers_points`` / ``inliers_lines`` boolean masks over
+    ``corr``; missing or mis-sized masks count as no inliers); ``pose``: world-to-camera or None;
+    ``matches[db]``: what :func:`gluestick_loc.match.read_matches` gave for (query, db);
+    ``db_keypoints[db]``: (N_db, 2) keypoints of the db image in the features file (a
+    rotation-searched pair's own ``keypoints1`` take precedence).
+
+    Keys (N point correspondences, M line correspondences):
+
+    * ``db`` list of database names; ``indices_db`` (N,) index into it per correspondence;
+    * ``keypoints_query`` (N, 2), ``keypoints_db`` (N, 2): COLMAP pixel coordinates (+0.5, as
+      hloc logs them); ``3d_points`` (N, 3) world; ``num_matches`` N;
+    * ``PnP_ret``: ``success``, ``cam_from_world`` (pycolmap.Rigid3d, None on failure),
+      ``num_inliers``, ``inlier_mask`` (N,) bool (points), ``line_inlier_mask`` (M,) bool;
+    * ``lines_query`` (M, 2, 2) (+0.5), ``lines3D`` (M, 2, 3), ``line_indices_db`` (M,).
+    """
+    import pycolmap
+
+    n, m = corr.num_points, corr.num_lines
+    inl_p = np.asarray(info.get("inliers_points", np.zeros(0, bool)), bool)
+    inl_l = np.asarray(info.get("inliers_lines", np.zeros(0, bool)), bool)
+    inl_p = inl_p if inl_p.shape == (n,) else np.zeros(n, bool)
+    inl_l = inl_l if inl_l.shape == (m,) else np.zeros(m, bool)
+    kp_db = np.zeros((n, 2))
+    for k, db in enumerate(corr.db_names):
+        sel = np.flatnonzero(np.asarray(corr.point_db) == k)
+        if not len(sel):
+            continue
+        mt = matches[db]
+        nodes = np.asarray(mt["keypoints1"] if "keypoints1" in mt else db_keypoints[db], np.float64)
+        kp_db[sel] = nodes[np.asarray(mt["matches0"])[np.asarray(corr.point_query_idx)[sel]]]
+    cam_from_world = None
+    if pose is not None:
+        p = Pose.from_any(pose)
+        cam_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(p.R), p.t)
+    return {
+        "db": list(corr.db_names),
+        "PnP_ret": {"success": pose is not None, "cam_from_world": cam_from_world,
+                    "num_inliers": int(inl_p.sum() + inl_l.sum()), "inlier_mask": inl_p, "line_inlier_mask": inl_l},
+        "keypoints_query": np.asarray(corr.points2D, np.float64).reshape(n, 2) + 0.5,
+        "keypoints_db": kp_db + 0.5,
+        "3d_points": np.asarray(corr.points3D, np.float64).reshape(n, 3),
+        "indices_db": np.asarray(corr.point_db, np.int64).reshape(n),
+        "num_matches": n,
+        "lines_query": np.asarray(corr.lines2D, np.float64).reshape(m, 2, 2) + 0.5,
+        "lines3D": np.asarray(corr.lines3D, np.float64).reshape(m, 2, 3),
+        "line_indices_db": np.asarray(corr.line_db, np.int64).reshape(m),
+    }
+
+
+def write_hloc_logs(results: str | Path, loc: Mapping[str, dict], features: str | Path, matches: str | Path,
+                    retrieval: str | Path) -> Path:
+    """Write ``{results}_logs.pkl`` as hloc's localizers do: ``{"features", "matches", "retrieval":
+    paths, "loc": {query image name: entry}}`` (entries from :func:`hloc_loc_entry`, keyed by the
+    query's name in the features file, i.e. its path below the image root). Atomic."""
+    import pickle
+
+    logs = {"features": Path(features), "matches": Path(matches), "retrieval": Path(retrieval), "loc": dict(loc)}
+    path = hloc_logs_path(results)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return atomic_write(path, lambda f: pickle.dump(logs, f))
+
+
+def read_hloc_logs(results: str | Path) -> dict:
+    """The logs written by :func:`write_hloc_logs` (or by hloc) next to a results file."""
+    import pickle
+
+    path = hloc_logs_path(results)
+    if not path.is_file():
+        raise FileNotFoundError(f"hloc logs not found: {path}")
+    with open(path, "rb") as f:
+        return pickle.load(f)
