@@ -127,3 +127,17 @@ def test_hloc_logs_have_the_layout_hlocs_visualize_loc_reads(tmp_path):
     loaded = logs["loc"]["seq-03/frame-000000.color.png"]
     np.testing.assert_array_equal(loaded["keypoints_db"], entry["keypoints_db"])
     assert str(loaded["PnP_ret"]["cam_from_world"]) == str(T)
+
+
+def test_hloc_logs_are_collected_from_entries_kept_per_query(tmp_path):
+    from gluestick_loc.localization.results import collect_hloc_logs, read_hloc_logs, save_loc_entry
+
+    kept = tmp_path / "hloc_loc"
+    save_loc_entry(kept, "seq-03/frame-000001.color.png", {"db": ["b"], "num_matches": 1})
+    save_loc_entry(kept, "seq-03/frame-000000.color.png", {"db": ["a"], "num_matches": 0})
+    assert not list(kept.rglob("*.tmp"))
+    collect_hloc_logs(tmp_path / "results.txt", kept, ["seq-03/frame-000000.color.png", "missing.png",
+                                                       "seq-03/frame-000001.color.png"], "f.h5", "m.h5", "p.txt")
+    loc = read_hloc_logs(tmp_path / "results.txt")["loc"]
+    assert list(loc) == ["seq-03/frame-000000.color.png", "seq-03/frame-000001.color.png"]
+    assert loc["seq-03/frame-000001.color.png"]["db"] == ["b"]

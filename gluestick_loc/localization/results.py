@@ -183,3 +183,40 @@ def read_hloc_logs(results: str | Path) -> dict:
         raise FileNotFoundError(f"hloc logs not found: {path}")
     with open(path, "rb") as f:
         return pickle.load(f)
+
+
+def hloc_loc_entry_from_files(query: str, corr, info: Mapping, pose, features_h5, matches_h5) -> dict:
+    """:func:`hloc_loc_entry` of a query, reading its matches with the databases it used and
+    their keypoints from the open features / matches files."""
+    from ..match import read_matches
+
+    names = list(corr.db_names)
+    matches = {db: read_matches(matches_h5, query, db) for db in names}
+    keypoints = {db: features_h5[db]["keypoints"][()] for db in names if "keypoints1" not in matches[db]}
+    return hloc_loc_entry(corr, info, pose, matches, keypoints)
+
+
+def save_loc_entry(folder: str | Path, query: str, entry: Mapping) -> Path:
+    """Keep one query's hloc log entry as ``{folder}/{query}.pkl`` (atomic), so that a resumed
+    run can still write complete logs. Save it before the query is journaled: a journaled query
+    then always has its entry."""
+    import pickle
+
+    path = Path(folder) / f"{query}.pkl"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return atomic_write(path, lambda f: pickle.dump(dict(entry), f))
+
+
+def collect_hloc_logs(results: str | Path, folder: str | Path, queries: Iterable[str], features: str | Path,
+                      matches: str | Path, retrieval: str | Path) -> Path:
+    """Write ``{results}_logs.pkl`` from the entries :func:`save_loc_entry` kept for ``queries``
+    (in that order; a query without an entry, e.g. one that could not be read, is left out)."""
+    import pickle
+
+    loc = {}
+    for q in queries:
+        path = Path(folder) / f"{q}.pkl"
+        if path.is_file():
+            with open(path, "rb") as f:
+                loc[q] = pickle.load(f)
+    return write_hloc_logs(results, loc, features, matches, retrieval)
