@@ -178,6 +178,8 @@ def test_plugin_installs_a_writer_that_keeps_the_line_matches(tmp_path, monkeypa
                      tmp_path / "other.h5")
     with h5py.File(tmp_path / "other.h5", "r") as h5:
         assert h5["x/y"]["matches0"].dtype == np.int16 and "line_matches0" not in h5["x/y"]
+    with pytest.raises(match.PointsOnlyMatchesError, match="other.h5: pair x/y holds point matches only"):
+        hloc_adapter.get_line_matches(tmp_path / "other.h5", "x", "y")
 
 
 HANGING_RUN = textwrap.dedent('''
