@@ -16,7 +16,7 @@ import scipy.io
 
 from gluestick_loc.datasets import inloc, synthetic
 from gluestick_loc.datasets.pairs import parse_pairs, write_pairs
-from gluestick_loc.localization.results import read_results
+from gluestick_loc.localization.results import read_hloc_logs, read_results
 from gluestick_loc.localization.scene import cutout_pose
 from pipelines import inloc as inloc_pipeline
 from pipelines import run as batch
@@ -51,6 +51,12 @@ def test_sevenscenes_writes_hloc_results_logs_metrics_and_figures(mini7, run7):
         assert [e["name"] for e in logs] == queries
         metrics = json.loads((scene / variant / "metrics.json").read_text())
         assert metrics["num_queries"] == 4 and "5cm_5deg" in metrics["recall"]
+        hloc_logs = read_hloc_logs(scene / variant / "results.txt")  # what hloc's visualize_loc reads
+        assert list(hloc_logs["loc"]) == queries
+        for e in hloc_logs["loc"].values():
+            n = len(e["keypoints_query"])
+            assert e["keypoints_db"].shape == (n, 2) and e["PnP_ret"]["inlier_mask"].shape == (n,)
+            assert e["indices_db"].shape == (n,) and (e["indices_db"] < len(e["db"])).all()
     hybrid = json.loads((scene / "points_lines" / "metrics.json").read_text())
     assert hybrid["recall"]["5cm_5deg"] >= 0.5
     assert hybrid["mean_inliers_lines"] > 0

@@ -27,6 +27,8 @@ from files (features.h5, pairs, matches.h5, lifted.h5) into an output folder::
 
     logs.jsonl     one JSON line per query (see :func:`localize`), query order
     results.txt    hloc format, world-to-camera; a failed query gets its top-1 database pose
+    results.txt_logs.pkl  hloc's logs (what its ``visualize_loc`` reads), from ``hloc_loc/``:
+                   one entry per query, kept before the query is journaled
     metrics.json   failures, timings, and with ground truth the errors and recalls
     figures/       reprojection figures of a few localized queries
 
@@ -59,9 +61,11 @@ from ..config import dataclass_from_conf
 from ..utils.fs import Journal, write_jsonl
 from ..utils.geometry import Pose
 from .hybrid_ransac import estimate_pose
+from .results import collect_hloc_logs, hloc_loc_entry_from_files, save_loc_entry
 
 logger = logging.getLogger(__name__)
 METHODS = ("hybrid", "pycolmap")
+HLOC_LOC_DIR = "hloc_loc"  # per-query hloc log entries, collected into results.txt_logs.pkl
 
 DEDUP_MODES = ("best", "none")
 
@@ -425,6 +429,7 @@ def main(conf: LocalizeConfig | Mapping | None, scene, pairs: str | Path, featur
     if not provenance.prepare(log_path, prov) or overwrite:
         log_path.unlink(missing_ok=True)
         shutil.rmtree(fig_dir, ignore_errors=True)
+        shutil.rmtree(outdir / HLOC_LOC_DIR, ignore_errors=True)
     retrieved = pairs_by_query(parse_pairs(pairs))
     figures = dict(figures or {})
     fig_names = set(figures.get("queries") or [])
@@ -441,6 +446,8 @@ def main(conf: LocalizeConfig | Mapping | None, scene, pairs: str | Path, featur
                 for q in tqdm(todo, desc=f"localize {outdir.name}", unit="query"):
                     entry, pose, corr, info = localize_query(q, retrieved.get(q, []), scene.query_camera, fh, mh,
                                                              lh, lifted_cache, conf, method)
+                    if corr is not None:  # hloc's log entry, kept before the query is journaled
+                        save_loc_entry(outdir / HLOC_LOC_DIR, q, hloc_loc_entry_from_files(q, corr, info, pose, fh, mh))
                     journal.append(entry)
                     logs[q] = entry
                     if pose is not None and (q in fig_names or figs_done < num_figs):
@@ -451,6 +458,7 @@ def main(conf: LocalizeConfig | Mapping | None, scene, pairs: str | Path, featur
     if rewrite:  # the journal of a resumed run, in query order
         write_jsonl(log_path, ordered)
     provenance.record(log_path, prov)
+    collect_hloc_logs(outdir / "results.txt", outdir / HLOC_LOC_DIR, scene.query_names, features, matches, pairs)
     return finish(scene, outdir, logs, retrieved)
 
 
