@@ -247,15 +247,18 @@ def cheirality_mask_per_hypothesis(
     if P + L == 0:
         return np.ones(len(R), dtype=bool)
     parts = ([points3d] if P else []) + ([lines3d[:, :, 0], lines3d[:, :, 1]] if L else [])
-    Y = np.einsum("hij,hkj->hik", R, np.concatenate(parts, axis=1)) + t[:, :, None]  # (H,3,P+2L)
-    ok = (Y[:, 2] > 0).all(axis=1)
-    if L:
-        a, b = Y[:, :, P : P + L], Y[:, :, P + L :]
-        n2 = (
-            (a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]) ** 2
-            + (a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]) ** 2
-            + (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) ** 2
-        )
-        ab2 = (a * a).sum(axis=1) * (b * b).sum(axis=1)
-        ok &= (n2 > MIN_VIEWING_PLANE_SINE**2 * ab2).all(axis=1)
+    # A degenerate minimal sample can yield a non-finite pose; every comparison with NaN is
+    # False, so such a hypothesis is rejected here, and numpy's warning about it is noise.
+    with np.errstate(invalid="ignore", over="ignore"):
+        Y = np.einsum("hij,hkj->hik", R, np.concatenate(parts, axis=1)) + t[:, :, None]  # (H,3,P+2L)
+        ok = (Y[:, 2] > 0).all(axis=1)
+        if L:
+            a, b = Y[:, :, P : P + L], Y[:, :, P + L :]
+            n2 = (
+                (a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]) ** 2
+                + (a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]) ** 2
+                + (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) ** 2
+            )
+            ab2 = (a * a).sum(axis=1) * (b * b).sum(axis=1)
+            ok &= (n2 > MIN_VIEWING_PLANE_SINE**2 * ab2).all(axis=1)
     return ok
