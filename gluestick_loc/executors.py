@@ -263,10 +263,7 @@ def run(work: Callable[[list], Iterable[tuple[str, Mapping]]], units: Sequence, 
     else:
         distributed = _import_distributed()
         client = get_client(conf)
-        size = int(conf.chunk_size)
-        chunks = [units[i:i + size] for i in range(0, len(units), size)]
-        futures = client.map(_run_chunk, [work] * len(chunks), chunks, parts_dir=str(store.parts_dir),
-                             threads=int(conf.threads_per_worker), pure=False)
+        futures = _map_chunks(client, _run_chunk, work, units, conf, parts_dir=str(store.parts_dir))
         try:
             with tqdm(total=len(units), desc=f"{desc} (dask)", unit=unit) as bar:
                 for fut in distributed.as_completed(futures, loop=client.loop):
@@ -287,6 +284,14 @@ def run(work: Callable[[list], Iterable[tuple[str, Mapping]]], units: Sequence, 
         logger.info("Shard %d/%d of %s: %d %ss in part files under %s; run without --shard to merge.",
                     i, n, store.path, stats.units, unit, store.parts_dir)
     return stats
+
+
+def _map_chunks(client, task: Callable, work: Callable, units: list, conf: ExecutorConfig, **kwargs) -> list:
+    """Submit ``task(work, chunk, threads=..., **kwargs)`` for every ``conf.chunk_size`` units."""
+    size = int(conf.chunk_size)
+    chunks = [units[i:i + size] for i in range(0, len(units), size)]
+    return client.map(task, [work] * len(chunks), chunks, threads=int(conf.threads_per_worker), pure=False,
+                      **kwargs)
 
 
 def _run_chunk_results(work, units: list, threads: int) -> dict:
@@ -316,10 +321,7 @@ def imap(work: Callable[[list], Iterable[tuple[str, Any]]], units: Sequence, con
     else:
         distributed = _import_distributed()
         client = get_client(conf)
-        size = int(conf.chunk_size)
-        chunks = [units[i:i + size] for i in range(0, len(units), size)]
-        futures = client.map(_run_chunk_results, [work] * len(chunks), chunks, threads=int(conf.threads_per_worker),
-                             pure=False)
+        futures = _map_chunks(client, _run_chunk_results, work, units, conf)
         try:
             with tqdm(total=len(units), desc=f"{desc} (dask)", unit=unit) as bar:
                 for fut in distributed.as_completed(futures, loop=client.loop):
