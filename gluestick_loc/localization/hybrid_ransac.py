@@ -401,6 +401,19 @@ def estimate_pose(
             out.append(math.log(p) + (counts[s] - 1) * math.log1p(-p) + log_priors[s] if p > 0 else -math.inf)
         return out
 
+    def consider(R: np.ndarray, t: np.ndarray) -> bool:
+        """Score hypotheses (H,3,3) (H,3); keep and refine the best if it beats the current one,
+        update the inlier ratios and the iterations each solver needs. True: stop sampling."""
+        nonlocal best_cost, best_R, best_t, best_pe, best_le, ratio_p, ratio_l, required
+        hit = best_hypothesis(R, t, data, msac, best_cost) if len(R) else None
+        if hit is not None:
+            j, best_cost, best_pe, best_le = hit
+            best_cost, best_R, best_t, best_pe, best_le = local_optimization(
+                best_cost, R[j], t[j], best_pe, best_le)
+            ratio_p, ratio_l = inlier_ratios(best_pe, best_le)
+            required = {name: _required_iterations(p_good(name), log_fail) for name in solvers}
+        return iterations >= min_iters and any(counts[name] >= required[name] for name in solvers)
+
     batch_size = int(cfg["batch_size"])
     if batch_size <= 1:  # the sequential reference loop: one sample, then its score, at a time
         while iterations < max_iters:
@@ -424,16 +437,7 @@ def estimate_pose(
             counts[s] += 1
             iterations += 1
 
-            R, t = solve_minimal(s, inputs, ip, il)
-            hit = best_hypothesis(R, t, data, msac, best_cost) if len(R) else None
-            if hit is not None:
-                j, best_cost, best_pe, best_le = hit
-                best_R, best_t = R[j], t[j]
-                best_cost, best_R, best_t, best_pe, best_le = local_optimization(
-                    best_cost, best_R, best_t, best_pe, best_le)
-                ratio_p, ratio_l = inlier_ratios(best_pe, best_le)
-                required = {name: _required_iterations(p_good(name), log_fail) for name in solvers}
-            if iterations >= min_iters and any(counts[name] >= required[name] for name in solvers):
+            if consider(*solve_minimal(s, inputs, ip, il)):
                 break
     else:  # batched: draw, solve and score up to batch_size samples per round
         while iterations < max_iters:
@@ -456,16 +460,7 @@ def estimate_pose(
                 R.append(Rs)
                 t.append(ts)
             iterations += k
-            R, t = np.concatenate(R), np.concatenate(t)
-            hit = best_hypothesis(R, t, data, msac, best_cost) if len(R) else None
-            if hit is not None:
-                j, best_cost, best_pe, best_le = hit
-                best_R, best_t = R[j], t[j]
-                best_cost, best_R, best_t, best_pe, best_le = local_optimization(
-                    best_cost, best_R, best_t, best_pe, best_le)
-                ratio_p, ratio_l = inlier_ratios(best_pe, best_le)
-                required = {name: _required_iterations(p_good(name), log_fail) for name in solvers}
-            if iterations >= min_iters and any(counts[name] >= required[name] for name in solvers):
+            if consider(np.concatenate(R), np.concatenate(t)):
                 break
 
     solver_counts = dict(counts)
