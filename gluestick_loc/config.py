@@ -2,6 +2,7 @@
 
     conf = load_config("sift_gluestick", ["matcher.filter_threshold=0.1"])        # kind "features"
     conf = load_config("localization/sevenscenes", overrides, kind="localization")
+    conf = load_config("train/sift_small", overrides, kind="train")                 # kind_of() says which
 
 A config is a name (``sift_gluestick``, ``localization/inloc``; ``configs/x.yaml`` works too), a YAML
 path or a dict, plus ``key=value`` overrides (OmegaConf dotlist). It is merged into a structured
@@ -18,8 +19,16 @@ Where keys are declared -- adding one is a one-line change in one place:
   ``LineLiftConfig`` (lifting.py); ``localization.*``: ``LocalizeConfig`` (localization/localize.py),
   ``localization.ransac.*``: ``DEFAULT_CONF`` of localization/hybrid_ransac.py.
 * ``executor.*``: ``ExecutorConfig`` (executors.py);
+* kind ``matching_eval``: ``MatchingEvalConf`` (evaluation/suite.py; its ``quick`` block is checked
+  against the same keys);
+* kind ``train``: ``TrainingConf`` and ``DEFAULT_TRAIN`` (training/trainer.py); ``extractor.*``
+  against ``SIFTWireframe.default_conf``, ``model.*`` against ``GlueStick.default_conf``, each pool of
+  ``data`` / ``val.pools`` against the schema of its ``kind`` (``POOL_SCHEMAS``, training/data.py).
+  These sections keep only the keys they set: they identify feature caches and checkpoints;
 * every other key: the dataclasses and field lists below (``_features_fields``: what the extract
   and match stages read; ``_pipeline_fields``: the localization pipelines; ``BatchConf``).
+
+A required key (``???`` in a schema) that no layer sets is an error naming it.
 
 ``allow_pickle`` is not a config key: pickled checkpoints load only with a command line's
 ``--allow-pickle`` flag (see :func:`gluestick_loc.cli.allow_pickle`).
@@ -77,15 +86,15 @@ def known_configs() -> list[str]:
 
 
 def kind_of(name: str) -> str | None:
-    """The schema kind of a shipped config: ``localization/*`` -> "localization", ``batch`` -> "batch",
-    ``train/*`` and ``matching_eval`` -> None (no schema yet), any other -> "features"."""
+    """The schema kind of a shipped config: ``localization/*`` -> "localization", ``train/*`` ->
+    "train", ``batch`` -> "batch", ``matching_eval`` -> "matching_eval", any other -> "features"."""
     name = Path(name).with_suffix("").as_posix().removeprefix("configs/")
     if name.startswith("localization/"):
         return "localization"
-    if name == "batch":
-        return "batch"
-    if name.startswith("train/") or name == "matching_eval":
-        return None
+    if name.startswith("train/"):
+        return "train"
+    if name in ("batch", "matching_eval"):
+        return name
     return "features"
 
 
@@ -284,7 +293,15 @@ def _pipeline_fields() -> list:
     ]
 
 
-KINDS = ("features", "localization", "batch", None)  # None: no schema (e.g. training configs)
+def _training_schema() -> type:
+    """TrainingConf with ``train`` typed by DEFAULT_TRAIN."""
+    from .training.trainer import DEFAULT_TRAIN, TrainingConf
+
+    loop = schema("TrainLoopConf", DEFAULT_TRAIN)
+    return make_dataclass("TrainConf", [("train", loop, field(default_factory=loop))], bases=(TrainingConf,))
+
+
+KINDS = ("features", "localization", "batch", "matching_eval", "train", None)  # None: no schema, a plain merge
 
 
 def _schema_of(kind: str | None, layers: list[tuple[str, DictConfig]]) -> type | None:
@@ -292,6 +309,12 @@ def _schema_of(kind: str | None, layers: list[tuple[str, DictConfig]]) -> type |
         return None
     if kind == "batch":
         return BatchConf
+    if kind == "matching_eval":
+        from .evaluation.suite import MatchingEvalConf
+
+        return MatchingEvalConf
+    if kind == "train":
+        return _training_schema()
     merged = OmegaConf.merge(*[c for _, c in layers]) if layers else OmegaConf.create()
     names = {}
     for part in ("extractor", "matcher"):
@@ -325,16 +348,81 @@ def _valid_keys(conf: DictConfig, full_key: str) -> tuple[str, list[str]]:
     return ".".join(path) or "the top level", keys
 
 
-def _explain(err: OmegaConfBaseException, conf: DictConfig, source: str) -> ConfigError:
+def _explain(err: OmegaConfBaseException, conf: DictConfig, source: str, prefix: str = "") -> ConfigError:
+    """One line for an OmegaConf merge error of ``conf``; ``prefix``: where ``conf`` sits in the config."""
     key = getattr(err, "full_key", None) or getattr(err, "key", None) or "?"
     last = str(key).split(".")[-1]
     if last in FORBIDDEN_KEYS:
-        return ConfigError(f"{key} ({source}) is not allowed in a config: {FORBIDDEN_KEYS[last]}")
+        return ConfigError(f"{prefix}{key} ({source}) is not allowed in a config: {FORBIDDEN_KEYS[last]}")
     where, valid = _valid_keys(conf, key)
+    if prefix:
+        where = prefix.rstrip(".") if where == "the top level" else prefix + where
     msg = str(err).split("\n")[0]
     if "not in" in msg or "Key '" in msg and "not" in msg:
-        return ConfigError(f"Unknown config key '{key}' ({source}); valid keys of {where}: {valid}")
-    return ConfigError(f"Config key '{key}' ({source}): {' '.join(msg.split())}")
+        return ConfigError(f"Unknown config key '{prefix}{key}' ({source}); valid keys of {where}: {valid}")
+    return ConfigError(f"Config key '{prefix}{key}' ({source}): {' '.join(msg.split())}")
+
+
+def _origin(layers: list[tuple[str, DictConfig]], key: str) -> str:
+    """The layer (file or override) that last set ``key`` (dotted), else the last layer's."""
+    for source, layer in reversed(layers):
+        if OmegaConf.select(layer, key, default=None) is not None:
+            return source
+    return layers[-1][0] if layers else "defaults"
+
+
+def _refuse_missing(conf: DictConfig, layers: list[tuple[str, DictConfig]], prefix: str = "") -> None:
+    """A required key (``???`` in the schema) that no layer set."""
+    missing = sorted(OmegaConf.missing_keys(conf))
+    if missing:
+        where = _origin(layers, prefix.rstrip(".")) if prefix else (layers[-1][0] if layers else "defaults")
+        raise ConfigError(f"Config key '{prefix}{missing[0]}' is required ({where}); set it in the file or "
+                          f"with {prefix}{missing[0]}=VALUE" + (f" (also missing: {[prefix + m for m in missing[1:]]})"
+                                                                if len(missing) > 1 else ""))
+
+
+def _check_section(given, cls: type, prefix: str, layers: list[tuple[str, DictConfig]]) -> DictConfig:
+    """``given`` (a section that keeps only the keys it sets) against the schema ``cls``: unknown
+    keys, wrong types and required keys, named ``<prefix><key>``. Returns the checked merge."""
+    checked = OmegaConf.structured(cls)
+    OmegaConf.set_struct(checked, True)
+    _open_dicts(checked)
+    try:
+        checked = OmegaConf.merge(checked, given if given is not None else {})
+    except OmegaConfBaseException as err:
+        key = getattr(err, "full_key", None) or getattr(err, "key", None) or ""
+        raise _explain(err, checked, _origin(layers, f"{prefix}{key}".rstrip(".")), prefix) from None
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"Config section '{prefix.rstrip('.')}' ({_origin(layers, prefix.rstrip('.'))}): {err}") from None
+    _refuse_missing(checked, layers, prefix)
+    return checked
+
+
+def _check_training(conf: DictConfig, layers: list[tuple[str, DictConfig]]) -> None:
+    """The sections of a training config that keep only the keys they set (see TrainingConf)."""
+    from .models.gluestick import GlueStick
+    from .training.data import POOL_KINDS, POOL_SCHEMAS, SECTION_KEYS
+
+    extractor = _check_section(conf.extractor, _variant_schema("extractor", "sift_wireframe"), "extractor.", layers)
+    if extractor.name != "sift_wireframe":
+        raise ConfigError(f"extractor.name: training extracts SIFT + LSD wireframe features; it must be "
+                          f"'sift_wireframe' or left out, got {extractor.name!r}")
+    model = {k: v for k, v in GlueStick.default_conf.items() if k != "weights"}  # weights: init_from
+    _check_section(conf.model, schema("TrainModelConf", model), "model.", layers)
+    if not conf.data:
+        raise ConfigError(f"Config key 'data' ({_origin(layers, 'data')}) names no training pool; a training "
+                          f"config needs at least one (kind: {' | '.join(POOL_KINDS)})")
+    for section, pools in (("data", conf.data), ("val.pools", conf.val.pools)):
+        for name, pool in pools.items():
+            prefix = f"{section}.{name}."
+            kind = pool.get("kind") if isinstance(pool, Mapping) else None
+            if kind not in POOL_SCHEMAS:
+                raise ConfigError(f"{prefix}kind ({_origin(layers, prefix + 'kind')}): unknown pool kind {kind!r}; "
+                                  f"one of {POOL_KINDS}")
+            cls = make_dataclass(f"{kind}_pool", [(k, _type_of(v), field(default=v))
+                                                  for k, v in SECTION_KEYS[section].items()],
+                                 bases=(POOL_SCHEMAS[kind],))
+            _check_section(pool, cls, prefix, layers)
 
 
 def _check_variants(variants: DictConfig | None, source: str) -> None:
@@ -364,9 +452,24 @@ def _check_variants(variants: DictConfig | None, source: str) -> None:
             raise ConfigError(f"variants.{name}.dedup: {v.dedup!r} is not one of {DEDUP_MODES}")
 
 
-def _check_values(conf: DictConfig) -> None:
-    """Checks a type cannot express: enumerated values, each variant's keys."""
+def _check_quick(conf: DictConfig, layers: list[tuple[str, DictConfig]]) -> None:
+    """The ``quick`` block of a matching-eval config: partial blocks with the config's own keys."""
+    from .evaluation.suite import MatchingEvalConf
+
+    _check_section(conf.quick, MatchingEvalConf, "quick.", layers)
+
+
+def _check_values(conf: DictConfig, kind: str | None = None, layers: list[tuple[str, DictConfig]] = ()) -> None:
+    """Checks a type cannot express: required keys, enumerated values, each variant's keys, the
+    sections that keep only the keys they set."""
     from .localization.localize import DEDUP_MODES
+
+    layers = list(layers)
+    _refuse_missing(conf, layers)
+    if kind == "train":
+        _check_training(conf, layers)
+    if kind == "matching_eval":
+        _check_quick(conf, layers)
 
     if "variants" in conf:
         _check_variants(conf.variants, "config")
@@ -377,7 +480,7 @@ def _check_values(conf: DictConfig) -> None:
 
 
 def _refuse_forbidden(node, source: str, prefix: str = "") -> None:
-    """FORBIDDEN_KEYS at any depth, whatever the kind (training configs have no schema)."""
+    """FORBIDDEN_KEYS at any depth, whatever the kind (also in sections a schema leaves free-form)."""
     if isinstance(node, DictConfig):
         for key in node:
             if str(key) in FORBIDDEN_KEYS:
@@ -437,7 +540,7 @@ def load_config(name_or_path: str | os.PathLike | DictConfig | dict | None = Non
             raise _explain(err, conf, source) from None
         except TypeError as err:  # e.g. a mapping given where the schema has a list
             raise ConfigError(f"Config {source}: {err} (a mapping where a list is expected, or the reverse)") from None
-    _check_values(conf)
+    _check_values(conf, kind, layers)
     return conf
 
 

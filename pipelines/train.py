@@ -8,7 +8,9 @@
 Rerunning the same command after an interruption (even SIGKILL) resumes from
 ``<output_dir>/last.pt``. ``--prepare-only`` builds the feature caches and stops (e.g. on a
 machine with many cores before training elsewhere). ``--sweep`` scores ``<output_dir>/model.pt``
-on the validation pools for several matching thresholds (one JSON record per line). See
+on the validation pools for several matching thresholds (one JSON record per line). The
+configuration (kind ``train``: :class:`gluestick_loc.training.trainer.TrainingConf`) is checked
+whole, overrides included, before any data is generated or any model built. See
 :mod:`gluestick_loc.training.trainer` for the output layout.
 """
 
@@ -18,7 +20,7 @@ import argparse
 import json
 import sys
 
-from gluestick_loc.config import load_config, to_dict
+from gluestick_loc.config import load_config
 from gluestick_loc.cli import cli_errors
 
 
@@ -41,26 +43,15 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from gluestick_loc.training.trainer import Trainer
 
-    conf = to_dict(load_config(args.config, args.overrides, kind=None))
-    trainer = Trainer(conf, progress=not args.no_progress)
+    trainer = Trainer(load_config(args.config, args.overrides, kind="train"), progress=not args.no_progress)
     if args.prepare_only:
-        trainer.setup(initialise=False)
-        print(json.dumps({name: len(p) for name, p in {**trainer.pools, **trainer.val_pools}.items()}))
+        print(json.dumps(trainer.prepare()))
         return 0
     if args.sweep:
-        from gluestick_loc.models.gluestick import load_checkpoint
-
-        trainer.setup(initialise=False, training_pools=False)  # the weights come from model.pt
-        trainer.model.load_state_dict(load_checkpoint(args.weights or trainer.out / "model.pt"))
         points, lines = ([float(x) for x in a.split(",")] for a in args.sweep)
         min_points = [int(x) for x in args.min_points.split(",")]
-        for rec in trainer.sweep_thresholds(points, lines, min_points):
+        for rec in trainer.sweep(points, lines, min_points, args.weights):
             print(json.dumps(rec))
-        for t in lines:  # the heuristic matcher with the same line thresholds, for comparison
-            for k in min_points:
-                for pool, m in trainer.baseline({"line_threshold": t, "min_point_matches": k}).items():
-                    print(json.dumps({"pool": pool, "matcher": "nn_endpoints", "line_threshold": t,
-                                      "min_point_matches": k, **m}))
         return 0
     result = trainer.run()
     print(json.dumps({"step": result["step"], "best_score": result["best_score"], "val": result["val"]}, indent=1))

@@ -508,3 +508,29 @@ def test_a_finished_cache_is_read_while_another_run_holds_its_lock(tmp_path):
     with H5Store(path):  # another run writing to (or merging into) the same output holds the lock
         again = build_cache(path, 3, lambda: entries)
     assert [int(e["gt_matches0"][0]) for e in again] == [int(e["gt_matches0"][0]) for e in first] == [0, 1, 2]
+
+
+def test_config_mistakes_fail_before_any_work(tmp_path, capsys):
+    from gluestick_loc.config import ConfigError
+    from pipelines import train
+
+    conf = tiny_conf(tmp_path, steps=5)
+    typo = {**conf, "data": {"hom": {**conf["data"]["hom"], "procedural_fraktion": 1.0}}}
+    with pytest.raises(ConfigError, match="data.hom.procedural_fraktion.*procedural_fraction"):
+        Trainer(typo, progress=False)
+    with pytest.raises(ConfigError, match="train.steps"):
+        Trainer({**conf, "train": {**conf["train"], "steps": "many"}}, progress=False)
+    conf_path = tmp_path / "conf.yaml"
+    conf_path.write_text(yaml.safe_dump(conf))
+    with pytest.raises(SystemExit) as exc:
+        train.main(["--config", str(conf_path), "--no-progress", "data.hom.num_pair=3"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "data.hom.num_pair" in err[0] and "num_pairs" in err[0]
+    assert not (tmp_path / "cache").exists() and not (tmp_path / "run").exists()  # nothing extracted or trained
+
+
+def test_prepare_builds_the_caches_and_trains_nothing(tmp_path):
+    t = Trainer(tiny_conf(tmp_path), progress=False)
+    assert t.prepare() == {"hom": 6, "hom_val": 2}
+    assert len(list((tmp_path / "cache").glob("*.h5"))) == 2 and not (tmp_path / "run" / "last.pt").exists()

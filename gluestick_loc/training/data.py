@@ -43,17 +43,78 @@ and :func:`gluestick_loc.gt.line_gt_depth` with the paper's thresholds.
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, List, Mapping, Optional, Sequence
 
 import cv2
 import numpy as np
+from omegaconf import MISSING
 
 from .. import gt as gtlib
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 KIND_IDS = {"homography": 1, "depth": 2, "negative": 3}
 POOL_KINDS = ("homography", "depth", "negative")
+
+
+# ----------------------------------------------------------------------------------------------
+# Pool settings: the keys of each kind of pool and their defaults (``???``: required). The
+# config schema of ``configs/train/*.yaml`` is built from them; a pool keeps only the keys it
+# sets (its settings identify its feature cache), the code reads the rest from ``POOL_DEFAULTS``.
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class DepthScene:
+    name: str = MISSING  # synthetic scene (room | stairs)
+    seed: int = MISSING  # its generator seed
+
+
+@dataclass
+class HomographyPool:
+    kind: str = "homography"
+    num_pairs: int = MISSING
+    images: Optional[str] = None  # folder of photos; null: procedural images only
+    select: Optional[List[int]] = None  # [start, stop) slice of the folder's sorted photos
+    max_size: int = 640  # photos downscaled to this longer side
+    procedural_fraction: float = 0.3  # share of procedurally generated source images
+    occlusion: Optional[float] = 0.0  # share of pairs with an occluder over image 1
+    crop_size: List[int] = field(default_factory=lambda: [384, 288])  # (width, height) of image 0
+    difficulty: List[float] = field(default_factory=lambda: [0.0, 1.0])  # of the first and last pair
+    point_ignore_radius: Optional[float] = 5.0  # px; null: no IGNORE ring around the GT
+    seed: Optional[int] = None  # null: the configuration's seed
+
+
+@dataclass
+class DepthPool:
+    kind: str = "depth"
+    data_dir: str = MISSING
+    scenes: List[DepthScene] = MISSING
+    generate: bool = True  # generate a missing scene (false: a missing scene is an error)
+    num_frames: int = 36
+    scale: float = 0.75
+    pairs_per_scene: int = 60
+    min_overlap: float = 0.1
+    max_overlap: float = 0.9
+    point_ignore_radius: Optional[float] = 5.0
+
+
+@dataclass
+class NegativePool:
+    kind: str = "negative"
+    sources: List[str] = MISSING  # pools of the same section whose images it pairs
+    num_pairs: int = MISSING
+    seed: Optional[int] = None
+
+
+POOL_SCHEMAS = {"homography": HomographyPool, "depth": DepthPool, "negative": NegativePool}
+# Keys of a pool that depend on its section: the sampling weight of a training pool, and whether
+# a validation pool is scored (``score: false``: it only feeds a negative pool).
+SECTION_KEYS = {"data": {"weight": 1.0}, "val.pools": {"score": True}}
+POOL_DEFAULTS = {kind: dataclasses.asdict(cls()) for kind, cls in POOL_SCHEMAS.items()}
+HOMOGRAPHY, DEPTH = POOL_DEFAULTS["homography"], POOL_DEFAULTS["depth"]
 
 
 class MissingDataError(FileNotFoundError):
@@ -240,10 +301,10 @@ def homography_sample(index: int, num: int, conf: Mapping[str, Any], photos: Seq
     place of its photo or ``procedural<index>``. ``occlusion_mask`` (H, W) bool of image 1, or None.
     """
     rng = np.random.default_rng([seed, KIND_IDS["homography"], index])
-    d_min, d_max = conf.get("difficulty", (0.0, 1.0))
+    d_min, d_max = conf.get("difficulty", HOMOGRAPHY["difficulty"])
     d = d_min + (d_max - d_min) * (index / max(1, num - 1))
-    crop = tuple(conf.get("crop_size", (384, 288)))
-    if photos and rng.uniform() >= float(conf.get("procedural_fraction", 0.3)):
+    crop = tuple(conf.get("crop_size", HOMOGRAPHY["crop_size"]))
+    if photos and rng.uniform() >= float(conf.get("procedural_fraction", HOMOGRAPHY["procedural_fraction"])):
         k = int(rng.integers(0, len(photos)))
         source, place = photos[k], (names[k] if names is not None else f"photo{k}")
     else:
@@ -251,7 +312,7 @@ def homography_sample(index: int, num: int, conf: Mapping[str, Any], photos: Seq
         source, place = procedural_image(rng, (pw, ph)), f"procedural{index}"
     img0, img1, H = homography_pair(source, rng, crop, d)
     mask = None
-    p_occ = float(conf.get("occlusion", 0.0) or 0.0)
+    p_occ = float(conf.get("occlusion", HOMOGRAPHY["occlusion"]) or 0.0)
     if p_occ > 0:  # a separate generator: pools without occlusion keep their samples
         occ_rng = np.random.default_rng([seed, KIND_IDS["homography"], index, 1])
         if occ_rng.uniform() < p_occ:
@@ -338,7 +399,7 @@ def prepare_depth_scenes(conf: Mapping[str, Any]) -> list[tuple[Path, str, str, 
     from ..evaluation import depth_pairs
 
     data_dir = Path(conf["data_dir"])
-    generate = bool(conf.get("generate", True))
+    generate = bool(conf.get("generate", DEPTH["generate"]))
     if not generate and not data_dir.is_dir():
         raise MissingDataError(f"RGB-D data folder not found: {data_dir} (set depth.generate=true to "
                                f"generate the synthetic scenes there)")
@@ -351,10 +412,11 @@ def prepare_depth_scenes(conf: Mapping[str, Any]) -> list[tuple[Path, str, str, 
             if not generate:
                 raise MissingDataError(f"RGB-D scene not found: {root} (no synthetic.json; set "
                                        f"depth.generate=true or point depth.data_dir to the data)")
-        root = depth_pairs.prepare_dataset(sub, name, seed, int(conf.get("num_frames", 36)),
-                                           float(conf.get("scale", 0.75)))
-        pairs = depth_pairs.find_pairs(root, int(conf.get("pairs_per_scene", 60)),
-                                       float(conf.get("min_overlap", 0.1)), float(conf.get("max_overlap", 0.9)))
+        root = depth_pairs.prepare_dataset(sub, name, seed, int(conf.get("num_frames", DEPTH["num_frames"])),
+                                           float(conf.get("scale", DEPTH["scale"])))
+        pairs = depth_pairs.find_pairs(root, int(conf.get("pairs_per_scene", DEPTH["pairs_per_scene"])),
+                                       float(conf.get("min_overlap", DEPTH["min_overlap"])),
+                                       float(conf.get("max_overlap", DEPTH["max_overlap"])))
         out += [(root, a, b, o) for a, b, o in pairs]
     return out
 

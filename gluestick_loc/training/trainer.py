@@ -37,14 +37,16 @@ import json
 import math
 import os
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Dict, Mapping, Optional, Sequence
 
 import numpy as np
 import torch
+from omegaconf import MISSING
 from tqdm import tqdm
 
-from ..config import to_dict
+from ..config import load_config, to_dict
 from ..utils.fs import atomic_write, atomic_write_text
 from ..evaluation.matching import MatchRecord, line_lengths
 from ..models.gluestick import GlueStick, check_state_dict, load_checkpoint, merge_conf
@@ -105,7 +107,7 @@ def model_size(conf: Mapping[str, Any]) -> dict[str, Any]:
 def frontend(conf: Mapping[str, Any]) -> dict[str, Any]:
     """What the features of a run depend on besides the data: the extractor settings and the node cap."""
     return {"extractor": {k: v for k, v in sorted(_extractor_conf(conf).items())},
-            "max_nodes": int(conf.get("max_nodes", 512))}
+            "max_nodes": int(conf.get("max_nodes", TrainingConf.max_nodes))}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -127,7 +129,7 @@ class _HomographyFn:
 
     def __call__(self):
         ext = SIFTWireframe(self.ext)
-        photos = tdata.load_photos(self.pool["images"], int(self.pool.get("max_size", 640))) \
+        photos = tdata.load_photos(self.pool["images"], int(self.pool.get("max_size", tdata.HOMOGRAPHY["max_size"]))) \
             if self.pool.get("images") else []
         names = [tdata.photo_place(p) for p in tdata.list_images(self.pool["images"])] if photos else []
         select = self.pool.get("select")
@@ -140,7 +142,7 @@ class _HomographyFn:
             s = tdata.homography_sample(i, num, self.pool, photos, self.seed, names)
             f0 = tdata.cap_features(ext(s["image0"]), self.max_nodes)
             f1 = tdata.cap_features(ext(s["image1"]), self.max_nodes)
-            labels = tdata.homography_labels(f0, f1, s["H"], ignore_radius=self.pool.get("point_ignore_radius", 5.0),
+            labels = tdata.homography_labels(f0, f1, s["H"], ignore_radius=self.pool.get("point_ignore_radius", tdata.HOMOGRAPHY["point_ignore_radius"]),
                                              occlusion_mask=s["occlusion_mask"])
             return pack_pair(f0, f1, labels, {"difficulty": s["difficulty"], "source": s["source"].encode(),
                                               "occluded": s["occlusion_mask"] is not None})
@@ -181,7 +183,7 @@ def pool_places(pool: Mapping[str, Any]) -> set[str]:
         return {f"{sc['name']}_seed{int(sc['seed'])}" for sc in pool.get("scenes") or []}
     photos = tdata.pool_photos(pool)
     places = {tdata.photo_place(p) for p in photos}
-    if float(pool.get("procedural_fraction", 0.3)) > 0 or not photos:
+    if float(pool.get("procedural_fraction", tdata.HOMOGRAPHY["procedural_fraction"])) > 0 or not photos:
         places |= {f"procedural{i}" for i in range(min(2, int(pool.get("num_pairs", 0))))}
     return places
 
@@ -213,22 +215,28 @@ def check_pool_conf(name: str, pool: Mapping[str, Any], section: Mapping[str, An
     if kind == "homography":
         if pool.get("images"):
             tdata.list_images(pool["images"])
-        elif float(pool.get("procedural_fraction", 0.3)) < 1.0:
+        elif float(pool.get("procedural_fraction", tdata.HOMOGRAPHY["procedural_fraction"])) < 1.0:
             raise tdata.MissingDataError(f"pool {name!r}: no 'images' folder and procedural_fraction < 1")
     elif kind == "depth":
-        if not pool.get("generate", True) and not Path(pool["data_dir"]).is_dir():
+        if not pool.get("generate", tdata.DEPTH["generate"]) and not Path(pool["data_dir"]).is_dir():
             raise tdata.MissingDataError(f"pool {name!r}: RGB-D data folder not found: {pool['data_dir']} "
                                          f"(set generate: true to generate the synthetic scenes)")
     else:
         raise ValueError(f"pool {name!r}: kind must be one of {tdata.POOL_KINDS}, got {kind!r}")
 
 
+def _pool_seed(pool: Mapping[str, Any], conf: Mapping[str, Any]) -> int:
+    """A pool's own ``seed``, else the configuration's."""
+    seed = pool.get("seed")
+    return int(conf.get("seed", TrainingConf.seed) if seed is None else seed)
+
+
 def load_pool(name: str, pool: Mapping[str, Any], conf: Mapping[str, Any]) -> list[dict]:
     """Build (or read) the cached entries of one pool."""
     ext_conf = _extractor_conf(conf)
-    max_nodes = int(conf.get("max_nodes", 512))
-    seed = int(pool.get("seed", conf.get("seed", 0)))
-    workers = int(conf.get("workers", 1))
+    max_nodes = int(conf.get("max_nodes", TrainingConf.max_nodes))
+    seed = _pool_seed(pool, conf)
+    workers = int(conf.get("workers", TrainingConf.workers))
     cache_dir = Path(conf["cache_dir"])
     cache_dir.mkdir(parents=True, exist_ok=True)
     pool_key = {k: v for k, v in pool.items() if k != "weight"}  # the sampling weight does not change features
@@ -243,7 +251,7 @@ def load_pool(name: str, pool: Mapping[str, Any], conf: Mapping[str, Any]) -> li
     settings = {"pool": pool_key, "pairs": [(str(p[0].name), p[1], p[2]) for p in pairs], "extractor": ext_conf,
                 "max_nodes": max_nodes}
     path = cache_dir / f"{name}-{fingerprint(settings)}.h5"
-    ignore = pool.get("point_ignore_radius", 5.0)  # part of pool_key, hence of the cache fingerprint
+    ignore = pool.get("point_ignore_radius", tdata.DEPTH["point_ignore_radius"])  # in pool_key: the fingerprint
     entries = build_cache(path, len(pairs), _DepthFn(pairs, ext_conf, max_nodes, ignore), workers, desc=name)
     for e, (root, *_rest) in zip(entries, pairs):
         e["source"] = np.asarray(Path(root).parent.name.encode())  # the scene (e.g. room_seed3)
@@ -255,7 +263,7 @@ def load_pools(pools: Mapping[str, Mapping[str, Any]], conf: Mapping[str, Any]) 
     out = {name: load_pool(name, p, conf) for name, p in pools.items() if p["kind"] != "negative"}
     for name, p in pools.items():
         if p["kind"] == "negative":
-            seed = int(p.get("seed", conf.get("seed", 0)))
+            seed = _pool_seed(p, conf)
             out[name] = tdata.negative_pairs({s: out[s] for s in p["sources"]}, int(p["num_pairs"]), seed)
     return {name: out[name] for name in pools}
 
@@ -363,44 +371,72 @@ DEFAULT_TRAIN = {
 }
 
 
+@dataclass
+class ValConf:
+    every: int = 0  # validate every N steps (0: never)
+    pools: Dict[str, Dict[str, Any]] = field(default_factory=dict)  # checked: tdata.POOL_SCHEMAS
+
+
+@dataclass
+class TrainingConf:
+    """The keys of a training configuration (``configs/train/*.yaml``) and their defaults
+    (``???``: required). ``train.*`` is ``DEFAULT_TRAIN``. The config schema (kind ``train`` of
+    :func:`gluestick_loc.config.load_config`) is built from them; ``extractor`` (a
+    :class:`SIFTWireframe` conf), ``model`` (a :class:`GlueStick` conf) and the pools are checked
+    against their own defaults but keep only the keys they set (they identify caches and checkpoints).
+    """
+    seed: int = 0
+    device: str = "auto"  # auto: cuda when present, else cpu
+    threads: Optional[int] = None  # torch CPU threads (null: torch's default)
+    workers: int = 1  # feature-extraction processes
+    output_dir: str = MISSING
+    cache_dir: str = MISSING
+    max_nodes: int = 512  # keypoints + junctions per image (junctions always kept)
+    export_half: bool = False  # model.pt in float16
+    autocast: Optional[str] = None  # null | bfloat16
+    init: str = "random"  # random | nn
+    init_from: Optional[str] = None  # a checkpoint to start from
+    init_from_prefix: bool = False  # a shallower model takes the checkpoint's first blocks
+    extractor: Dict[str, Any] = field(default_factory=dict)
+    model: Dict[str, Any] = field(default_factory=dict)
+    data: Dict[str, Dict[str, Any]] = field(default_factory=dict)  # training pools (at least one): tdata.POOL_SCHEMAS
+    val: ValConf = field(default_factory=ValConf)
+
+
 class Trainer:
     """``Trainer(conf).run()`` trains one configuration (module docstring for the layout)."""
 
     def __init__(self, conf: Mapping[str, Any] | Any, progress: bool = True):
-        self.conf = conf = to_dict(conf) if not isinstance(conf, dict) else dict(conf)
-        for key in ("output_dir", "cache_dir", "data"):
-            if key not in conf:
-                raise ValueError(f"training configuration lacks {key!r}")
-        self.train_conf = {**DEFAULT_TRAIN, **(conf.get("train") or {})}
-        unknown = set(conf.get("train") or {}) - set(DEFAULT_TRAIN)
-        if unknown:
-            raise ValueError(f"unknown train keys {sorted(unknown)}; known: {sorted(DEFAULT_TRAIN)}")
+        """``conf``: a training configuration (dict or OmegaConf), checked against its schema
+        (:class:`TrainingConf`) first: an unknown key or a wrong type raises ConfigError."""
+        self.conf = conf = to_dict(load_config(conf, kind="train"))
+        self.train_conf = dict(conf["train"])
         if self.train_conf["lr_schedule"] not in ("constant", "cosine"):
             raise ValueError(f"train.lr_schedule must be 'constant' or 'cosine', got {self.train_conf['lr_schedule']!r}")
-        self.seed = int(conf.get("seed", 0))
+        self.seed = int(conf["seed"])
         self.progress = progress
         self.out = Path(conf["output_dir"])
-        self.model_conf = merge_conf(GlueStick.default_conf, conf.get("model") or {})
+        self.model_conf = merge_conf(GlueStick.default_conf, conf["model"])
         self.model_conf["weights"] = None
-        dev = conf.get("device", "auto")
+        dev = conf["device"]
         self.device = torch.device("cuda" if dev == "auto" and torch.cuda.is_available() else
                                    ("cpu" if dev == "auto" else dev))
-        if conf.get("threads"):
+        if conf["threads"]:
             torch.set_num_threads(int(conf["threads"]))
         # Cheap checks first: nothing is extracted or trained with a configuration that cannot finish.
         self.resume_state = self._read_resume()
-        val_pools = (conf.get("val") or {}).get("pools", {}) or {}
+        val_pools = conf["val"]["pools"]
         for section in (conf["data"], val_pools):
             for name, pool in section.items():
                 check_pool_conf(name, pool, section)
         self.negative_val = [n for n, p in val_pools.items() if p.get("kind") == "negative"]
-        self.autocast = conf.get("autocast") == "bfloat16"
-        if conf.get("autocast") not in (None, "bfloat16"):
-            raise ValueError(f"autocast must be null or 'bfloat16', got {conf.get('autocast')!r}")
-        init = conf.get("init_from")
+        self.autocast = conf["autocast"] == "bfloat16"
+        if conf["autocast"] not in (None, "bfloat16"):
+            raise ValueError(f"autocast must be null or 'bfloat16', got {conf['autocast']!r}")
+        init = conf["init_from"]
         if init and self.resume_state is None and not Path(init).is_file():
             raise FileNotFoundError(f"init_from checkpoint not found: {init}")
-        self.init_kind = conf.get("init") or "random"
+        self.init_kind = conf["init"]
         if self.init_kind not in ("random", "nn"):
             raise ValueError(f"init must be 'random' or 'nn', got {self.init_kind!r}")
         if self.init_kind == "nn":
@@ -490,7 +526,7 @@ class Trainer:
     def _sample(self, step: int, total: int) -> tuple[dict, dict, dict]:
         rng = np.random.default_rng([self.seed, 99, step])
         names = list(self.pools)
-        w = np.array([float(self.conf["data"][n].get("weight", 1.0)) for n in names])
+        w = np.array([float(self.conf["data"][n].get("weight", tdata.SECTION_KEYS["data"]["weight"])) for n in names])
         name = names[int(rng.choice(len(names), p=w / w.sum()))]
         pool = self.pools[name]
         idx = int(rng.integers(0, self._pool_prefix(len(pool), step, total)))
@@ -512,8 +548,8 @@ class Trainer:
     def scored_val_pools(self) -> dict[str, list[dict]]:
         """The validation pools that are scored (``score: false`` marks a pool that only feeds a
         negative pool, e.g. photos of another place than the validation photos)."""
-        pools = (self.conf.get("val") or {}).get("pools", {}) or {}
-        return {n: e for n, e in self.val_pools.items() if pools.get(n, {}).get("score", True)}
+        pools = self.conf["val"]["pools"]
+        return {n: e for n, e in self.val_pools.items() if pools.get(n, {}).get("score", tdata.SECTION_KEYS["val.pools"]["score"])}
 
     @torch.no_grad()
     def validate(self) -> dict[str, dict[str, float]]:
@@ -591,6 +627,26 @@ class Trainer:
             out[name] = scores.summary()
         return out
 
+    def sweep(self, points: Sequence[float], lines: Sequence[float], min_points: Sequence[int] = (0,),
+              weights: str | Path | None = None) -> list[dict[str, Any]]:
+        """The threshold sweep of a trained model (``weights``, default ``<output_dir>/model.pt``) on
+        the validation pools (:meth:`sweep_thresholds`), then the heuristic matcher with each line
+        threshold and minimum support (records with ``"matcher": "nn_endpoints"``). No training."""
+        self.setup(initialise=False, training_pools=False)  # the weights come from the checkpoint
+        self.model.load_state_dict(load_checkpoint(weights or self.out / "model.pt"))
+        records = self.sweep_thresholds(list(points), list(lines), min_points)
+        for t in lines:
+            for k in min_points:
+                for pool, m in self.baseline({"line_threshold": t, "min_point_matches": k}).items():
+                    records.append({"pool": pool, "matcher": "nn_endpoints", "line_threshold": t,
+                                    "min_point_matches": k, **m})
+        return records
+
+    def prepare(self) -> dict[str, int]:
+        """Build the feature caches of every pool (no training); returns ``{pool: number of pairs}``."""
+        self.setup(initialise=False)
+        return {name: len(p) for name, p in {**self.pools, **self.val_pools}.items()}
+
     # -------------------------------------------------------------------------------------------
     def setup(self, initialise: bool = True, training_pools: bool = True) -> None:
         """Model, optimizer and pools (built or read from the cache). ``initialise=False`` skips
@@ -598,10 +654,10 @@ class Trainer:
         ``training_pools=False`` builds the validation pools only (threshold sweeps)."""
         torch.manual_seed(self.seed)
         self.model = GlueStick(self.model_conf).to(self.device)
-        init = self.conf.get("init_from")
+        init = self.conf["init_from"]
         if init and self.resume_state is None:
             state = load_checkpoint(init)
-            if self.conf.get("init_from_prefix"):
+            if self.conf["init_from_prefix"]:
                 state = truncated_state(state, self.model)
             check_state_dict(self.model, state, source=f"init_from checkpoint {init}")
             self.model.load_state_dict({k: v.float() for k, v in state.items()})
@@ -612,8 +668,7 @@ class Trainer:
         for name, pool in self.pools.items():
             if not pool:
                 raise tdata.MissingDataError(f"training pool {name!r} is empty")
-        vconf = self.conf.get("val") or {}
-        self.val_pools = load_pools(vconf.get("pools", {}) or {}, self.conf)
+        self.val_pools = load_pools(self.conf["val"]["pools"], self.conf)
         self.init_values = None
         if initialise and self.init_kind == "nn" and self.resume_state is None:
             self.init_values = nn_init(self.model, self.calibration_pairs())
@@ -646,7 +701,7 @@ class Trainer:
             if self.val_pools:
                 self._log({"type": "baseline", "step": 0, "matcher": "nn_endpoints", **self.baseline()})
         atomic_write_text(self.out / "config.json", json.dumps(self.conf, indent=2, default=str) + "\n")
-        val_every = int((self.conf.get("val") or {}).get("every", 0) or 0)
+        val_every = int(self.conf["val"]["every"])
         t_start = time.time() - elapsed0
         max_s = float(tc["max_minutes"]) * 60 if tc["max_minutes"] else math.inf
         acc: dict[str, list[float]] = {"loss": [], "points": [], "lines": []}
@@ -705,5 +760,5 @@ class Trainer:
         src = self.out / ("best.pt" if (self.out / "best.pt").is_file() else "last.pt")
         state = torch.load(src, map_location="cpu", weights_only=True)["model"]
         path = self.out / "model.pt"
-        export_model(state, self.model_conf, path, half=bool(self.conf.get("export_half", False)))
+        export_model(state, self.model_conf, path, half=bool(self.conf["export_half"]))
         return path
