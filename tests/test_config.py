@@ -10,7 +10,14 @@ def test_every_shipped_config_loads_and_is_struct():
     for name in known_configs():
         kind = kind_of(name)
         conf = load_config(name, kind=kind)
-        assert bool(OmegaConf.is_struct(conf)) == (kind is not None), name
+        assert kind is not None and OmegaConf.is_struct(conf), name
+
+
+def test_every_shipped_config_has_a_schema_kind():
+    kinds = {name: kind_of(name) for name in known_configs()}
+    assert kinds["matching_eval"] == "matching_eval" and kinds["batch"] == "batch"
+    assert kinds["train/sift_small"] == kind_of("configs/train/homography.yaml") == "train"
+    assert kinds["localization/inloc"] == "localization" and kinds["sift_gluestick"] == "features"
 
 
 def test_configs_prefix_and_yaml_suffix_find_the_shipped_file():
@@ -91,3 +98,96 @@ def test_values_and_defaults_survive():
     conf = load_config("sift_gluestick", ["matcher.filter_threshold=1"])
     assert conf.matcher.filter_threshold == 1.0 and isinstance(conf.matcher.filter_threshold, float)
     assert conf.extractor.max_n_lines == 300 and conf.rotations == 1
+
+
+# ---------------------------------------------------------------------------------- matching_eval
+
+
+@pytest.mark.parametrize("override, named, valid", [
+    ("depth.num_pair=3", "depth.num_pair", "num_pairs"),
+    ("homography.treshold=2", "homography.treshold", "threshold"),
+    ("rotations.num_pairs=2", "rotations", "rotation"),
+    ("depth.seed=3", "depth.seed", "num_frames"),  # one global seed: a block's own would be dead
+])
+def test_matching_eval_refuses_unknown_keys(override, named, valid):
+    with pytest.raises(ConfigError) as exc:
+        load_config("matching_eval", [override], kind="matching_eval")
+    msg = str(exc.value)
+    assert f"'{named}'" in msg and override in msg and "valid keys" in msg and valid in msg
+
+
+def test_matching_eval_wrong_type_names_the_key():
+    with pytest.raises(ConfigError, match="depth.num_pairs"):
+        load_config("matching_eval", ["depth.num_pairs=many"], kind="matching_eval")
+    with pytest.raises(ConfigError, match="homography.rotated"):
+        load_config("matching_eval", ["homography.rotated=maybe"], kind="matching_eval")
+
+
+def test_matching_eval_quick_block_is_checked_and_names_the_file(tmp_path):
+    bad = tmp_path / "eval.yaml"
+    bad.write_text("seed: 0\ndepth: {num_pairs: 4}\nquick:\n  depth: {num_pair: 2}\n")
+    with pytest.raises(ConfigError, match=r"'quick.depth.num_pair' \(.*eval.yaml\).*num_pairs"):
+        load_config(bad, kind="matching_eval")
+    with pytest.raises(ConfigError, match="quick.rotation.width"):
+        load_config("matching_eval", ["quick.rotation.width=wide"], kind="matching_eval")
+
+
+# ---------------------------------------------------------------------------------- train
+
+
+@pytest.mark.parametrize("override, named, valid", [
+    ("train.step=3", "train.step", "steps"),
+    ("data.homography.num_pair=3", "data.homography.num_pairs", "procedural_fraction"),
+    ("val.pools.depth_val.pair_per_scene=3", "val.pools.depth_val.pair_per_scene", "pairs_per_scene"),
+    ("data.depth.seed=2", "data.depth.seed", "scenes"),  # a depth pool's scenes carry the seeds
+    ("val.pools.homography_val.weight=2", "val.pools.homography_val.weight", "score"),  # weights: training pools
+    ("extractor.max_n_line=50", "extractor.max_n_line", "max_n_lines"),
+    ("model.descriptor_dims=64", "model.descriptor_dims", "descriptor_dim"),
+    ("model.weights=x.pt", "model.weights", "input_dim"),  # init_from loads weights
+    ("max_node=100", "max_node", "max_nodes"),
+])
+def test_training_config_refuses_unknown_keys(override, named, valid):
+    with pytest.raises(ConfigError) as exc:
+        load_config("train/sift_small", [override], kind="train")
+    msg = str(exc.value)
+    assert named.rsplit(".", 1)[0] in msg and override in msg and "valid keys" in msg and valid in msg
+
+
+def test_training_config_wrong_types_and_kinds_name_the_key():
+    with pytest.raises(ConfigError, match="train.lr"):
+        load_config("train/sift_small", ["train.lr=fast"], kind="train")
+    with pytest.raises(ConfigError, match=r"data.homography.crop_size\[0\]"):
+        load_config("train/sift_small", ["data.homography.crop_size=[wide,high]"], kind="train")
+    with pytest.raises(ConfigError, match="data.homography.kind.*unknown pool kind 'homographies'.*negative"):
+        load_config("train/sift_small", ["data.homography.kind=homographies"], kind="train")
+    with pytest.raises(ConfigError, match="extractor.name.*sift_wireframe"):
+        load_config("train/sift_small", ["extractor.name=superpoint_wireframe"], kind="train")
+
+
+def test_training_config_names_missing_required_keys(tmp_path):
+    conf = {"output_dir": str(tmp_path / "run"), "cache_dir": str(tmp_path / "cache"),
+            "data": {"hom": {"kind": "homography", "procedural_fraction": 1.0}}}
+    with pytest.raises(ConfigError, match="'data.hom.num_pairs' is required"):
+        load_config(conf, kind="train")
+    with pytest.raises(ConfigError, match="'output_dir' is required"):
+        load_config({k: v for k, v in conf.items() if k != "output_dir"}, kind="train")
+    with pytest.raises(ConfigError, match="no training pool"):
+        load_config({**conf, "data": {}}, kind="train")
+    with pytest.raises(ConfigError, match=r"val.pools.d.scenes\[0\].seed' is required"):
+        load_config({**conf, "data": {"hom": {**conf["data"]["hom"], "num_pairs": 4}},
+                     "val": {"pools": {"d": {"kind": "depth", "data_dir": "x", "scenes": [{"name": "room"}]}}}},
+                    kind="train")
+
+
+def test_training_config_keeps_only_the_pool_and_extractor_keys_it_sets():
+    # those sections identify feature caches and checkpoints: no defaults are added to them
+    conf = load_config("train/sift_small", ["train.steps=10"], kind="train")
+    assert dict(conf.extractor) == {"max_num_keypoints": 512, "max_n_lines": 128}
+    assert "occlusion" not in conf.data.homography and conf.data.homography.num_pairs == 500
+    assert conf.train.steps == 10 and conf.train.lr_schedule == "cosine" and conf.max_nodes == 512
+    assert conf.init_from_prefix is False  # a top-level default
+
+
+def test_allow_pickle_is_refused_in_a_training_config():
+    with pytest.raises(ConfigError, match="model.allow_pickle.*--allow-pickle"):
+        load_config("train/sift_small", ["model.allow_pickle=true"], kind="train")

@@ -160,11 +160,11 @@ def test_evaluate_pair_on_a_plane_and_on_missing_depth():
 
 
 def test_matching_eval_quick_end_to_end(tmp_path):
-    from pipelines import matching_eval
+    from gluestick_loc.evaluation import suite
 
-    out = matching_eval.run(["weightfree", "gluestick", "opencv_sift"], ["depth", "homography", "rotation", "unrelated"],
-                            tmp_path, quick=True,
-                            overrides=["gluestick:extractor.weights=" + str(tmp_path / "absent.pth")])
+    out = suite.main(suite.load_eval_config(quick=True), ["weightfree", "gluestick", "opencv_sift"],
+                     ["depth", "homography", "rotation", "unrelated"], tmp_path,
+                     overrides=["gluestick:extractor.weights=" + str(tmp_path / "absent.pth")], quick=True)
     assert "gluestick" in out["skipped"] and "weightfree" in out["results"]
     # unrelated pairs: every group present, counts consistent with the per-pair records
     for name in ("weightfree", "opencv_sift"):

@@ -1,4 +1,5 @@
-# Matching evaluations of `python -m pipelines.matching_eval` (see gluestick_loc/evaluation/).
+# Matching evaluations of `python -m pipelines.matching_eval` (gluestick_loc/evaluation/suite.py; its
+# MatchingEvalConf declares the keys: a key it does not know is refused, here and in `--set`).
 # Default sizes run in a few minutes on 2 CPU cores for the weight-free configuration;
 # `--quick` merges the `quick:` block below over them (a smoke test, numbers not meaningful).
 seed: 0
