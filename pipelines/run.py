@@ -7,7 +7,9 @@ The batch config lists ``datasets`` (each: ``type`` sevenscenes | inloc, ``path`
 ``gt``, ``config``, ``overrides``) and ``variants`` (method variants applied to every dataset,
 replacing the dataset config's own; e.g. points+lines, points-only, lines-only, the pycolmap
 baseline). A top-level ``executor`` section (``kind: dask``, ``workers``, ``scheduler``; see
-``gluestick_loc.executors``) runs the units of every dataset's stages there. Every step is resumable, so rerunning a batch only computes what is missing. The
+``gluestick_loc.executors``) runs the units of every dataset's stages there. Synthetic datasets
+come from :func:`gluestick_loc.datasets.synthetic.ensure_dataset`. Every step is resumable, so
+rerunning a batch only computes what is missing. The
 summary table (one row per dataset / scene / variant) is printed and written to
 ``{outputs}/summary.md`` and ``{outputs}/summary.json``.
 """
@@ -22,32 +24,12 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from gluestick_loc.config import load_config, to_dict
-
+from gluestick_loc.datasets.synthetic import ensure_dataset
 from gluestick_loc.localization.summary import write_summary
 
 from . import common, inloc, sevenscenes
 
 logger = logging.getLogger("pipelines.run")
-
-
-def ensure_dataset(entry) -> Path:
-    """The dataset root of a batch entry, generated first when absent and ``generate`` is set."""
-    from gluestick_loc.datasets import synthetic
-
-    path = Path(entry.path)
-    gen = entry.get("generate")
-    if gen:
-        layout = gen.get("layout", "7scenes" if entry.type == "sevenscenes" else "inloc")
-        scenes = list(gen.get("scenes") or [gen.get("scene", "room")])
-        kw = {k: gen[k] for k in ("seed", "num_db", "num_query", "scale") if gen.get(k) is not None}
-        for scene in scenes:
-            target = path / scene if layout == "7scenes" else path
-            if not target.exists():
-                logger.info("Generating synthetic %s scene %s in %s", layout, scene, target)
-                synthetic.generate(layout, scene, path, **kw)
-    if not path.exists():
-        raise FileNotFoundError(f"Dataset {entry.get('name', '')} not found: {path}")
-    return path
 
 
 def run_batch(batch_conf, outputs: Path | None = None) -> dict:
@@ -65,7 +47,7 @@ def run_batch(batch_conf, outputs: Path | None = None) -> dict:
         confs.append(common.load_pipeline_config(entry.get("config") or default, list(entry.get("overrides") or [])))
     for entry, conf in zip(batch_conf.datasets, confs):
         name = entry.get("name") or entry.type
-        root = ensure_dataset(entry)
+        root = ensure_dataset(entry.path, entry.type, entry.get("generate"), name)
         if variants:
             conf.variants = OmegaConf.create(to_dict(variants))
         if batch_conf.get("executor"):
@@ -73,12 +55,10 @@ def run_batch(batch_conf, outputs: Path | None = None) -> dict:
         out = outputs / name
         if entry.type == "sevenscenes":
             res = sevenscenes.run(root, out, entry.get("scenes"), entry.get("pairs"), summary=False, conf=conf)
-        elif entry.type == "inloc":
+        else:  # inloc (the types were checked above)
             pairs = Path(entry.pairs) if entry.get("pairs") else None
             gt = Path(entry.gt) if entry.get("gt") else None
             res = inloc.run(root, out, pairs, gt, summary=False, conf=conf)
-        else:
-            raise ValueError(f"Batch entry {name}: unknown type {entry.type!r} (sevenscenes or inloc)")
         # Tasks are named '<entry>/<scene>' (7-Scenes) or '<entry>' (InLoc: one scene).
         all_results.update({f"{name}/{k.split('/', 1)[1]}" if "/" in k else name: v for k, v in res.items()})
     write_summary(outputs, all_results, to_dict(variants) if variants else None)

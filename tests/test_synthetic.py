@@ -311,3 +311,14 @@ def test_inloc_query_gt_consistent_with_cutouts(stairs_inloc):
         cq = cv2.remap(qimg, xy[:, 0][None] - 0.5, xy[:, 1][None] - 0.5, cv2.INTER_LINEAR)[0]
         best = max(best, np.corrcoef(c[inside][vis].mean(1), cq.mean(1))[0, 1])
     assert best > 0.8
+
+
+def test_ensure_dataset_generates_what_is_absent_and_keeps_what_is_there(tmp_path):
+    gen = {"scenes": ["stairs"], "seed": 1, "num_db": 2, "num_query": 1, "scale": 0.15}
+    root = synthetic.ensure_dataset(tmp_path / "d", "sevenscenes", gen, name="mini")
+    assert root == tmp_path / "d" and (root / "stairs" / "synthetic.json").is_file()
+    stamp = (root / "stairs" / "synthetic.json").stat().st_mtime_ns
+    assert synthetic.ensure_dataset(tmp_path / "d", "sevenscenes", gen) == root
+    assert (root / "stairs" / "synthetic.json").stat().st_mtime_ns == stamp  # not generated again
+    with pytest.raises(FileNotFoundError, match="Dataset mini not found: .*absent"):
+        synthetic.ensure_dataset(tmp_path / "absent", "sevenscenes", None, name="mini")

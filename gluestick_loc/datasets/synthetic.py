@@ -50,10 +50,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -62,6 +63,8 @@ import scipy.io
 from . import inloc, render, sevenscenes
 from .render import Material, Scene, look_at
 from ..cli import cli_errors
+
+logger = logging.getLogger(__name__)
 
 SCENES = ("room", "stairs")
 LAYOUTS = ("7scenes", "inloc")
@@ -568,6 +571,32 @@ def generate(layout: str, scene: str, out_dir: str | Path, seed: int = 0, num_db
     if layout == "7scenes":
         return generate_7scenes(spec, out_dir / scene, seed, num_db, num_query, scale, hloc=hloc)
     return generate_inloc(spec, out_dir, seed, num_db, num_query, scale, cutout_yaw_step, tuple(cutout_pitches))
+
+
+def ensure_dataset(path: str | Path, dataset_type: str, generate_conf: Mapping[str, Any] | None = None,
+                   name: str = "") -> Path:
+    """The dataset root ``path`` of a batch entry, its synthetic scenes generated first when
+    ``generate_conf`` is given and they are absent.
+
+    ``dataset_type``: "sevenscenes" | "inloc" (the default ``layout``); ``generate_conf``: ``layout``,
+    ``scenes`` (or one ``scene``, default room), ``seed``, ``num_db``, ``num_query``, ``scale``
+    (keyword arguments of :func:`generate`). A 7-Scenes scene already at ``path/<scene>`` (an InLoc
+    dataset at ``path``) is kept as it is. Raises FileNotFoundError when ``path`` does not exist.
+    """
+    path = Path(path)
+    if generate_conf:
+        gen = dict(generate_conf)
+        layout = gen.get("layout") or ("7scenes" if dataset_type == "sevenscenes" else "inloc")
+        scenes = list(gen.get("scenes") or [gen.get("scene") or "room"])
+        kw = {k: gen[k] for k in ("seed", "num_db", "num_query", "scale") if gen.get(k) is not None}
+        for scene in scenes:
+            target = path / scene if layout == "7scenes" else path
+            if not target.exists():
+                logger.info("Generating synthetic %s scene %s in %s", layout, scene, target)
+                generate(layout, scene, path, **kw)
+    if not path.exists():
+        raise FileNotFoundError(f"Dataset {name} not found: {path}")
+    return path
 
 
 @cli_errors
