@@ -11,8 +11,8 @@ query), and for 1 and 2 workers of a fresh ``distributed.LocalCluster`` (one tor
 times, through :mod:`gluestick_loc.executors` and the stages' own units:
 
 * extract (seconds per image, all cutouts and queries), match (per pair), lift (per database
-  image), localize (per query, when the localization stage runs its queries through the
-  executors) -- including the merge of the parts into the output;
+  image), localize (per query: the hybrid RANSAC with the InLoc config's options, its logs and
+  results) -- including the merge of the parts into the output;
 * peak resident memory of each worker process (``ru_maxrss``; includes torch itself);
 * the speed-up of 2 workers over 1 (throughput ratio, both runs in this one invocation);
 * an incremental run: the features file of all but 1 % of the images, then the last 1 % added in
@@ -44,6 +44,7 @@ from .utils.h5 import H5Store
 
 logger = logging.getLogger(__name__)
 PITCHES = (-30, 0, 30)
+STAGES = ("extract", "match", "lift", "localize")
 
 
 def dataset(root: Path, num_db: int, num_query: int, scale: float, seed: int = 0) -> Path:
@@ -104,6 +105,29 @@ def _stage(work, units, out: Path, ex: executors.ExecutorConfig, desc: str, key=
             "peak_rss_mb": stats.peak_rss_mb}
 
 
+def _localize(root: Path, work_dir: Path, pairs: list[tuple[str, str]], ex: executors.ExecutorConfig,
+              conf) -> dict:
+    """The localization stage (hybrid RANSAC, the InLoc config's options) on a fresh output."""
+    import shutil
+
+    from .localization import localize
+    from .localization.scene import inloc_scene
+
+    pairs_path = work_dir / "pairs.txt"
+    pairs_path.write_text("".join(f"{q} {d}\n" for q, d in pairs))
+    lconf = load_config("localization/inloc", kind="localization").localization
+    scene = inloc_scene(root, pairs_path)
+    out = work_dir / "localize"
+    shutil.rmtree(out, ignore_errors=True)
+    stats = executors.RunStats()
+    t0 = time.perf_counter()
+    metrics = localize.main(to_dict(lconf), scene, pairs_path, work_dir / "features.h5", work_dir / "matches.h5",
+                            work_dir / "lifted.h5", out, figures={"num_queries": 0}, executor=ex, stats=stats)
+    seconds = time.perf_counter() - t0
+    return {"units": len(scene.query_names), "seconds": seconds, "per_unit_s": seconds / max(len(scene.query_names), 1),
+            "peak_rss_mb": stats.peak_rss_mb, "recall": metrics.get("recall")}
+
+
 def run_size(n: int, workers: int, args, conf) -> dict:
     root = dataset(args.out / "data" / f"inloc-{n}", n, args.queries, args.cutout_scale)
     work_dir = args.out / "runs" / f"{n}-w{workers}"
@@ -122,8 +146,9 @@ def run_size(n: int, workers: int, args, conf) -> dict:
     result["match"] = _stage(MatchWork(mconf, str(feats)), pairs, work_dir / "matches.h5", ex, "match", key=pair_key)
     lift = LiftWork(str(feats), geometry_loader(root), None, int((conf.get("lift_db") or {}).get("line_fill_px", 0)))
     result["lift"] = _stage(lift, inloc.list_cutouts(root), work_dir / "lifted.h5", ex, "lift db")
+    result["localize"] = _localize(root, work_dir, pairs, ex, conf)
     result["loadavg_after"] = os.getloadavg()
-    rss = [v for s in ("extract", "match", "lift") for v in result[s]["peak_rss_mb"].values()]
+    rss = [v for s in STAGES for v in result[s]["peak_rss_mb"].values()]
     result["peak_rss_mb_per_worker"] = max(rss) if rss else None
     executors.shutdown()
     return result
@@ -282,9 +307,9 @@ def merge_cost(out: Path, sizes=(100, 1000), added: int = 10, repeats: int = 3) 
 
 
 def table(results: list[dict]) -> str:
-    head = ("| N | workers | extract s/img | match s/pair | lift s/img | peak RSS/worker MB | "
+    head = ("| N | workers | extract s/img | match s/pair | lift s/img | localize s/query | peak RSS/worker MB | "
             "speed-up extract+match | load before |")
-    rows = [head, "|" + "---|" * 8]
+    rows = [head, "|" + "---|" * 9]
     by = {(r["num_db"], r["workers"]): r for r in results}
     for r in results:
         one = by.get((r["num_db"], 1))
@@ -295,6 +320,7 @@ def table(results: list[dict]) -> str:
             speed = f"{t1 / tw:.2f}x"
         rows.append(f"| {r['num_db']} | {r['workers']} | {r['extract']['per_unit_s']:.3f} | "
                     f"{r['match']['per_unit_s']:.3f} | {r['lift']['per_unit_s']:.3f} | "
+                    f"{r['localize']['per_unit_s']:.3f} | "
                     f"{r['peak_rss_mb_per_worker']:.0f} | {speed} | {r['loadavg_before'][0]:.1f} |")
     return "\n".join(rows) + "\n"
 
@@ -351,7 +377,7 @@ def plot(results: list[dict], path: Path) -> None:
     for w in sorted({r["workers"] for r in results}):
         rs = sorted((r for r in results if r["workers"] == w), key=lambda r: r["num_db"])
         ns = [r["num_db"] for r in rs]
-        for stage in ("extract", "match", "lift"):
+        for stage in STAGES:
             per_unit.append((f"{stage}, {w} worker{'s' if w > 1 else ''}", ns, [r[stage]["per_unit_s"] for r in rs]))
         memory.append((f"{w} worker{'s' if w > 1 else ''}", ns, [r["peak_rss_mb_per_worker"] for r in rs]))
     ns = sorted({n for n, w in by if w == 2 and (n, 1) in by})

@@ -1,9 +1,9 @@
 """The one place that runs a stage's units: in this process, on Dask, or one shard of N.
 
 Every stage that loops over independent units (extract: images, match: pairs, lift_db:
-database images) gets its units and settings, skips what its output already holds, and hands
-the rest here (localization still runs its queries in its own loop; :func:`imap` is meant for
-them)::
+database images, localize: queries) gets its units and settings, skips what its output already
+holds, and hands the rest here (:func:`run` for stages writing HDF5 part files, :func:`imap`
+for localization, whose small per-query results the caller journals)::
 
     run(work, todo, store, ExecutorConfig(kind="dask", workers=2), desc="extract", unit="img")
 

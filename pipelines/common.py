@@ -76,10 +76,21 @@ def variant_localize_conf(conf: DictConfig, variant: Mapping) -> LocalizeConfig:
     return LocalizeConfig.make(base)
 
 
+STAGES = ("extract", "pairs", "match", "lift", "localize")
+
+
 def run_task(task: Scene, conf: DictConfig, out: Path, pairs_path: Path | None = None,
-             variants: Sequence[str] | None = None) -> dict[str, dict]:
+             variants: Sequence[str] | None = None, until: str | None = None) -> dict[str, dict]:
     """The stages in order for one scene, each resumable and redone when its provenance
-    changed; returns ``{variant: metrics}``."""
+    changed; returns ``{variant: metrics}`` (empty when stopped early).
+
+    ``until``: the last stage to run (one of :data:`STAGES`). With ``executor.shard`` set,
+    every stage runs its slice only and leaves part files, so a job array runs one stage at a
+    time: the shards with ``until=<stage>``, then one run with the same ``until`` and no shard
+    to merge, then the next stage (see README, "Scale-out")."""
+    if until is not None and until not in STAGES:
+        raise ValueError(f"Unknown stage {until!r}; one of {', '.join(STAGES)}")
+    last = STAGES.index(until or STAGES[-1])
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "config.yaml", OmegaConf.to_yaml(conf))
@@ -97,25 +108,35 @@ def run_task(task: Scene, conf: DictConfig, out: Path, pairs_path: Path | None =
         timing[step] = round(time.time() - t, 2)
         return value
 
+    executor = to_dict(conf.get("executor")) or None
     features = timed("extract", extract.main, conf, task.image_root, out / "features.h5",
                      image_list=list(dict.fromkeys(task.db_names + task.query_names)))
     rconf = {k: v for k, v in to_dict(conf.retrieval).items() if k != "num_pairs"}
+    if last < 1:
+        return {}
     pairs = timed("pairs", scene_pairs, task, out / "pairs.txt", pairs_path, int(conf.retrieval.num_pairs),
                   rconf, out / "global-descriptors.h5")
+    if last < 2:
+        return {}
     matches = timed("match", match.main, conf, pairs, features, out / "matches.h5")
+    if last < 3:
+        return {}
     lift_conf = conf.get("lift_db") or {}
     stats = timed("lift", lift_db.main, features, out / "lifted.h5", task.db_names, task.db_geometry,
                   to_dict(conf.get("lifting")) or None, line_fill_px=int(lift_conf.get("line_fill_px", 0) or 0),
-                  geometry_id=task.geometry_id, executor=to_dict(conf.get("executor")) or None)
-    atomic_write_json(out / "lift_stats.json", stats)
+                  geometry_id=task.geometry_id, executor=executor)
+    if stats is not None:  # None: a shard of the lift step
+        atomic_write_json(out / "lift_stats.json", stats)
+    if last < 4:
+        return {}
     results = {}
     for v in names:
         variant = all_variants[v]
         results[v] = timed(f"localize/{v}", localize.main, variant_localize_conf(conf, variant), task, pairs,
                            features, matches, out / "lifted.h5", out / v, str(variant.get("method", "hybrid")),
-                           to_dict(conf.get("figures")))
+                           to_dict(conf.get("figures")), executor=executor)
     timing["total"] = round(time.time() - t0, 2)
     # Seconds of this run per step (a resumed step only counts what it had left to do).
     atomic_write_json(out / "timing.json", timing)
     logger.info("%s done in %.1f s: %s", task.name, time.time() - t0, timing)
-    return results
+    return {v: m for v, m in results.items() if m is not None}  # None: a shard of the localize step

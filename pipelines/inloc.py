@@ -38,15 +38,15 @@ DEFAULT_CONFIG = "localization/inloc"
 
 def run(dataset: Path, outputs: Path, pairs: Path | None = None, gt: Path | None = None,
         config: str | Path = DEFAULT_CONFIG, overrides: Sequence[str] = (), variants: Sequence[str] | None = None,
-        summary: bool = True, conf=None) -> dict[str, dict]:
+        summary: bool = True, conf=None, until: str | None = None) -> dict[str, dict]:
     """Run the pipeline; returns ``{"inloc": {variant: metrics}}``.
 
     ``conf``: an already loaded pipeline config (``config`` and ``overrides`` are then unused)."""
     conf = conf if conf is not None else common.load_pipeline_config(config, overrides)
     task = inloc_scene(dataset, pairs, gt, conf.evaluation.thresholds)
     logger.info("InLoc: %d database cutouts, %d queries.", len(task.db_names), len(task.query_names))
-    results = {task.name: common.run_task(task, conf, Path(outputs), pairs, variants)}
-    if summary:
+    results = {task.name: common.run_task(task, conf, Path(outputs), pairs, variants, until)}
+    if summary and until in (None, "localize"):
         write_summary(Path(outputs), results, common.to_dict(conf.variants))
     return results
 
@@ -59,6 +59,7 @@ def parse_args(argv=None):
     p.add_argument("--gt", type=Path, help="ground-truth query poses (name qw qx qy qz tx ty tz)")
     p.add_argument("--config", default=DEFAULT_CONFIG, help="localization config name or YAML path")
     p.add_argument("--variants", nargs="+", help="method variants of the config to run (default: all)")
+    p.add_argument("--until", choices=common.STAGES, help="last stage to run (a job array runs one at a time)")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
     add_common_flags(p)
     return common.split_overrides(p.parse_args(argv))
@@ -68,7 +69,7 @@ def parse_args(argv=None):
 def main(argv=None) -> None:
     common.setup_logging()
     a = parse_args(argv)
-    run(a.dataset, a.outputs, a.pairs, a.gt, a.config, a.overrides, a.variants)
+    run(a.dataset, a.outputs, a.pairs, a.gt, a.config, a.overrides, a.variants, until=a.until)
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ DEFAULT_CONFIG = "localization/sevenscenes"
 
 def run(dataset: Path, outputs: Path, scenes: Sequence[str] | None = None, pairs: str | None = None,
         config: str | Path = DEFAULT_CONFIG, overrides: Sequence[str] = (), variants: Sequence[str] | None = None,
-        summary: bool = True, conf=None) -> dict[str, dict]:
+        summary: bool = True, conf=None, until: str | None = None) -> dict[str, dict]:
     """Run the pipeline on the scenes; returns ``{task name: {variant: metrics}}``.
 
     ``conf``: an already loaded pipeline config (``config`` and ``overrides`` are then unused)."""
@@ -47,8 +47,8 @@ def run(dataset: Path, outputs: Path, scenes: Sequence[str] | None = None, pairs
         task = sevenscenes_scene(dataset, scene, common.to_dict(conf.dataset), conf.evaluation.thresholds)
         logger.info("%s: %d database images, %d queries.", task.name, len(task.db_names), len(task.query_names))
         given = Path(str(pairs).format(scene=scene)) if pairs else None
-        results[task.name] = common.run_task(task, conf, Path(outputs) / scene, given, variants)
-    if summary:
+        results[task.name] = common.run_task(task, conf, Path(outputs) / scene, given, variants, until)
+    if summary and until in (None, "localize"):
         write_summary(Path(outputs), results, common.to_dict(conf.variants))
     return results
 
@@ -61,6 +61,7 @@ def parse_args(argv=None):
     p.add_argument("--pairs", help="hloc pairs file; '{scene}' is replaced by the scene name")
     p.add_argument("--config", default=DEFAULT_CONFIG, help="localization config name or YAML path")
     p.add_argument("--variants", nargs="+", help="method variants of the config to run (default: all)")
+    p.add_argument("--until", choices=common.STAGES, help="last stage to run (a job array runs one at a time)")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
     add_common_flags(p)
     return common.split_overrides(p.parse_args(argv))
@@ -70,7 +71,7 @@ def parse_args(argv=None):
 def main(argv=None) -> None:
     common.setup_logging()
     a = parse_args(argv)
-    run(a.dataset, a.outputs, a.scenes, a.pairs, a.config, a.overrides, a.variants)
+    run(a.dataset, a.outputs, a.scenes, a.pairs, a.config, a.overrides, a.variants, until=a.until)
 
 
 if __name__ == "__main__":

@@ -245,3 +245,116 @@ def test_imap_returns_small_results_locally_and_on_dask(cluster):
     assert sorted(local) == sorted(dask) == units
     assert {v["pid"] for v in local.values()} == {os.getpid()}
     assert os.getpid() not in {v["pid"] for v in dask.values()} and stats.units == 7
+
+
+# ----------------------------------------------------------------------------- localization
+
+
+LOC_ARGS = ["features=weightfree", "extractor.max_num_keypoints=512", "retrieval.num_pairs=3",
+            "figures.num_queries=0", "variants={points_lines: {method: hybrid}}"]
+
+
+def _without_timings(path: Path) -> list[dict]:
+    import json
+
+    entries = [json.loads(line) for line in path.read_text().splitlines()]
+    return [{k: v for k, v in e.items() if not k.startswith("time_")} for e in entries]
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    """A small synthetic 7-Scenes room and its undisturbed local pipeline run."""
+    from gluestick_loc.datasets import synthetic
+    from gluestick_loc.localization.scene import sevenscenes_scene
+    from pipelines import common
+
+    data = tmp_path_factory.mktemp("room_data")
+    synthetic.generate("7scenes", "room", data, seed=0, num_db=8, num_query=6, scale=0.5)
+    conf = common.load_pipeline_config("localization/sevenscenes", LOC_ARGS)
+    scene = sevenscenes_scene(data, "room", common.to_dict(conf.dataset), conf.evaluation.thresholds)
+    out = tmp_path_factory.mktemp("room_ref")
+    common.run_task(scene, conf, out)
+    return data, conf, scene, out
+
+
+def _localize(room, outdir: Path, executor=None):
+    from gluestick_loc.localization import localize
+    from pipelines.common import variant_localize_conf
+
+    _, conf, scene, ref = room
+    return localize.main(variant_localize_conf(conf, conf.variants.points_lines), scene, ref / "pairs.txt",
+                         ref / "features.h5", ref / "matches.h5", ref / "lifted.h5", outdir, executor=executor)
+
+
+def test_localize_on_dask_equals_the_local_run(cluster, room):
+    ref = room[3] / "points_lines"
+    out = room[3].parent / "loc_dask"
+    metrics = _localize(room, out, {"scheduler": cluster[0].scheduler_address, "chunk_size": 2})
+    assert metrics["num_queries"] == 6
+    assert (out / "results.txt").read_bytes() == (ref / "results.txt").read_bytes()
+    assert _without_timings(out / "logs.jsonl") == _without_timings(ref / "logs.jsonl")  # query order
+    assert (out / "results.txt_logs.pkl").is_file() and not (out / "logs.jsonl.parts").exists()
+
+
+def test_localize_shards_leave_journals_and_a_final_run_merges(room, tmp_path):
+    from gluestick_loc.utils.lock import FileLock
+
+    ref = room[3] / "points_lines"
+    out = tmp_path / "loc"
+    assert _localize(room, out, {"shard": "0/2"}) is None
+    assert not (out / "results.txt").exists() and (out / "logs.jsonl.parts" / "shard-0-of-2.jsonl").is_file()
+    with pytest.raises(ShardError, match="N=2"):
+        _localize(room, out, {"shard": "1/3"})
+    with FileLock(out / "logs.jsonl.lock"):  # a run writing the same output right now
+        with pytest.raises(LockedError, match="logs.jsonl"):
+            _localize(room, out, {"shard": "1/2"})
+    assert _localize(room, out, {"shard": "1/2"}) is None
+    done = sum(len(_without_timings(p)) for p in (out / "logs.jsonl.parts").glob("shard-*.jsonl"))
+    assert done == 6  # the two slices cover the queries once
+    metrics = _localize(room, out)  # merges; localizes nothing more
+    assert metrics["num_queries"] == 6 and not (out / "logs.jsonl.parts").exists()
+    assert (out / "results.txt").read_bytes() == (ref / "results.txt").read_bytes()
+    assert _without_timings(out / "logs.jsonl") == _without_timings(ref / "logs.jsonl")
+
+
+def _kill_when_file_appears(pid: int, folder: Path, pattern: str, killed: list):
+    t0 = time.time()
+    while time.time() - t0 < 60 and not (folder.is_dir() and any(folder.glob(pattern))):
+        time.sleep(0.005)
+    os.kill(pid, signal.SIGKILL)
+    killed.append(pid)
+
+
+def test_worker_killed_during_localization_changes_nothing(cluster, room):
+    c, client = cluster
+    ref = room[3] / "points_lines"
+    out = room[3].parent / "loc_killed"
+    killed: list = []
+    pid = max(client.run(os.getpid).values())
+    killer = threading.Thread(target=_kill_when_file_appears, args=(pid, out / "hloc_loc", "*/*.pkl", killed))
+    killer.start()
+    _localize(room, out, {"scheduler": c.scheduler_address, "chunk_size": 1})
+    killer.join()
+    assert killed, "no worker was killed"
+    assert (out / "results.txt").read_bytes() == (ref / "results.txt").read_bytes()
+    assert _without_timings(out / "logs.jsonl") == _without_timings(ref / "logs.jsonl")
+    client.wait_for_workers(2, timeout=120)
+
+
+def test_pipeline_as_a_job_array_one_stage_at_a_time(room, tmp_path):
+    """What a SLURM array does: for each stage, 2 shards then the merging run (``until``)."""
+    from pipelines import common
+
+    _, conf, scene, ref = room
+    out = tmp_path / "array"
+    for stage in common.STAGES:
+        for i in range(2):
+            sharded = common.load_pipeline_config("localization/sevenscenes", LOC_ARGS + [f"executor.shard={i}/2"])
+            assert common.run_task(scene, sharded, out, until=stage) == {}
+        merged = common.run_task(scene, conf, out, until=stage)
+    assert merged["points_lines"]["num_queries"] == 6
+    for name in ("pairs.txt", "points_lines/results.txt"):
+        assert (out / name).read_bytes() == (ref / name).read_bytes(), name
+    assert_same(out / "features.h5", ref / "features.h5")
+    assert_same(out / "matches.h5", ref / "matches.h5")
+    assert not list(out.rglob("*.parts"))

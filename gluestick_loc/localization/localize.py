@@ -46,6 +46,7 @@ solver calls the process had made before it.
 from __future__ import annotations
 
 import logging
+import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -54,9 +55,8 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
-from tqdm import tqdm
 
-from .. import provenance
+from .. import executors, provenance
 from ..config import dataclass_from_conf
 from ..utils.fs import Journal, write_jsonl
 from ..utils.geometry import Pose
@@ -405,73 +405,171 @@ def provenance_of(conf: LocalizeConfig, method: str, features: Path, matches: Pa
                                  inputs, provenance.code_versions(("numpy", "scipy", "pycolmap", "poselib")))
 
 
+@lru_cache(maxsize=4)
+def _retrieved(pairs: str, stamp: tuple) -> dict[str, list[str]]:
+    """The retrieval of a pairs file, parsed once per process (``stamp``: its mtime and size)."""
+    from ..datasets.pairs import pairs_by_query, parse_pairs
+
+    return pairs_by_query(parse_pairs(pairs))
+
+
+def retrieved_of(pairs: str | Path) -> dict[str, list[str]]:
+    st = os.stat(pairs)
+    return _retrieved(str(pairs), (st.st_mtime_ns, st.st_size))
+
+
+@dataclass
+class LocalizeWork:
+    """The unit work of :func:`main` on the executors: localize queries by name from files.
+
+    Picklable (paths, options and the scene's camera function; no arrays): a worker opens the
+    features, matches and lifted files itself, once per chunk of queries, keeps each query's
+    hloc log entry in ``hloc_dir`` and draws the figures of ``figure_queries`` that it localizes.
+    Yields ``(query, log entry)``.
+    """
+
+    conf: LocalizeConfig
+    method: str
+    pairs: str
+    features: str
+    matches: str
+    lifted: str
+    camera_of: Callable[[str], Mapping]
+    hloc_dir: str
+    figure_queries: frozenset = frozenset()
+    image_root: str = ""  # where the query images of the figures are
+    fig_dir: str = ""
+
+    def __call__(self, queries: Sequence[str]):
+        from ..utils.h5 import open_h5, read_group
+
+        retrieved = retrieved_of(self.pairs)
+        with open_h5(self.features) as fh, open_h5(self.matches) as mh, open_h5(self.lifted) as lh:
+            lifted_cache = _LRU(lambda n: read_group(lh, n, self.lifted))
+            for q in queries:
+                entry, pose, corr, info = localize_query(q, retrieved.get(q, []), self.camera_of, fh, mh, lh,
+                                                         lifted_cache, self.conf, self.method)
+                if corr is not None:  # hloc's log entry, kept before the query is journaled
+                    save_loc_entry(self.hloc_dir, q, hloc_loc_entry_from_files(q, corr, info, pose, fh, mh))
+                if pose is not None and q in self.figure_queries:
+                    _figure(Path(self.image_root) / q, pose, self.camera_of(q), corr, info,
+                            Path(self.fig_dir) / (Path(q).with_suffix("").as_posix().replace("/", "_") + ".png"))
+                yield q, entry
+
+
 def main(conf: LocalizeConfig | Mapping | None, scene, pairs: str | Path, features: str | Path,
          matches: str | Path, lifted: str | Path, outdir: str | Path, method: str = "hybrid",
-         figures: Mapping | None = None, overwrite: bool = False) -> dict:
+         figures: Mapping | None = None, overwrite: bool = False,
+         executor: "executors.ExecutorConfig | Mapping | None" = None,
+         stats: "executors.RunStats | None" = None) -> dict | None:
     """Localize every query of ``scene`` (a :class:`~gluestick_loc.localization.scene.Scene`)
-    from files into ``outdir`` (see the module doc). Returns the metrics.
+    from files into ``outdir`` (see the module doc). Returns the metrics (None for a shard).
 
     ``conf``: :class:`LocalizeConfig` options; ``method``: ``hybrid`` or ``pycolmap``;
-    ``figures``: ``{"num_queries": N, "queries": [names]}`` of the figures to draw.
+    ``figures``: ``{"num_queries": N, "queries": [names]}`` of the figures to draw (the named
+    ones, and up to N among the first queries this run localizes).
+    ``executor``: where the queries run (:mod:`gluestick_loc.executors`). With Dask the scene's
+    ``query_camera`` travels to the workers (cloudpickle), so it must only close over paths and
+    small settings, as the dataset adapters' do. A shard ``I/N`` localizes its slice of the
+    queries into ``logs.jsonl.parts/shard-I-of-N.jsonl``; a final run without a shard takes
+    those entries in, localizes what is left and writes results, logs and metrics.
+    ``stats``: filled with the executor's :class:`~gluestick_loc.executors.RunStats`.
     """
-    from ..datasets.pairs import pairs_by_query, parse_pairs
-    from ..utils.h5 import open_h5, read_group
+    from ..utils.h5 import check_num_shards, parts_dir_of, take_output_lock
 
     if method not in METHODS:
         raise ValueError(f"Unknown localization method {method!r} ({' or '.join(METHODS)})")
     conf = LocalizeConfig.make(conf)
     if method == "pycolmap":
         conf = LocalizeConfig.make({**conf.__dict__, "use_lines": False, "use_points": True})
+    ex = executors.ExecutorConfig.make(executor)
+    executors.connect(ex)
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     log_path, fig_dir = outdir / "logs.jsonl", outdir / "figures"
+    parts = parts_dir_of(log_path)
     prov = provenance_of(conf, method, Path(features), Path(matches), Path(lifted), Path(pairs), scene.geometry_id)
-    if not provenance.prepare(log_path, prov) or overwrite:
-        log_path.unlink(missing_ok=True)
-        shutil.rmtree(fig_dir, ignore_errors=True)
-        shutil.rmtree(outdir / HLOC_LOC_DIR, ignore_errors=True)
-    retrieved = pairs_by_query(parse_pairs(pairs))
-    figures = dict(figures or {})
-    fig_names = set(figures.get("queries") or [])
-    num_figs = int(figures.get("num_queries", 0) or 0)
-    figs_done = len(list(fig_dir.glob("*.png"))) if fig_dir.is_dir() else 0
-
-    with Journal(log_path) as journal:
-        logs = {e["name"]: e for e in journal.entries if "name" in e}
-        todo = [q for q in scene.query_names if q not in logs]
-        if todo:
-            provenance.begin(log_path, prov)
-            with open_h5(features) as fh, open_h5(matches) as mh, open_h5(lifted) as lh:
-                lifted_cache = _LRU(lambda n: read_group(lh, n, lifted))
-                for q in tqdm(todo, desc=f"localize {outdir.name}", unit="query"):
-                    entry, pose, corr, info = localize_query(q, retrieved.get(q, []), scene.query_camera, fh, mh,
-                                                             lh, lifted_cache, conf, method)
-                    if corr is not None:  # hloc's log entry, kept before the query is journaled
-                        save_loc_entry(outdir / HLOC_LOC_DIR, q, hloc_loc_entry_from_files(q, corr, info, pose, fh, mh))
-                    journal.append(entry)
-                    logs[q] = entry
-                    if pose is not None and (q in fig_names or figs_done < num_figs):
-                        _figure(scene, q, pose, corr, info, fig_dir)
-                        figs_done += 1
+    with take_output_lock(log_path, ex.shard_spec):
+        if not provenance.prepare(log_path, prov) or overwrite:
+            if ex.shard_spec is not None and (log_path.exists() or list(parts.glob("shard-*.jsonl"))):
+                raise ValueError(f"{log_path} (or its parts in {parts}) was made with other settings or inputs "
+                                 f"and a shard cannot remove it: delete {outdir}, or run once without --shard.")
+            log_path.unlink(missing_ok=True)
+            for path in parts.glob("shard-*.jsonl"):
+                path.unlink()
+            shutil.rmtree(fig_dir, ignore_errors=True)
+            shutil.rmtree(outdir / HLOC_LOC_DIR, ignore_errors=True)
+        if ex.shard_spec is not None:
+            check_num_shards(log_path, ex.shard_spec)
+            i, n = ex.shard_spec
+            _localize_into(parts / f"shard-{i}-of-{n}.jsonl", _done_elsewhere(log_path, parts), conf, method,
+                           scene, pairs, features, matches, lifted, outdir, prov, figures, ex, stats=stats)
+            return None
+        logs, added = _localize_into(log_path, {}, conf, method, scene, pairs, features, matches, lifted, outdir,
+                                     prov, figures, ex, merge_from=sorted(parts.glob("shard-*.jsonl")), stats=stats)
         ordered = [logs[q] for q in scene.query_names if q in logs]
-        rewrite = todo or [e for e in journal.entries] != ordered
-    if rewrite:  # the journal of a resumed run, in query order
-        write_jsonl(log_path, ordered)
-    provenance.record(log_path, prov)
+        if added or _read_journal(log_path) != ordered:  # the journal of a resumed or merged run, in query order
+            write_jsonl(log_path, ordered)
+        provenance.record(log_path, prov)
+        shutil.rmtree(parts, ignore_errors=True)
     collect_hloc_logs(outdir / "results.txt", outdir / HLOC_LOC_DIR, scene.query_names, features, matches, pairs)
-    return finish(scene, outdir, logs, retrieved)
+    return finish(scene, outdir, logs, retrieved_of(pairs))
 
 
-def _figure(scene, q: str, pose, corr, info, fig_dir: Path) -> None:
+def _read_journal(path: Path) -> list[dict]:
+    with Journal(path) as journal:
+        return list(journal.entries)
+
+
+def _done_elsewhere(log_path: Path, parts: Path) -> dict[str, dict]:
+    """Queries a shard need not localize: in the merged journal or in any shard's journal."""
+    done: dict[str, dict] = {}
+    for path in [log_path, *sorted(parts.glob("shard-*.jsonl"))]:
+        if path.exists():
+            done.update({e["name"]: e for e in _read_journal(path) if "name" in e})
+    return done
+
+
+def _localize_into(journal_path: Path, done: Mapping[str, dict], conf: LocalizeConfig, method: str, scene,
+                   pairs, features, matches, lifted, outdir: Path, prov, figures: Mapping | None,
+                   ex: executors.ExecutorConfig, merge_from: Sequence[Path] = (),
+                   stats: "executors.RunStats | None" = None) -> tuple[dict[str, dict], bool]:
+    """Journal into ``journal_path`` the queries of ``scene`` (within the executor's shard) that
+    neither it, ``done`` nor the journals ``merge_from`` hold. Returns {query: entry} of all that
+    the journal holds, and whether this call added any."""
+    fig_dir = outdir / "figures"
+    with Journal(journal_path) as journal:
+        logs = {e["name"]: e for e in journal.entries if "name" in e}
+        for path in merge_from:  # the shards' entries become part of this journal
+            for entry in _read_journal(path):
+                if entry.get("name") and entry["name"] not in logs:
+                    journal.append(entry)
+                    logs[entry["name"]] = entry
+        todo = executors.select_shard([q for q in scene.query_names if q not in logs and q not in done],
+                                      ex.shard_spec)
+        if todo:
+            provenance.begin(outdir / "logs.jsonl", prov)
+            figures = dict(figures or {})
+            figs_done = len(list(fig_dir.glob("*.png"))) if fig_dir.is_dir() else 0
+            wanted = set(figures.get("queries") or [])
+            wanted.update(todo[: max(0, int(figures.get("num_queries", 0) or 0) - figs_done)])
+            work = LocalizeWork(conf, method, str(pairs), str(features), str(matches), str(lifted), scene.query_camera,
+                                str(outdir / HLOC_LOC_DIR), frozenset(wanted), str(scene.image_root), str(fig_dir))
+            for q, entry in executors.imap(work, todo, ex, desc=f"localize {outdir.name}", unit="query",
+                                           stats=stats):
+                journal.append(entry)
+                logs[q] = entry
+    return logs, bool(todo or merge_from)
+
+
+def _figure(image_path: Path, pose, camera: Mapping, corr, info, out: Path) -> None:
     from ..utils.io import read_image
     from ..viz.reprojection import save_reprojection
 
     try:
-        image = read_image(scene.image_root / q, grayscale=False)  # RGB
-        save_reprojection(fig_dir / (Path(q).with_suffix("").as_posix().replace("/", "_") + ".png"),
-                          image, pose, scene.query_camera(q), corr, info)
+        save_reprojection(out, read_image(image_path, grayscale=False), pose, camera, corr, info)  # RGB
     except (OSError, ValueError) as err:
-        logger.warning("No figure for %s: %s", q, err)
+        logger.warning("No figure for %s: %s", image_path, err)
 
 
 def finish(scene, outdir: Path, logs: Mapping[str, dict], retrieved: Mapping[str, list[str]]) -> dict:

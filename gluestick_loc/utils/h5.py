@@ -167,6 +167,57 @@ def parse_shard(spec: str | tuple[int, int] | None) -> tuple[int, int] | None:
     return i, n
 
 
+def take_output_lock(path: str | os.PathLike, shard: tuple[int, int] | None = None) -> FileLock:
+    """The lock a writer of ``path`` holds (see the module doc): ``<path>.lock`` for the run that
+    writes or merges the output (refused while a shard still runs), or
+    ``<path>.parts/shard-i-of-n.lock`` for shard (i, n) (refused while the output is being
+    written or merged). Raises :class:`~gluestick_loc.utils.lock.LockedError`."""
+    path = Path(path)
+    parts_dir = parts_dir_of(path)
+    main = FileLock(lock_path(path), what=str(path))
+    if shard is None:
+        main.acquire()
+        for other in sorted(parts_dir.glob("shard-*.lock")) if parts_dir.is_dir() else []:
+            if FileLock(other).is_held_elsewhere():
+                main.release()
+                raise LockedError(f"{path}: a shard is still writing parts (lock file {other}); "
+                                  "merge after every shard has finished.")
+        return main
+    i, n = shard
+    parts_dir.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(parts_dir / f"shard-{i}-of-{n}.lock", what=f"shard {i}/{n} of {path}")
+    lock.acquire()
+    if main.is_held_elsewhere():
+        lock.release()
+        raise LockedError(f"{path} is being written or merged by another run (lock file {main.path}); "
+                          f"shard {i}/{n} refused.")
+    return lock
+
+
+def check_num_shards(path: str | os.PathLike, shard: tuple[int, int]) -> None:
+    """Record N of the first shard of ``path`` in ``<path>.parts/shards.json``; refuse a shard
+    with another N (ShardError)."""
+    path = Path(path)
+    parts_dir = parts_dir_of(path)
+    i, n = shard
+    record = parts_dir / "shards.json"
+    parts_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        fd = os.open(record, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    except FileExistsError:
+        try:
+            known = int(json.loads(record.read_text())["num_shards"])
+        except (ValueError, KeyError, TypeError) as err:
+            raise ShardError(f"Cannot read {record} ({err}); delete it if no shard of {path} runs") from None
+        if known != n:
+            raise ShardError(f"Shard {i}/{n} refused: the shards of {path} were started with N={known} "
+                             f"(recorded in {record}). Use --shard I/{known}, or delete {parts_dir} "
+                             "to start over.") from None
+        return
+    with os.fdopen(fd, "w") as fh:
+        fh.write(json.dumps({"num_shards": n}) + "\n")
+
+
 class H5Store:
     """Append entries (groups of datasets) to an HDF5 file, crash-safely.
 
@@ -192,7 +243,7 @@ class H5Store:
         if self.shard is not None and overwrite:
             raise ShardError(f"overwrite cannot be combined with a shard: it would delete the parts of the other "
                              f"shards of {self.path}. Delete {self.path} and {self.parts_dir} first.")
-        self._lock = self._take_lock()
+        self._lock = take_output_lock(self.path, self.shard)
         try:
             if overwrite:
                 self.path.unlink(missing_ok=True)
@@ -200,7 +251,7 @@ class H5Store:
                 shutil.rmtree(self.parts_dir, ignore_errors=True)
             rollback(self.path)  # an interrupted in-place merge (we hold the lock)
             if self.shard is not None:
-                self._check_num_shards()
+                check_num_shards(self.path, self.shard)
             if self.path.exists():
                 with open_h5(self.path) as h5:
                     self._done.update(list_entries(h5))
@@ -208,45 +259,6 @@ class H5Store:
         except BaseException:
             self._lock.release()
             raise
-
-    # -- locking and shards
-    def _take_lock(self) -> FileLock:
-        main = FileLock(lock_path(self.path), what=str(self.path))
-        if self.shard is None:
-            main.acquire()
-            for other in sorted(self.parts_dir.glob("shard-*.lock")) if self.parts_dir.is_dir() else []:
-                if FileLock(other).is_held_elsewhere():
-                    main.release()
-                    raise LockedError(f"{self.path}: a shard is still writing parts (lock file {other}); "
-                                      "merge after every shard has finished.")
-            return main
-        i, n = self.shard
-        self.parts_dir.mkdir(parents=True, exist_ok=True)
-        lock = FileLock(self.parts_dir / f"shard-{i}-of-{n}.lock", what=f"shard {i}/{n} of {self.path}")
-        lock.acquire()
-        if main.is_held_elsewhere():
-            lock.release()
-            raise LockedError(f"{self.path} is being written or merged by another run (lock file {main.path}); "
-                              f"shard {i}/{n} refused.")
-        return lock
-
-    def _check_num_shards(self) -> None:
-        i, n = self.shard
-        record = self.parts_dir / "shards.json"
-        try:
-            fd = os.open(record, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-        except FileExistsError:
-            try:
-                known = int(json.loads(record.read_text())["num_shards"])
-            except (ValueError, KeyError, TypeError) as err:
-                raise ShardError(f"Cannot read {record} ({err}); delete it if no shard of {self.path} runs") from None
-            if known != n:
-                raise ShardError(f"Shard {i}/{n} refused: the shards of {self.path} were started with N={known} "
-                                 f"(recorded in {record}). Use --shard I/{known}, or delete {self.parts_dir} "
-                                 "to start over.") from None
-            return
-        with os.fdopen(fd, "w") as fh:
-            fh.write(json.dumps({"num_shards": n}) + "\n")
 
     # -- entries
     def refresh(self) -> None:
