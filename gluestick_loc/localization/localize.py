@@ -32,6 +32,10 @@ from files (features.h5, pairs, matches.h5, lifted.h5) into an output folder::
     metrics.json   failures, timings, and with ground truth the errors and recalls
     figures/       reprojection figures of a few localized queries
 
+The queries run through :mod:`gluestick_loc.executors` (``executor``: in this process, on
+Dask, or one shard ``I/N`` of a job array whose entries go to ``logs.jsonl.parts/`` until a run
+without a shard merges them). One run writes an output folder at a time (``logs.jsonl.lock``).
+
 It resumes an interrupted run (queries already in ``logs.jsonl`` are kept) and recomputes
 everything when the provenance of its inputs or settings changed
 (:mod:`gluestick_loc.provenance`).
