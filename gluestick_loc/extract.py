@@ -27,6 +27,8 @@ from .utils.io import read_image
 from .cli import add_common_flags, cli_errors
 
 logger = logging.getLogger(__name__)
+# The code whose edits change this stage's outputs (provenance.code_digest).
+CODE = ("models", "features", "extract", "utils.io", "weights")
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".ppm", ".bmp", ".tif", ".tiff", ".webp")
 
 
@@ -107,7 +109,7 @@ def main(conf, image_dir: str | Path, export_path: str | Path, image_list: Seque
 def provenance_of(conf) -> provenance.Provenance:
     """What makes a features file: the extractor settings (images are units, by name)."""
     return provenance.Provenance("extract", {"extractor": to_dict(load_config(conf).extractor)},
-                                 versions=provenance.code_versions(("numpy", "torch", "opencv", "pytlsd")))
+                                 versions=provenance.code_versions(("numpy", "torch", "opencv", "pytlsd"), CODE))
 
 
 def parse_args(argv=None):

@@ -39,6 +39,8 @@ from .utils.io import read_image
 from .cli import add_common_flags, cli_errors
 
 logger = logging.getLogger(__name__)
+# The code whose edits change this stage's outputs (provenance.code_digest).
+CODE = ("models", "features", "match", "match_pair", "weights")
 MATCH_KEYS = ("matches0", "matching_scores0", "line_matches0", "line_matching_scores0")
 # Both directions are stored, so a pair can be read in either order (hloc readers use *0 only).
 STORED_KEYS = MATCH_KEYS + tuple(k.replace("0", "1") for k in MATCH_KEYS)
@@ -245,7 +247,7 @@ def provenance_of(conf, features_path: str | Path) -> provenance.Provenance:
                 "extractor": to_dict(conf.extractor) if rotations > 1 else None}
     packages = ("numpy", "torch") + (("opencv", "pytlsd") if rotations > 1 else ())
     return provenance.Provenance("match", settings, {"features": provenance.input_digest(features_path)},
-                                 provenance.code_versions(packages))
+                                 provenance.code_versions(packages, CODE))
 
 
 def read_matches(matches_h5, name0: str, name1: str, lines: bool = True) -> dict[str, np.ndarray]:

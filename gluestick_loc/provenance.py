@@ -32,6 +32,7 @@ only once the old output is gone, and marked complete only once the new one is.
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import json
 import logging
@@ -66,12 +67,48 @@ def _version(key: str) -> str:
     return "absent"
 
 
-def code_versions(packages: Iterable[str] = tuple(PACKAGES)) -> dict[str, str]:
-    """Versions of this project, Python and the given packages (keys of ``PACKAGES``)."""
+def _strip_docstrings(tree: ast.AST) -> ast.AST:
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and body
+                and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant)
+                and isinstance(body[0].value.value, str)):
+            node.body = body[1:] or [ast.Pass()]
+    return tree
+
+
+@lru_cache(maxsize=None)
+def code_digest(modules: tuple[str, ...], root: Path | None = None) -> str:
+    """SHA-256 of the code of this package's ``modules`` (``"models"``: a subpackage, all of
+    it; ``"utils.io"``: one module), as parsed syntax without comments and docstrings: editing
+    what a stage computes invalidates its outputs, editing its documentation does not.
+    ``root``: the package folder (default: this package's)."""
+    root = Path(root) if root is not None else Path(__file__).resolve().parent
+    files: list[Path] = []
+    for name in modules:
+        path = root.joinpath(*name.split("."))
+        if path.is_dir():
+            files += sorted(path.rglob("*.py"))
+        elif path.with_suffix(".py").is_file():
+            files.append(path.with_suffix(".py"))
+        else:
+            raise ValueError(f"No module gluestick_loc.{name} for the code digest")
+    h = hashlib.sha256()
+    for f in dict.fromkeys(files):
+        tree = _strip_docstrings(ast.parse(f.read_text(encoding="utf-8"), str(f)))
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + ast.dump(tree).encode() + b"\0")
+    return h.hexdigest()
+
+
+def code_versions(packages: Iterable[str] = tuple(PACKAGES), code: Iterable[str] = ()) -> dict[str, str]:
+    """Versions of this project, Python and the given packages (keys of ``PACKAGES``), and the
+    :func:`code_digest` of the modules ``code`` that compute the stage's numbers."""
     from . import __version__
 
     out = {"gluestick_loc": __version__, "python": "%d.%d" % sys.version_info[:2]}
     out.update({k: _version(k) for k in packages})
+    if code:
+        out["gluestick_loc_code"] = code_digest(tuple(code))
     return out
 
 

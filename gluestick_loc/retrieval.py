@@ -37,6 +37,8 @@ from .utils.io import read_image
 from .cli import cli_errors
 
 logger = logging.getLogger(__name__)
+# The code whose edits change this stage's outputs (provenance.code_digest).
+CODE = ("retrieval", "utils.io")
 
 
 @dataclass(frozen=True)
@@ -102,7 +104,7 @@ def compute_descriptors(image_dir: str | Path, names: Sequence[str], conf=None,
     conf = RetrievalConfig.make(conf)
     image_dir = Path(image_dir)
     prov = provenance.Provenance("retrieval-descriptors", {"retrieval": asdict(conf)},
-                                 versions=provenance.code_versions(("numpy", "opencv")))
+                                 versions=provenance.code_versions(("numpy", "opencv"), CODE))
     if cache_path is not None:
         keep = provenance.prepare(cache_path, prov)
         with H5Store(cache_path, overwrite=not keep) as store:
@@ -161,7 +163,7 @@ def provenance_of(query_names: Sequence[str], db_names: Sequence[str], k: int, c
     """What makes a retrieval pairs file: the settings, ``k`` and both image lists."""
     settings = {"retrieval": asdict(RetrievalConfig.make(conf)), "k": int(k),
                 "queries": names_digest(list(query_names)), "db": names_digest(list(db_names))}
-    return provenance.Provenance("retrieval", settings, versions=provenance.code_versions(("numpy", "opencv")))
+    return provenance.Provenance("retrieval", settings, versions=provenance.code_versions(("numpy", "opencv"), CODE))
 
 
 @cli_errors

@@ -51,14 +51,49 @@ def test_store_appends_to_existing_file_without_touching_it_until_close(tmp_path
         assert sorted(list_entries(h5)) == ["a", "b"]
 
 
-def test_truncated_file_gives_clear_error(tmp_path):
+def _truncated_store(tmp_path):
     path = tmp_path / "f.h5"
     with H5Store(path) as s:
         s.write("a", entry(0))
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 3])
+    return path
+
+
+def test_truncated_file_gives_a_reader_a_clear_error(tmp_path):
+    path = _truncated_store(tmp_path)
     with pytest.raises(CorruptH5Error, match="f.h5"):
-        H5Store(path)
+        open_h5(path)
+
+
+def test_a_writer_redoes_an_output_it_cannot_read(tmp_path, caplog):
+    path = _truncated_store(tmp_path)
+    with H5Store(path) as store:
+        assert "a" not in store  # not trusted: recomputed
+        store.write("a", entry(0))
+    assert "f.h5 cannot be read" in caplog.text
+    with open_h5(path) as h5:
+        np.testing.assert_array_equal(h5["a/keypoints"][()], entry(0)["keypoints"])
+
+
+def test_a_shard_refuses_to_remove_an_unreadable_output(tmp_path):
+    path = _truncated_store(tmp_path)
+    with pytest.raises(CorruptH5Error, match="without --shard"):
+        H5Store(path, shard=(0, 2))
+    assert path.exists()
+
+
+def test_an_unreadable_part_is_removed_and_its_entries_recomputed(tmp_path):
+    path = tmp_path / "f.h5"
+    store = H5Store(path, flush_every=1)
+    store.write("a", entry(0))
+    store.write("b", entry(1))
+    del store  # killed before the merge
+    parts = sorted((tmp_path / "f.h5.parts").glob("part-*.h5"))
+    parts[0].write_bytes(parts[0].read_bytes()[:100])  # damaged after its rename
+    again = H5Store(path)
+    assert len([n for n in ("a", "b") if n in again]) == 1 and not parts[0].exists()
+    again.close()
 
 
 def test_pair_names_in_both_schemes_and_orders(tmp_path):
@@ -69,3 +104,21 @@ def test_pair_names_in_both_schemes_and_orders(tmp_path):
         assert find_pair(h5, "y.jpg", "x.jpg") == ("x.jpg_y.jpg", True)
         with pytest.raises(KeyError, match="z.jpg"):
             find_pair(h5, "x.jpg", "z.jpg")
+
+
+def test_a_write_that_cannot_fit_is_refused_before_hdf5_starts(tmp_path, monkeypatch):
+    import errno
+    import shutil
+    from collections import namedtuple
+
+    path = tmp_path / "f.h5"
+    with H5Store(path) as s:
+        s.write("a", entry(0))
+    before = path.read_bytes()
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda _p: usage(1 << 30, 1 << 30, 1 << 20))  # 1 MB free
+    store = H5Store(path, flush_every=1)
+    with pytest.raises(OSError, match="f.h5.parts") as err:
+        store.write("big", {"descriptors": np.zeros((1000, 256), np.float32)})  # 1 MB of arrays
+    assert err.value.errno == errno.ENOSPC and "MB are free" in str(err.value)
+    assert not list((tmp_path / "f.h5.parts").glob("part-*")) and path.read_bytes() == before

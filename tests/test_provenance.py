@@ -152,3 +152,31 @@ def test_features_reextracted_in_place_invalidate_matches(images, tmp_path):
     assert len(m0) == n0
     rec = json.loads(provenance.record_path(tmp_path / "matches.h5").read_text())
     assert rec["inputs"]["features"] == json.loads(provenance.record_path(feats).read_text())["digest"]
+
+
+def test_code_digest_follows_code_not_comments_or_docstrings(tmp_path):
+    from gluestick_loc.provenance import code_digest
+
+    pkg = tmp_path / "pkg"
+    (pkg / "models").mkdir(parents=True)
+    (pkg / "models" / "net.py").write_text('"""A model."""\n\ndef f(x):\n    """Doubles."""\n    return 2 * x\n')
+    (pkg / "stage.py").write_text("import os\n")
+    digest = code_digest(("models", "stage"), pkg)
+    (pkg / "models" / "net.py").write_text('"""A model, better told."""\n\ndef f(x):  # why: a comment\n'
+                                           '    """Doubles x."""\n    return 2 * x\n')
+    assert code_digest.__wrapped__(("models", "stage"), pkg) == digest
+    (pkg / "models" / "net.py").write_text('"""A model."""\n\ndef f(x):\n    return 3 * x\n')
+    assert code_digest.__wrapped__(("models", "stage"), pkg) != digest
+    with pytest.raises(ValueError, match="nothing_here"):
+        code_digest(("nothing_here",), pkg)
+
+
+def test_each_stage_records_the_digest_of_its_own_code():
+    from gluestick_loc import extract, match, provenance, retrieval
+    from gluestick_loc.config import load_config
+    from gluestick_loc.localization import lift_db, localize
+
+    rec = extract.provenance_of(load_config("weightfree")).versions
+    assert rec["gluestick_loc_code"] == provenance.code_digest(extract.CODE)
+    digests = {provenance.code_digest(m.CODE) for m in (extract, match, retrieval, lift_db, localize)}
+    assert len(digests) == 5  # a change in localization does not redo extraction

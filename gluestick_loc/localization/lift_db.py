@@ -49,6 +49,8 @@ from ..lifting import lift_lines, lift_lines_xyz, lift_points, lift_points_xyz
 from ..utils.h5 import H5Store, open_h5, read_group
 
 logger = logging.getLogger(__name__)
+# The code whose edits change this stage's outputs (provenance.code_digest).
+CODE = ("lifting", "localization.lift_db", "utils.geometry", "datasets")
 
 LINE_STAT_KEYS = ("num_lines", "num_lifted", "dropped_degenerate_2d", "dropped_few_valid_samples",
                   "dropped_low_inlier_ratio", "dropped_degenerate_3d")
@@ -206,7 +208,7 @@ def provenance_of(features_path: str | Path, line_conf=None, line_fill_px: int =
     """What makes a lifted file: the features, the lifting settings, the geometry's source."""
     settings = {"lifting": line_conf, "line_fill_px": int(line_fill_px), "geometry": geometry_id}
     return provenance.Provenance("lift", settings, {"features": provenance.input_digest(features_path)},
-                                 provenance.code_versions(("numpy", "scipy", "opencv")))
+                                 provenance.code_versions(("numpy", "scipy", "opencv"), CODE))
 
 
 def summarize(lifted_path: str | Path, names: Sequence[str]) -> dict:

@@ -68,6 +68,8 @@ from .hybrid_ransac import estimate_pose
 from .results import collect_hloc_logs, hloc_loc_entry_from_files, save_loc_entry
 
 logger = logging.getLogger(__name__)
+# The code whose edits change this stage's outputs (provenance.code_digest).
+CODE = ("localization", "utils.geometry", "features", "match", "datasets.pairs")
 METHODS = ("hybrid", "pycolmap")
 HLOC_LOC_DIR = "hloc_loc"  # per-query hloc log entries, collected into results.txt_logs.pkl
 
@@ -406,7 +408,7 @@ def provenance_of(conf: LocalizeConfig, method: str, features: Path, matches: Pa
     inputs = {"features": provenance.input_digest(features), "matches": provenance.input_digest(matches),
               "lifted": provenance.input_digest(lifted), "pairs": provenance.input_digest(pairs, content=True)}
     return provenance.Provenance("localize", {"localization": asdict(conf), "method": method, "scene": scene_id},
-                                 inputs, provenance.code_versions(("numpy", "scipy", "pycolmap", "poselib")))
+                                 inputs, provenance.code_versions(("numpy", "scipy", "pycolmap", "poselib"), CODE))
 
 
 @lru_cache(maxsize=4)

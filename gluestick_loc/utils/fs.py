@@ -23,6 +23,23 @@ class CorruptFileError(ValueError):
     """A file a rerun needs that cannot be parsed (cut short, or not what it should be)."""
 
 
+def ensure_free_space(path: str | os.PathLike, nbytes: int, margin: int = 8 << 20) -> None:
+    """Raise ENOSPC (an OSError naming ``path``) unless the file system of ``path`` has
+    ``nbytes`` plus ``margin`` free. Checked before HDF5 writes: libhdf5 handles a full disk
+    badly (a write that fails mid-dataset can crash the process when the file is closed), so
+    a write that cannot fit is refused before it starts."""
+    import errno
+    import shutil
+
+    folder = Path(path).parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    free = shutil.disk_usage(folder).free
+    if free < nbytes + margin:
+        raise OSError(errno.ENOSPC, f"No space left on device: writing {path} needs about "
+                      f"{(nbytes + margin) / 2**20:.1f} MB and {free / 2**20:.1f} MB are free", str(path))
+
+
 def fsync_path(path: str | os.PathLike) -> None:
     fd = os.open(str(path), os.O_RDONLY)
     try:

@@ -39,6 +39,7 @@ any shard still runs.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import secrets
 import shutil
@@ -49,9 +50,11 @@ from typing import Iterable, Mapping
 import h5py
 import numpy as np
 
-from .fs import replace_durably
+from .fs import ensure_free_space, replace_durably
 from .journal import JournaledFile, has_hot_journal, journal_path, rollback
 from .lock import FileLock, LockedError
+
+logger = logging.getLogger(__name__)
 
 
 class CorruptH5Error(OSError):
@@ -138,6 +141,8 @@ def write_part(parts_dir: str | os.PathLike, entries: Mapping[str, Mapping[str, 
     parts_dir.mkdir(parents=True, exist_ok=True)
     final = parts_dir / f"part-{time.time_ns():020d}-{os.getpid()}-{secrets.token_hex(4)}.h5"
     tmp = final.with_name(final.name + ".tmp")
+    # HDF5 adds little to the arrays' bytes (headers, B-trees): ~4 KB per dataset covers it.
+    ensure_free_space(tmp, sum(np.asarray(v).nbytes + 4096 for data in entries.values() for v in data.values()))
     with h5py.File(str(tmp), "w") as h5:
         for name, data in entries.items():
             _write_entry(h5, name, data)
@@ -253,20 +258,41 @@ class H5Store:
             if self.shard is not None:
                 check_num_shards(self.path, self.shard)
             if self.path.exists():
-                with open_h5(self.path) as h5:
-                    self._done.update(list_entries(h5))
+                self._done.update(self._existing_entries())
             self.refresh()
         except BaseException:
             self._lock.release()
             raise
 
     # -- entries
+    def _existing_entries(self) -> list[str]:
+        """The entries of the output; an output that cannot be read is not trusted: it is
+        removed (this run then recomputes it, keeping the complete parts), except by a shard,
+        which must not remove what other shards rely on."""
+        try:
+            with open_h5(self.path) as h5:
+                return list_entries(h5)
+        except CorruptH5Error as err:
+            if self.shard is not None:
+                raise CorruptH5Error(f"{err} A shard cannot redo it: run once without --shard.") from None
+            logger.warning("%s cannot be read (%s); it is removed and its entries are recomputed.",
+                           self.path, err.__cause__ or err)
+            self.path.unlink()
+            return []
+
     def refresh(self) -> None:
-        """Take in the entries of part files written by other processes (executors, shards)."""
+        """Take in the entries of part files written by other processes (executors, shards).
+        A part that cannot be read (renamed whole, so only damaged later) is removed and its
+        entries are recomputed."""
         for part in list_parts(self.parts_dir):
             if part not in self._seen_parts:
-                with open_h5(part) as h5:
-                    self._done.update(list_entries(h5))
+                try:
+                    with open_h5(part) as h5:
+                        self._done.update(list_entries(h5))
+                except CorruptH5Error as err:
+                    logger.warning("Part file %s cannot be read (%s); it is removed.", part, err.__cause__ or err)
+                    part.unlink(missing_ok=True)
+                    continue
                 self._seen_parts.add(part)
 
     def add_done(self, names: Iterable[str]) -> None:
@@ -305,6 +331,8 @@ class H5Store:
     def _merge(self) -> None:
         parts = list_parts(self.parts_dir)
         if parts:
+            # The merge writes about the parts' bytes again (plus, in place, the journal's few pages).
+            ensure_free_space(self.path, sum(p.stat().st_size for p in parts))
             if self.path.exists():
                 jf = JournaledFile(self.path)
                 try:
