@@ -333,3 +333,20 @@ def test_solve_minimal_batch_equals_one_sample_at_a_time(solver):
     # PoseLib's line solvers may order (and round) their solutions differently from call to call
     assert len(Rt) == len(ref) > 0
     assert np.abs(Rt[:, None] - ref[None]).max(-1).min(1).max() < 1e-6
+
+
+def test_same_seed_same_bits_whatever_ran_before():
+    """PoseLib's line solvers draw from the C library's rand(): estimate_pose reseeds it, so a call
+    gives the same bits after any number of earlier calls (a resumed run equals an uninterrupted one)."""
+    from gluestick_loc.localization.solvers import _libc
+
+    q = make_synthetic_query(np.random.default_rng(12), num_points=60, num_lines=120, outlier_ratio=0.6)
+    args = (q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera, {"seed": 3, "solvers": ["p1p2l", "p3l"]})
+    first, _ = estimate_pose(*args)
+    libc = _libc()
+    if libc is None:
+        pytest.skip("no C library reachable")
+    for _ in range(12345):  # what other queries' solver calls would have drawn
+        libc.rand()
+    again, _ = estimate_pose(*args)
+    assert first.R.tobytes() == again.R.tobytes() and first.t.tobytes() == again.t.tobytes()

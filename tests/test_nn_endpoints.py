@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -270,21 +269,14 @@ def test_bad_input_gives_clear_errors():
         NNEndpointsMatcher({"ratio": 0.8})
 
 
-def test_large_pair_is_fast():
-    # 2000 nodes (400 junctions) and 500 lines per image
+def test_large_pair_matches_like_a_small_one():
+    # 2000 nodes (400 junctions) and 500 lines per image; its speed is measured by
+    # `python -m gluestick_loc.benchmark`, not here (a timed test fails on a busy machine)
     feats0, feats1, gt_nodes0, gt_lines0 = make_pair(
         seed=10, num_junctions=400, num_keypoints=1600, num_lines=500,
         extra_junctions=0, extra_keypoints=0, extra_lines=0,
     )
-    matcher = NNEndpointsMatcher()
-    matcher(feats0, feats1)  # warm-up
-    times = []
-    for _ in range(3):
-        t = time.perf_counter()
-        out = matcher(feats0, feats1)
-        times.append(time.perf_counter() - t)
-    # ~50 ms on 2 idle cores; the bound leaves room for a busy shared machine
-    assert min(times) < 2.0, times
+    out = NNEndpointsMatcher()(feats0, feats1)
     assert np.mean(out["matches0"] == gt_nodes0) > 0.99
     assert np.mean(out["line_matches0"] == gt_lines0) > 0.95
 

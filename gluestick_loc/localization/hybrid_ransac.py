@@ -45,6 +45,7 @@ from .solvers import (
     homogeneous_lines_from_normalized,
     point_direction_from_endpoints,
     sample_distinct,
+    seed_c_rand,
     solve_minimal,
     solve_minimal_batch,
 )
@@ -278,6 +279,7 @@ def estimate_pose(
     """
     t0 = time.perf_counter()
     cfg = _merge_conf(conf)
+    seed_c_rand(int(cfg["seed"]))  # PoseLib's line solvers draw from rand(): same seed, same bits
     x_pix = _as_array(points2D, (2,), "points2D")
     X = _as_array(points3D, (3,), "points3D")
     l_pix = _as_array(lines2D, (2, 2), "lines2D")

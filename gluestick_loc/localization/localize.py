@@ -43,7 +43,8 @@ everything when the provenance of its inputs or settings changed
 A resumed run gives the same bits as an uninterrupted one: each query's RANSAC is seeded by
 ``ransac.seed`` alone, and so is the C library's ``rand()``, which PoseLib's line solvers
 (p2p1ll, p1p2ll, p3ll: the re3q3 rotation solver) use for a random preconditioning rotation.
-Without that reseed (:func:`seed_c_rand`) a query's pose depended, by 1-2 ulp, on how many
+Without that reseed (:func:`~gluestick_loc.localization.solvers.seed_c_rand`, done by
+:func:`~gluestick_loc.localization.hybrid_ransac.estimate_pose`) a query's pose depended, by 1-2 ulp, on how many
 solver calls the process had made before it.
 """
 
@@ -240,38 +241,11 @@ def deduplicate(corr: Correspondences, mode: str = "best") -> Correspondences:
         corr.db_names, corr.db_counts)
 
 
-@lru_cache(maxsize=1)
-def _libc():
-    import ctypes
-    import ctypes.util
-
-    for name in (None, ctypes.util.find_library("c"), "ucrtbase", "msvcrt"):
-        try:
-            lib = ctypes.CDLL(name)
-            lib.srand  # noqa: B018  (raises when the symbol is missing)
-            return lib
-        except (OSError, AttributeError, TypeError):
-            continue
-    return None
-
-
-def seed_c_rand(seed: int) -> bool:
-    """Seed the C library's ``rand()`` (process-wide), which PoseLib's re3q3-based line solvers
-    draw from. False where no C library could be reached (results then stay correct but may
-    differ by a few ulp between a resumed and an uninterrupted run)."""
-    lib = _libc()
-    if lib is None:
-        return False
-    lib.srand(int(seed) & 0xFFFFFFFF)
-    return True
-
-
 def estimate(corr: Correspondences, camera: Mapping, conf: LocalizeConfig | Mapping | None = None
              ) -> tuple[Pose | None, dict]:
     """Hybrid RANSAC on gathered correspondences. Returns (pose or None on failure, info).
-    Deterministic given ``ransac.seed`` (see :func:`seed_c_rand`)."""
+    Deterministic given ``ransac.seed`` (see :func:`~gluestick_loc.localization.solvers.seed_c_rand`)."""
     conf = LocalizeConfig.make(conf)
-    seed_c_rand(int(conf.ransac.get("seed", 0)))
     pts = corr.points2D + 0.5 if conf.use_points else np.zeros((0, 2))
     P3 = corr.points3D if conf.use_points else np.zeros((0, 3))
     lns = corr.lines2D + 0.5 if conf.use_lines else np.zeros((0, 2, 2))

@@ -17,6 +17,7 @@ solver here returns only the hypotheses that see all sampled structure in front 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Callable
 
 import numpy as np
@@ -262,3 +263,29 @@ def cheirality_mask_per_hypothesis(
             ab2 = (a * a).sum(axis=1) * (b * b).sum(axis=1)
             ok &= (n2 > MIN_VIEWING_PLANE_SINE**2 * ab2).all(axis=1)
     return ok
+
+
+@lru_cache(maxsize=1)
+def _libc():
+    import ctypes
+    import ctypes.util
+
+    for name in (None, ctypes.util.find_library("c"), "ucrtbase", "msvcrt"):
+        try:
+            lib = ctypes.CDLL(name)
+            lib.srand  # noqa: B018  (raises when the symbol is missing)
+            return lib
+        except (OSError, AttributeError, TypeError):
+            continue
+    return None
+
+
+def seed_c_rand(seed: int) -> bool:
+    """Seed the C library's ``rand()`` (process-wide), which PoseLib's re3q3-based line solvers
+    draw from. False where no C library could be reached (results then stay correct but may
+    differ by a few ulp between a resumed and an uninterrupted run)."""
+    lib = _libc()
+    if lib is None:
+        return False
+    lib.srand(int(seed) & 0xFFFFFFFF)
+    return True
