@@ -270,8 +270,8 @@ def test_bad_input_gives_clear_errors():
 
 
 def test_large_pair_matches_like_a_small_one():
-    # 2000 nodes (400 junctions) and 500 lines per image; its speed is measured by
-    # `python -m gluestick_loc.benchmark`, not here (a timed test fails on a busy machine)
+    # 2000 nodes (400 junctions) and 500 lines per image (~50 ms on 2 idle cores; no time bound
+    # here: a timed test fails on a busy machine, timings belong to the benchmarks)
     feats0, feats1, gt_nodes0, gt_lines0 = make_pair(
         seed=10, num_junctions=400, num_keypoints=1600, num_lines=500,
         extra_junctions=0, extra_keypoints=0, extra_lines=0,
