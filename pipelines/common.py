@@ -47,6 +47,13 @@ def load_pipeline_config(config: str | Path, overrides: Sequence[str] = ()) -> D
     return load_config(config, overrides, kind="localization")  # checked whole, before any work
 
 
+def executor_overrides(args) -> list[str]:
+    """``--executor``/``--workers``/``--scheduler``/``--shard`` as ``executor.*`` overrides."""
+    from gluestick_loc import executors
+
+    return [f"executor.{k}={v}" for k, v in executors.cli_overrides(args).items() if v is not None]
+
+
 def split_overrides(args):
     """Move ``key=value`` items that a greedy list option (``--scenes a b``) swallowed to
     ``args.overrides`` (scene and variant names never contain '=')."""

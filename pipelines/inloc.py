@@ -1,7 +1,8 @@
 """InLoc localization with points and lines (the paper's Sec. 4.4, LIMAP-style on hloc).
 
     python -m pipelines.inloc --dataset DIR --outputs DIR [--pairs FILE] [--gt FILE]
-        [--config FILE] [--variants points_lines ...] [key=value ...]
+        [--config FILE] [--variants points_lines ...] [--until STAGE]
+        [--executor dask --workers N | --scheduler ADDRESS] [--shard I/N] [key=value ...]
 
 ``--dataset`` is the InLoc root (``database/cutouts/...jpg`` + ``.jpg.mat`` with ``XYZcut``,
 ``database/alignments/<floor>/transformations/*_trans_<scan>.txt`` with ``P_after_GICP``,
@@ -26,6 +27,7 @@ import logging
 from pathlib import Path
 from typing import Sequence
 
+from gluestick_loc import executors
 from gluestick_loc.cli import add_common_flags, cli_errors
 from gluestick_loc.localization.scene import inloc_scene
 from gluestick_loc.localization.summary import write_summary
@@ -62,6 +64,7 @@ def parse_args(argv=None):
     p.add_argument("--until", choices=common.STAGES, help="last stage to run (a job array runs one at a time)")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
     add_common_flags(p)
+    executors.add_cli_options(p)
     return common.split_overrides(p.parse_args(argv))
 
 
@@ -69,7 +72,8 @@ def parse_args(argv=None):
 def main(argv=None) -> None:
     common.setup_logging()
     a = parse_args(argv)
-    run(a.dataset, a.outputs, a.pairs, a.gt, a.config, a.overrides, a.variants, until=a.until)
+    overrides = a.overrides + common.executor_overrides(a)
+    run(a.dataset, a.outputs, a.pairs, a.gt, a.config, overrides, a.variants, until=a.until)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """7-Scenes localization with points and lines (the paper's Sec. 4.4, LIMAP-style on hloc).
 
     python -m pipelines.sevenscenes --dataset DIR --outputs DIR [--scenes chess stairs ...]
-        [--pairs FILE] [--config FILE] [--variants points_lines ...] [key=value ...]
+        [--pairs FILE] [--config FILE] [--variants points_lines ...] [--until STAGE]
+        [--executor dask --workers N | --scheduler ADDRESS] [--shard I/N] [key=value ...]
 
 ``--dataset`` holds one folder per scene (``{scene}/seq-XX/frame-XXXXXX.color.png`` ...,
 ``TrainSplit.txt`` / ``TestSplit.txt``); by default every folder with a ``TrainSplit.txt`` is
@@ -24,6 +25,7 @@ import logging
 from pathlib import Path
 from typing import Sequence
 
+from gluestick_loc import executors
 from gluestick_loc.cli import add_common_flags, cli_errors
 from gluestick_loc.localization.scene import list_sevenscenes, sevenscenes_scene
 from gluestick_loc.localization.summary import write_summary
@@ -64,6 +66,7 @@ def parse_args(argv=None):
     p.add_argument("--until", choices=common.STAGES, help="last stage to run (a job array runs one at a time)")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
     add_common_flags(p)
+    executors.add_cli_options(p)
     return common.split_overrides(p.parse_args(argv))
 
 
@@ -71,7 +74,8 @@ def parse_args(argv=None):
 def main(argv=None) -> None:
     common.setup_logging()
     a = parse_args(argv)
-    run(a.dataset, a.outputs, a.scenes, a.pairs, a.config, a.overrides, a.variants, until=a.until)
+    overrides = a.overrides + common.executor_overrides(a)
+    run(a.dataset, a.outputs, a.scenes, a.pairs, a.config, overrides, a.variants, until=a.until)
 
 
 if __name__ == "__main__":

@@ -205,3 +205,20 @@ def test_sevenscenes_with_rendered_depth_sfm_poses_and_a_query_list(mini7, run7,
     assert metrics["recall"]["5cm_5deg"] >= 0.5
     stats = json.loads((out / "room" / "lift_stats.json").read_text())
     assert stats["num_failed_images"] == 0 and stats["points_lifted"] > 0
+
+
+def test_cli_shard_of_one_stage_leaves_parts_and_a_bad_shard_is_one_line(mini7, tmp_path):
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parent.parent
+    base = [sys.executable, "-m", "pipelines.sevenscenes", "--dataset", str(mini7), "--outputs", str(tmp_path),
+            "features=weightfree", *FAST]
+    ok = subprocess.run(base + ["--until", "extract", "--shard", "1/3"], capture_output=True, text=True, cwd=root,
+                        timeout=600)
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    assert list((tmp_path / "room" / "features.h5.parts").glob("part-*.h5")) and not (tmp_path / "room" / "features.h5").exists()
+    bad = subprocess.run(base + ["--until", "extract", "--shard", "3/3"], capture_output=True, text=True, cwd=root,
+                         timeout=600)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+    assert "out of range" in bad.stderr.strip().splitlines()[-1]
