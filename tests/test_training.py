@@ -24,7 +24,7 @@ from gluestick_loc.gt import IGNORE, UNMATCHED
 from gluestick_loc.models.gluestick import GlueStick, GlueStickMatcher, load_checkpoint
 from gluestick_loc.models.sift import SIFTWireframe
 from gluestick_loc.training import data as tdata
-from gluestick_loc.training.cache import CorruptCacheError, build_cache, pack_pair, read_cache
+from gluestick_loc.training.cache import build_cache, pack_pair, read_cache
 from gluestick_loc.training.loss import gluestick_loss, nll, nll_terms
 from gluestick_loc.training.trainer import ResumeError, Trainer, to_batch
 
@@ -148,7 +148,7 @@ def test_cap_features_keeps_junctions_and_lines():
     assert capped["lines_junc_idx"].max() < nj
 
 
-def test_feature_cache_round_trip_and_corrupt_file(tmp_path):
+def test_feature_cache_round_trip_and_corrupt_file_rebuilt(tmp_path, caplog):
     ext = SIFTWireframe({"max_num_keypoints": 64, "max_n_lines": 16})
     conf = {"procedural_fraction": 1.0, "crop_size": [160, 120]}
 
@@ -165,8 +165,9 @@ def test_feature_cache_round_trip_and_corrupt_file(tmp_path):
     assert np.array_equal(entries[1]["1_keypoints"], again[1]["1_keypoints"])
     assert again[0]["0_descriptors"].dtype == np.float16
     path.write_bytes(b"not an hdf5 file at all")
-    with pytest.raises(CorruptCacheError, match="pool.h5"):
-        build_cache(path, 2, make)
+    rebuilt = build_cache(path, 2, make)  # not trusted: said, then extracted again
+    assert "pool.h5 cannot be read" in caplog.text
+    assert np.array_equal(rebuilt[1]["1_keypoints"], entries[1]["1_keypoints"])
 
 
 # ----------------------------------------------------------------------------------------------

@@ -144,11 +144,7 @@ def build_cache(path: str | Path, num: int, make_fn: Callable[[], Callable[[int]
             complete = False
         if complete:
             return read_cache(path, names)
-    try:
-        store = H5Store(path, flush_every=16)
-    except CorruptH5Error as err:
-        raise CorruptCacheError(f"Feature cache {path} is corrupt ({err}). Delete it (and {path.name}.parts) "
-                                f"to re-extract the features.") from err
+    store = H5Store(path, flush_every=16)  # a file it cannot read is removed and rebuilt (with a warning)
     todo = [i for i, n in enumerate(names) if n not in store]
     if todo:
         with store:
