@@ -535,3 +535,16 @@ def test_prepare_builds_the_caches_and_trains_nothing(tmp_path):
     t = Trainer(tiny_conf(tmp_path), progress=False)
     assert t.prepare() == {"hom": 6, "hom_val": 2}
     assert len(list((tmp_path / "cache").glob("*.h5"))) == 2 and not (tmp_path / "run" / "last.pt").exists()
+
+
+def test_sweep_scores_the_trained_model_and_the_heuristic(tmp_path):
+    conf = tiny_conf(tmp_path, steps=5)
+    Trainer(conf, progress=False).run()
+    recs = Trainer(conf, progress=False).sweep([0.1, 0.5], [0.2], [0])
+    gnn = [r for r in recs if "matcher" not in r]
+    heuristic = [r for r in recs if r.get("matcher") == "nn_endpoints"]
+    assert [(r["pool"], r["point_threshold"]) for r in gnn] == [("hom_val", 0.1), ("hom_val", 0.5)]
+    assert gnn[0]["points_per_pair"] >= gnn[1]["points_per_pair"]  # a higher threshold keeps fewer
+    assert len(heuristic) == 1 and heuristic[0]["line_threshold"] == 0.2 and heuristic[0]["pool"] == "hom_val"
+    with pytest.raises(FileNotFoundError):
+        Trainer({**conf, "output_dir": str(tmp_path / "untrained")}, progress=False).sweep([0.1], [0.2])
