@@ -402,6 +402,9 @@ def _check_training(conf: DictConfig, layers: list[tuple[str, DictConfig]]) -> N
     """The sections of a training config that keep only the keys they set (see TrainingConf)."""
     from .models.gluestick import GlueStick
     from .training.data import POOL_KINDS, POOL_SCHEMAS, SECTION_KEYS
+    from .training.trainer import CHOICES
+
+    _check_choices(conf, CHOICES, layers)
 
     extractor = _check_section(conf.extractor, _variant_schema("extractor", "sift_wireframe"), "extractor.", layers)
     if extractor.name != "sift_wireframe":
@@ -452,11 +455,23 @@ def _check_variants(variants: DictConfig | None, source: str) -> None:
             raise ConfigError(f"variants.{name}.dedup: {v.dedup!r} is not one of {DEDUP_MODES}")
 
 
-def _check_quick(conf: DictConfig, layers: list[tuple[str, DictConfig]]) -> None:
-    """The ``quick`` block of a matching-eval config: partial blocks with the config's own keys."""
+def _check_choices(conf: DictConfig, choices: Mapping[str, tuple], layers: list[tuple[str, DictConfig]]) -> None:
+    """Keys (dotted) whose value must be one of a few."""
+    for key, allowed in choices.items():
+        value = OmegaConf.select(conf, key)
+        if value not in allowed:
+            raise ConfigError(f"{key} ({_origin(layers, key)}) must be {' or '.join(repr(c) for c in allowed)}, "
+                              f"got {value!r}")
+
+
+def _check_matching_eval(conf: DictConfig, layers: list[tuple[str, DictConfig]]) -> None:
+    """The ``quick`` block (partial blocks with the config's own keys) and the scene names."""
+    from .datasets.synthetic import SCENES
     from .evaluation.suite import MatchingEvalConf
 
-    _check_section(conf.quick, MatchingEvalConf, "quick.", layers)
+    quick = _check_section(conf.quick, MatchingEvalConf, "quick.", layers)
+    _check_choices(conf, {"depth.scene": SCENES, "rotation.scene": SCENES}, layers)
+    _check_choices(quick, {"depth.scene": SCENES, "rotation.scene": SCENES}, layers)
 
 
 def _check_values(conf: DictConfig, kind: str | None = None, layers: list[tuple[str, DictConfig]] = ()) -> None:
@@ -469,7 +484,7 @@ def _check_values(conf: DictConfig, kind: str | None = None, layers: list[tuple[
     if kind == "train":
         _check_training(conf, layers)
     if kind == "matching_eval":
-        _check_quick(conf, layers)
+        _check_matching_eval(conf, layers)
 
     if "variants" in conf:
         _check_variants(conf.variants, "config")

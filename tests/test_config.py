@@ -191,3 +191,14 @@ def test_training_config_keeps_only_the_pool_and_extractor_keys_it_sets():
 def test_allow_pickle_is_refused_in_a_training_config():
     with pytest.raises(ConfigError, match="model.allow_pickle.*--allow-pickle"):
         load_config("train/sift_small", ["model.allow_pickle=true"], kind="train")
+
+
+def test_values_of_a_few_choices_are_checked_with_the_schema():
+    with pytest.raises(ConfigError, match=r"depth.scene \(override 'depth.scene=kitchen'\) must be 'room' or 'stairs'"):
+        load_config("matching_eval", ["depth.scene=kitchen"], kind="matching_eval")
+    with pytest.raises(ConfigError, match="rotation.scene.*'room' or 'stairs'"):
+        load_config("matching_eval", ["quick.rotation.scene=hall"], kind="matching_eval")
+    with pytest.raises(ConfigError, match=r"autocast \(override 'autocast=bf16'\) must be None or 'bfloat16'"):
+        load_config("train/sift_small", ["autocast=bf16"], kind="train")
+    with pytest.raises(ConfigError, match="train.lr_schedule.*'constant' or 'cosine', got 'step'"):
+        load_config("train/sift_small", ["train.lr_schedule=step"], kind="train")

@@ -371,6 +371,10 @@ DEFAULT_TRAIN = {
 }
 
 
+# Keys whose value is one of a few (checked with the schema).
+CHOICES = {"init": ("random", "nn"), "autocast": (None, "bfloat16"), "train.lr_schedule": ("constant", "cosine")}
+
+
 @dataclass
 class ValConf:
     every: int = 0  # validate every N steps (0: never)
@@ -411,8 +415,6 @@ class Trainer:
         (:class:`TrainingConf`) first: an unknown key or a wrong type raises ConfigError."""
         self.conf = conf = to_dict(load_config(conf, kind="train"))
         self.train_conf = dict(conf["train"])
-        if self.train_conf["lr_schedule"] not in ("constant", "cosine"):
-            raise ValueError(f"train.lr_schedule must be 'constant' or 'cosine', got {self.train_conf['lr_schedule']!r}")
         self.seed = int(conf["seed"])
         self.progress = progress
         self.out = Path(conf["output_dir"])
@@ -431,14 +433,10 @@ class Trainer:
                 check_pool_conf(name, pool, section)
         self.negative_val = [n for n, p in val_pools.items() if p.get("kind") == "negative"]
         self.autocast = conf["autocast"] == "bfloat16"
-        if conf["autocast"] not in (None, "bfloat16"):
-            raise ValueError(f"autocast must be null or 'bfloat16', got {conf['autocast']!r}")
         init = conf["init_from"]
         if init and self.resume_state is None and not Path(init).is_file():
             raise FileNotFoundError(f"init_from checkpoint not found: {init}")
         self.init_kind = conf["init"]
-        if self.init_kind not in ("random", "nn"):
-            raise ValueError(f"init must be 'random' or 'nn', got {self.init_kind!r}")
         if self.init_kind == "nn":
             if init:
                 raise ValueError("init: nn and init_from exclude each other (init_from loads all the weights)")
