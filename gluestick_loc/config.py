@@ -455,13 +455,14 @@ def _check_variants(variants: DictConfig | None, source: str) -> None:
             raise ConfigError(f"variants.{name}.dedup: {v.dedup!r} is not one of {DEDUP_MODES}")
 
 
-def _check_choices(conf: DictConfig, choices: Mapping[str, tuple], layers: list[tuple[str, DictConfig]]) -> None:
-    """Keys (dotted) whose value must be one of a few."""
+def _check_choices(conf: DictConfig, choices: Mapping[str, tuple], layers: list[tuple[str, DictConfig]],
+                   prefix: str = "") -> None:
+    """Keys (dotted, under ``prefix`` in the config) whose value must be one of a few."""
     for key, allowed in choices.items():
         value = OmegaConf.select(conf, key)
         if value not in allowed:
-            raise ConfigError(f"{key} ({_origin(layers, key)}) must be {' or '.join(repr(c) for c in allowed)}, "
-                              f"got {value!r}")
+            raise ConfigError(f"{prefix}{key} ({_origin(layers, prefix + key)}) must be "
+                              f"{' or '.join(repr(c) for c in allowed)}, got {value!r}")
 
 
 def _check_matching_eval(conf: DictConfig, layers: list[tuple[str, DictConfig]]) -> None:
@@ -471,7 +472,21 @@ def _check_matching_eval(conf: DictConfig, layers: list[tuple[str, DictConfig]])
 
     quick = _check_section(conf.quick, MatchingEvalConf, "quick.", layers)
     _check_choices(conf, {"depth.scene": SCENES, "rotation.scene": SCENES}, layers)
-    _check_choices(quick, {"depth.scene": SCENES, "rotation.scene": SCENES}, layers)
+    _check_choices(quick, {"depth.scene": SCENES, "rotation.scene": SCENES}, layers, "quick.")
+
+
+def _check_batch(conf: DictConfig, layers: list[tuple[str, DictConfig]]) -> None:
+    """Each dataset entry's ``generate`` section (``GenerateConf`` of datasets/synthetic.py)."""
+    from .datasets.synthetic import LAYOUTS, SCENES, GenerateConf
+
+    for i, entry in enumerate(conf.datasets):
+        if entry.generate is None:
+            continue
+        gen = _check_section(entry.generate, GenerateConf, f"datasets[{i}].generate.", layers)
+        _check_choices(gen, {"layout": (None, *LAYOUTS), "scene": (None, *SCENES)}, layers, f"datasets[{i}].generate.")
+        unknown = [s for s in gen.scenes or [] if s not in SCENES]
+        if unknown:
+            raise ConfigError(f"datasets[{i}].generate.scenes: unknown synthetic scenes {unknown}; choose from {SCENES}")
 
 
 def _check_values(conf: DictConfig, kind: str | None = None, layers: list[tuple[str, DictConfig]] = ()) -> None:
@@ -485,6 +500,8 @@ def _check_values(conf: DictConfig, kind: str | None = None, layers: list[tuple[
         _check_training(conf, layers)
     if kind == "matching_eval":
         _check_matching_eval(conf, layers)
+    if kind == "batch":
+        _check_batch(conf, layers)
 
     if "variants" in conf:
         _check_variants(conf.variants, "config")

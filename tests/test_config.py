@@ -196,9 +196,25 @@ def test_allow_pickle_is_refused_in_a_training_config():
 def test_values_of_a_few_choices_are_checked_with_the_schema():
     with pytest.raises(ConfigError, match=r"depth.scene \(override 'depth.scene=kitchen'\) must be 'room' or 'stairs'"):
         load_config("matching_eval", ["depth.scene=kitchen"], kind="matching_eval")
-    with pytest.raises(ConfigError, match="rotation.scene.*'room' or 'stairs'"):
+    with pytest.raises(ConfigError, match="quick.rotation.scene.*'room' or 'stairs'"):
         load_config("matching_eval", ["quick.rotation.scene=hall"], kind="matching_eval")
     with pytest.raises(ConfigError, match=r"autocast \(override 'autocast=bf16'\) must be None or 'bfloat16'"):
         load_config("train/sift_small", ["autocast=bf16"], kind="train")
     with pytest.raises(ConfigError, match="train.lr_schedule.*'constant' or 'cosine', got 'step'"):
         load_config("train/sift_small", ["train.lr_schedule=step"], kind="train")
+
+
+def test_batch_generate_section_is_checked(tmp_path):
+    bad = tmp_path / "batch.yaml"
+    bad.write_text("datasets:\n  - {path: x, generate: {seeds: 3}}\n")
+    with pytest.raises(ConfigError, match=r"'datasets\[0\].generate.seeds' \(.*batch.yaml\).*'seed'"):
+        load_config(bad, kind="batch")
+    bad.write_text("datasets:\n  - {path: x, generate: {layout: 7scene}}\n")
+    with pytest.raises(ConfigError, match=r"datasets\[0\].generate.layout .*'7scenes' or 'inloc'"):
+        load_config(bad, kind="batch")
+    bad.write_text("datasets:\n  - {path: x, generate: {scenes: [room, kitchen]}}\n")
+    with pytest.raises(ConfigError, match="kitchen"):
+        load_config(bad, kind="batch")
+    bad.write_text("datasets:\n  - {type: inloc}\n")
+    with pytest.raises(ConfigError, match=r"'datasets\[0\].path' is required"):
+        load_config(bad, kind="batch")

@@ -54,7 +54,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, List, Mapping, Optional, Sequence
 
 import cv2
 import numpy as np
@@ -573,15 +573,27 @@ def generate(layout: str, scene: str, out_dir: str | Path, seed: int = 0, num_db
     return generate_inloc(spec, out_dir, seed, num_db, num_query, scale, cutout_yaw_step, tuple(cutout_pitches))
 
 
+@dataclass
+class GenerateConf:
+    """The keys of a batch entry's ``generate`` section (checked by the batch config's schema);
+    null: the default of :func:`generate`."""
+    layout: Optional[str] = None  # 7scenes | inloc; null: the layout of the entry's type
+    scenes: Optional[List[str]] = None  # room | stairs
+    scene: Optional[str] = None  # one scene (when ``scenes`` is not given; default room)
+    seed: Optional[int] = None
+    num_db: Optional[int] = None
+    num_query: Optional[int] = None
+    scale: Optional[float] = None
+
+
 def ensure_dataset(path: str | Path, dataset_type: str, generate_conf: Mapping[str, Any] | None = None,
                    name: str = "") -> Path:
     """The dataset root ``path`` of a batch entry, its synthetic scenes generated first when
     ``generate_conf`` is given and they are absent.
 
-    ``dataset_type``: "sevenscenes" | "inloc" (the default ``layout``); ``generate_conf``: ``layout``,
-    ``scenes`` (or one ``scene``, default room), ``seed``, ``num_db``, ``num_query``, ``scale``
-    (keyword arguments of :func:`generate`). A 7-Scenes scene already at ``path/<scene>`` (an InLoc
-    dataset at ``path``) is kept as it is. Raises FileNotFoundError when ``path`` does not exist.
+    ``dataset_type``: "sevenscenes" | "inloc" (the default ``layout``); ``generate_conf``: the keys
+    of :class:`GenerateConf`. A 7-Scenes scene already at ``path/<scene>`` (an InLoc dataset at
+    ``path``) is kept as it is. Raises FileNotFoundError when ``path`` does not exist.
     """
     path = Path(path)
     if generate_conf:
