@@ -1,44 +1,19 @@
-"""What the dataset adapters share: config loading and the stages in order (no library logic).
+"""What the dataset adapters share: config loading, command-line helpers and logging.
 
-A dataset adapter (``pipelines.sevenscenes``, ``pipelines.inloc``) builds a
-:class:`~gluestick_loc.localization.scene.Scene`; :func:`run_task` then calls the library's
-stages, each resumable and redone when its provenance changed (:mod:`gluestick_loc.provenance`):
-
-1. ``extract``  database + query features -> ``features.h5`` (``gluestick_loc.extract``)
-2. ``pairs``    the given retrieval pairs (checked: pairs naming images that do not exist are
-                dropped with a message) or weight-free retrieval (``gluestick_loc.retrieval``)
-                -> ``pairs.txt``
-3. ``match``    -> ``matches.h5`` (``gluestick_loc.match``)
-4. ``lift``     database features to 3D -> ``lifted.h5`` (``gluestick_loc.localization.lift_db``)
-5. ``localize`` per method variant -> ``<variant>/`` (``gluestick_loc.localization.localize``):
-                logs.jsonl, results.txt (hloc format), metrics.json, figures/.
-
-Variants (config ``variants``): ``method: hybrid`` (the point+line hybrid RANSAC with the
-``localization`` options, ``use_points`` / ``use_lines`` select points+lines, points-only or
-lines-only) or ``method: pycolmap`` (the points-only COLMAP baseline on the same matches).
+The stages of one scene run in :func:`gluestick_loc.pipeline.run_scene`.
 """
 
 from __future__ import annotations
 
 import logging
-import time
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Sequence
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-from gluestick_loc import extract, match
-from gluestick_loc.cli import cli_errors  # noqa: F401  (the entry points' error handler)
-from gluestick_loc.config import DEFAULT_CONFIG, load_config, to_dict
-from gluestick_loc.localization import lift_db, localize
-from gluestick_loc.localization.localize import LocalizeConfig
-from gluestick_loc.localization.scene import Scene, scene_pairs
-from gluestick_loc.utils.fs import atomic_write_json, atomic_write_text
+from gluestick_loc.config import load_config
 
 logger = logging.getLogger("pipelines")
-
-
-# ---------------------------------------------------------------------------------- config
 
 
 def load_pipeline_config(config: str | Path, overrides: Sequence[str] = ()) -> DictConfig:
@@ -67,83 +42,3 @@ def split_overrides(args):
 
 def setup_logging(level: int = logging.INFO) -> None:
     logging.basicConfig(level=level, format="[%(asctime)s %(name)s %(levelname)s] %(message)s", datefmt="%H:%M:%S")
-
-
-# ---------------------------------------------------------------------------------- driver
-
-
-def variant_localize_conf(conf: DictConfig, variant: Mapping) -> LocalizeConfig:
-    """The ``localization`` options with a variant's overrides."""
-    base = to_dict(conf.localization)
-    for key in ("use_points", "use_lines", "dedup", "num_db", "min_matches"):
-        if key in variant:
-            base[key] = variant[key]
-    if "ransac" in variant:
-        base["ransac"] = {**base.get("ransac", {}), **dict(variant["ransac"])}
-    return LocalizeConfig.make(base)
-
-
-STAGES = ("extract", "pairs", "match", "lift", "localize")
-
-
-def run_task(task: Scene, conf: DictConfig, out: Path, pairs_path: Path | None = None,
-             variants: Sequence[str] | None = None, until: str | None = None) -> dict[str, dict]:
-    """The stages in order for one scene, each resumable and redone when its provenance
-    changed; returns ``{variant: metrics}`` (empty when stopped early).
-
-    ``until``: the last stage to run (one of :data:`STAGES`). With ``executor.shard`` set,
-    every stage runs its slice only and leaves part files, so a job array runs one stage at a
-    time: the shards with ``until=<stage>``, then one run with the same ``until`` and no shard
-    to merge, then the next stage (see README, "Scale-out")."""
-    if until is not None and until not in STAGES:
-        raise ValueError(f"Unknown stage {until!r}; one of {', '.join(STAGES)}")
-    last = STAGES.index(until or STAGES[-1])
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "config.yaml", OmegaConf.to_yaml(conf))
-    all_variants = to_dict(conf.variants)
-    names = list(variants) if variants else list(all_variants)
-    unknown = [v for v in names if v not in all_variants]
-    if unknown:
-        raise KeyError(f"Unknown variants {unknown}; the config defines {list(all_variants)}")
-    t0 = time.time()
-    timing: dict[str, float] = {}
-
-    def timed(step: str, fn, *args, **kwargs):
-        t = time.time()
-        value = fn(*args, **kwargs)
-        timing[step] = round(time.time() - t, 2)
-        return value
-
-    executor = to_dict(conf.get("executor")) or None
-    features = timed("extract", extract.main, conf, task.image_root, out / "features.h5",
-                     image_list=list(dict.fromkeys(task.db_names + task.query_names)))
-    rconf = {k: v for k, v in to_dict(conf.retrieval).items() if k != "num_pairs"}
-    if last < 1:
-        return {}
-    pairs = timed("pairs", scene_pairs, task, out / "pairs.txt", pairs_path, int(conf.retrieval.num_pairs),
-                  rconf, out / "global-descriptors.h5")
-    if last < 2:
-        return {}
-    matches = timed("match", match.main, conf, pairs, features, out / "matches.h5")
-    if last < 3:
-        return {}
-    lift_conf = conf.get("lift_db") or {}
-    stats = timed("lift", lift_db.main, features, out / "lifted.h5", task.db_names, task.db_geometry,
-                  to_dict(conf.get("lifting")) or None, line_fill_px=int(lift_conf.get("line_fill_px", 0) or 0),
-                  geometry_id=task.geometry_id, executor=executor)
-    if stats is not None:  # None: a shard of the lift step
-        atomic_write_json(out / "lift_stats.json", stats)
-    if last < 4:
-        return {}
-    results = {}
-    for v in names:
-        variant = all_variants[v]
-        results[v] = timed(f"localize/{v}", localize.main, variant_localize_conf(conf, variant), task, pairs,
-                           features, matches, out / "lifted.h5", out / v, str(variant.get("method", "hybrid")),
-                           to_dict(conf.get("figures")), executor=executor)
-    timing["total"] = round(time.time() - t0, 2)
-    # Seconds of this run per step (a resumed step only counts what it had left to do).
-    atomic_write_json(out / "timing.json", timing)
-    logger.info("%s done in %.1f s: %s", task.name, time.time() - t0, timing)
-    return {v: m for v, m in results.items() if m is not None}  # None: a shard of the localize step

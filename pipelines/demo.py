@@ -20,7 +20,9 @@ from gluestick_loc.config import PACKAGE_DIR
 from gluestick_loc.datasets import synthetic
 
 from . import sevenscenes
-from .common import cli_errors, setup_logging
+from gluestick_loc.cli import cli_errors
+
+from .common import setup_logging
 
 # The facade pair shipped with the package (640 px versions of tests/data/gluestick_pair).
 PAIR = PACKAGE_DIR / "assets" / "train_images"

@@ -29,8 +29,10 @@ from typing import Sequence
 
 from gluestick_loc import executors
 from gluestick_loc.cli import add_common_flags, cli_errors
+from gluestick_loc.config import to_dict
 from gluestick_loc.localization.scene import inloc_scene
 from gluestick_loc.localization.summary import write_summary
+from gluestick_loc.pipeline import STAGES, run_scene
 
 from . import common
 
@@ -47,9 +49,9 @@ def run(dataset: Path, outputs: Path, pairs: Path | None = None, gt: Path | None
     conf = conf if conf is not None else common.load_pipeline_config(config, overrides)
     task = inloc_scene(dataset, pairs, gt, conf.evaluation.thresholds)
     logger.info("InLoc: %d database cutouts, %d queries.", len(task.db_names), len(task.query_names))
-    results = {task.name: common.run_task(task, conf, Path(outputs), pairs, variants, until)}
+    results = {task.name: run_scene(task, conf, Path(outputs), pairs, variants, until)}
     if summary and until in (None, "localize"):
-        write_summary(Path(outputs), results, common.to_dict(conf.variants))
+        write_summary(Path(outputs), results, to_dict(conf.variants))
     return results
 
 
@@ -61,7 +63,7 @@ def parse_args(argv=None):
     p.add_argument("--gt", type=Path, help="ground-truth query poses (name qw qx qy qz tx ty tz)")
     p.add_argument("--config", default=DEFAULT_CONFIG, help="localization config name or YAML path")
     p.add_argument("--variants", nargs="+", help="method variants of the config to run (default: all)")
-    p.add_argument("--until", choices=common.STAGES, help="last stage to run (a job array runs one at a time)")
+    p.add_argument("--until", choices=STAGES, help="last stage to run (a job array runs one at a time)")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
     add_common_flags(p)
     executors.add_cli_options(p)

@@ -23,6 +23,7 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
+from gluestick_loc.cli import cli_errors
 from gluestick_loc.config import load_config, to_dict
 from gluestick_loc.datasets.synthetic import ensure_dataset
 from gluestick_loc.localization.summary import write_summary
@@ -66,7 +67,7 @@ def run_batch(batch_conf, outputs: Path | None = None) -> dict:
     return all_results
 
 
-@common.cli_errors
+@cli_errors
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="batch", help="batch config name or YAML path")

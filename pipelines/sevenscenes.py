@@ -27,8 +27,10 @@ from typing import Sequence
 
 from gluestick_loc import executors
 from gluestick_loc.cli import add_common_flags, cli_errors
+from gluestick_loc.config import to_dict
 from gluestick_loc.localization.scene import list_sevenscenes, sevenscenes_scene
 from gluestick_loc.localization.summary import write_summary
+from gluestick_loc.pipeline import STAGES, run_scene
 
 from . import common
 
@@ -46,12 +48,12 @@ def run(dataset: Path, outputs: Path, scenes: Sequence[str] | None = None, pairs
     scenes = list(scenes or conf.dataset.get("scenes") or list_sevenscenes(dataset))
     results = {}
     for scene in scenes:
-        task = sevenscenes_scene(dataset, scene, common.to_dict(conf.dataset), conf.evaluation.thresholds)
+        task = sevenscenes_scene(dataset, scene, to_dict(conf.dataset), conf.evaluation.thresholds)
         logger.info("%s: %d database images, %d queries.", task.name, len(task.db_names), len(task.query_names))
         given = Path(str(pairs).format(scene=scene)) if pairs else None
-        results[task.name] = common.run_task(task, conf, Path(outputs) / scene, given, variants, until)
+        results[task.name] = run_scene(task, conf, Path(outputs) / scene, given, variants, until)
     if summary and until in (None, "localize"):
-        write_summary(Path(outputs), results, common.to_dict(conf.variants))
+        write_summary(Path(outputs), results, to_dict(conf.variants))
     return results
 
 
@@ -63,7 +65,7 @@ def parse_args(argv=None):
     p.add_argument("--pairs", help="hloc pairs file; '{scene}' is replaced by the scene name")
     p.add_argument("--config", default=DEFAULT_CONFIG, help="localization config name or YAML path")
     p.add_argument("--variants", nargs="+", help="method variants of the config to run (default: all)")
-    p.add_argument("--until", choices=common.STAGES, help="last stage to run (a job array runs one at a time)")
+    p.add_argument("--until", choices=STAGES, help="last stage to run (a job array runs one at a time)")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
     add_common_flags(p)
     executors.add_cli_options(p)

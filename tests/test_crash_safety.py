@@ -228,7 +228,7 @@ def test_localize_main_runs_a_scene_from_files_like_the_pipeline(data, ref, tmp_
     from gluestick_loc.config import load_config, to_dict
     from gluestick_loc.localization import localize
     from gluestick_loc.localization.scene import sevenscenes_scene
-    from pipelines.common import variant_localize_conf
+    from gluestick_loc.pipeline import variant_localize_conf
 
     room = ref / "room"
     conf = load_config(room / "config.yaml", kind="localization")

@@ -266,20 +266,21 @@ def room(tmp_path_factory):
     """A small synthetic 7-Scenes room and its undisturbed local pipeline run."""
     from gluestick_loc.datasets import synthetic
     from gluestick_loc.localization.scene import sevenscenes_scene
-    from pipelines import common
+    from gluestick_loc import pipeline
+    from gluestick_loc.config import load_config, to_dict
 
     data = tmp_path_factory.mktemp("room_data")
     synthetic.generate("7scenes", "room", data, seed=0, num_db=8, num_query=6, scale=0.5)
-    conf = common.load_pipeline_config("localization/sevenscenes", LOC_ARGS)
-    scene = sevenscenes_scene(data, "room", common.to_dict(conf.dataset), conf.evaluation.thresholds)
+    conf = load_config("localization/sevenscenes", LOC_ARGS, kind="localization")
+    scene = sevenscenes_scene(data, "room", to_dict(conf.dataset), conf.evaluation.thresholds)
     out = tmp_path_factory.mktemp("room_ref")
-    common.run_task(scene, conf, out)
+    pipeline.run_scene(scene, conf, out)
     return data, conf, scene, out
 
 
 def _localize(room, outdir: Path, executor=None):
     from gluestick_loc.localization import localize
-    from pipelines.common import variant_localize_conf
+    from gluestick_loc.pipeline import variant_localize_conf
 
     _, conf, scene, ref = room
     return localize.main(variant_localize_conf(conf, conf.variants.points_lines), scene, ref / "pairs.txt",
@@ -343,15 +344,16 @@ def test_worker_killed_during_localization_changes_nothing(cluster, room):
 
 def test_pipeline_as_a_job_array_one_stage_at_a_time(room, tmp_path):
     """What a SLURM array does: for each stage, 2 shards then the merging run (``until``)."""
-    from pipelines import common
+    from gluestick_loc import pipeline
+    from gluestick_loc.config import load_config
 
     _, conf, scene, ref = room
     out = tmp_path / "array"
-    for stage in common.STAGES:
+    for stage in pipeline.STAGES:
         for i in range(2):
-            sharded = common.load_pipeline_config("localization/sevenscenes", LOC_ARGS + [f"executor.shard={i}/2"])
-            assert common.run_task(scene, sharded, out, until=stage) == {}
-        merged = common.run_task(scene, conf, out, until=stage)
+            sharded = load_config("localization/sevenscenes", LOC_ARGS + [f"executor.shard={i}/2"], kind="localization")
+            assert pipeline.run_scene(scene, sharded, out, until=stage) == {}
+        merged = pipeline.run_scene(scene, conf, out, until=stage)
     assert merged["points_lines"]["num_queries"] == 6
     for name in ("pairs.txt", "points_lines/results.txt"):
         assert (out / name).read_bytes() == (ref / name).read_bytes(), name

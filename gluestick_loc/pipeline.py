@@ -1,0 +1,117 @@
+"""One scene from images to poses: the stages in order, each resumable and redone when its
+provenance changed (:mod:`gluestick_loc.provenance`). The dataset adapters (``pipelines.sevenscenes``,
+``pipelines.inloc``) build a :class:`~gluestick_loc.localization.scene.Scene` and call
+:func:`run_scene`::
+
+    conf = load_config("localization/sevenscenes", overrides, kind="localization")
+    metrics = run_scene(sevenscenes_scene(root, "chess", ...), conf, "outputs/chess")
+
+1. ``extract``  database + query features -> ``features.h5`` (:mod:`gluestick_loc.extract`)
+2. ``pairs``    the given retrieval pairs (checked: pairs naming images that do not exist are
+                dropped with a message) or weight-free retrieval (:mod:`gluestick_loc.retrieval`)
+                -> ``pairs.txt``
+3. ``match``    -> ``matches.h5`` (:mod:`gluestick_loc.match`)
+4. ``lift``     database features to 3D -> ``lifted.h5`` (:mod:`gluestick_loc.localization.lift_db`)
+5. ``localize`` per method variant -> ``<variant>/`` (:mod:`gluestick_loc.localization.localize`):
+                logs.jsonl, results.txt (hloc format), metrics.json, figures/.
+
+Variants (config ``variants``): ``method: hybrid`` (the point+line hybrid RANSAC with the
+``localization`` options, ``use_points`` / ``use_lines`` select points+lines, points-only or
+lines-only) or ``method: pycolmap`` (the points-only COLMAP baseline on the same matches).
+Every stage's units run where the config's ``executor`` section says (:mod:`gluestick_loc.executors`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Mapping, Sequence
+
+from omegaconf import DictConfig, OmegaConf
+
+from . import extract, match
+from .config import to_dict
+from .localization import lift_db, localize
+from .localization.localize import LocalizeConfig
+from .localization.scene import Scene, scene_pairs
+from .utils.fs import atomic_write_json, atomic_write_text
+
+logger = logging.getLogger(__name__)
+
+
+def variant_localize_conf(conf: DictConfig, variant: Mapping) -> LocalizeConfig:
+    """The ``localization`` options with a variant's overrides."""
+    base = to_dict(conf.localization)
+    for key in ("use_points", "use_lines", "dedup", "num_db", "min_matches"):
+        if key in variant:
+            base[key] = variant[key]
+    if "ransac" in variant:
+        base["ransac"] = {**base.get("ransac", {}), **dict(variant["ransac"])}
+    return LocalizeConfig.make(base)
+
+
+STAGES = ("extract", "pairs", "match", "lift", "localize")
+
+
+def run_scene(task: Scene, conf: DictConfig, out: Path, pairs_path: Path | None = None,
+             variants: Sequence[str] | None = None, until: str | None = None) -> dict[str, dict]:
+    """The stages in order for one scene, each resumable and redone when its provenance
+    changed; returns ``{variant: metrics}`` (empty when stopped early).
+
+    ``until``: the last stage to run (one of :data:`STAGES`). With ``executor.shard`` set,
+    every stage runs its slice only and leaves part files, so a job array runs one stage at a
+    time: the shards with ``until=<stage>``, then one run with the same ``until`` and no shard
+    to merge, then the next stage (see README, "Scale-out")."""
+    if until is not None and until not in STAGES:
+        raise ValueError(f"Unknown stage {until!r}; one of {', '.join(STAGES)}")
+    last = STAGES.index(until or STAGES[-1])
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "config.yaml", OmegaConf.to_yaml(conf))
+    all_variants = to_dict(conf.variants)
+    names = list(variants) if variants else list(all_variants)
+    unknown = [v for v in names if v not in all_variants]
+    if unknown:
+        raise KeyError(f"Unknown variants {unknown}; the config defines {list(all_variants)}")
+    t0 = time.time()
+    timing: dict[str, float] = {}
+
+    def timed(step: str, fn, *args, **kwargs):
+        t = time.time()
+        value = fn(*args, **kwargs)
+        timing[step] = round(time.time() - t, 2)
+        return value
+
+    executor = to_dict(conf.get("executor")) or None
+    features = timed("extract", extract.main, conf, task.image_root, out / "features.h5",
+                     image_list=list(dict.fromkeys(task.db_names + task.query_names)))
+    rconf = {k: v for k, v in to_dict(conf.retrieval).items() if k != "num_pairs"}
+    if last < 1:
+        return {}
+    pairs = timed("pairs", scene_pairs, task, out / "pairs.txt", pairs_path, int(conf.retrieval.num_pairs),
+                  rconf, out / "global-descriptors.h5")
+    if last < 2:
+        return {}
+    matches = timed("match", match.main, conf, pairs, features, out / "matches.h5")
+    if last < 3:
+        return {}
+    lift_conf = conf.get("lift_db") or {}
+    stats = timed("lift", lift_db.main, features, out / "lifted.h5", task.db_names, task.db_geometry,
+                  to_dict(conf.get("lifting")) or None, line_fill_px=int(lift_conf.get("line_fill_px", 0) or 0),
+                  geometry_id=task.geometry_id, executor=executor)
+    if stats is not None:  # None: a shard of the lift step
+        atomic_write_json(out / "lift_stats.json", stats)
+    if last < 4:
+        return {}
+    results = {}
+    for v in names:
+        variant = all_variants[v]
+        results[v] = timed(f"localize/{v}", localize.main, variant_localize_conf(conf, variant), task, pairs,
+                           features, matches, out / "lifted.h5", out / v, str(variant.get("method", "hybrid")),
+                           to_dict(conf.get("figures")), executor=executor)
+    timing["total"] = round(time.time() - t0, 2)
+    # Seconds of this run per step (a resumed step only counts what it had left to do).
+    atomic_write_json(out / "timing.json", timing)
+    logger.info("%s done in %.1f s: %s", task.name, time.time() - t0, timing)
+    return {v: m for v, m in results.items() if m is not None}  # None: a shard of the localize step
