@@ -30,7 +30,7 @@ from typing import Mapping, Sequence
 
 from omegaconf import DictConfig, OmegaConf
 
-from . import extract, match
+from . import executors, extract, match
 from .config import to_dict
 from .localization import lift_db, localize
 from .localization.localize import LocalizeConfig
@@ -66,6 +66,7 @@ def run_scene(task: Scene, conf: DictConfig, out: Path, pairs_path: Path | None 
     if until is not None and until not in STAGES:
         raise ValueError(f"Unknown stage {until!r}; one of {', '.join(STAGES)}")
     last = STAGES.index(until or STAGES[-1])
+    executors.connect(executors.from_conf(conf))  # a scheduler that does not answer: nothing written
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "config.yaml", OmegaConf.to_yaml(conf))

@@ -222,3 +222,21 @@ def test_cli_shard_of_one_stage_leaves_parts_and_a_bad_shard_is_one_line(mini7, 
                          timeout=600)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr
     assert "out of range" in bad.stderr.strip().splitlines()[-1]
+
+
+def test_cli_unreachable_scheduler_fails_fast_and_writes_nothing(mini7, tmp_path):
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    root = Path(__file__).resolve().parent.parent
+    proc = subprocess.run([sys.executable, "-m", "pipelines.sevenscenes", "--dataset", str(mini7), "--outputs",
+                           str(tmp_path / "out"), "features=weightfree", "executor.connect_timeout=2",
+                           "--scheduler", f"tcp://127.0.0.1:{port}"], capture_output=True, text=True, cwd=root,
+                          timeout=300)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "No Dask scheduler answers" in proc.stderr.strip().splitlines()[-1]
+    assert not (tmp_path / "out").exists()
