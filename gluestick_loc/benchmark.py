@@ -3,6 +3,7 @@
     python -m gluestick_loc.benchmark [--repeats 5] [--threads 2] [--bf16] [--fused] [--json FILE]
         [--matcher-config sift_gluestick]
     python -m gluestick_loc.benchmark --localization [--outputs outputs] [--queries 5]
+    python -m gluestick_loc.benchmark --frontend [--repeats 5]   (LSD overlapped vs sequential)
     python -m gluestick_loc.benchmark --scale [--sizes 100 300 1000] ...   (gluestick_loc.benchmark_scale)
 
 Prints median milliseconds and peak resident memory for
@@ -43,6 +44,8 @@ from .cli import cli_errors
 
 IMAGE_WH = (640, 480)
 MATCHER_SIZES = ((512, 128), (1000, 250), (2000, 500))
+
+FRONTEND_PHOTO = "gluestick_pair_img1.jpg"  # the facade photo shipped with the package
 
 
 def random_pair(num_nodes: int, num_lines: int, dim: int = 256, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -180,6 +183,44 @@ def time_frontend(repeats: int = 5, image: np.ndarray | None = None, num_threads
     }
 
 
+def time_frontend_overlap(repeats: int = 5, num_threads: int = 2) -> list[dict]:
+    """LSD in its helper process overlapped with the keypoint detector against the sequential
+    order (:data:`gluestick_loc.models.lsd.OVERLAP`), alternating per call in this one run, for
+    SIFTWireframe (the default) at 640x480 and 1600x1200 (the shipped facade photo resized) and
+    SuperPointWireframe (random weights) at 640x480. Rows: extractor, size, median ms of both
+    orders, their ratio, and whether both gave the same features."""
+    from .models import lsd
+    from .models.sift import SIFTWireframe
+    from .utils.io import read_image
+
+    photo = read_image(Path(__file__).resolve().parent / "assets" / "train_images" / FRONTEND_PHOTO)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(num_threads)
+    rows = []
+    try:
+        cases = [("SIFTWireframe", SIFTWireframe(), (640, 480)), ("SIFTWireframe", SIFTWireframe(), (1600, 1200)),
+                 ("SuperPointWireframe", SuperPointWireframe({"allow_random_weights": True}), (640, 480))]
+        for name, extractor, size in cases:
+            image = cv2.resize(photo, size, interpolation=cv2.INTER_AREA)
+            times: dict[bool, list[float]] = {True: [], False: []}
+            out: dict[bool, dict] = {}
+            for i in range(repeats + 1):
+                for overlap in (True, False) if i % 2 == 0 else (False, True):
+                    lsd.OVERLAP = overlap
+                    t0 = time.perf_counter()
+                    out[overlap] = extractor(image)
+                    if i:  # the first round warms up
+                        times[overlap].append(time.perf_counter() - t0)
+            same = all(np.array_equal(np.asarray(out[True][k]), np.asarray(out[False][k])) for k in out[True])
+            rows.append({"extractor": name, "size": list(size), "overlap_ms": 1e3 * statistics.median(times[True]),
+                         "sequential_ms": 1e3 * statistics.median(times[False]), "same_features": bool(same)})
+            rows[-1]["speedup"] = rows[-1]["sequential_ms"] / rows[-1]["overlap_ms"]
+    finally:
+        lsd.OVERLAP = True
+        torch.set_num_threads(previous)
+    return rows
+
+
 def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5) -> dict:
     """Time ``num_queries`` queries end to end against the database built in ``scene_out``.
 
@@ -263,6 +304,8 @@ def main(argv=None) -> dict:
                    help="time single queries end to end against the demo's built stairs database")
     p.add_argument("--outputs", type=Path, default=Path("outputs"), help="--localization: the demo's --outputs")
     p.add_argument("--queries", type=int, default=5, help="--localization: number of queries timed")
+    p.add_argument("--frontend", action="store_true",
+                   help="only the front-ends: LSD overlapped with the keypoint detector against the sequential order")
     p.add_argument("--bf16", action="store_true", help="also time mixed_precision=bf16")
     p.add_argument("--fused", action="store_true", help="also time the model after GlueStick.fuse()")
     p.add_argument("--json", type=Path, help="write the results here")
@@ -274,6 +317,16 @@ def main(argv=None) -> dict:
         raise ValueError(f"--threads must be >= 1, got {a.threads}")
     if a.repeats < 1:
         raise ValueError(f"--repeats must be >= 1, got {a.repeats}")
+    if a.frontend:
+        rows = time_frontend_overlap(a.repeats, a.threads)
+        print(f"torch {torch.__version__}, {a.threads} threads; both orders alternate in this run")
+        print("| extractor | image | LSD overlapped ms | sequential ms | speed-up | same features |\n|---|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['extractor']} | {r['size'][0]}x{r['size'][1]} | {r['overlap_ms']:.0f} | {r['sequential_ms']:.0f} | "
+                  f"{r['speedup']:.2f}x | {'yes' if r['same_features'] else 'NO'} |")
+        if a.json:
+            a.json.write_text(json.dumps({"frontend_overlap": rows}, indent=2))
+        return {"frontend_overlap": rows}
     if a.localization:
         if a.queries < 1:
             raise ValueError(f"--queries must be >= 1, got {a.queries}")

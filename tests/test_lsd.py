@@ -127,3 +127,19 @@ def test_lsd_runs_without_growing_memory(monkeypatch):
     in_process = detect_lsd_lines(image, 300)
     np.testing.assert_array_equal(in_process[0], first[0])
     np.testing.assert_array_equal(in_process[1], first[1])
+
+
+def test_lines_started_early_equal_lines_detected_at_once():
+    """Extractors start LSD in its helper process, run their detector, then take the lines."""
+    from gluestick_loc.models.lsd import start_lsd_lines
+
+    a = read_image(DATA / "gluestick_pair" / "img1.jpg")
+    b = read_image(DATA / "gluestick_pair" / "img2.jpg")
+    want_a, want_b = detect_lsd_lines(a, 250), detect_lsd_lines(b, 250)
+    pending = start_lsd_lines(a, 250)
+    got = pending.result()
+    np.testing.assert_array_equal(got[0], want_a[0])
+    np.testing.assert_array_equal(got[1], want_a[1])
+    start_lsd_lines(a, 250)  # a caller that failed before taking its lines
+    again = start_lsd_lines(b, 250).result()  # gets b's lines, not a's stale reply
+    np.testing.assert_array_equal(again[0], want_b[0])

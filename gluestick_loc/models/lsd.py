@@ -26,6 +26,9 @@ DEFAULT_SCALES: tuple[float, ...] = (0.3, 0.4, 0.5, 0.7, 0.8, 1.0)
 # one would inherit open files and their HDF5 locks) that is replaced every 16 images, which
 # hands the memory back. GLUESTICK_LOC_LSD_IN_PROCESS=1 runs it in this process instead.
 TASKS_PER_WORKER = 16
+# start_lsd_lines returns before the helper has answered, so the caller's detector runs meanwhile.
+# False: it waits for the lines first (the sequential order; `benchmark --frontend` times both).
+OVERLAP = True
 _REQUEST = struct.Struct("<iiii")  # height, width, min_count, number of scales
 _REPLY = struct.Struct("<id")  # number of segments, scale used
 
@@ -44,6 +47,7 @@ class _LsdWorker:
         self.proc: subprocess.Popen | None = None
         self.pid = os.getpid()
         self.calls = 0
+        self.pending = False  # a request was sent and its reply not read yet
 
     def _start(self) -> subprocess.Popen:
         # the package's own root first, so the helper imports this very code
@@ -58,7 +62,13 @@ class _LsdWorker:
             self.proc.wait()
         self.proc = None
 
-    def __call__(self, image_u8: np.ndarray, min_count: int, scales: Sequence[float]):
+    def submit(self, image_u8: np.ndarray, min_count: int, scales: Sequence[float]) -> None:
+        """Send one request; the helper works on it while this process goes on (:meth:`receive`)."""
+        if self.pending:  # a request whose reply nobody took (its caller failed): drop the reply
+            try:
+                self.receive()
+            except RuntimeError:
+                pass
         if self.proc is None or self.calls >= TASKS_PER_WORKER:
             self.close()
             self.proc, self.calls = self._start(), 0
@@ -67,14 +77,29 @@ class _LsdWorker:
             self.proc.stdin.write(_REQUEST.pack(h, w, min_count, len(scales))
                                   + np.asarray(scales, "<f8").tobytes() + image_u8.tobytes())
             self.proc.stdin.flush()
+        except BrokenPipeError as err:
+            self._failed(err)
+        self.pending = True
+
+    def receive(self) -> tuple[np.ndarray, float]:
+        """The reply to the request :meth:`submit` sent: raw segments (n, 5) and the scale used."""
+        self.pending = False
+        try:
             n, scale = _REPLY.unpack(_read_exactly(self.proc.stdout, _REPLY.size))
             segs = np.frombuffer(_read_exactly(self.proc.stdout, n * 20), "<f4").reshape(n, 5)
-        except (EOFError, BrokenPipeError) as err:
-            stderr = self.proc.stderr.read().decode(errors="replace")[-2000:]
-            self.proc = None
-            raise RuntimeError(f"The LSD helper process failed:\n{stderr}") from err
+        except EOFError as err:
+            self._failed(err)
         self.calls += 1
         return segs.copy(), scale
+
+    def _failed(self, err: BaseException):
+        stderr = self.proc.stderr.read().decode(errors="replace")[-2000:]
+        self.proc = None
+        raise RuntimeError(f"The LSD helper process failed:\n{stderr}") from err
+
+    def __call__(self, image_u8: np.ndarray, min_count: int, scales: Sequence[float]):
+        self.submit(image_u8, min_count, scales)
+        return self.receive()
 
 
 def _serve(stdin, stdout) -> None:
@@ -122,6 +147,51 @@ def run_lsd_multiscale(image_u8: np.ndarray, min_count: int,
     return np.asarray(segs, dtype=np.float32).reshape(-1, 5), float(scale)
 
 
+class PendingLines:
+    """LSD lines being detected (in the helper process) while the caller does other work, such
+    as its keypoint detector: ``start_lsd_lines(...)``, then ``.result()``."""
+
+    def __init__(self, image_u8: np.ndarray, max_n_lines: int, min_length: float, scales: Sequence[float]):
+        image_u8 = np.asarray(image_u8)
+        if image_u8.ndim != 2 or image_u8.dtype != np.uint8:
+            raise ValueError(f"detect_lsd_lines expects a (H, W) uint8 image, got {image_u8.shape} {image_u8.dtype}")
+        if image_u8.size == 0:
+            raise ValueError(f"detect_lsd_lines got an empty image of shape {image_u8.shape}")
+        self.max_n_lines, self.min_length = int(max_n_lines), float(min_length)
+        self._segs: np.ndarray | None = np.zeros((0, 5), np.float32) if max_n_lines <= 0 else None
+        self._worker = None
+        if self._segs is None:
+            image_u8 = np.ascontiguousarray(image_u8)
+            self._worker = _get_worker()
+            if self._worker is None:  # in this process: computed now
+                self._segs, _ = run_lsd_multiscale(image_u8, self.max_n_lines, tuple(scales))
+            else:
+                self._worker.submit(image_u8, self.max_n_lines, tuple(scales))
+                if not OVERLAP:
+                    self._segs, _ = self._worker.receive()
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lines (L, 2, 2) float32 and raw scores (L,) float32, as :func:`detect_lsd_lines`."""
+        if self._segs is None:
+            self._segs, _ = self._worker.receive()
+        segs = self._segs
+        lines = segs[:, :4].reshape(-1, 2, 2)
+        lengths = np.linalg.norm(lines[:, 1] - lines[:, 0], axis=1)  # float32, as the reference
+        keep = lengths >= self.min_length
+        lines, lengths = lines[keep], lengths[keep]
+        scores = segs[keep, 4] * np.sqrt(lengths)
+        order = np.argsort(-scores)[:max(self.max_n_lines, 0)]
+        return (np.ascontiguousarray(lines[order], dtype=np.float32),
+                np.ascontiguousarray(scores[order], dtype=np.float32))
+
+
+def start_lsd_lines(image_u8: np.ndarray, max_n_lines: int = 250, min_length: float = 15,
+                    scales: Sequence[float] = DEFAULT_SCALES) -> PendingLines:
+    """Start :func:`detect_lsd_lines` in the LSD helper process and return at once; the
+    extractors run their keypoint detector meanwhile (LSD is about half of a front-end's time)."""
+    return PendingLines(image_u8, max_n_lines, min_length, scales)
+
+
 def detect_lsd_lines(image_u8: np.ndarray, max_n_lines: int = 250, min_length: float = 15,
                      scales: Sequence[float] = DEFAULT_SCALES) -> tuple[np.ndarray, np.ndarray]:
     """Detect at most ``max_n_lines`` LSD segments on a grayscale uint8 image (H, W).
@@ -131,25 +201,7 @@ def detect_lsd_lines(image_u8: np.ndarray, max_n_lines: int = 250, min_length: f
     of -score, as the reference). Segments shorter than ``min_length`` px are dropped. An
     image without segments gives arrays of shape (0, 2, 2) and (0,).
     """
-    image_u8 = np.asarray(image_u8)
-    if image_u8.ndim != 2 or image_u8.dtype != np.uint8:
-        raise ValueError(f"detect_lsd_lines expects a (H, W) uint8 image, got {image_u8.shape} {image_u8.dtype}")
-    if image_u8.size == 0:
-        raise ValueError(f"detect_lsd_lines got an empty image of shape {image_u8.shape}")
-    if max_n_lines <= 0:
-        return np.zeros((0, 2, 2), np.float32), np.zeros((0,), np.float32)
-    image_u8 = np.ascontiguousarray(image_u8)
-    worker = _get_worker()
-    run = run_lsd_multiscale if worker is None else worker
-    segs, _ = run(image_u8, max_n_lines, tuple(scales))
-    lines = segs[:, :4].reshape(-1, 2, 2)
-    lengths = np.linalg.norm(lines[:, 1] - lines[:, 0], axis=1)  # float32, as the reference
-    keep = lengths >= min_length
-    lines, lengths = lines[keep], lengths[keep]
-    scores = segs[keep, 4] * np.sqrt(lengths)
-    order = np.argsort(-scores)[:max_n_lines]
-    return (np.ascontiguousarray(lines[order], dtype=np.float32),
-            np.ascontiguousarray(scores[order], dtype=np.float32))
+    return start_lsd_lines(image_u8, max_n_lines, min_length, scales).result()
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from ..utils.io import resize_max as _resize_max
-from .lsd import DEFAULT_SCALES, detect_lsd_lines
+from .lsd import DEFAULT_SCALES, start_lsd_lines
 from .wireframe import build_wireframe, check_image, merge_conf, rescale_features
 
 DEFAULT_JUNCTION_SIZE = 5.0  # px, see the module docstring
@@ -144,12 +144,14 @@ class SIFTWireframe:
         image = check_image(image)
         h, w = image.shape
         image_small, scale = _resize_max(image, self.conf["resize_max"])
+        # LSD runs in its helper process while SIFT runs here.
+        pending = start_lsd_lines(image_small, self.conf["max_n_lines"], self.conf["min_length"],
+                                  tuple(self.conf["lsd_scales"]))
         kpts, scores, desc, sizes = self.detect(image_small)
         size = self.conf["junction_size"]
         if size is None:
             size = float(np.median(sizes)) if len(sizes) else DEFAULT_JUNCTION_SIZE
-        lines, raw_scores = detect_lsd_lines(image_small, self.conf["max_n_lines"], self.conf["min_length"],
-                                             tuple(self.conf["lsd_scales"]))
+        lines, raw_scores = pending.result()
         feats = build_wireframe(
             kpts, scores, desc, lines, raw_scores,
             lambda junctions: self.junction_descriptors(image_small, junctions, size), (w, h),

@@ -21,7 +21,7 @@ from scipy.spatial import cKDTree
 
 from ..utils.io import resize_max as _resize_max
 from ..weights import resolve_weights
-from .lsd import DEFAULT_SCALES, detect_lsd_lines
+from .lsd import DEFAULT_SCALES, start_lsd_lines
 from .superpoint import SuperPoint, sample_descriptors
 
 DescriptorSampler = Callable[[np.ndarray], np.ndarray]
@@ -262,6 +262,9 @@ class SuperPointWireframe:
         # The reference converts through float64 before float32.
         tensor = torch.from_numpy((image_small.astype(np.float64) / 255.0).astype(np.float32))
         tensor = tensor[None, None].to(self.device)
+        # LSD runs in its helper process while SuperPoint runs here.
+        pending = start_lsd_lines(image_small, self.conf["max_n_lines"], self.conf["min_length"],
+                                  tuple(self.conf["lsd_scales"]))
         generator = None
         if self.conf["sp"]["force_num_keypoints"]:
             generator = torch.Generator().manual_seed(int(self.conf["seed"]))
@@ -272,8 +275,7 @@ class SuperPointWireframe:
             kp = torch.from_numpy(junctions).to(self.device)[None]
             return sample_descriptors(kp, dense, 8)[0].cpu().numpy()
 
-        lines, raw_scores = detect_lsd_lines(image_small, self.conf["max_n_lines"], self.conf["min_length"],
-                                             tuple(self.conf["lsd_scales"]))
+        lines, raw_scores = pending.result()
         removal = self.conf["removal_radius"]
         feats = build_wireframe(
             pred["keypoints"][0].cpu().numpy(), pred["keypoint_scores"][0].cpu().numpy(),
