@@ -154,3 +154,19 @@ def test_junction_size_only_changes_junction_descriptors(photo):
     np.testing.assert_array_equal(a["keypoints"], b["keypoints"])
     np.testing.assert_array_equal(a["descriptors"][:, nj:], b["descriptors"][:, nj:])
     assert np.abs(a["descriptors"][:, :nj] - b["descriptors"][:, :nj]).max() > 0.1
+
+
+@pytest.mark.parametrize("size", [(640, 480), (1600, 1200)])
+def test_one_scale_space_gives_the_descriptors_of_two_passes(size):
+    """detect() describes keypoints on the scale space it detected them on; the two-pass way
+    (detect, keep the strongest, compute on a fresh scale space) is its oracle."""
+    image = cv2.resize(read_image(DATA / "gluestick_pair" / "img1.jpg"), size, interpolation=cv2.INTER_AREA)
+    ext = SIFTWireframe({"max_num_keypoints": 1000})
+    kpts, scores, desc, _ = ext.detect(image)
+    sift = cv2.SIFT_create(0, 3, 0.04, 10.0, 1.6, cv2.CV_32F, True)
+    kps = sift.detect(image, None)
+    a = np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response) for k in kps], np.float32)
+    order = np.lexsort((a[:, 3], a[:, 2], a[:, 1], a[:, 0], -a[:, 4]))[:1000]  # strongest first, ties fixed
+    np.testing.assert_array_equal(kpts, a[order, :2])
+    _, two_pass = sift.compute(image, [kps[i] for i in order])
+    np.testing.assert_array_equal(desc, root_sift(two_pass))

@@ -109,7 +109,10 @@ class SIFTWireframe:
         float32, RootSIFT descriptors (128, N) float32 and keypoint sizes (N,) float32,
         sorted by descending response and cut to max_num_keypoints.
         """
-        kps = self.sift.detect(image, None)
+        if self.conf["upright"]:
+            kps, desc = self.sift.detect(image, None), None
+        else:  # one scale space for detection and description (detect, then compute, builds it twice)
+            kps, desc = self.sift.detectAndCompute(image, None)
         if len(kps) == 0:
             return (np.zeros((0, 2), np.float32), np.zeros((0,), np.float32),
                     np.zeros((128, 0), np.float32), np.zeros((0,), np.float32))
@@ -124,9 +127,9 @@ class SIFTWireframe:
         k = int(self.conf["max_num_keypoints"])
         if k > 0:
             order = order[:k]
-        kps = [kps[i] for i in order]
-        if self.conf["upright"]:
-            kps = _upright_keypoints(arr["pt"][order], arr["size"][order], [kp.octave for kp in kps])
+        if desc is not None:
+            return arr["pt"][order], arr["response"][order], root_sift(desc[order]), arr["size"][order]
+        kps = _upright_keypoints(arr["pt"][order], arr["size"][order], [kps[i].octave for i in order])
         kps_out, desc = self.sift.compute(image, kps)
         if len(kps_out) != len(kps):  # compute keeps every provided keypoint; guard anyway
             raise RuntimeError(f"OpenCV SIFT returned {len(kps_out)} descriptors for {len(kps)} keypoints")
