@@ -44,11 +44,17 @@ def test_the_initialised_network_is_the_nearest_neighbour_matcher(pair):
             pred = model(data)
         assert torch.allclose(pred["log_assignment"], expected, atol=1e-4), mode
         assert torch.allclose(pred["line_log_assignment"], expected_lines, atol=1e-4), mode
-    # points: mutual nearest neighbours of the cosine matrix (above the threshold)
+    # points: the mutual best of the calibrated dual softmax above the threshold, which are
+    # (nearly always: the column softmax can prefer a runner-up) mutual nearest neighbours of cos
+    inner = expected[0, :-1, :-1].numpy()
+    best01, best10 = inner.argmax(1), inner.argmax(0)
+    rows = np.arange(len(best01))
+    keep = (best10[best01] == rows) & (np.exp(inner[rows, best01]) > model.conf["filter_threshold"])
     m0 = pred["matches0"][0].numpy()
+    np.testing.assert_array_equal(m0, np.where(keep, best01, -1))
     nn01, nn10 = cos.argmax(1).numpy(), cos.argmax(0).numpy()
     i = np.flatnonzero(m0 >= 0)
-    assert len(i) > 10 and (nn01[i] == m0[i]).all() and (nn10[m0[i]] == i).all()
+    assert len(i) > 10 and np.mean((nn01[i] == m0[i]) & (nn10[m0[i]] == i)) >= 0.9
 
 
 def test_the_initialised_network_learns_from_the_first_steps(pair):
