@@ -1,0 +1,62 @@
+"""pipelines.hloc_7scenes: reading hloc's 7-Scenes evaluation and tabulating it (hloc itself is not
+installed in the test environment; the pipeline was run with hloc's own code, see the README)."""
+
+import importlib.util
+
+import pytest
+
+from pipelines import hloc_7scenes
+
+# The text hloc's Cambridge.utils.evaluate logs (its f-strings, filled in).
+EVALUATION = """Results for file results_ours_sparse.txt:
+Median errors: 0.341m, 0.350deg
+Percentage of test images localized within:
+\t1cm, 1deg : 30.00%
+\t2cm, 2deg : 35.00%
+\t3cm, 3deg : 35.00%
+\t5cm, 5deg : 40.00%
+\t25cm, 2deg : 45.00%
+\t50cm, 5deg : 55.00%
+\t500cm, 10deg : 75.00%"""
+
+
+def test_parse_evaluation_reads_the_median_and_every_threshold():
+    got = hloc_7scenes.parse_evaluation(EVALUATION)
+    assert got["median_t_cm"] == pytest.approx(34.1) and got["median_r_deg"] == pytest.approx(0.35)
+    assert got["recall"] == pytest.approx({"1cm_1deg": 0.30, "2cm_2deg": 0.35, "3cm_3deg": 0.35, "5cm_5deg": 0.40,
+                                           "25cm_2deg": 0.45, "50cm_5deg": 0.55, "500cm_10deg": 0.75})
+
+
+def test_parse_evaluation_of_a_run_that_localized_nothing():
+    got = hloc_7scenes.parse_evaluation(EVALUATION.replace("0.341m, 0.350deg", "infm, 180.000deg"))
+    assert got["median_t_cm"] == float("inf") and got["median_r_deg"] == 180.0
+
+
+def test_parse_evaluation_refuses_text_without_an_evaluation():
+    with pytest.raises(ValueError, match="Median errors"):
+        hloc_7scenes.parse_evaluation("Reading the 3D model...")
+
+
+def test_summary_table_has_one_row_per_run_and_says_which_failed():
+    rows = {"ours sparse": hloc_7scenes.parse_evaluation(EVALUATION),
+            "hloc_sift dense": {"error": "ValueError: need at least one array to stack"}}
+    table = hloc_7scenes.format_summary(rows, "stairs").splitlines()
+    assert table[0] == "| stairs | median error | 1 cm / 1° | 5 cm / 5° |"
+    assert table[2] == "| ours sparse | 34.1 cm, 0.35° | 30 % | 40 % |"
+    assert table[3] == "| hloc_sift dense | fails: ValueError: need at least one array to stack | | |"
+
+
+def test_evaluate_takes_name_equals_file():
+    a = hloc_7scenes.parse_args(["--dataset", "d", "--scene", "room", "--pairs", "p.txt", "--outputs", "o",
+                                 "--evaluate", "points+lines=a/results.txt", "x=b=c.txt"])
+    assert a.evaluate == {"points+lines": "a/results.txt", "x": "b=c.txt"}
+    with pytest.raises(SystemExit):
+        hloc_7scenes.parse_args(["--dataset", "d", "--scene", "room", "--pairs", "p", "--outputs", "o",
+                                 "--evaluate", "no-file"])
+
+
+@pytest.mark.skipif(importlib.util.find_spec("hloc") is not None, reason="hloc is installed here")
+def test_without_hloc_the_command_says_how_to_get_it(tmp_path):
+    with pytest.raises(SystemExit, match="hloc is not installed"):
+        hloc_7scenes.main(["--dataset", str(tmp_path), "--scene", "room", "--pairs", str(tmp_path / "p.txt"),
+                           "--outputs", str(tmp_path / "out")])
