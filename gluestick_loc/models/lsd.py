@@ -26,9 +26,22 @@ DEFAULT_SCALES: tuple[float, ...] = (0.3, 0.4, 0.5, 0.7, 0.8, 1.0)
 # one would inherit open files and their HDF5 locks) that is replaced every 16 images, which
 # hands the memory back. GLUESTICK_LOC_LSD_IN_PROCESS=1 runs it in this process instead.
 TASKS_PER_WORKER = 16
-# start_lsd_lines returns before the helper has answered, so the caller's detector runs meanwhile.
-# False: it waits for the lines first (the sequential order; `benchmark --frontend` times both).
+# start_lsd_lines returns before the helper has answered, so the caller's detector runs meanwhile,
+# where this process may use more than one core (see _overlap). False: it waits for the lines
+# first (the sequential order; `benchmark --frontend` times both).
 OVERLAP = True
+
+
+def _overlap() -> bool:
+    """Overlap LSD with the caller's detector only where this process may use more than one core.
+    torch's intra-op thread count is that budget (the executors give each Dask worker its
+    ``threads_per_worker``): a one-thread worker runs the two one after the other, so N workers
+    keep to N cores instead of 2N busy processes."""
+    if not OVERLAP:
+        return False
+    import torch
+
+    return torch.get_num_threads() > 1
 _REQUEST = struct.Struct("<iiii")  # height, width, min_count, number of scales
 _REPLY = struct.Struct("<id")  # number of segments, scale used
 
@@ -167,7 +180,7 @@ class PendingLines:
                 self._segs, _ = run_lsd_multiscale(image_u8, self.max_n_lines, tuple(scales))
             else:
                 self._worker.submit(image_u8, self.max_n_lines, tuple(scales))
-                if not OVERLAP:
+                if not _overlap():
                     self._segs, _ = self._worker.receive()
 
     def result(self) -> tuple[np.ndarray, np.ndarray]:
