@@ -5,6 +5,7 @@ import importlib.util
 
 import pytest
 
+from gluestick_loc.evaluation import hloc_7scenes as hloc_eval
 from pipelines import hloc_7scenes
 
 # The text hloc's Cambridge.utils.evaluate logs (its f-strings, filled in).
@@ -21,26 +22,26 @@ Percentage of test images localized within:
 
 
 def test_parse_evaluation_reads_the_median_and_every_threshold():
-    got = hloc_7scenes.parse_evaluation(EVALUATION)
+    got = hloc_eval.parse_evaluation(EVALUATION)
     assert got["median_t_cm"] == pytest.approx(34.1) and got["median_r_deg"] == pytest.approx(0.35)
     assert got["recall"] == pytest.approx({"1cm_1deg": 0.30, "2cm_2deg": 0.35, "3cm_3deg": 0.35, "5cm_5deg": 0.40,
                                            "25cm_2deg": 0.45, "50cm_5deg": 0.55, "500cm_10deg": 0.75})
 
 
 def test_parse_evaluation_of_a_run_that_localized_nothing():
-    got = hloc_7scenes.parse_evaluation(EVALUATION.replace("0.341m, 0.350deg", "infm, 180.000deg"))
+    got = hloc_eval.parse_evaluation(EVALUATION.replace("0.341m, 0.350deg", "infm, 180.000deg"))
     assert got["median_t_cm"] == float("inf") and got["median_r_deg"] == 180.0
 
 
 def test_parse_evaluation_refuses_text_without_an_evaluation():
     with pytest.raises(ValueError, match="Median errors"):
-        hloc_7scenes.parse_evaluation("Reading the 3D model...")
+        hloc_eval.parse_evaluation("Reading the 3D model...")
 
 
 def test_summary_table_has_one_row_per_run_and_says_which_failed():
-    rows = {"ours sparse": hloc_7scenes.parse_evaluation(EVALUATION),
+    rows = {"ours sparse": hloc_eval.parse_evaluation(EVALUATION),
             "hloc_sift dense": {"error": "ValueError: need at least one array to stack"}}
-    table = hloc_7scenes.format_summary(rows, "stairs").splitlines()
+    table = hloc_eval.format_summary(rows, "stairs").splitlines()
     assert table[0] == "| stairs | median error | 1 cm / 1° | 5 cm / 5° |"
     assert table[2] == "| ours sparse | 34.1 cm, 0.35° | 30 % | 40 % |"
     assert table[3] == "| hloc_sift dense | fails: ValueError: need at least one array to stack | | |"
