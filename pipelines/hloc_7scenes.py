@@ -16,6 +16,7 @@ import logging
 import sys
 from pathlib import Path
 
+from gluestick_loc.cli import cli_errors
 from gluestick_loc.evaluation.hloc_7scenes import format_summary, run
 
 
@@ -38,6 +39,7 @@ def parse_args(argv=None):
     return a
 
 
+@cli_errors
 def main(argv=None) -> None:
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s %(levelname)s] %(message)s",
                         datefmt="%H:%M:%S")
