@@ -325,7 +325,8 @@ def table(results: list[dict]) -> str:
     return "\n".join(rows) + "\n"
 
 
-_COLOURS = [(200, 80, 0), (0, 140, 255), (40, 160, 40), (40, 40, 220), (180, 60, 180), (90, 90, 90)]
+_COLOURS = [(200, 80, 0), (0, 140, 255), (40, 160, 40), (40, 40, 220), (180, 60, 180), (90, 90, 90),
+            (0, 200, 200), (120, 60, 0)]  # BGR, one per series of a panel
 
 
 def _panel(canvas: np.ndarray, box, title: str, series) -> None:
