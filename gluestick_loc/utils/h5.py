@@ -87,7 +87,7 @@ def open_h5(path: str | os.PathLike, mode: str = "r") -> h5py.File:
     except OSError as err:
         raise CorruptH5Error(
             f"Cannot read HDF5 file {path}: it is truncated or not an HDF5 file ({err}). "
-            "Delete it and rerun the stage to recompute it."
+            "Rerun the stage that wrote it: a stage recomputes an output it cannot read."
         ) from err
 
 
