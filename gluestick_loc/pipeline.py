@@ -36,6 +36,7 @@ from .localization import lift_db, localize
 from .localization.localize import LocalizeConfig
 from .localization.scene import Scene, scene_pairs
 from .utils.fs import atomic_write_json, atomic_write_text
+from .utils.h5 import list_parts, parts_dir_of
 
 logger = logging.getLogger(__name__)
 
@@ -85,11 +86,21 @@ def run_scene(task: Scene, conf: DictConfig, out: Path, pairs_path: Path | None 
         return value
 
     executor = to_dict(conf.get("executor")) or None
+    sharded = executors.from_conf(conf).shard is not None
+
+    def merged(stage: str, output: Path) -> None:
+        """A shard's next stage needs this stage's output whole: its shards must have been merged."""
+        if sharded and (not output.exists() or list_parts(parts_dir_of(output))):
+            raise ValueError(f"{output} is not merged yet (the {stage} stage's shards left parts in "
+                             f"{parts_dir_of(output)}): after all its shards, run --until {stage} without "
+                             f"--shard, then the shards of the next stage")
+
     features = timed("extract", extract.main, conf, task.image_root, out / "features.h5",
                      image_list=list(dict.fromkeys(task.db_names + task.query_names)))
     rconf = {k: v for k, v in to_dict(conf.retrieval).items() if k != "num_pairs"}
     if last < 1:
         return {}
+    merged("extract", features)
     pairs = timed("pairs", scene_pairs, task, out / "pairs.txt", pairs_path, int(conf.retrieval.num_pairs),
                   rconf, out / "global-descriptors.h5")
     if last < 2:
@@ -97,6 +108,7 @@ def run_scene(task: Scene, conf: DictConfig, out: Path, pairs_path: Path | None 
     matches = timed("match", match.main, conf, pairs, features, out / "matches.h5")
     if last < 3:
         return {}
+    merged("match", matches)
     lift_conf = conf.get("lift_db") or {}
     stats = timed("lift", lift_db.main, features, out / "lifted.h5", task.db_names, task.db_geometry,
                   to_dict(conf.get("lifting")) or None, line_fill_px=int(lift_conf.get("line_fill_px", 0) or 0),
@@ -105,6 +117,7 @@ def run_scene(task: Scene, conf: DictConfig, out: Path, pairs_path: Path | None 
         atomic_write_json(out / "lift_stats.json", stats)
     if last < 4:
         return {}
+    merged("lift", out / "lifted.h5")
     results = {}
     for v in names:
         variant = all_variants[v]

@@ -222,6 +222,11 @@ def test_cli_shard_of_one_stage_leaves_parts_and_a_bad_shard_is_one_line(mini7, 
                          timeout=600)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr
     assert "out of range" in bad.stderr.strip().splitlines()[-1]
+    early = subprocess.run(base + ["--until", "match", "--shard", "1/3"], capture_output=True, text=True, cwd=root,
+                           timeout=600)  # the next stage's shard before extract's shards were merged
+    assert early.returncode == 2 and "Traceback" not in early.stderr
+    last = early.stderr.strip().splitlines()[-1]
+    assert "features.h5 is not merged yet" in last and "--until extract without --shard" in last
 
 
 def test_cli_unreachable_scheduler_fails_fast_and_writes_nothing(mini7, tmp_path):
