@@ -360,3 +360,26 @@ def test_pipeline_as_a_job_array_one_stage_at_a_time(room, tmp_path):
     assert_same(out / "features.h5", ref / "features.h5")
     assert_same(out / "matches.h5", ref / "matches.h5")
     assert not list(out.rglob("*.parts"))
+
+
+def test_inloc_localization_on_dask_equals_the_local_run(cluster, tmp_path):
+    """InLoc's query cameras come from each query's image (EXIF, size): the closure travels to the
+    workers and gives the same poses there."""
+    from gluestick_loc import pipeline
+    from gluestick_loc.config import load_config, to_dict
+    from gluestick_loc.datasets import synthetic
+    from gluestick_loc.localization import localize
+    from gluestick_loc.localization.scene import inloc_scene
+
+    root = synthetic.generate("inloc", "room", tmp_path / "inloc", seed=0, num_db=12, num_query=3, scale=0.5)
+    conf = load_config("localization/inloc", ["features=weightfree", "extractor.max_num_keypoints=512",
+                                              "retrieval.num_pairs=6", "figures.num_queries=0",
+                                              "variants={points_lines: {method: hybrid}}"], kind="localization")
+    scene = inloc_scene(root, None, None, conf.evaluation.thresholds)
+    out = tmp_path / "out"
+    local = pipeline.run_scene(scene, conf, out)["points_lines"]
+    lconf = pipeline.variant_localize_conf(conf, conf.variants.points_lines)
+    dask = localize.main(lconf, scene, out / "pairs.txt", out / "features.h5", out / "matches.h5", out / "lifted.h5",
+                         tmp_path / "dask", executor={"scheduler": cluster[0].scheduler_address, "chunk_size": 1})
+    assert dask["num_queries"] == local["num_queries"] == 3 and local["num_failed"] < 3  # some poses to compare
+    assert (tmp_path / "dask" / "results.txt").read_bytes() == (out / "points_lines" / "results.txt").read_bytes()
