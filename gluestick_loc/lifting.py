@@ -106,7 +106,8 @@ def _as_xyz(xyz: Any, name: str = "xyz") -> np.ndarray:
 
 
 def interpolate_bilinear(
-    grid: np.ndarray, xy: np.ndarray, valid_mask: np.ndarray | None = None
+    grid: np.ndarray, xy: np.ndarray, valid_mask: np.ndarray | None = None,
+    edge_step: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Bilinearly sample a map at sub-pixel hloc coordinates.
 
@@ -114,6 +115,10 @@ def interpolate_bilinear(
         grid: (H, W) or (H, W, C) map; ``grid[v, u]`` is the value at pixel centre (u, v).
         xy: (N, 2) sample coordinates (x, y), hloc convention.
         valid_mask: (H, W) bool of usable pixels; default: all channels finite.
+        edge_step: (H, W) depth maps only: where the four neighbours differ by more than this
+            fraction of the nearest, the sample lies on a depth edge between two surfaces and
+            the bilinear mean is a point on neither; it takes the nearest (foreground) depth
+            instead, the surface whose boundary the edge is. None: plain bilinear everywhere.
     Returns:
         values: (N,) or (N, C) float64, NaN where invalid.
         valid: (N,) bool, True where the point lies inside the image ([-0.5, W - 0.5] per axis)
@@ -147,6 +152,7 @@ def interpolate_bilinear(
 
     valid = inside.copy()
     acc = np.zeros((n, *extra), dtype=np.float64)
+    lo, hi = np.full(n, np.inf), np.full(n, -np.inf)  # of the four neighbours (2-D maps)
     for yi, xi, w in (
         (y0, x0, (1 - wx) * (1 - wy)),
         (y0, x1, wx * (1 - wy)),
@@ -159,6 +165,11 @@ def interpolate_bilinear(
         # Zero out invalid neighbours before the weighted sum so no NaN arithmetic happens.
         v = np.where(ok.reshape(-1, *([1] * len(extra))), v, 0.0)
         acc += w.reshape(-1, *([1] * len(extra))) * v
+        if edge_step is not None and not extra:
+            lo, hi = np.minimum(lo, v), np.maximum(hi, v)
+    if edge_step is not None and not extra:
+        with np.errstate(invalid="ignore"):
+            acc = np.where(valid & (hi - lo > float(edge_step) * lo), lo, acc)
     acc[~valid] = np.nan
     return acc, valid
 
@@ -188,6 +199,7 @@ def lift_points(
     K: np.ndarray,
     world_from_cam: np.ndarray,
     k_convention: str = "colmap",
+    depth_edge_step: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Back-project keypoints to world points with a depth map.
 
@@ -196,6 +208,8 @@ def lift_points(
         depth: (H, W) z-depth in metres; NaN / inf / <= 0 invalid.
         K: (3, 3) intrinsics, COLMAP convention unless ``k_convention="hloc"``.
         world_from_cam: (4, 4) camera-to-world transform.
+        depth_edge_step: on a depth edge (four neighbours differing by more than this
+            fraction) take the foreground depth, not the bilinear mean (:func:`interpolate_bilinear`).
     Returns:
         points3D: (N, 3) float64 world points, NaN where invalid.
         valid: (N,) bool; bilinear depth needs all four neighbours valid.
@@ -204,7 +218,7 @@ def lift_points(
     depth = _as_depth(depth)
     Kh = hloc_intrinsics(K, k_convention)
     T = as_pose(world_from_cam, "world_from_cam")
-    z, valid = interpolate_bilinear(depth, kp, depth_valid_mask(depth))
+    z, valid = interpolate_bilinear(depth, kp, depth_valid_mask(depth), depth_edge_step)
     points = np.full((kp.shape[0], 3), np.nan)
     if valid.any():
         points[valid] = transform_points(T, backproject(kp[valid], z[valid], Kh))
@@ -251,6 +265,9 @@ class LineLiftConfig:
     refine_iterations: int = 2  # PCA refit -> re-score rounds
     seed: int = 0
     k_convention: str = "colmap"
+    # Depth maps, for line samples and (in lift_db) keypoints: where the four depth neighbours
+    # differ by more than this fraction, take the foreground depth (None: plain bilinear).
+    depth_edge_step: float | None = 0.05
 
     @classmethod
     def make(cls, conf: "LineLiftConfig | Mapping[str, Any] | None") -> "LineLiftConfig":
@@ -459,7 +476,7 @@ def lift_lines(
     safe_lines = np.where(degenerate_2d[:, None, None], 0.0, lines)
     xy, s, mask = sample_segments(safe_lines, conf.sample_spacing, conf.max_samples)
     S = xy.shape[1]
-    z, ok = interpolate_bilinear(depth, xy.reshape(-1, 2), depth_valid_mask(depth))
+    z, ok = interpolate_bilinear(depth, xy.reshape(-1, 2), depth_valid_mask(depth), conf.depth_edge_step)
     ok = ok.reshape(L, S) & mask & ~degenerate_2d[:, None]
     z = np.where(ok, z.reshape(L, S), 1.0)
     Pc = backproject(xy.reshape(-1, 2), z.reshape(-1), Kh).reshape(L, S, 3)

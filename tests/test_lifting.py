@@ -342,3 +342,32 @@ def test_lift_lines_xyz_matches_depth_lifting():
     expected = X @ T[:3, :3].T + T[:3, 3]
     for result in (ref, auto, cam):
         assert np.linalg.norm(result - expected, axis=-1).max() < 0.01
+
+
+def test_a_keypoint_on_a_depth_edge_takes_the_foreground_depth():
+    """A rendered depth map has no hole at an occlusion edge, and the bilinear mean there is a
+    point on neither surface; the sample takes the nearer surface, whose boundary the edge is."""
+    depth = np.full((H, W), 2.0)
+    depth[:, W // 2:] = 3.0  # a step between columns W/2 - 1 and W/2
+    on_edge = np.array([[W / 2 - 0.5, 100.0]])
+    mean, _ = lift_points(on_edge, depth, K, WORLD_FROM_CAM)
+    front, valid = lift_points(on_edge, depth, K, WORLD_FROM_CAM, depth_edge_step=0.05)
+    assert valid.all()
+    cam = lambda P: (P - WORLD_FROM_CAM[:3, 3]) @ WORLD_FROM_CAM[:3, :3]  # noqa: E731  world -> camera
+    assert cam(mean)[0, 2] == pytest.approx(2.5) and cam(front)[0, 2] == pytest.approx(2.0)
+    # a steep but continuous surface is not an edge: bilinear as before
+    n = np.array([0.6, 0.0, 1.0]) / np.linalg.norm([0.6, 0.0, 1.0])
+    kp = np.array([[200.3, 50.7], [20.6, 200.2]])
+    np.testing.assert_array_equal(lift_points(kp, plane_depth(n, 2.5), K, WORLD_FROM_CAM, depth_edge_step=0.05)[0],
+                                  lift_points(kp, plane_depth(n, 2.5), K, WORLD_FROM_CAM)[0])
+
+
+def test_a_line_on_a_depth_edge_is_lifted_on_the_foreground_surface():
+    depth = np.full((H, W), 2.0)
+    depth[:, W // 2:] = 3.0
+    line = np.array([[[W / 2 - 0.5, 20.0], [W / 2 - 0.5, 200.0]]])  # exactly on the step
+    blind, _, _ = lift_lines(line, depth, K, WORLD_FROM_CAM, {"depth_edge_step": None})
+    lines3d, valid, _ = lift_lines(line, depth, K, WORLD_FROM_CAM)  # default 0.05
+    cam = (lines3d[0] - WORLD_FROM_CAM[:3, 3]) @ WORLD_FROM_CAM[:3, :3]
+    blind_cam = (blind[0] - WORLD_FROM_CAM[:3, 3]) @ WORLD_FROM_CAM[:3, :3]
+    assert valid.all() and np.allclose(cam[:, 2], 2.0) and np.allclose(blind_cam[:, 2], 2.5)

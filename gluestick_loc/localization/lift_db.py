@@ -45,7 +45,7 @@ import numpy as np
 
 from .. import executors, provenance
 from ..features import from_storage
-from ..lifting import lift_lines, lift_lines_xyz, lift_points, lift_points_xyz
+from ..lifting import LineLiftConfig, lift_lines, lift_lines_xyz, lift_points, lift_points_xyz
 from ..utils.h5 import H5Store, open_h5, read_group
 
 logger = logging.getLogger(__name__)
@@ -105,7 +105,8 @@ def lift_image(feats: Mapping[str, np.ndarray], geometry: Mapping, line_conf=Non
         if depth.ndim != 2 or depth.shape != (H, W):
             raise GeometryError(f"{src}: depth map has shape {depth.shape}, the image is {H}x{W} (H x W)")
         T = check_rigid(geometry["world_from_cam"], src)
-        P, pv = lift_points(kpts, depth, geometry["K"], T)
+        P, pv = lift_points(kpts, depth, geometry["K"], T,
+                            depth_edge_step=LineLiftConfig.make(line_conf).depth_edge_step)
         Lw, lv, stats = lift_lines(lines, fill_depth_holes(depth, int(line_fill_px)), geometry["K"], T, line_conf)
     elif "xyz" in geometry:
         xyz = np.asarray(geometry["xyz"], dtype=np.float64)
