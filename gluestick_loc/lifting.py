@@ -265,8 +265,10 @@ class LineLiftConfig:
     refine_iterations: int = 2  # PCA refit -> re-score rounds
     seed: int = 0
     k_convention: str = "colmap"
-    # Depth maps, for line samples and (in lift_db) keypoints: where the four depth neighbours
-    # differ by more than this fraction, take the foreground depth (None: plain bilinear).
+    # Rendered depth maps (lift_db: geometry "rendered"), for line samples and keypoints: where
+    # the four depth neighbours differ by more than this fraction, take the foreground depth
+    # (None: plain bilinear). A depth camera leaves holes at those edges, which already
+    # invalidate the samples there; a rendered map has none.
     depth_edge_step: float | None = 0.05
 
     @classmethod

@@ -371,3 +371,18 @@ def test_a_line_on_a_depth_edge_is_lifted_on_the_foreground_surface():
     cam = (lines3d[0] - WORLD_FROM_CAM[:3, 3]) @ WORLD_FROM_CAM[:3, :3]
     blind_cam = (blind[0] - WORLD_FROM_CAM[:3, 3]) @ WORLD_FROM_CAM[:3, :3]
     assert valid.all() and np.allclose(cam[:, 2], 2.0) and np.allclose(blind_cam[:, 2], 2.5)
+
+
+def test_lift_db_applies_the_edge_rule_to_rendered_depth_only():
+    from gluestick_loc.localization.lift_db import LINE_KEY, lift_image
+
+    depth = np.full((H, W), 2.0)
+    depth[:, W // 2:] = 3.0
+    feats = {"keypoints": np.array([[W / 2 - 0.5, 100.0]], np.float32), "image_size": np.array([W, H]),
+             LINE_KEY: np.zeros((0, 2, 2), np.float32)}
+    geometry = {"depth": depth, "K": K, "world_from_cam": WORLD_FROM_CAM}
+    z = {}
+    for rendered in (False, True):
+        P = lift_image(feats, {**geometry, "rendered": rendered})["points3D"].astype(np.float64)
+        z[rendered] = ((P - WORLD_FROM_CAM[:3, 3]) @ WORLD_FROM_CAM[:3, :3])[0, 2]
+    assert z[False] == pytest.approx(2.5, abs=1e-5) and z[True] == pytest.approx(2.0, abs=1e-5)

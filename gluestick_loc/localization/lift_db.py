@@ -24,7 +24,10 @@ callable ``load_geometry(name) -> dict`` supplied by the dataset, returning eith
 * ``{"depth": (H, W) metres, "K": (3, 3) COLMAP convention, "world_from_cam": (4, 4)}`` or
 * ``{"xyz": (H, W, 3), "T": (4, 4) world_from_xyz frame or None}`` (InLoc ``XYZcut``),
 
-plus optionally ``"source"``: the file it came from, named in messages. A database image whose
+plus optionally ``"source"``: the file it came from, named in messages, and ``"rendered": True``
+for a depth map rendered from a model (hloc's 7-Scenes depth): it has no holes at occlusion
+edges, so samples there take the foreground depth (``lifting.depth_edge_step``) instead of a
+bilinear mean that lies on neither surface. A database image whose
 geometry cannot be loaded or does not match the image size (missing or mis-sized depth, a
 ``.mat`` without ``XYZcut``, a non-rigid pose) is logged with the file named, stored with nothing
 lifted, and the stage goes on. Resumable and crash-safe (:class:`~gluestick_loc.utils.h5.H5Store`).
@@ -36,7 +39,7 @@ memory per worker does not grow with the database.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -105,9 +108,11 @@ def lift_image(feats: Mapping[str, np.ndarray], geometry: Mapping, line_conf=Non
         if depth.ndim != 2 or depth.shape != (H, W):
             raise GeometryError(f"{src}: depth map has shape {depth.shape}, the image is {H}x{W} (H x W)")
         T = check_rigid(geometry["world_from_cam"], src)
-        P, pv = lift_points(kpts, depth, geometry["K"], T,
-                            depth_edge_step=LineLiftConfig.make(line_conf).depth_edge_step)
-        Lw, lv, stats = lift_lines(lines, fill_depth_holes(depth, int(line_fill_px)), geometry["K"], T, line_conf)
+        conf = LineLiftConfig.make(line_conf)
+        if not geometry.get("rendered", False):  # sensor depth: its holes mark the depth edges
+            conf = replace(conf, depth_edge_step=None)
+        P, pv = lift_points(kpts, depth, geometry["K"], T, depth_edge_step=conf.depth_edge_step)
+        Lw, lv, stats = lift_lines(lines, fill_depth_holes(depth, int(line_fill_px)), geometry["K"], T, conf)
     elif "xyz" in geometry:
         xyz = np.asarray(geometry["xyz"], dtype=np.float64)
         if xyz.ndim != 3 or xyz.shape[:2] != (H, W) or xyz.shape[2] != 3:

@@ -153,7 +153,7 @@ def sevenscenes_scene(dataset: str | Path, scene: str, dataset_conf: Mapping | N
     def db_geometry(name: str) -> dict:
         src = ss.rendered_depth_path(depth_dir, name) if depth_dir else ss.depth_path(root, name)
         return {"depth": ss.read_depth(src, expected_size=size), "K": K, "world_from_cam": world_from_cam(name),
-                "source": str(src)}
+                "source": str(src), "rendered": bool(depth_dir)}  # hloc's rendered depth has no holes
 
     gt, gt_errors = {}, []
     for q in queries:
