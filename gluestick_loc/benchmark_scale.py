@@ -37,6 +37,7 @@ import numpy as np
 from . import executors
 from .config import load_config, to_dict
 from .datasets import inloc, synthetic
+from .datasets.pairs import write_pairs
 from .extract import ExtractWork
 from .localization.lift_db import LiftWork
 from .match import MatchWork, pair_key
@@ -113,8 +114,7 @@ def _localize(root: Path, work_dir: Path, pairs: list[tuple[str, str]], ex: exec
     from .localization import localize
     from .localization.scene import inloc_scene
 
-    pairs_path = work_dir / "pairs.txt"
-    pairs_path.write_text("".join(f"{q} {d}\n" for q, d in pairs))
+    pairs_path = write_pairs(work_dir / "pairs.txt", pairs)
     lconf = load_config("localization/inloc", kind="localization").localization
     scene = inloc_scene(root, pairs_path)
     out = work_dir / "localize"

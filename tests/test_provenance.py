@@ -102,6 +102,22 @@ def test_journal_cuts_a_torn_tail_before_appending(tmp_path):
     assert not (tmp_path / "logs.jsonl.tmp").exists()
 
 
+def test_reading_a_journal_another_run_appends_to_leaves_it_alone(tmp_path):
+    """A shard reads the other shards' journals while they write: a line half written right now
+    must stay as it is, for its writer to finish."""
+    from gluestick_loc.utils.fs import read_journal
+
+    f = tmp_path / "shard-1-of-2.jsonl"
+    with Journal(f) as writer:
+        writer.append({"name": "a"})
+        writer._fh.write(b'{"name": "b", "succ')  # the writer is in the middle of its next line
+        writer._fh.flush()
+        assert [e["name"] for e in read_journal(f)] == ["a"]
+        writer._fh.write(b'ess": true}\n')
+        writer._fh.flush()
+    assert [e["name"] for e in read_journal(f)] == ["a", "b"]
+
+
 # ---------------------------------------------------------------------- the stages
 
 

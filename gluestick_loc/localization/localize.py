@@ -63,7 +63,7 @@ import numpy as np
 
 from .. import executors, provenance
 from ..config import dataclass_from_conf
-from ..utils.fs import Journal, write_jsonl
+from ..utils.fs import Journal, read_journal, write_jsonl
 from ..utils.geometry import Pose
 from .hybrid_ransac import estimate_pose
 from .results import collect_hloc_logs, hloc_loc_entry_from_files, save_loc_entry
@@ -488,7 +488,7 @@ def main(conf: LocalizeConfig | Mapping | None, scene, pairs: str | Path, featur
         logs, added = _localize_into(log_path, {}, conf, method, scene, pairs, features, matches, lifted, outdir,
                                      prov, figures, ex, merge_from=sorted(parts.glob("shard-*.jsonl")), stats=stats)
         ordered = [logs[q] for q in scene.query_names if q in logs]
-        if added or _read_journal(log_path) != ordered:  # the journal of a resumed or merged run, in query order
+        if added or read_journal(log_path) != ordered:  # the journal of a resumed or merged run, in query order
             write_jsonl(log_path, ordered)
         provenance.record(log_path, prov)
         shutil.rmtree(parts, ignore_errors=True)
@@ -496,17 +496,12 @@ def main(conf: LocalizeConfig | Mapping | None, scene, pairs: str | Path, featur
     return finish(scene, outdir, logs, retrieved_of(pairs))
 
 
-def _read_journal(path: Path) -> list[dict]:
-    with Journal(path) as journal:
-        return list(journal.entries)
-
-
 def _done_elsewhere(log_path: Path, parts: Path) -> dict[str, dict]:
     """Queries a shard need not localize: in the merged journal or in any shard's journal."""
     done: dict[str, dict] = {}
     for path in [log_path, *sorted(parts.glob("shard-*.jsonl"))]:
         if path.exists():
-            done.update({e["name"]: e for e in _read_journal(path) if "name" in e})
+            done.update({e["name"]: e for e in read_journal(path) if "name" in e})
     return done
 
 
@@ -521,7 +516,7 @@ def _localize_into(journal_path: Path, done: Mapping[str, dict], conf: LocalizeC
     with Journal(journal_path) as journal:
         logs = {e["name"]: e for e in journal.entries if "name" in e}
         for path in merge_from:  # the shards' entries become part of this journal
-            for entry in _read_journal(path):
+            for entry in read_journal(path):
                 if entry.get("name") and entry["name"] not in logs:
                     journal.append(entry)
                     logs[entry["name"]] = entry

@@ -78,6 +78,22 @@ def poses_to_arrays(poses: list) -> tuple[np.ndarray, np.ndarray]:
     return Rt[:, :, :3], Rt[:, :, 3]
 
 
+def _in_front(Y: np.ndarray, P: int, L: int) -> np.ndarray:
+    """(H,) bool of camera-frame structure Y (H,3,P+2L) = P points, then the L lines' first and
+    L second endpoints: every depth positive and every line's viewing plane well defined."""
+    ok = (Y[:, 2] > 0).all(axis=1)
+    if L:
+        a, b = Y[:, :, P : P + L], Y[:, :, P + L :]
+        n2 = (
+            (a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]) ** 2
+            + (a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]) ** 2
+            + (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) ** 2
+        )  # |a x b|^2 without np.cross's axis juggling (hot path)
+        ab2 = (a * a).sum(axis=1) * (b * b).sum(axis=1)
+        ok &= (n2 > MIN_VIEWING_PLANE_SINE**2 * ab2).all(axis=1)
+    return ok
+
+
 def cheirality_mask(
     R: np.ndarray,
     t: np.ndarray,
@@ -100,17 +116,7 @@ def cheirality_mask(
         return np.ones(len(R), dtype=bool)
     parts = ([points3d] if P else []) + ([lines3d[:, 0], lines3d[:, 1]] if L else [])
     Y = R @ np.concatenate(parts).T + t[:, :, None]  # (H,3,P+2L), one product for all
-    ok = (Y[:, 2] > 0).all(axis=1)
-    if L:
-        a, b = Y[:, :, P : P + L], Y[:, :, P + L :]
-        n2 = (
-            (a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]) ** 2
-            + (a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]) ** 2
-            + (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) ** 2
-        )  # |a x b|^2 without np.cross's axis juggling (hot path)
-        ab2 = (a * a).sum(axis=1) * (b * b).sum(axis=1)
-        ok &= (n2 > MIN_VIEWING_PLANE_SINE**2 * ab2).all(axis=1)
-    return ok
+    return _in_front(Y, P, L)
 
 
 @dataclass
@@ -252,17 +258,7 @@ def cheirality_mask_per_hypothesis(
     # False, so such a hypothesis is rejected here, and numpy's warning about it is noise.
     with np.errstate(invalid="ignore", over="ignore"):
         Y = np.einsum("hij,hkj->hik", R, np.concatenate(parts, axis=1)) + t[:, :, None]  # (H,3,P+2L)
-        ok = (Y[:, 2] > 0).all(axis=1)
-        if L:
-            a, b = Y[:, :, P : P + L], Y[:, :, P + L :]
-            n2 = (
-                (a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]) ** 2
-                + (a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]) ** 2
-                + (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) ** 2
-            )
-            ab2 = (a * a).sum(axis=1) * (b * b).sum(axis=1)
-            ok &= (n2 > MIN_VIEWING_PLANE_SINE**2 * ab2).all(axis=1)
-    return ok
+        return _in_front(Y, P, L)
 
 
 @lru_cache(maxsize=1)

@@ -105,6 +105,29 @@ def read_json(path: str | os.PathLike, what: str = "file") -> Any:
         raise CorruptFileError(f"Cannot parse {what} {path} ({err}); it was cut short or overwritten") from None
 
 
+def _parse_journal(path: Path) -> tuple[list[dict], bytes, bytes]:
+    """The complete JSON lines of a journal: (entries, their bytes, the file's bytes)."""
+    if not path.exists():
+        return [], b"", b""
+    raw = path.read_bytes()
+    entries, good = [], []
+    for line in raw.split(b"\n")[:-1]:  # the part after the last newline is torn
+        try:
+            entry = json.loads(line)
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            continue  # a line torn and glued to a later one by an older version
+        if isinstance(entry, dict):
+            entries.append(entry)
+            good.append(line + b"\n")
+    return entries, b"".join(good), raw
+
+
+def read_journal(path: str | os.PathLike) -> list[dict]:
+    """The complete entries of a :class:`Journal` file, read only: safe on a journal another
+    process is appending to (opening a ``Journal`` would cut off that process's torn tail)."""
+    return _parse_journal(Path(path))[0]
+
+
 class Journal:
     """An append-only file of JSON lines that survives being killed mid-write.
 
@@ -118,24 +141,11 @@ class Journal:
     def __init__(self, path: str | os.PathLike, fsync: bool = True):
         self.path = Path(path)
         self.fsync = fsync
-        self.entries: list[dict] = []
         # A rewrite killed before its rename (never trusted, see the module doc).
         self.path.with_name(self.path.name + ".tmp").unlink(missing_ok=True)
-        complete = b""
-        if self.path.exists():
-            raw = self.path.read_bytes()
-            good: list[bytes] = []
-            for line in raw.split(b"\n")[:-1]:  # the part after the last newline is torn
-                try:
-                    entry = json.loads(line)
-                except (UnicodeDecodeError, json.JSONDecodeError):
-                    continue  # a line torn and glued to a later one by an older version
-                if isinstance(entry, dict):
-                    self.entries.append(entry)
-                    good.append(line + b"\n")
-            complete = b"".join(good)
-            if complete != raw:
-                atomic_write(self.path, lambda fh: fh.write(complete))
+        self.entries, complete, raw = _parse_journal(self.path)
+        if complete != raw:
+            atomic_write(self.path, lambda fh: fh.write(complete))
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = open(self.path, "ab")
 
