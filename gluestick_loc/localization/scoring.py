@@ -51,8 +51,11 @@ class ScoringData:
 
 def _transform(R: np.ndarray, t: np.ndarray, XT: np.ndarray) -> np.ndarray:
     """R (H,3,3), t (H,3), XT (3,N) -> R @ X + t (H,3,N) as one (3H,3) @ (3,N) product (numpy's
-    stacked matmul runs H tiny products instead)."""
-    return (R.reshape(-1, 3) @ XT).reshape(len(R), 3, -1) + t[:, :, None]
+    stacked matmul runs H tiny products instead). t is added in place: a second (H,3,N)
+    temporary of this size costs more than the product (page faults on every call)."""
+    Y = (R.reshape(-1, 3) @ XT).reshape(len(R), 3, -1)
+    Y += t[:, :, None]
+    return Y
 
 
 def point_errors(R: np.ndarray, t: np.ndarray, data: ScoringData) -> np.ndarray:
