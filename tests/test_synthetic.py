@@ -322,3 +322,26 @@ def test_ensure_dataset_generates_what_is_absent_and_keeps_what_is_there(tmp_pat
     assert (root / "stairs" / "synthetic.json").stat().st_mtime_ns == stamp  # not generated again
     with pytest.raises(FileNotFoundError, match="Dataset mini not found: .*absent"):
         synthetic.ensure_dataset(tmp_path / "absent", "sevenscenes", None, name="mini")
+
+
+def test_a_generation_stopped_half_way_is_redone_not_trusted(tmp_path, monkeypatch):
+    gen = {"scenes": ["stairs"], "seed": 1, "num_db": 2, "num_query": 1, "scale": 0.15}
+    real = synthetic.render.render_view
+    calls = {"n": 0}
+
+    def dies_on_the_second_frame(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt  # the run is stopped while writing frames
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(synthetic.render, "render_view", dies_on_the_second_frame)
+    with pytest.raises(KeyboardInterrupt):
+        synthetic.ensure_dataset(tmp_path / "d", "sevenscenes", gen)
+    scene = tmp_path / "d" / "stairs"
+    assert (scene / synthetic.INCOMPLETE).exists() and not (scene / "TestSplit.txt").exists()
+    monkeypatch.setattr(synthetic.render, "render_view", real)
+    synthetic.ensure_dataset(tmp_path / "d", "sevenscenes", gen)  # the rerun
+    assert not (scene / synthetic.INCOMPLETE).exists()
+    assert (scene / "TestSplit.txt").is_file() and (scene / "synthetic.json").is_file()
+    assert len(list(scene.glob("seq-*/frame-*.color.png"))) == 3
