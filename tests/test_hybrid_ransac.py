@@ -350,3 +350,45 @@ def test_same_seed_same_bits_whatever_ran_before():
         libc.rand()
     again, _ = estimate_pose(*args)
     assert first.R.tobytes() == again.R.tobytes() and first.t.tobytes() == again.t.tobytes()
+
+
+# ------------------------------------------------------------------------------------------
+# Stopping rules
+# ------------------------------------------------------------------------------------------
+def _log_miss(info: dict, inlier_ratio_p: float, inlier_ratio_l: float) -> float:
+    """log P(no all-inlier sample) of the samples info says each solver drew."""
+    from gluestick_loc.localization.solvers import SOLVER_SPECS
+
+    total = 0.0
+    for name, k in info["solver_counts"].items():
+        spec = SOLVER_SPECS[name]
+        total += k * np.log1p(-(inlier_ratio_p**spec.num_points) * inlier_ratio_l**spec.num_lines)
+    return total
+
+
+def test_joint_stopping_reaches_the_confidence_over_all_solvers_and_no_more():
+    # 15 % inliers, all four solvers alike: the joint rule stops once the samples of all solvers
+    # together make a miss less likely than 1 - success_prob; the per-solver rule (RansacLib's)
+    # waits until one solver alone does, up to four times as long.
+    q = make_synthetic_query(np.random.default_rng(5), 300, 60, 0.85)
+    args = (q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera)
+    pose_j, joint = estimate_pose(*args, {"stopping": "joint"})
+    pose_s, per_solver = estimate_pose(*args, {"stopping": "per_solver"})
+    assert joint["success"] and per_solver["success"]
+    ratio_p = joint["num_inliers_points"] / 300
+    ratio_l = joint["num_inliers_lines"] / 60
+    log_fail = np.log1p(-0.9999)
+    assert _log_miss(joint, ratio_p, ratio_l) <= log_fail * 0.98  # confident enough ...
+    last_round = {s: max(0, k - 64) for s, k in joint["solver_counts"].items()}
+    assert _log_miss({"solver_counts": last_round}, ratio_p, ratio_l) > log_fail * 1.02  # ... not long before
+    assert per_solver["iterations"] > 1.5 * joint["iterations"]
+    for pose in (pose_j, pose_s):
+        rot, trans = _errors(pose, q)
+        assert rot < 0.5 and trans < 0.05
+    assert np.mean(joint["inliers_points"] != per_solver["inliers_points"]) <= 0.01
+
+
+def test_unknown_stopping_rule_is_refused():
+    q = make_synthetic_query(np.random.default_rng(6), 50, 10, 0.2)
+    with pytest.raises(ValueError, match="unknown stopping rule 'sometimes'.*joint.*per_solver"):
+        estimate_pose(q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera, {"stopping": "sometimes"})

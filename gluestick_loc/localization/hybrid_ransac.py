@@ -21,9 +21,19 @@ truncated MSAC (separate point / line thresholds and weights; a line's error is 
 squared distances of its two observed endpoints to the projected infinite 3D line, compared with
 ``line_threshold**2``), skipping the second correspondence type for hypotheses whose first-type
 cost already exceeds the best (an exact bound). Every new best model is locally optimised by a
-non-linear refinement on its inliers; the loop stops once any solver has run as many
-iterations as its own ``P_s`` requires for ``success_prob`` (after ``min_iterations``), or at
-``max_iterations``. The winner gets a final joint point+line refinement on its inliers.
+non-linear refinement on its inliers. After ``min_iterations``, the loop stops (or at
+``max_iterations``) by one of two rules:
+
+* ``stopping: per_solver`` (default; RansacLib's rule, as in LIMAP): once one solver alone has run
+  the ``log(1 - success_prob) / log(1 - P_s)`` iterations it needs. Solvers that share the
+  iterations then run up to their number times longer than one solver would.
+* ``stopping: joint``: once the chance that no sample so far was all-inlier, ``prod_s (1 -
+  P_s)^k_s`` over every solver, falls to ``1 - success_prob``. 2-3x fewer iterations at low
+  inlier ratios, but ``P_s`` comes from the best model so far, and on scenes of repeated
+  structure (the synthetic stairs: 65 / 60 % against 75 / 65 % within 5 cm / 5 deg on two
+  seeds) stopping that early keeps a wrong step's pose more often.
+
+The winner gets a final joint point+line refinement on its inliers.
 """
 
 from __future__ import annotations
@@ -59,6 +69,9 @@ DEFAULT_CONF: dict = {
     "min_iterations": 100,
     "max_iterations": 10000,
     "success_prob": 0.9999,
+    # "per_solver": stop when one solver alone reaches success_prob (RansacLib / LIMAP);
+    # "joint": when P(no all-inlier sample among all solvers' samples) <= 1 - success_prob
+    "stopping": "per_solver",
     "initial_inlier_ratio": 0.1,  # used for solver selection / stopping until a model exists
     "seed": 0,
     # hypotheses drawn, solved and scored together per round (solver choice and stopping are
@@ -73,6 +86,8 @@ DEFAULT_CONF: dict = {
     "refine_loss_scale": 0.5,  # times the type's threshold, in pixels
 }
 
+
+STOPPING_RULES = ("joint", "per_solver")
 
 # ----------------------------------------------------------------------------------------------
 # Cameras: COLMAP parameter orders, undistortion of observations.
@@ -197,6 +212,8 @@ def _merge_conf(conf: dict | None) -> dict:
     merged["solvers"] = [s for s in SOLVER_SPECS if s in solvers]  # canonical order
     if not 0.0 < float(merged["success_prob"]) < 1.0:
         raise ValueError(f"success_prob must be in (0, 1), got {merged['success_prob']}")
+    if merged["stopping"] not in STOPPING_RULES:
+        raise ValueError(f"unknown stopping rule {merged['stopping']!r}; valid: {list(STOPPING_RULES)}")
     return merged
 
 
@@ -376,6 +393,7 @@ def estimate_pose(
     best_pe = best_le = None
     required = {s: _required_iterations(p_good(s), log_fail) for s in solvers}
     min_iters, max_iters = int(cfg["min_iterations"]), int(cfg["max_iterations"])
+    joint_stop = cfg["stopping"] == "joint"
     iterations = 0
 
     def local_optimization(cost, R, t, pe, le):
@@ -403,6 +421,17 @@ def estimate_pose(
             out.append(math.log(p) + (counts[s] - 1) * math.log1p(-p) + log_priors[s] if p > 0 else -math.inf)
         return out
 
+    def log_miss_probability() -> float:
+        """log P(every sample drawn so far, by any solver, held an outlier)."""
+        total = 0.0
+        for name in solvers:
+            p = p_good(name)
+            if counts[name] and p > 0.0:
+                if p >= 1.0:
+                    return -math.inf
+                total += counts[name] * math.log1p(-p)
+        return total
+
     def consider(R: np.ndarray, t: np.ndarray) -> bool:
         """Score hypotheses (H,3,3) (H,3); keep and refine the best if it beats the current one,
         update the inlier ratios and the iterations each solver needs. True: stop sampling."""
@@ -414,7 +443,11 @@ def estimate_pose(
                 best_cost, R[j], t[j], best_pe, best_le)
             ratio_p, ratio_l = inlier_ratios(best_pe, best_le)
             required = {name: _required_iterations(p_good(name), log_fail) for name in solvers}
-        return iterations >= min_iters and any(counts[name] >= required[name] for name in solvers)
+        if iterations < min_iters:
+            return False
+        if joint_stop:
+            return log_miss_probability() <= log_fail
+        return any(counts[name] >= required[name] for name in solvers)
 
     batch_size = int(cfg["batch_size"])
     if batch_size <= 1:  # the sequential reference loop: one sample, then its score, at a time
