@@ -350,7 +350,13 @@ def test_time_matcher_smoke():
     assert r["peak_mem_mb"] is None or r["peak_mem_mb"] > 0
 
 
-def test_bf16_mode_agrees_with_golden_matches():
+def test_bf16_mode_agrees_with_golden_matches(monkeypatch):
+    # The numerics are checked on every CPU: where bf16 is not native (torch emulates it, slowly)
+    # the model would refuse "bf16", so the check of the device is bypassed here.
+    import gluestick_loc.models.gluestick as gs
+
+    if not gs.native_bf16("cpu")[0]:
+        monkeypatch.setattr(gs, "native_bf16", lambda device="cpu": (True, "forced by the test"))
     model = GlueStick({**SMALL_CONF, "weights": str(CKPT), "mixed_precision": "bf16"})
     for case in ("ordinary", "batch2"):
         ref = CASES[case]["outputs"]
