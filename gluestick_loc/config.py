@@ -194,6 +194,10 @@ def _variant_schema(kind: str, name) -> type:
         raise ConfigError(f"{kind}.name: unknown {kind} {name!r}; choose one of {sorted(registry)}")
     module, cls = registry[name]
     defaults = {**getattr(importlib.import_module(module), cls).default_conf, "name": name}
+    if kind == "matcher":  # every matcher can be followed by geometric verification
+        from .verification import DEFAULT_CONF as VERIFICATION
+
+        defaults["verification"] = VERIFICATION
     return schema(f"{kind}_{name}", defaults)
 
 

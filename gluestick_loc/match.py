@@ -40,7 +40,7 @@ from .cli import add_common_flags, cli_errors
 
 logger = logging.getLogger(__name__)
 # The code whose edits change this stage's outputs (provenance.code_digest).
-CODE = ("models", "features", "match", "match_pair", "weights")
+CODE = ("models", "features", "match", "match_pair", "weights", "verification")
 MATCH_KEYS = ("matches0", "matching_scores0", "line_matches0", "line_matching_scores0")
 # Both directions are stored, so a pair can be read in either order (hloc readers use *0 only).
 STORED_KEYS = MATCH_KEYS + tuple(k.replace("0", "1") for k in MATCH_KEYS)

@@ -295,7 +295,7 @@ def test_shipped_model_is_loaded_by_the_default_configuration(tmp_path, monkeypa
     img1 = cv2.imread(str(DATA / "gluestick_pair" / "img2.jpg"), cv2.IMREAD_GRAYSCALE)
     img0, img1 = (cv2.resize(i, None, fx=0.3, fy=0.3, interpolation=cv2.INTER_AREA) for i in (img0, img1))
     res = matcher(img0, img1)
-    assert (res.matches["matches0"] >= 0).sum() > 50
+    assert (res.matches["matches0"] >= 0).sum() > 40  # after geometric verification (48 here)
     assert (res.matches["line_matches0"] >= 0).sum() > 10
 
 

@@ -23,3 +23,7 @@ matcher:
   filter_threshold: 0.4         # points
   line_filter_threshold: 0.05   # lines
   min_point_matches: 15         # minimum support: a pair with fewer point matches gets no match at all
+  # Two-view geometric verification (gluestick_loc/verification.py): a fundamental matrix fitted
+  # to the point matches removes the point and line matches that disagree, and the pair abstains
+  # below 15 verified point matches or 25 % of them
+  verification: {model: fundamental}

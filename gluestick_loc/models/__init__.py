@@ -35,5 +35,11 @@ def build_extractor(conf):
 
 
 def build_matcher(conf):
-    """``conf.name`` in MATCHERS; the other keys go to the matcher."""
-    return _build(MATCHERS, "matcher", conf)
+    """``conf.name`` in MATCHERS; the other keys go to the matcher, except ``verification``: with
+    ``verification.model`` set, its MatchDicts pass through ``gluestick_loc.verification``."""
+    from ..verification import VerifiedMatcher
+
+    conf = to_dict(conf)
+    verification = conf.pop("verification", None) or {}
+    matcher = _build(MATCHERS, "matcher", conf)
+    return VerifiedMatcher(matcher, verification) if verification.get("model") else matcher

@@ -1,6 +1,10 @@
 # InLoc localization with points and lines (LIMAP's settings on hloc conventions).
 # 3D from the cutouts' XYZcut; thresholds 12 px for points and lines.
 features: sift_gluestick
+matcher:                # localization leaves out the features config's geometric verification:
+  verification:         # with it, the synthetic stairs fell from 75 to 60 % (points+lines) as
+    model: null         # point-poor pairs abstained and took their line matches with them; the
+                        # hybrid RANSAC against 3D already rejects what does not fit
 dataset: {}
 retrieval:              # weight-free global descriptor, used when no --pairs is given
   num_pairs: 40

@@ -1,0 +1,262 @@
+"""Two-view geometric verification of one pair's point and line matches.
+
+A matcher's matches of two images of one static scene obey one epipolar geometry; matches of
+two images of different places, or the chance matches of a real pair, do not. Verification
+fits a fundamental matrix to the point matches with PoseLib's LO-RANSAC (Sampson error) and then
+
+* drops the point matches that are not its inliers;
+* drops a line match whose segments do not overlap along the epipolar lines: the epipolar
+  lines of the two endpoints of one segment cut the other segment's infinite line in an
+  interval that must meet that segment (up to ``max_error`` pixels), in both directions.
+  A line nearly parallel to the epipolar lines cannot be checked this way and is kept;
+* with ``planar_ratio`` set (off by default), when a homography explains at least that share
+  of the fundamental matrix's matches (a planar scene or a camera that only rotated: the
+  fundamental matrix is then not determined, and a loose one lets wrong matches near its
+  epipole through), verifies with the homography instead, as COLMAP's two-view geometry does
+  with 0.8: a point match must map within ``max_error`` pixels, and each endpoint of a line
+  within ``max_error`` pixels of the partner's infinite line, the mapped segment meeting the
+  partner (both directions). On photos warped by homographies this lifts line precision from
+  0.89 to 0.97, but frames of a 3D room taken close together pass for planar too, and there it
+  dropped true line matches whose parallax exceeds 2 px (line AP 0.685 -> 0.605), so it is an
+  option for scenes known to be planar;
+* abstains on the whole pair (no point and no line match) when fewer than ``min_inliers``
+  point matches, or fewer than ``min_inlier_ratio`` of them, agree (COLMAP's two-view geometry
+  uses the same two rules, with 15 and 0.25).
+
+Chance agreement grows with the number of matches: the best of RANSAC's fundamental matrices
+fits 13 / 16 / 20 / 25 of 60 / 120 / 250 / 500 uniformly random matches within 2 px (18 / 28 / 39
+of 120 / 250 / 500 within 4 px), because an epipole inside the image makes every match near it
+agree. The count alone would let large random match sets through; with the ratio, none of these
+passes, while a matcher's real pairs keep most of their matches.
+
+Coordinates are the FeatureDict's pixels in one convention for both images (the fundamental
+matrix does not depend on which). Works on any matcher's MatchDict; ``build_matcher`` applies it
+when a matcher config has ``verification.model`` set (``configs/sift_gluestick.yaml``).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import numpy as np
+
+DEFAULT_CONF: dict[str, Any] = {
+    "model": None,  # None: off | "fundamental"
+    "max_error": 2.0,  # px: Sampson error of a point inlier; slack of the line overlap test
+    "min_inliers": 15,  # fewer verified point matches: no match at all for the pair
+    "min_inlier_ratio": 0.25,  # nor when fewer than this share of the point matches agree
+    # a homography explaining this share of the fundamental matrix's inliers takes over
+    # (planar scene or pure rotation; COLMAP uses 0.8); null: the fundamental matrix only
+    "planar_ratio": None,
+    "max_iterations": 10000,
+    "seed": 0,
+    "lines": True,  # also test line matches against the epipolar geometry
+    # below this sine of the angle between a line and the epipolar lines, the cut points are
+    # ill-conditioned and the line is kept unchecked
+    "min_line_epipolar_sine": 0.05,
+}
+MODELS = (None, "fundamental")
+
+
+def check_conf(conf: Mapping[str, Any] | None) -> dict[str, Any]:
+    """Defaults merged with ``conf``; unknown keys or models raise ValueError naming them."""
+    merged = dict(DEFAULT_CONF)
+    if conf:
+        unknown = set(conf) - set(DEFAULT_CONF)
+        if unknown:
+            raise ValueError(f"unknown verification keys {sorted(unknown)}; valid: {sorted(DEFAULT_CONF)}")
+        merged.update(conf)
+    if merged["model"] not in MODELS:
+        raise ValueError(f"verification.model must be one of {list(MODELS)}, got {merged['model']!r}")
+    if not float(merged["max_error"]) > 0:
+        raise ValueError(f"verification.max_error must be > 0 px, got {merged['max_error']}")
+    return merged
+
+
+def fundamental_inliers(kp0: np.ndarray, kp1: np.ndarray, conf: Mapping[str, Any]) -> tuple[np.ndarray | None, np.ndarray]:
+    """F (3,3) with ``x1^T F x0 = 0`` and the inlier mask (K,) of matched keypoints (K,2), (K,2).
+
+    (None, all False) when fewer than 8 matches are given or no model is found.
+    """
+    import poselib
+
+    k = len(kp0)
+    if k < 8:
+        return None, np.zeros(k, dtype=bool)
+    opt = {"max_epipolar_error": float(conf["max_error"]), "max_iterations": int(conf["max_iterations"]),
+           "seed": int(conf["seed"])}
+    F, info = poselib.estimate_fundamental(np.asarray(kp0, np.float64), np.asarray(kp1, np.float64), opt, {})
+    F = np.asarray(F, dtype=np.float64)
+    inliers = np.asarray(info.get("inliers", []), dtype=bool)
+    if inliers.shape != (k,) or not np.isfinite(F).all() or not np.abs(F).max() > 0:
+        return None, np.zeros(k, dtype=bool)
+    return F, inliers
+
+
+def homography_inliers(kp0: np.ndarray, kp1: np.ndarray, conf: Mapping[str, Any]) -> tuple[np.ndarray | None, np.ndarray]:
+    """H (3,3) with ``x1 ~ H x0`` and the inlier mask (K,) (transfer error in image 1); as
+    :func:`fundamental_inliers`, (None, all False) below 4 matches or without a model."""
+    import poselib
+
+    k = len(kp0)
+    if k < 4:
+        return None, np.zeros(k, dtype=bool)
+    opt = {"max_reproj_error": float(conf["max_error"]), "max_iterations": int(conf["max_iterations"]),
+           "seed": int(conf["seed"])}
+    H, info = poselib.estimate_homography(np.asarray(kp0, np.float64), np.asarray(kp1, np.float64), opt, {})
+    H = np.asarray(H, dtype=np.float64)
+    inliers = np.asarray(info.get("inliers", []), dtype=bool)
+    if inliers.shape != (k,) or not np.isfinite(H).all() or abs(np.linalg.det(H)) < 1e-12:
+        return None, np.zeros(k, dtype=bool)
+    return H, inliers
+
+
+def homography_line_agreement(H: np.ndarray, seg0: np.ndarray, seg1: np.ndarray, tol_px: float) -> np.ndarray:
+    """(K,) bool: seg0 (K,2,2) mapped by H lies on seg1's (K,2,2) line and meets seg1, and back.
+
+    Each mapped endpoint must be within ``tol_px`` of the partner's infinite line and the mapped
+    segment must overlap the partner (extended by ``tol_px`` at both ends); an endpoint mapped
+    through the horizon (behind the camera) fails.
+    """
+    def one_way(Hm, src, dst):
+        q = _hom(src) @ Hm.T  # (K,2,3)
+        w = q[..., 2]
+        ok = (w * np.sign(w[:, :1]) > 1e-12).all(axis=1)  # both endpoints on one side of the horizon
+        with np.errstate(divide="ignore", invalid="ignore"):
+            m = q[..., :2] / w[..., None]
+            a, b = dst[:, 0], dst[:, 1]
+            d = b - a
+            length = np.maximum(np.linalg.norm(d, axis=-1), 1e-12)
+            normal = np.stack([-d[:, 1], d[:, 0]], -1) / length[:, None]
+            off = np.abs(((m - a[:, None]) * normal[:, None]).sum(-1))  # (K,2) distances to the line
+            t = ((m - a[:, None]) * d[:, None]).sum(-1) / (length**2)[:, None]
+            slack = tol_px / length
+            ok &= (off <= tol_px).all(axis=1)
+            ok &= (t.max(axis=1) >= -slack) & (t.min(axis=1) <= 1.0 + slack)
+        return ok
+
+    seg0 = np.asarray(seg0, np.float64).reshape(-1, 2, 2)
+    seg1 = np.asarray(seg1, np.float64).reshape(-1, 2, 2)
+    if len(seg0) == 0:
+        return np.zeros(0, dtype=bool)
+    return one_way(H, seg0, seg1) & one_way(np.linalg.inv(H), seg1, seg0)
+
+
+def _hom(p: np.ndarray) -> np.ndarray:
+    return np.concatenate([p, np.ones_like(p[..., :1])], axis=-1)
+
+
+def epipolar_overlap(F: np.ndarray, seg0: np.ndarray, seg1: np.ndarray, slack_px: float,
+                     min_sine: float = 0.05) -> np.ndarray:
+    """(K,) bool: segments seg0 (K,2,2) in image 0 and seg1 (K,2,2) in image 1 overlap along F.
+
+    The epipolar lines ``F x`` of seg0's endpoints cut seg1's infinite line at two points; the
+    interval between them must meet seg1, extended by ``slack_px`` at both ends. The same test
+    runs from image 1 to image 0 with ``F^T``. A direction whose epipolar lines are within
+    ``asin(min_sine)`` of parallel to the target line passes (it cannot be tested).
+    """
+    def one_way(Fm, src, dst):
+        a, b = dst[:, 0], dst[:, 1]
+        line = np.cross(_hom(a), _hom(b))  # (K,3) the target segment's infinite line
+        ok = np.ones(len(src), dtype=bool)
+        testable = np.ones(len(src), dtype=bool)
+        ts = []
+        d = b - a
+        length2 = np.maximum((d * d).sum(-1), 1e-12)
+        for end in (0, 1):
+            epi = _hom(src[:, end]) @ Fm.T  # (K,3) epipolar lines in the target image
+            n1, n2 = line[:, :2], epi[:, :2]
+            cross = np.abs(n1[:, 0] * n2[:, 1] - n1[:, 1] * n2[:, 0])
+            norms = np.linalg.norm(n1, axis=1) * np.linalg.norm(n2, axis=1)
+            testable &= cross > min_sine * np.maximum(norms, 1e-300)
+            x = np.cross(line, epi)  # (K,3) cut point, homogeneous
+            with np.errstate(divide="ignore", invalid="ignore"):
+                p = x[:, :2] / x[:, 2:3]
+                ts.append(((p - a) * d).sum(-1) / length2)  # 0 at a, 1 at b
+        t0, t1 = ts
+        lo, hi = np.minimum(t0, t1), np.maximum(t0, t1)
+        slack = slack_px / np.sqrt(length2)
+        with np.errstate(invalid="ignore"):
+            meets = (hi >= -slack) & (lo <= 1.0 + slack)
+        ok &= ~testable | meets
+        return ok
+
+    seg0 = np.asarray(seg0, np.float64).reshape(-1, 2, 2)
+    seg1 = np.asarray(seg1, np.float64).reshape(-1, 2, 2)
+    if len(seg0) == 0:
+        return np.zeros(0, dtype=bool)
+    return one_way(F, seg0, seg1) & one_way(F.T, seg1, seg0)
+
+
+def _drop(out: dict, side: str, keep0: np.ndarray) -> None:
+    """Unmatch the matches ``i -> j`` of ``{side}matches0`` where ``keep0[i]`` is False."""
+    m0, m1 = out[f"{side}matches0"], out[f"{side}matches1"]
+    s0, s1 = out[f"{side}matching_scores0"], out[f"{side}matching_scores1"]
+    gone = np.flatnonzero((m0 >= 0) & ~keep0)
+    m1[m0[gone]] = -1
+    s1[m0[gone]] = 0
+    m0[gone] = -1
+    s0[gone] = 0
+
+
+def verify_matches(feats0: Mapping[str, Any], feats1: Mapping[str, Any], matches: Mapping[str, Any],
+                   conf: Mapping[str, Any]) -> dict[str, Any]:
+    """The MatchDict ``matches`` with what fails verification removed (a new dict; see module doc).
+
+    Adds nothing and changes no score of a kept match; ``raw_line_scores`` stays as it is.
+    """
+    conf = check_conf(conf)
+    out = {k: (np.array(v, copy=True) if isinstance(v, np.ndarray) else v) for k, v in matches.items()}
+    if conf["model"] is None:
+        return out
+    m0 = out["matches0"]
+    idx0 = np.flatnonzero(m0 >= 0)
+    kp0 = np.asarray(feats0["keypoints"], np.float64).reshape(-1, 2)
+    kp1 = np.asarray(feats1["keypoints"], np.float64).reshape(-1, 2)
+    F, inl = fundamental_inliers(kp0[idx0], kp1[m0[idx0]], conf)
+    H = None
+    if F is not None and conf["planar_ratio"] is not None:
+        H, inl_h = homography_inliers(kp0[idx0], kp1[m0[idx0]], conf)
+        if H is not None and inl_h.sum() >= float(conf["planar_ratio"]) * inl.sum():
+            inl = inl_h
+        else:
+            H = None
+    keep = np.zeros(len(m0), dtype=bool)
+    keep[idx0[inl]] = True
+    n_in = int(keep.sum())
+    if F is None or n_in < int(conf["min_inliers"]) or n_in < float(conf["min_inlier_ratio"]) * len(idx0):
+        keep[:] = False
+    _drop(out, "", keep)
+    if "line_matches0" in out:
+        lm0 = out["line_matches0"]
+        keep_l = np.zeros(len(lm0), dtype=bool)
+        if keep.any():
+            li = np.flatnonzero(lm0 >= 0)
+            if conf["lines"] and len(li):
+                lines0 = np.asarray(feats0["lines"], np.float64).reshape(-1, 2, 2)
+                lines1 = np.asarray(feats1["lines"], np.float64).reshape(-1, 2, 2)
+                if H is not None:
+                    keep_l[li] = homography_line_agreement(H, lines0[li], lines1[lm0[li]], float(conf["max_error"]))
+                else:
+                    keep_l[li] = epipolar_overlap(F, lines0[li], lines1[lm0[li]], float(conf["max_error"]),
+                                                  float(conf["min_line_epipolar_sine"]))
+            else:
+                keep_l[li] = True
+        _drop(out, "line_", keep_l)
+    return out
+
+
+class VerifiedMatcher:
+    """A matcher whose MatchDicts pass through :func:`verify_matches` (attributes delegate)."""
+
+    def __init__(self, matcher, conf: Mapping[str, Any]):
+        self.matcher = matcher
+        self.verification = check_conf(conf)
+
+    def __call__(self, feats0, feats1):
+        return verify_matches(feats0, feats1, self.matcher(feats0, feats1), self.verification)
+
+    def __getattr__(self, name):  # only called for names this wrapper lacks
+        if "matcher" not in self.__dict__:  # e.g. during unpickling
+            raise AttributeError(name)
+        return getattr(self.__dict__["matcher"], name)

@@ -1,0 +1,203 @@
+"""Geometric verification: a fundamental matrix from the point matches removes what disagrees."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gluestick_loc.config import ConfigError, load_config
+from gluestick_loc.models import build_matcher
+from gluestick_loc.verification import VerifiedMatcher, check_conf, epipolar_overlap, verify_matches
+
+K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+ASSETS = Path(__file__).resolve().parents[1] / "gluestick_loc" / "assets" / "train_images"
+
+
+def _project(R, t, X):
+    x = (X @ R.T + t) @ K.T
+    return x[..., :2] / x[..., 2:]
+
+
+def _two_views(seed: int):
+    """World points / segment endpoints 4-8 m in front of camera 0; camera 1 moved 1 m sideways."""
+    rng = np.random.default_rng(seed)
+    R0, t0 = np.eye(3), np.zeros(3)
+    R1 = _small_rotation(rng)
+    t1 = np.array([-1.0, 0.1, 0.2])
+    def points(n):
+        uv = rng.uniform([40, 40], [600, 440], (n, 2))
+        z = rng.uniform(4, 8, n)
+        return np.concatenate([(uv - K[:2, 2]) / 500.0 * z[:, None], z[:, None]], axis=1)
+    return rng, (R0, t0), (R1, t1), points
+
+
+def _small_rotation(rng):
+    w = rng.normal(size=3) * 0.05
+    th = np.linalg.norm(w)
+    k = w / th
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx
+
+
+def _pair(seed: int, n_true: int, n_wrong: int, n_lines: int = 0, n_wrong_lines: int = 0):
+    """FeatureDicts of two views and a MatchDict: n_true correct point matches, n_wrong random
+    ones, n_lines correct and n_wrong_lines shuffled line matches."""
+    rng, (R0, t0), (R1, t1), points = _two_views(seed)
+    X = points(n_true + n_wrong)
+    kp0, kp1 = _project(R0, t0, X), _project(R1, t1, X)
+    kp1[n_true:] = rng.uniform([0, 0], [640, 480], (n_wrong, 2))  # wrong partners
+    kp0 = kp0 + rng.normal(scale=0.5, size=kp0.shape)
+    kp1 = kp1 + rng.normal(scale=0.5, size=kp1.shape)
+    n = len(X)
+    A = points(n_lines + n_wrong_lines)  # 3D segments of 0.3-1 m from A
+    d = rng.normal(size=A.shape)
+    B = A + d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(0.3, 1.0, (len(A), 1))
+    L = np.stack([A, B], axis=1)  # (M,2,3)
+    lines0, lines1 = _project(R0, t0, L), _project(R1, t1, L)
+    m = len(L)
+    line_m0 = np.arange(m)
+    if n_wrong_lines:  # the last n_wrong_lines lines of image 0 point at unrelated 20-80 px segments
+        centre = rng.uniform([0, 0], [640, 480], (n_wrong_lines, 1, 2))
+        angle = rng.uniform(0, np.pi, n_wrong_lines)
+        half = rng.uniform(10, 40, n_wrong_lines)[:, None] * np.stack([np.cos(angle), np.sin(angle)], -1)
+        lines1[n_lines:] = centre + np.stack([-half, half], axis=1)
+    feats0 = {"keypoints": kp0, "lines": lines0}
+    feats1 = {"keypoints": kp1, "lines": lines1}
+    matches = {
+        "matches0": np.arange(n), "matches1": np.arange(n),
+        "matching_scores0": np.ones(n, np.float32), "matching_scores1": np.ones(n, np.float32),
+        "line_matches0": line_m0.copy(), "line_matches1": line_m0.copy(),
+        "line_matching_scores0": np.ones(m, np.float32), "line_matching_scores1": np.ones(m, np.float32),
+        "raw_line_scores": np.zeros((m, m), np.float32),
+    }
+    return feats0, feats1, matches
+
+
+ON = {"model": "fundamental"}
+PLANAR = {**ON, "planar_ratio": 0.8}
+
+
+def test_wrong_point_matches_are_removed_and_correct_ones_kept():
+    feats0, feats1, matches = _pair(0, n_true=80, n_wrong=40)
+    out = verify_matches(feats0, feats1, matches, ON)
+    kept = out["matches0"] >= 0
+    assert kept[:80].mean() >= 0.95
+    assert kept[80:].mean() <= 0.1
+    # both directions agree and removed matches score 0
+    assert np.array_equal(out["matches1"][out["matches0"][kept]], np.flatnonzero(kept))
+    assert (out["matching_scores0"][~kept] == 0).all() and (out["matching_scores1"][~kept] == 0).all()
+    assert (matches["matches0"] >= 0).all()  # the input is left alone
+
+
+def test_line_matches_must_overlap_along_the_epipolar_lines():
+    feats0, feats1, matches = _pair(1, n_true=60, n_wrong=0, n_lines=40, n_wrong_lines=40)
+    out = verify_matches(feats0, feats1, matches, ON)
+    kept = out["line_matches0"] >= 0
+    assert kept[:40].mean() >= 0.95
+    assert kept[40:].mean() <= 0.4  # a random segment still meets the epipolar band now and then
+    assert (out["line_matching_scores0"][~kept] == 0).all()
+    off = verify_matches(feats0, feats1, matches, {**ON, "lines": False})
+    assert (off["line_matches0"] >= 0).all()
+
+
+def test_the_overlap_test_uses_F_in_the_right_direction():
+    feats0, feats1, matches = _pair(2, n_true=60, n_wrong=0, n_lines=30)
+    from gluestick_loc.verification import fundamental_inliers
+
+    F, inl = fundamental_inliers(feats0["keypoints"], feats1["keypoints"], check_conf(ON))
+    assert inl.mean() > 0.95
+    assert epipolar_overlap(F, feats0["lines"], feats1["lines"], 4.0).mean() >= 0.95
+    # a segment shifted far along its own line no longer overlaps its partner
+    seg1 = feats1["lines"].copy()
+    d = seg1[:, 1] - seg1[:, 0]
+    shifted = seg1 + 3.0 * d[:, None, :]
+    assert epipolar_overlap(F, feats0["lines"], shifted, 4.0).mean() <= 0.2
+
+
+def test_matches_of_unrelated_images_are_all_refused():
+    feats0, feats1, matches = _pair(3, n_true=0, n_wrong=60, n_lines=0, n_wrong_lines=30)
+    out = verify_matches(feats0, feats1, matches, ON)
+    assert (out["matches0"] == -1).all() and (out["matches1"] == -1).all()
+    assert (out["line_matches0"] == -1).all() and (out["line_matches1"] == -1).all()
+
+
+def test_too_few_matches_abstain_and_off_changes_nothing():
+    feats0, feats1, matches = _pair(4, n_true=10, n_wrong=0, n_lines=5)
+    assert (verify_matches(feats0, feats1, matches, ON)["matches0"] == -1).all()  # 10 < min_inliers 15
+    assert (verify_matches(feats0, feats1, matches, {**ON, "min_inliers": 8})["matches0"] >= 0).sum() >= 9
+    off = verify_matches(feats0, feats1, matches, {})
+    assert all(np.array_equal(off[k], matches[k]) for k in matches)
+
+
+def test_bad_settings_name_the_key():
+    with pytest.raises(ValueError, match="unknown verification keys \\['max_eror'\\]"):
+        check_conf({"max_eror": 2})
+    with pytest.raises(ValueError, match="verification.model must be one of"):
+        check_conf({"model": "homografy"})
+    with pytest.raises(ConfigError, match="max_eror"):
+        load_config("sift_gluestick", ["matcher.verification.max_eror=2"])
+
+
+def test_a_config_with_verification_builds_a_verified_matcher():
+    conf = load_config("weightfree", ["matcher.verification.model=fundamental"])
+    m = build_matcher(conf.matcher)
+    assert isinstance(m, VerifiedMatcher) and m.verification["min_inliers"] == 15
+    assert m.conf["min_point_matches"] == 10  # attributes of the wrapped matcher
+    assert not isinstance(build_matcher(load_config("weightfree").matcher), VerifiedMatcher)
+
+
+def test_default_matcher_keeps_the_facade_pair_and_refuses_another_place():
+    from gluestick_loc import Matcher
+
+    m = Matcher("sift_gluestick")
+    pair = m(ASSETS / "gluestick_pair_img1.jpg", ASSETS / "gluestick_pair_img2.jpg")
+    assert len(pair.point_matches) >= 25 and len(pair.line_matches) >= 40
+    other = m(ASSETS / "gluestick_pair_img1.jpg", ASSETS / "sacre_coeur_32809961_8274055477.jpg")
+    assert len(other.point_matches) == 0 and len(other.line_matches) == 0
+
+
+def _planar_pair(seed: int, n_true: int, n_wrong: int, n_lines: int):
+    """As _pair, but every point and segment lies on the plane z = 6 m: one homography."""
+    rng, (R0, t0), (R1, t1), _ = _two_views(seed)
+    def on_plane(n):
+        uv = rng.uniform([40, 40], [600, 440], (n, 2))
+        return np.concatenate([(uv - K[:2, 2]) / 500.0 * 6.0, np.full((n, 1), 6.0)], axis=1)
+    X = on_plane(n_true + n_wrong)
+    kp0 = _project(R0, t0, X) + rng.normal(scale=0.5, size=(len(X), 2))
+    kp1 = _project(R1, t1, X) + rng.normal(scale=0.5, size=(len(X), 2))
+    kp1[n_true:] = rng.uniform([0, 0], [640, 480], (n_wrong, 2))
+    A = on_plane(n_lines)
+    d = rng.normal(size=(n_lines, 2))
+    B = A + np.concatenate([d / np.linalg.norm(d, axis=1, keepdims=True) * 0.6, np.zeros((n_lines, 1))], axis=1)
+    L = np.stack([A, B], axis=1)
+    feats0 = {"keypoints": kp0, "lines": _project(R0, t0, L)}
+    feats1 = {"keypoints": kp1, "lines": _project(R1, t1, L)}
+    n, m = len(X), n_lines
+    matches = {
+        "matches0": np.arange(n), "matches1": np.arange(n),
+        "matching_scores0": np.ones(n, np.float32), "matching_scores1": np.ones(n, np.float32),
+        "line_matches0": np.arange(m), "line_matches1": np.arange(m),
+        "line_matching_scores0": np.ones(m, np.float32), "line_matching_scores1": np.ones(m, np.float32),
+    }
+    return feats0, feats1, matches
+
+
+def test_a_planar_scene_is_verified_with_a_homography():
+    feats0, feats1, matches = _planar_pair(7, n_true=100, n_wrong=60, n_lines=30)
+    with_h = verify_matches(feats0, feats1, matches, PLANAR)
+    f_only = verify_matches(feats0, feats1, matches, ON)
+    kept_h, kept_f = with_h["matches0"] >= 0, f_only["matches0"] >= 0
+    assert kept_h[:100].mean() >= 0.95
+    assert kept_h[100:].sum() <= 1  # a wrong match must land within 2 px of its true partner
+    assert kept_f[100:].sum() >= kept_h[100:].sum()  # the epipolar band is wider than a point
+    assert (with_h["line_matches0"] >= 0).mean() >= 0.9
+    # a segment moved 10 px off its partner's line fails the homography test
+    moved = {**feats1, "lines": feats1["lines"] + np.array([0.0, 10.0])}
+    assert (verify_matches(feats0, moved, matches, PLANAR)["line_matches0"] >= 0).mean() <= 0.2
+
+
+def test_a_scene_with_depth_keeps_the_fundamental_matrix():
+    feats0, feats1, matches = _pair(8, n_true=80, n_wrong=20, n_lines=20)
+    with_h = verify_matches(feats0, feats1, matches, PLANAR)
+    f_only = verify_matches(feats0, feats1, matches, ON)
+    assert all(np.array_equal(with_h[k], f_only[k]) for k in matches)
