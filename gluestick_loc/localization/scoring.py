@@ -59,48 +59,93 @@ def _transform(R: np.ndarray, t: np.ndarray, XT: np.ndarray) -> np.ndarray:
 
 
 def point_errors(R: np.ndarray, t: np.ndarray, data: ScoringData) -> np.ndarray:
-    """Squared point reprojection errors in pixels, (H,N); inf behind the camera."""
+    """Squared point reprojection errors in pixels, (H,N) (a view into one work array); inf
+    behind the camera.
+
+    Every step works in place on the transformed coordinates: the hot loop otherwise allocates
+    a dozen (H,N) temporaries per call, and where the allocator hands such blocks back to the
+    system each one costs page faults again (seen as ~40 % of the low-inlier RANSAC time).
+    The arithmetic and its order are those of ``fx * (x / z - u)``, so the bits are unchanged.
+    """
     if len(data.X) == 0:
         return np.zeros((len(R), 0))
     Y = _transform(R, t, data._XT)  # (H,3,N) camera coordinates
-    z = Y[:, 2]
-    valid = z > 0
+    x, y, z = Y[:, 0], Y[:, 1], Y[:, 2]
+    behind = ~(z > 0)  # NaN depths too
+    fx, fy = data.focal
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv_z = 1.0 / z
-        fx, fy = data.focal
-        du = fx * (Y[:, 0] * inv_z - data._xu)
-        dv = fy * (Y[:, 1] * inv_z - data._xv)
-        err = du * du + dv * dv
-    err[~valid] = np.inf
-    return err
+        np.divide(1.0, z, out=z)  # 1 / z
+        x *= z
+        x -= data._xu
+        x *= fx  # du
+        y *= z
+        y -= data._xv
+        y *= fy  # dv
+        x *= x
+        y *= y
+        x += y  # du^2 + dv^2
+    x[behind] = np.inf
+    return x
 
 
 def line_errors(R: np.ndarray, t: np.ndarray, data: ScoringData) -> np.ndarray:
-    """Summed squared endpoint-to-projected-line distances in pixels, (H,M); inf if invalid."""
+    """Summed squared endpoint-to-projected-line distances in pixels, (H,M); inf if invalid.
+
+    Computed in one preallocated work array, in the order of the formulas in the comments
+    (same bits; see ``point_errors`` for why the temporaries matter).
+    """
     if len(data.L) == 0:
         return np.zeros((len(R), 0))
     a = _transform(R, t, data._AT)  # (H,3,M)
     b = _transform(R, t, data._BT)
     ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
     bx, by, bz = b[:, 0], b[:, 1], b[:, 2]
-    # Normal of the viewing plane in camera coordinates. It is the image line in calibrated
-    # coordinates; K^-T maps it to pixels, whose first two entries are (n0 / fx, n1 / fy).
-    nx = ay * bz - az * by
-    ny = az * bx - ax * bz
-    nz = ax * by - ay * bx
-    n2 = nx * nx + ny * ny + nz * nz
-    ab2 = (ax * ax + ay * ay + az * az) * (bx * bx + by * by + bz * bz)
-    valid = (az > 0) & (bz > 0) & (n2 > (MIN_VIEWING_PLANE_SINE**2) * ab2)
+    nx, ny, nz, n2, ab2, s2, w1, w2 = np.empty((8, *ax.shape))
+    # Normal of the viewing plane in camera coordinates, n = a x b. It is the image line in
+    # calibrated coordinates; K^-T maps it to pixels, whose first two entries are (n0 / fx, n1 / fy).
+    np.multiply(ay, bz, out=nx)
+    nx -= np.multiply(az, by, out=w1)
+    np.multiply(az, bx, out=ny)
+    ny -= np.multiply(ax, bz, out=w1)
+    np.multiply(ax, by, out=nz)
+    nz -= np.multiply(ay, bx, out=w1)
+    # n2 = |n|^2, ab2 = |a|^2 |b|^2
+    np.multiply(nx, nx, out=n2)
+    n2 += np.multiply(ny, ny, out=w1)
+    n2 += np.multiply(nz, nz, out=w1)
+    np.multiply(ax, ax, out=ab2)
+    ab2 += np.multiply(ay, ay, out=w1)
+    ab2 += np.multiply(az, az, out=w1)
+    np.multiply(bx, bx, out=w2)
+    w2 += np.multiply(by, by, out=w1)
+    w2 += np.multiply(bz, bz, out=w1)
+    ab2 *= w2
+    ab2 *= MIN_VIEWING_PLANE_SINE**2
+    valid = (az > 0) & (bz > 0) & (n2 > ab2)
     fx, fy = data.focal
-    s2 = (nx / fx) ** 2 + (ny / fy) ** 2
+    # s2 = (nx / fx)^2 + (ny / fy)^2
+    np.divide(nx, fx, out=s2)
+    s2 *= s2
+    np.divide(ny, fy, out=w1)
+    w1 *= w1
+    s2 += w1
     valid &= s2 > 0
     (q1u, q1v), (q2u, q2v) = data._q1, data._q2
-    e1 = nx * q1u + ny * q1v + nz
-    e2 = nx * q2u + ny * q2v + nz
+    # e1 = n . (q1, 1), e2 = n . (q2, 1); err = (e1^2 + e2^2) / s2
+    e1, e2 = w1, n2  # n2 and ab2 are no longer needed
+    np.multiply(nx, q1u, out=e1)
+    e1 += np.multiply(ny, q1v, out=w2)
+    e1 += nz
+    np.multiply(nx, q2u, out=e2)
+    e2 += np.multiply(ny, q2v, out=ab2)
+    e2 += nz
+    e1 *= e1
+    e2 *= e2
+    e1 += e2
     with np.errstate(divide="ignore", invalid="ignore"):
-        err = (e1 * e1 + e2 * e2) / s2
-    err[~valid] = np.inf
-    return err
+        e1 /= s2
+    e1[~valid] = np.inf
+    return e1
 
 
 @dataclass(frozen=True)
