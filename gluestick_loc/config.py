@@ -432,6 +432,17 @@ def _check_training(conf: DictConfig, layers: list[tuple[str, DictConfig]]) -> N
             _check_section(pool, cls, prefix, layers)
 
 
+def _merge_checked(target: DictConfig, given, prefix: str, valid: list[str], source: str) -> DictConfig:
+    """``OmegaConf.merge(target, given)``; a bad key or value is one ConfigError naming it."""
+    try:
+        return OmegaConf.merge(target, given)
+    except OmegaConfBaseException as err:
+        key = prefix + (getattr(err, "full_key", "") or "")
+        if "not in" in str(err):
+            raise ConfigError(f"Unknown config key '{key}' ({source}); valid keys: {valid}") from None
+        raise ConfigError(f"Config key '{key}' ({source}): {' '.join(str(err).split())}") from None
+
+
 def _check_variants(variants: DictConfig | None, source: str) -> None:
     """Each variant against VariantConf (the config keeps only the keys a variant sets)."""
     from .localization.hybrid_ransac import DEFAULT_CONF as RANSAC_DEFAULTS
@@ -441,22 +452,33 @@ def _check_variants(variants: DictConfig | None, source: str) -> None:
     for name, given in (variants or {}).items():
         v = OmegaConf.structured(VariantConf)
         OmegaConf.set_struct(v, True)
-        try:
-            v = OmegaConf.merge(v, given)
-            r = OmegaConf.structured(ransac)
-            OmegaConf.set_struct(r, True)
-            OmegaConf.merge(r, v.ransac)
-        except OmegaConfBaseException as err:
-            key = getattr(err, "full_key", "") or ""
-            if "not in" in str(err):
-                valid = sorted(RANSAC_DEFAULTS) if key.startswith("ransac") or "Ransac" in str(err) \
-                    else [f.name for f in dataclasses.fields(VariantConf)]
-                raise ConfigError(f"Unknown config key 'variants.{name}.{key}' ({source}); valid keys: {valid}") from None
-            raise ConfigError(f"Config key 'variants.{name}.{key}' ({source}): {' '.join(str(err).split())}") from None
+        OmegaConf.set_struct(v.ransac, False)  # any keys here; checked against the RANSAC schema below
+        v = _merge_checked(v, given, f"variants.{name}.", [f.name for f in dataclasses.fields(VariantConf)], source)
+        r = OmegaConf.structured(ransac)
+        OmegaConf.set_struct(r, True)
+        _merge_checked(r, v.ransac, f"variants.{name}.ransac.", sorted(RANSAC_DEFAULTS), source)
         if v.method not in VARIANT_METHODS:
             raise ConfigError(f"variants.{name}.method: unknown method {v.method!r}; one of {VARIANT_METHODS}")
         if v.dedup is not None and v.dedup not in DEDUP_MODES:
             raise ConfigError(f"variants.{name}.dedup: {v.dedup!r} is not one of {DEDUP_MODES}")
+
+
+def _check_ransac_values(conf: DictConfig) -> None:
+    """The RANSAC options every variant will run with (``localization.ransac`` and the variant's
+    own), checked as ``estimate_pose`` checks them, so that a wrong solver name or stopping rule
+    stops the run before extraction instead of at the first query."""
+    from .localization.hybrid_ransac import merge_conf
+
+    base = to_dict(conf.localization.get("ransac") or {})
+    checks = [("localization.ransac", base)]
+    for name, v in (conf.get("variants") or {}).items():
+        if v.get("ransac"):
+            checks.append((f"variants.{name}.ransac", {**base, **to_dict(v.ransac)}))
+    for where, options in checks:
+        try:
+            merge_conf(options)
+        except ValueError as err:
+            raise ConfigError(f"{where}: {err}") from None
 
 
 def _check_choices(conf: DictConfig, choices: Mapping[str, tuple], layers: list[tuple[str, DictConfig]],
@@ -509,6 +531,8 @@ def _check_values(conf: DictConfig, kind: str | None = None, layers: list[tuple[
 
     if "variants" in conf:
         _check_variants(conf.variants, "config")
+    if "localization" in conf:
+        _check_ransac_values(conf)
     if "localization" in conf and conf.localization.dedup not in DEDUP_MODES:
         raise ConfigError(f"localization.dedup: {conf.localization.dedup!r} is not one of {DEDUP_MODES}")
     if "rotations" in conf and conf.rotations not in (1, 4):

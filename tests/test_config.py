@@ -218,3 +218,19 @@ def test_batch_generate_section_is_checked(tmp_path):
     bad.write_text("datasets:\n  - {type: inloc}\n")
     with pytest.raises(ConfigError, match=r"'datasets\[0\].path' is required"):
         load_config(bad, kind="batch")
+
+
+def test_a_variant_can_set_its_own_ransac_options_and_their_values_are_checked():
+    conf = load_config("localization/sevenscenes", ["variants.points_lines.ransac.stopping=joint",
+                                                    "variants.points_lines.ransac.point_threshold=3.0"],
+                       kind="localization")
+    assert dict(conf.variants.points_lines.ransac) == {"stopping": "joint", "point_threshold": 3.0}
+    with pytest.raises(ConfigError, match="variants.points_lines.ransac.point_treshold.*valid keys.*point_threshold"):
+        load_config("localization/sevenscenes", ["variants.points_lines.ransac.point_treshold=3"], kind="localization")
+    # values estimate_pose would refuse at the first query are refused with the config
+    with pytest.raises(ConfigError, match="localization.ransac: unknown stopping rule 'jiont'"):
+        load_config("localization/sevenscenes", ["localization.ransac.stopping=jiont"], kind="localization")
+    with pytest.raises(ConfigError, match="localization.ransac: unknown solvers \\['p4p'\\]"):
+        load_config("localization/inloc", ["localization.ransac.solvers=[p3p,p4p]"], kind="localization")
+    with pytest.raises(ConfigError, match="variants.points_lines.ransac: success_prob must be in"):
+        load_config("localization/sevenscenes", ["variants.points_lines.ransac.success_prob=1.5"], kind="localization")

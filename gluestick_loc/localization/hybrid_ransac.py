@@ -198,7 +198,8 @@ def structure_rank(P: np.ndarray) -> int:
     return int(np.sum(s > 1e-7 * s[0]))
 
 
-def _merge_conf(conf: dict | None) -> dict:
+def merge_conf(conf: dict | None) -> dict:
+    """:data:`DEFAULT_CONF` with ``conf``; ValueError naming an unknown key, solver or rule."""
     merged = dict(DEFAULT_CONF)
     if conf:
         unknown = set(conf) - set(DEFAULT_CONF)
@@ -295,7 +296,7 @@ def estimate_pose(
             ``success=False`` and a ``reason``).
     """
     t0 = time.perf_counter()
-    cfg = _merge_conf(conf)
+    cfg = merge_conf(conf)
     seed_c_rand(int(cfg["seed"]))  # PoseLib's line solvers draw from rand(): same seed, same bits
     x_pix = _as_array(points2D, (2,), "points2D")
     X = _as_array(points3D, (3,), "points3D")
