@@ -16,8 +16,9 @@ fits a fundamental matrix to the point matches with PoseLib's LO-RANSAC (Sampson
   with 0.8: a point match must map within ``max_error`` pixels, and each endpoint of a line
   within ``max_error`` pixels of the partner's infinite line, the mapped segment meeting the
   partner (both directions). On photos warped by homographies this lifts line precision from
-  0.89 to 0.97, but frames of a 3D room taken close together pass for planar too, and there it
-  dropped true line matches whose parallax exceeds 2 px (line AP 0.685 -> 0.605), so it is an
+  0.89 to 0.97, but 13 of the 24 RGB-D pairs of the 3D room pass for planar too (the
+  homography fits at least 80 % of the fundamental matrix's inliers within 2 px), and there it
+  drops true line matches with more parallax than that (line AP 0.685 -> 0.605), so it is an
   option for scenes known to be planar;
 * abstains on the whole pair (no point and no line match) when fewer than ``min_inliers``
   point matches, or fewer than ``min_inlier_ratio`` of them, agree (COLMAP's two-view geometry
@@ -73,41 +74,36 @@ def check_conf(conf: Mapping[str, Any] | None) -> dict[str, Any]:
     return merged
 
 
-def fundamental_inliers(kp0: np.ndarray, kp1: np.ndarray, conf: Mapping[str, Any]) -> tuple[np.ndarray | None, np.ndarray]:
-    """F (3,3) with ``x1^T F x0 = 0`` and the inlier mask (K,) of matched keypoints (K,2), (K,2).
-
-    (None, all False) when fewer than 8 matches are given or no model is found.
-    """
+def _fit(estimator: str, error_key: str, min_matches: int, kp0: np.ndarray, kp1: np.ndarray,
+         conf: Mapping[str, Any]) -> tuple[np.ndarray | None, np.ndarray]:
+    """PoseLib's ``estimator`` (LO-RANSAC) on matched keypoints (K,2), (K,2) -> (3,3) model and
+    inlier mask (K,); (None, all False) below ``min_matches`` or without a usable model."""
     import poselib
 
     k = len(kp0)
-    if k < 8:
+    if k < min_matches:
         return None, np.zeros(k, dtype=bool)
-    opt = {"max_epipolar_error": float(conf["max_error"]), "max_iterations": int(conf["max_iterations"]),
+    opt = {error_key: float(conf["max_error"]), "max_iterations": int(conf["max_iterations"]),
            "seed": int(conf["seed"])}
-    F, info = poselib.estimate_fundamental(np.asarray(kp0, np.float64), np.asarray(kp1, np.float64), opt, {})
-    F = np.asarray(F, dtype=np.float64)
+    M, info = getattr(poselib, estimator)(np.asarray(kp0, np.float64), np.asarray(kp1, np.float64), opt, {})
+    M = np.asarray(M, dtype=np.float64)
     inliers = np.asarray(info.get("inliers", []), dtype=bool)
-    if inliers.shape != (k,) or not np.isfinite(F).all() or not np.abs(F).max() > 0:
+    if inliers.shape != (k,) or not np.isfinite(M).all() or not np.abs(M).max() > 0:
         return None, np.zeros(k, dtype=bool)
-    return F, inliers
+    return M, inliers
+
+
+def fundamental_inliers(kp0: np.ndarray, kp1: np.ndarray, conf: Mapping[str, Any]) -> tuple[np.ndarray | None, np.ndarray]:
+    """F (3,3) with ``x1^T F x0 = 0`` (Sampson error) and the inlier mask (K,); see :func:`_fit`."""
+    return _fit("estimate_fundamental", "max_epipolar_error", 8, kp0, kp1, conf)
 
 
 def homography_inliers(kp0: np.ndarray, kp1: np.ndarray, conf: Mapping[str, Any]) -> tuple[np.ndarray | None, np.ndarray]:
-    """H (3,3) with ``x1 ~ H x0`` and the inlier mask (K,) (transfer error in image 1); as
-    :func:`fundamental_inliers`, (None, all False) below 4 matches or without a model."""
-    import poselib
-
-    k = len(kp0)
-    if k < 4:
-        return None, np.zeros(k, dtype=bool)
-    opt = {"max_reproj_error": float(conf["max_error"]), "max_iterations": int(conf["max_iterations"]),
-           "seed": int(conf["seed"])}
-    H, info = poselib.estimate_homography(np.asarray(kp0, np.float64), np.asarray(kp1, np.float64), opt, {})
-    H = np.asarray(H, dtype=np.float64)
-    inliers = np.asarray(info.get("inliers", []), dtype=bool)
-    if inliers.shape != (k,) or not np.isfinite(H).all() or abs(np.linalg.det(H)) < 1e-12:
-        return None, np.zeros(k, dtype=bool)
+    """H (3,3) with ``x1 ~ H x0`` (transfer error in image 1) and the inlier mask (K,); a
+    singular H counts as none."""
+    H, inliers = _fit("estimate_homography", "max_reproj_error", 4, kp0, kp1, conf)
+    if H is not None and abs(np.linalg.det(H)) < 1e-12:
+        return None, np.zeros(len(kp0), dtype=bool)
     return H, inliers
 
 
@@ -158,7 +154,6 @@ def epipolar_overlap(F: np.ndarray, seg0: np.ndarray, seg1: np.ndarray, slack_px
     def one_way(Fm, src, dst):
         a, b = dst[:, 0], dst[:, 1]
         line = np.cross(_hom(a), _hom(b))  # (K,3) the target segment's infinite line
-        ok = np.ones(len(src), dtype=bool)
         testable = np.ones(len(src), dtype=bool)
         ts = []
         d = b - a
@@ -178,8 +173,7 @@ def epipolar_overlap(F: np.ndarray, seg0: np.ndarray, seg1: np.ndarray, slack_px
         slack = slack_px / np.sqrt(length2)
         with np.errstate(invalid="ignore"):
             meets = (hi >= -slack) & (lo <= 1.0 + slack)
-        ok &= ~testable | meets
-        return ok
+        return ~testable | meets
 
     seg0 = np.asarray(seg0, np.float64).reshape(-1, 2, 2)
     seg1 = np.asarray(seg1, np.float64).reshape(-1, 2, 2)
