@@ -198,7 +198,7 @@ def test_values_of_a_few_choices_are_checked_with_the_schema():
         load_config("matching_eval", ["depth.scene=kitchen"], kind="matching_eval")
     with pytest.raises(ConfigError, match="quick.rotation.scene.*'room' or 'stairs'"):
         load_config("matching_eval", ["quick.rotation.scene=hall"], kind="matching_eval")
-    with pytest.raises(ConfigError, match=r"autocast \(override 'autocast=bf16'\) must be None or 'bfloat16'"):
+    with pytest.raises(ConfigError, match=r"autocast \(override 'autocast=bf16'\) must be None or 'bfloat16' or 'auto'"):
         load_config("train/sift_small", ["autocast=bf16"], kind="train")
     with pytest.raises(ConfigError, match="train.lr_schedule.*'constant' or 'cosine', got 'step'"):
         load_config("train/sift_small", ["train.lr_schedule=step"], kind="train")

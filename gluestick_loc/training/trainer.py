@@ -49,7 +49,7 @@ from tqdm import tqdm
 from ..config import load_config, to_dict
 from ..utils.fs import atomic_write, atomic_write_text
 from ..evaluation.matching import MatchRecord, line_lengths
-from ..models.gluestick import GlueStick, check_state_dict, load_checkpoint, merge_conf
+from ..models.gluestick import GlueStick, check_state_dict, load_checkpoint, merge_conf, native_bf16
 from ..models.sift import SIFTWireframe
 from . import data as tdata
 from .cache import build_cache, fingerprint, pack_pair, unpack_pair
@@ -372,7 +372,7 @@ DEFAULT_TRAIN = {
 
 
 # Keys whose value is one of a few (checked with the schema).
-CHOICES = {"init": ("random", "nn"), "autocast": (None, "bfloat16"), "train.lr_schedule": ("constant", "cosine")}
+CHOICES = {"init": ("random", "nn"), "autocast": (None, "bfloat16", "auto"), "train.lr_schedule": ("constant", "cosine")}
 
 
 @dataclass
@@ -397,7 +397,7 @@ class TrainingConf:
     cache_dir: str = MISSING
     max_nodes: int = 512  # keypoints + junctions per image (junctions always kept)
     export_half: bool = False  # model.pt in float16
-    autocast: Optional[str] = None  # null | bfloat16
+    autocast: Optional[str] = None  # null | bfloat16 | auto (bfloat16 where the device runs it natively)
     init: str = "random"  # random | nn
     init_from: Optional[str] = None  # a checkpoint to start from
     init_from_prefix: bool = False  # a shallower model takes the checkpoint's first blocks
@@ -405,6 +405,19 @@ class TrainingConf:
     model: Dict[str, Any] = field(default_factory=dict)
     data: Dict[str, Dict[str, Any]] = field(default_factory=dict)  # training pools (at least one): tdata.POOL_SCHEMAS
     val: ValConf = field(default_factory=ValConf)
+
+
+def resolve_autocast(value: str | None, device: torch.device) -> bool:
+    """Whether the network runs under a bfloat16 autocast: ``bfloat16`` asks for it and is refused
+    on a device that would emulate it (slower than float32: a CPU without AMX or AVX512-BF16),
+    ``auto`` takes it only where native, ``null`` never (see ``native_bf16``)."""
+    if value is None:
+        return False
+    ok, why = native_bf16(device)
+    if value == "bfloat16" and not ok:
+        raise ValueError(f"autocast: bfloat16 needs native bfloat16 and this device has none ({why}); "
+                         f"use 'auto' (bfloat16 only where native) or null (float32)")
+    return ok
 
 
 class Trainer:
@@ -432,7 +445,7 @@ class Trainer:
             for name, pool in section.items():
                 check_pool_conf(name, pool, section)
         self.negative_val = [n for n, p in val_pools.items() if p.get("kind") == "negative"]
-        self.autocast = conf["autocast"] == "bfloat16"
+        self.autocast = resolve_autocast(conf["autocast"], self.device)
         init = conf["init_from"]
         if init and self.resume_state is None and not Path(init).is_file():
             raise FileNotFoundError(f"init_from checkpoint not found: {init}")

@@ -15,7 +15,7 @@ output_dir: outputs/train/sift_negatives
 cache_dir: outputs/train/cache
 max_nodes: 512
 export_half: true
-autocast: bfloat16             # the network under torch.autocast(cpu, bfloat16); loss and dual-softmax in fp32
+autocast: auto                 # the network under torch.autocast(cpu, bfloat16) where the CPU runs bf16 natively; loss and dual-softmax in fp32
 extractor:
   max_num_keypoints: 512
   max_n_lines: 128
@@ -32,13 +32,27 @@ init_from: gluestick_loc/assets/gluestick_sift_small.pt
 data:
   depth:
     kind: depth
-    weight: 0.45
+    weight: 0.5
     data_dir: outputs/train/data
     generate: true
     # room seed 0 (matching evaluation, localization) and room seed 5 (validation) are held out
     scenes: [{name: room, seed: 1}, {name: room, seed: 2}, {name: room, seed: 3}, {name: room, seed: 4},
              {name: room, seed: 6}, {name: room, seed: 7}, {name: room, seed: 8}, {name: room, seed: 9},
-             {name: room, seed: 10}, {name: room, seed: 11}, {name: stairs, seed: 1}, {name: stairs, seed: 2}]
+             {name: room, seed: 10}, {name: room, seed: 11}, {name: room, seed: 12}, {name: room, seed: 13},
+             {name: room, seed: 14}, {name: room, seed: 15}, {name: room, seed: 16}, {name: room, seed: 17},
+             {name: room, seed: 18}, {name: room, seed: 19}, {name: room, seed: 20}, {name: room, seed: 21},
+             {name: room, seed: 22}, {name: room, seed: 23}, {name: room, seed: 24}, {name: room, seed: 25},
+             {name: room, seed: 26}, {name: room, seed: 27}, {name: room, seed: 28}, {name: room, seed: 29},
+             {name: room, seed: 30}, {name: room, seed: 31}, {name: room, seed: 32}, {name: room, seed: 33},
+             {name: room, seed: 34}, {name: room, seed: 35}, {name: stairs, seed: 1},
+             {name: stairs, seed: 2}, {name: stairs, seed: 3}, {name: stairs, seed: 4},
+             {name: stairs, seed: 6}, {name: stairs, seed: 7}, {name: stairs, seed: 8},
+             {name: stairs, seed: 9}, {name: stairs, seed: 10}, {name: stairs, seed: 11},
+             {name: stairs, seed: 12}, {name: stairs, seed: 13}, {name: stairs, seed: 14},
+             {name: stairs, seed: 15}, {name: stairs, seed: 16}, {name: stairs, seed: 17},
+             {name: stairs, seed: 18}, {name: stairs, seed: 19}, {name: stairs, seed: 20},
+             {name: stairs, seed: 21}, {name: stairs, seed: 22}, {name: stairs, seed: 23},
+             {name: stairs, seed: 24}, {name: stairs, seed: 25}]
     num_frames: 24
     scale: 0.75
     pairs_per_scene: 12
@@ -52,16 +66,16 @@ data:
     max_size: 640
     procedural_fraction: 0.4
     occlusion: 0.25            # a quarter of the pairs: 30-65 % of image 1 hidden by an occluder
-    num_pairs: 300
+    num_pairs: 600
     crop_size: [384, 288]
     difficulty: [0.0, 1.0]
   negatives:
     kind: negative             # image 0 of one pair, image 1 of a pair of another place; all UNMATCHED
-    weight: 0.2
+    weight: 0.15
     sources: [depth, homography]
     num_pairs: 3000
 val:
-  every: 100
+  every: 250
   pools:
     homography_val:
       kind: homography
@@ -97,15 +111,15 @@ val:
       num_pairs: 30
       seed: 1001
 train:
-  steps: 2000
-  lr: 1.0e-4
+  steps: 4800
+  lr: 5.0e-5
   lr_schedule: cosine
   lr_min_factor: 0.2
-  warmup_steps: 50
+  warmup_steps: 100
   clip_grad: 1.0
   curriculum: null
   loss_balancing: null
   swap_prob: 0.5
   log_every: 25
-  checkpoint_every: 50
-  max_minutes: 32              # what the shared CPU allowed before the deadline; resumable
+  checkpoint_every: 250
+  max_minutes: 70              # the time the 2-core CPU had for it; resumable (train.max_minutes=null runs to the end)
