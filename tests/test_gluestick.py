@@ -16,6 +16,7 @@ from gluestick_loc.models.gluestick import (
     endpoint_inputs,
     load_checkpoint,
     normalize_keypoints,
+    pad_pairs,
 )
 
 DATA = Path(__file__).parent / "data"
@@ -429,3 +430,72 @@ def test_mixed_precision_auto_follows_the_cpu(caplog, monkeypatch):
 def test_unknown_mixed_precision_is_refused():
     with pytest.raises(ValueError, match="mixed_precision must be one of null, 'bf16', 'auto'; got 'fp16'"):
         GlueStick({**SMALL_CONF, "mixed_precision": "fp16"})
+
+
+# ---------------------------------------------------------------------------------------------
+# Padded batches (pairs of different sizes in one forward)
+# ---------------------------------------------------------------------------------------------
+def split_pairs(tensors: dict, b: int = 2) -> list[dict]:
+    """Inputs or outputs of a batch of b pairs of equal size -> b batches of one."""
+    return [{k: v[j:j + 1] for k, v in tensors.items()} for j in range(b)]
+
+
+def real_block(la: torch.Tensor, m: int, n: int) -> torch.Tensor:
+    """The [m+1, n+1] assignment of a pair out of its padded [M+1, N+1] one (dustbins last)."""
+    rows = torch.cat([la[:m], la[-1:]])
+    return torch.cat([rows[:, :n], rows[:, -1:]], 1)
+
+
+def test_a_padded_batch_gives_every_pair_its_golden_prediction(small_model, fused_model):
+    pairs = [CASES["ordinary"], CASES["no_lines1"], *[{"inputs": p, "outputs": o} for p, o in zip(
+        split_pairs(CASES["batch2"]["inputs"]), split_pairs(CASES["batch2"]["outputs"]))]]
+    batch = pad_pairs([p["inputs"] for p in pairs])
+    assert batch["mask0"].shape == (4, 41) and batch["line_mask1"].shape == (4, 12)
+    for model in (small_model, fused_model):
+        with torch.inference_mode():
+            out = model(batch)
+        for j, pair in enumerate(pairs):
+            exp, inp = pair["outputs"], pair["inputs"]
+            n0, n1 = inp["keypoints0"].shape[1], inp["keypoints1"].shape[1]
+            l0, l1 = inp["lines0"].shape[1], inp["lines1"].shape[1]
+            torch.testing.assert_close(real_block(out["log_assignment"][j], n0, n1), exp["log_assignment"][0],
+                                       **tolerance("log_assignment"))
+            assert torch.equal(out["matches0"][j, :n0], exp["matches0"][0])
+            assert torch.equal(out["matches1"][j, :n1], exp["matches1"][0])
+            assert (out["matches0"][j, n0:] == -1).all() and (out["match_scores0"][j, n0:] == 0).all()
+            if l1:
+                torch.testing.assert_close(real_block(out["line_log_assignment"][j], l0, l1),
+                                           exp["line_log_assignment"][0], **tolerance("line_log_assignment"))
+                assert torch.equal(out["line_matches0"][j, :l0], exp["line_matches0"][0])
+            else:  # no line in image 1: no line layers and no line match, as on its own
+                assert (out["line_matches0"][j] == -1).all()
+            assert (out["line_matches0"][j, l0:] == -1).all()
+
+
+def test_padding_leaves_training_batch_norm_statistics_to_the_real_nodes():
+    torch.manual_seed(0)
+    alone, padded = GlueStick(SMALL_CONF).train(), GlueStick(SMALL_CONF).train()
+    padded.load_state_dict(alone.state_dict())
+    pair = CASES["ordinary"]["inputs"]
+    bigger = random_pair(60, 20, dim=SMALL_CONF["input_dim"], seed=3)
+    batch = {k: v[:1] for k, v in pad_pairs([pair, bigger]).items()}  # the pair, padded to 60 nodes / 20 lines
+    a, b = alone(pair), padded(batch)
+    n0, n1 = pair["keypoints0"].shape[1], pair["keypoints1"].shape[1]
+    torch.testing.assert_close(real_block(b["log_assignment"][0], n0, n1), a["log_assignment"][0])
+    for x, y in zip(alone.modules(), padded.modules()):
+        if isinstance(x, torch.nn.BatchNorm1d):
+            torch.testing.assert_close(x.running_mean, y.running_mean)
+            torch.testing.assert_close(x.running_var, y.running_var)
+
+
+def test_a_padded_pair_without_nodes_or_with_a_wrong_mask_is_refused(small_model):
+    batch = pad_pairs([CASES["ordinary"]["inputs"], CASES["no_lines1"]["inputs"]])
+    batch["mask1"][1] = False
+    with pytest.raises(ValueError, match=r"pairs \[1\] of the padded batch have no real node in image 1"):
+        small_model(batch)
+    batch = pad_pairs([CASES["ordinary"]["inputs"]])
+    batch["line_mask0"] = batch["line_mask0"][:, :3]
+    with pytest.raises(ValueError, match=r"line_mask0 has shape \(1, 3\), expected \(1, 15\)"):
+        small_model(batch)
+    with pytest.raises(ValueError, match="at least one pair"):
+        pad_pairs([])

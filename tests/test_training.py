@@ -27,7 +27,7 @@ from gluestick_loc.training import data as tdata
 from gluestick_loc.training.cache import build_cache, pack_pair, read_cache
 from gluestick_loc.training.loss import gluestick_loss, nll, nll_terms
 from gluestick_loc.training import trainer as trainer_module
-from gluestick_loc.training.trainer import ResumeError, Trainer, to_batch
+from gluestick_loc.training.trainer import ResumeError, Trainer, to_batch, to_padded_batch
 
 REPO = Path(__file__).resolve().parent.parent
 DATA = Path(__file__).resolve().parent / "data"
@@ -197,6 +197,50 @@ def test_a_few_steps_reduce_the_loss_on_a_fixed_pair():
     finally:
         torch.set_num_threads(threads)
     assert np.mean(losses[-3:]) < 0.7 * np.mean(losses[:3])
+
+
+def test_the_loss_of_a_padded_batch_is_the_mean_of_the_pairs_losses():
+    ext = SIFTWireframe({"max_num_keypoints": 64, "max_n_lines": 24})
+    pairs = []
+    for k, crop in enumerate(([200, 150], [160, 120], [120, 100])):
+        s = tdata.homography_sample(0, 1, {"procedural_fraction": 1.0, "crop_size": crop}, [], seed=k)
+        f0, f1 = ext(s["image0"]), ext(s["image1"])
+        pairs.append((f0, f1, tdata.homography_labels(f0, f1, s["H"])))
+    f0, f1, lab = pairs[2]  # the third pair without lines in image 1: its loss is the point term alone
+    f1 = {**f1, "lines": np.zeros((0, 2, 2), np.float32), "lines_junc_idx": np.zeros((0, 2), np.int64),
+          "line_scores": np.zeros(0, np.float32)}
+    pairs[2] = (f0, f1, {**lab, "gt_line_matches1": np.zeros(0, np.int64)})
+    assert len({len(p[0]["keypoints"]) for p in pairs}) == 3  # three sizes: padding is exercised
+    torch.manual_seed(0)
+    model = GlueStick(TINY_MODEL).eval()
+    cpu = torch.device("cpu")
+    one_by_one = [gluestick_loss(model(d), g) for d, g in (to_batch(*p, cpu) for p in pairs)]
+    assert not torch.isfinite(one_by_one[2]["lines"])
+    data, gt = to_padded_batch(pairs, cpu)
+    assert (gt["gt_line_matches0"][2] == IGNORE).all()
+    batched = gluestick_loss(model(data), gt)
+    torch.testing.assert_close(batched["total"], torch.stack([r["total"] for r in one_by_one]).mean())
+    torch.testing.assert_close(batched["lines"], torch.stack([r["lines"] for r in one_by_one[:2]]).mean())
+    batched["total"].backward()  # the -inf of the padding leaves the gradient finite
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_training_with_batches_of_pairs_and_resume_with_another_batch_size_refused(tmp_path):
+    conf = tiny_conf(tmp_path, steps=6)
+    conf["train"]["batch_size"] = 3
+    threads = torch.get_num_threads()
+    try:
+        result = Trainer(conf, progress=False).run()
+    finally:
+        torch.set_num_threads(threads)
+    assert result["step"] == 6
+    recs = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in recs if r["type"] == "train"] == [5]
+    assert all(np.isfinite(r["loss"]) for r in recs if r["type"] == "train")
+    assert torch.load(tmp_path / "run" / "last.pt", weights_only=True)["batch_size"] == 3
+    conf["train"] = {**conf["train"], "batch_size": 2, "steps": 8}
+    with pytest.raises(ResumeError, match=r"train.batch_size=3.*asks for 2"):
+        Trainer(conf, progress=False)
 
 
 def _run_train(conf_path: Path, wait: bool = True) -> subprocess.Popen:

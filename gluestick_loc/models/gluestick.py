@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import math
 import pickle
 from pathlib import Path
 from typing import Any, Sequence
@@ -226,18 +227,23 @@ def normalize_keypoints(kpts: Tensor, size: Tensor) -> Tensor:
     return out
 
 
-def endpoint_inputs(lines: Tensor, line_scores: Tensor) -> Tensor:
+def endpoint_inputs(lines: Tensor, line_scores: Tensor, num_lines: Tensor | None = None) -> Tensor:
     """[B, L, 2, 2] normalised endpoints, [B, L] scores -> [B, 5, 2L] endpoint-encoder input.
 
     Endpoints are flattened line-major (l0e0, l0e1, l1e0, ...); channels are
     (x, y, dx, dy, s) with (dx, dy) = other endpoint - this endpoint.
     Quirk kept from the reference: s is the [B, L] scores TILED twice (endpoint k gets the score
-    of line k mod L), not each line's score repeated for its two endpoints.
+    of line k mod L), not each line's score repeated for its two endpoints. In a padded batch
+    ``num_lines`` [B] holds each pair's real L, so that the tiling is each pair's own.
     """
     b, n_lines = lines.shape[:2]
     offset = (lines[:, :, 1] - lines[:, :, 0]).unsqueeze(2)  # [B, L, 1, 2]
     offset = torch.cat([offset, -offset], 2).reshape(b, 2 * n_lines, 2)  # [B, 2L, 2]
-    s = line_scores.repeat(1, 2)  # [B, 2L], tiled (quirk)
+    if num_lines is None:
+        s = line_scores.repeat(1, 2)  # [B, 2L], tiled (quirk)
+    else:
+        k = torch.arange(2 * n_lines, device=lines.device)[None] % num_lines.clamp(min=1)[:, None]
+        s = line_scores.gather(1, k)
     return torch.cat([lines.flatten(1, 2), offset, s[..., None]], 2).transpose(1, 2)
 
 
@@ -304,16 +310,24 @@ def conv_rows(conv: nn.Conv1d, x: Tensor) -> Tensor:
 _conv_rows = conv_rows  # the name earlier versions used
 
 
-def norm_rows(layer: nn.Module, x: Tensor, sizes: Sequence[int] | None = None) -> Tensor:
+def norm_rows(layer: nn.Module, x: Tensor, sizes: Sequence[int] | None = None,
+              valid: Tensor | None = None) -> Tensor:
     """A BatchNorm1d (or the Identity left by ``fuse``) on rows [B, M, C].
 
     In training mode the batch statistics are taken per image, as in the reference (which runs
     every MLP once per image): ``sizes`` splits the M rows into images, normalised one after the
-    other so the running statistics see the same updates in the same order.
+    other so the running statistics see the same updates in the same order. ``valid`` [B, M]
+    (a padded batch): the statistics see the real rows only; padded rows come out as 0.
     """
     if not isinstance(layer, nn.BatchNorm1d):
         return layer(x)
     b, m, c = x.shape
+    if layer.training and valid is not None:
+        splits = list(sizes) if sizes is not None else [m]
+        outs = []
+        for p, v in zip(x.split(splits, 1), valid.split(splits, 1)):
+            outs.append(p.new_zeros(p.shape).index_put((v,), layer(p[v])))
+        return torch.cat(outs, 1)
     if layer.training and sizes is not None and len(sizes) > 1:
         parts = x.split(list(sizes), 1)
         return torch.cat([layer(p.reshape(-1, c)).view(b, -1, c) for p in parts], 1)
@@ -323,7 +337,8 @@ def norm_rows(layer: nn.Module, x: Tensor, sizes: Sequence[int] | None = None) -
 class MLP(nn.Sequential):
     """Conv1d(k=1)/BatchNorm1d/ReLU triples, last Conv1d alone (Sequential indices step by 3).
 
-    ``forward(x [B, M, C_in], sizes) -> [B, M, C_out]`` on rows; ``sizes`` as in ``norm_rows``.
+    ``forward(x [B, M, C_in], sizes, valid) -> [B, M, C_out]`` on rows; ``sizes``, ``valid`` as
+    in ``norm_rows``.
     """
 
     def __init__(self, channels: list[int]):
@@ -335,9 +350,9 @@ class MLP(nn.Sequential):
                 layers.append(nn.ReLU())
         super().__init__(*layers)
 
-    def forward(self, x: Tensor, sizes: Sequence[int] | None = None) -> Tensor:
+    def forward(self, x: Tensor, sizes: Sequence[int] | None = None, valid: Tensor | None = None) -> Tensor:
         for layer in self:
-            x = conv_rows(layer, x) if isinstance(layer, nn.Conv1d) else norm_rows(layer, x, sizes)
+            x = conv_rows(layer, x) if isinstance(layer, nn.Conv1d) else norm_rows(layer, x, sizes, valid)
         return x
 
     def fold_batch_norms(self) -> None:
@@ -356,10 +371,11 @@ class KeypointEncoder(nn.Module):
         self.encoder = MLP([3, *layers, dim])
         nn.init.constant_(self.encoder[-1].bias, 0.0)
 
-    def forward(self, kpts: Sequence[Tensor], scores: Sequence[Tensor]) -> Tensor:
-        """Per image [B, N_i, 2] normalised keypoints and [B, N_i] scores -> rows [B, sum N_i, D]."""
+    def forward(self, kpts: Sequence[Tensor], scores: Sequence[Tensor], valid: Tensor | None = None) -> Tensor:
+        """Per image [B, N_i, 2] normalised keypoints and [B, N_i] scores -> rows [B, sum N_i, D].
+        ``valid`` [B, sum N_i]: the real nodes of a padded batch."""
         x = torch.cat([torch.cat([k, s[..., None]], 2) for k, s in zip(kpts, scores)], 1)
-        return self.encoder(x, [k.shape[1] for k in kpts])
+        return self.encoder(x, [k.shape[1] for k in kpts], valid)
 
 
 class EndPtEncoder(nn.Module):
@@ -370,13 +386,18 @@ class EndPtEncoder(nn.Module):
         self.encoder = MLP([5, *layers, dim])
         nn.init.constant_(self.encoder[-1].bias, 0.0)
 
-    def forward(self, lines: Sequence[Tensor], scores: Sequence[Tensor]) -> Tensor:
+    def forward(self, lines: Sequence[Tensor], scores: Sequence[Tensor], valid: Tensor | None = None) -> Tensor:
         """Per image [B, L_i, 2, 2] normalised lines and [B, L_i] scores -> rows [B, sum 2L_i, D].
 
         The endpoint inputs are built per image, so the score tiling quirk stays per image.
+        ``valid`` [B, sum 2L_i]: the real endpoints of a padded batch.
         """
-        x = torch.cat([endpoint_inputs(l, s) for l, s in zip(lines, scores)], 2).transpose(1, 2)
-        return self.encoder(x, [2 * l.shape[1] for l in lines])
+        if valid is None:
+            counts = [None] * len(lines)
+        else:  # the real lines of each pair: half its real endpoints
+            counts = [v.sum(1) // 2 for v in valid.split([2 * l.shape[1] for l in lines], 1)]
+        x = torch.cat([endpoint_inputs(l, s, c) for l, s, c in zip(lines, scores, counts)], 2).transpose(1, 2)
+        return self.encoder(x, [2 * l.shape[1] for l in lines], valid)
 
 
 def heads_first(t: Tensor, heads: int, dim: int = 0) -> Tensor:
@@ -473,8 +494,13 @@ class AttentionalPropagation(DerivedWeights):
             "b2": mlp[3].bias,
         }
 
-    def forward(self, x: Tensor, sizes: tuple[int, int], cross: bool, dtype: torch.dtype) -> Tensor:
-        """x [B, N0+N1, D] (image 0 rows, then image 1) -> delta [B, N0+N1, D] (float ``dtype``)."""
+    def forward(self, x: Tensor, sizes: tuple[int, int], cross: bool, dtype: torch.dtype,
+                valid: Tensor | None = None) -> Tensor:
+        """x [B, N0+N1, D] (image 0 rows, then image 1) -> delta [B, N0+N1, D] (float ``dtype``).
+
+        ``valid`` [B, N0+N1] (a padded batch): padded nodes are no source of attention; their own
+        rows are computed but meaningless.
+        """
         w = self.weights(dtype)
         b, n, dim = x.shape
         heads, d = self.attn.h, self.attn.dim
@@ -487,10 +513,12 @@ class AttentionalPropagation(DerivedWeights):
         w_msg = w["w_msg"].t().to(hidden.dtype).expand(b, dim, 2 * dim)
         for i, src in ((0, 1 if cross else 0), (1, 0 if cross else 1)):
             # softmax over the sources, scale 1/sqrt(d); the output is laid out [B, N_i, h, d]
-            msg = F.scaled_dot_product_attention(q[:, :, img[i]], k[:, :, img[src]], v[:, :, img[src]])
+            mask = None if valid is None else valid[:, None, None, img[src]]  # [B, 1, 1, N_src]
+            msg = F.scaled_dot_product_attention(q[:, :, img[i]], k[:, :, img[src]], v[:, :, img[src]],
+                                                 attn_mask=mask)
             hidden[:, img[i]].baddbmm_(msg.transpose(1, 2).reshape(b, -1, dim).to(hidden.dtype), w_msg)
         if batch_norm_in_forward(self.mlp[1]):
-            hidden = norm_rows(self.mlp[1], hidden, sizes)
+            hidden = norm_rows(self.mlp[1], hidden, sizes, valid)
         return F.linear(torch.relu_(hidden), w["w2"], w["b2"])
 
 
@@ -502,9 +530,9 @@ class GNNLayer(nn.Module):
         self.type = layer_type
         self.update = AttentionalPropagation(dim, NUM_HEADS)
 
-    def forward(self, x: Tensor, sizes: tuple[int, int], dtype: torch.dtype) -> Tensor:
+    def forward(self, x: Tensor, sizes: tuple[int, int], dtype: torch.dtype, valid: Tensor | None = None) -> Tensor:
         # both images' deltas come from x before either update (reference rule for cross layers)
-        return x + self.update(x, sizes, self.type == "cross", dtype)
+        return x + self.update(x, sizes, self.type == "cross", dtype, valid)
 
 
 class LineLayer(DerivedWeights):
@@ -525,12 +553,13 @@ class LineLayer(DerivedWeights):
                 "w2": self.mlp[3].weight[..., 0], "b2": self.mlp[3].bias}
 
     def forward(self, x: Tensor, enc: Tensor, pair: Tensor, inv_count: Tensor,
-                sizes: tuple[int, int], dtype: torch.dtype) -> Tensor:
+                sizes: tuple[int, int], dtype: torch.dtype, valid: Tensor | None = None) -> Tensor:
         """Updated x [B, N, D].
 
         enc [B, E, 2D]: this layer's edge-encoding term W_enc e + b1 (E = 2L0 + 2L1 endpoints);
         pair [B, E, 2]: node of each endpoint and of the other endpoint of its line;
-        inv_count [B, E, 1]: 1 / number of endpoints on the endpoint's node.
+        inv_count [B, E, 1]: 1 / number of endpoints on the endpoint's node (0 for a padded
+        endpoint, whose message is then 0); valid [B, E]: the real endpoints (padded batch).
         """
         w = self.weights(dtype)
         b, e = pair.shape[:2]
@@ -538,7 +567,7 @@ class LineLayer(DerivedWeights):
         hidden = F.linear(nodes, w["w_nodes"])  # [B, E, 2D]
         hidden.add_(enc.to(hidden.dtype))
         if batch_norm_in_forward(self.mlp[1]):
-            hidden = norm_rows(self.mlp[1], hidden, sizes)
+            hidden = norm_rows(self.mlp[1], hidden, sizes, valid)
         msg = F.linear(torch.relu_(hidden), w["w2"], w["b2"]).to(x.dtype) * inv_count  # [B, E, D]
         # mean of the messages pointing at each node; nodes without lines get 0
         return x.scatter_add(1, pair[..., :1].expand(b, e, self.dim), msg)
@@ -554,29 +583,37 @@ class AttentionalGNN(nn.Module):
         self.num_line_iterations = num_line_iterations
 
     def forward(self, x: Tensor, sizes: tuple[int, int], line_enc: Tensor | None, junc0: Tensor,
-                junc1: Tensor, dtype: torch.dtype = torch.float32) -> Tensor:
+                junc1: Tensor, dtype: torch.dtype = torch.float32, valid: Tensor | None = None,
+                endpoint_valid: Tensor | None = None) -> Tensor:
         """x [B, N0+N1, D] rows of both images -> [B, N0+N1, D].
 
         line_enc [B, 2L0+2L1, D] endpoint encodings (None: no line layers, as when an image has
         no lines); junc_i [B, 2L_i] node of every endpoint of image i. ``dtype``: the GEMMs' and
         attention's dtype (bf16 for mixed precision); the residual stream keeps x's dtype.
+        A padded batch: ``valid`` [B, N0+N1] real nodes, ``endpoint_valid`` [B, 2L0+2L1] real
+        line endpoints (padded lines send no message).
         """
         if line_enc is not None:
             b, n0 = x.shape[0], sizes[0]
             junc = torch.cat([junc0, junc1 + n0], 1)  # [B, E] endpoint -> row of the joint node axis
             pair = torch.stack([junc, junc.view(b, -1, 2).flip(-1).reshape(b, -1)], -1)  # [B, E, 2]
-            count = x.new_zeros(b, x.shape[1]).scatter_add_(1, junc, x.new_ones(junc.shape))
-            inv_count = count.gather(1, junc).reciprocal()[..., None]  # [B, E, 1]
+            if endpoint_valid is None:
+                count = x.new_zeros(b, x.shape[1]).scatter_add_(1, junc, x.new_ones(junc.shape))
+                inv_count = count.gather(1, junc).reciprocal()[..., None]  # [B, E, 1]
+            else:
+                ev = endpoint_valid.to(x.dtype)
+                count = x.new_zeros(b, x.shape[1]).scatter_add_(1, junc, ev)
+                inv_count = (ev / count.gather(1, junc).clamp(min=1))[..., None]
             line_sizes = (junc0.shape[1], junc1.shape[1])
             # the edge encodings are the same for every line layer: one GEMM for all of them
             lw = [ll.weights(dtype) for ll in self.line_layers]
             enc = F.linear(line_enc.to(dtype), torch.cat([w["w_enc"] for w in lw]),
                            torch.cat([w["b1"] for w in lw])).chunk(len(lw), -1)  # per layer [B, E, 2D]
         for i, layer in enumerate(self.layers):
-            x = layer(x, sizes, dtype)
+            x = layer(x, sizes, dtype, valid)
             if layer.type == "self" and line_enc is not None:  # after every self layer
                 for _ in range(self.num_line_iterations):
-                    x = self.line_layers[i // 2](x, enc[i // 2], pair, inv_count, line_sizes, dtype)
+                    x = self.line_layers[i // 2](x, enc[i // 2], pair, inv_count, line_sizes, dtype, endpoint_valid)
         return x
 
 
@@ -589,6 +626,9 @@ class GlueStick(nn.Module):
     Inputs (image i in {0, 1}): keypoints{i} [B,N_i,2], keypoint_scores{i} [B,N_i],
     descriptors{i} [B,input_dim,N_i], lines{i} [B,L_i,2,2], lines_junc_idx{i} [B,L_i,2] int64,
     line_scores{i} [B,L_i], image_size{i} [B,2] (w,h) tensor or image{i}.
+    A padded batch of pairs of different sizes (``pad_pairs``) adds mask{i} [B,N_i] and
+    line_mask{i} [B,L_i] (bool, True = real; padded lines point at node 0); padded entries of
+    the outputs are -1 (matches), 0 (scores) or -inf (log assignments).
     Outputs: log_assignment [B,N0+1,N1+1], matches0/1, match_scores0/1, line_log_assignment
     [B,L0+1,L1+1], line_matches0/1, line_match_scores0/1, raw_line_scores [B,L0,L1]
     (edge cases: see ``_empty_prediction`` and ``_match``).
@@ -652,6 +692,7 @@ class GlueStick(nn.Module):
                 raise ValueError(f"lines_junc_idx{i} must lie in [0, min(num_nodes, 2 * num_lines)) = "
                                  f"[0, {top}): the junction nodes come first")
 
+        valid, line_valid = self._masks(data, b, (n0, n1), (n_lines0, n_lines1), kpts0.device)
         size0 = image_size_wh(data, 0, kpts0)
         size1 = image_size_wh(data, 1, kpts1)
         kpts0, kpts1 = normalize_keypoints(kpts0, size0), normalize_keypoints(kpts1, size1)
@@ -666,10 +707,39 @@ class GlueStick(nn.Module):
         if hasattr(self, "input_proj"):
             desc = conv_rows(self.input_proj, desc)
         sizes = (n0, n1)
-        x = desc + self.kenc((kpts0, kpts1), (data["keypoint_scores0"], data["keypoint_scores1"]))
-        lenc = self.lenc((lines0, lines1), (data["line_scores0"], data["line_scores1"])) if with_lines else None
-        x = self.gnn(x, sizes, lenc, junc0, junc1, self.compute_dtype)
-        return self._match(x[:, :n0], x[:, n0:], junc0, junc1, with_lines)
+        nodes = None if valid is None else torch.cat(valid, 1)  # [B, N0+N1]
+        endpoints = None if line_valid is None else torch.cat([v.repeat_interleave(2, 1) for v in line_valid], 1)
+        x = desc + self.kenc((kpts0, kpts1), (data["keypoint_scores0"], data["keypoint_scores1"]), nodes)
+        lenc = self.lenc((lines0, lines1), (data["line_scores0"], data["line_scores1"]), endpoints) \
+            if with_lines else None
+        x = self.gnn(x, sizes, lenc, junc0, junc1, self.compute_dtype, nodes, endpoints)
+        return self._match(x[:, :n0], x[:, n0:], junc0, junc1, with_lines, valid, line_valid)
+
+    @staticmethod
+    def _masks(data: dict[str, Tensor], b: int, n: tuple[int, int], n_lines: tuple[int, int],
+               device: torch.device) -> tuple[tuple[Tensor, Tensor] | None, tuple[Tensor, Tensor] | None]:
+        """The padding masks of a padded batch (``mask{i}``, ``line_mask{i}``; a missing one is all
+        True), or (None, None) for an unpadded batch. Every pair needs a real node in each image."""
+        keys = ("mask0", "mask1", "line_mask0", "line_mask1")
+        if not any(data.get(k) is not None for k in keys):
+            return None, None
+        shapes = ((b, n[0]), (b, n[1]), (b, n_lines[0]), (b, n_lines[1]))
+        masks = []
+        for k, shape in zip(keys, shapes):
+            m = data.get(k)
+            m = torch.ones(shape, dtype=torch.bool, device=device) if m is None else m.to(device, torch.bool)
+            if tuple(m.shape) != shape:
+                raise ValueError(f"GlueStick: {k} has shape {tuple(m.shape)}, expected {shape}")
+            masks.append(m)
+        # a pair with no line in one image has no line layers at all (as unbatched): no line of it is real
+        with_lines = masks[2].any(1, keepdim=True) & masks[3].any(1, keepdim=True)
+        masks[2], masks[3] = masks[2] & with_lines, masks[3] & with_lines
+        for i in (0, 1):
+            empty = torch.nonzero(~masks[i].any(1)).flatten().tolist()
+            if empty:
+                raise ValueError(f"GlueStick: pairs {empty} of the padded batch have no real node in image {i} "
+                                 f"(match them alone: an image without nodes gets the empty prediction)")
+        return (masks[0], masks[1]), (masks[2], masks[3])
 
     # ---------------------------------------------------------------------------------------
     @property
@@ -709,34 +779,42 @@ class GlueStick(nn.Module):
             raise RuntimeError("a fused GlueStick is inference-only; build an unfused one to train")
         return super().train(mode)
     def _match(self, rows0: Tensor, rows1: Tensor, junc0: Tensor, junc1: Tensor,
-               with_lines: bool) -> dict[str, Tensor]:
+               with_lines: bool, valid: tuple[Tensor, Tensor] | None = None,
+               line_valid: tuple[Tensor, Tensor] | None = None) -> dict[str, Tensor]:
         """Final GNN descriptors as rows [B, N_i, D] -> point and line assignments.
 
         Always float32, also inside a bf16 autocast region (training): the similarities feed the
-        dual-softmax, whose logits (up to ~30) bf16 would round by ~0.1.
+        dual-softmax, whose logits (up to ~30) bf16 would round by ~0.1. ``valid`` /
+        ``line_valid``: the padding masks of a padded batch (see ``forward``).
         """
         with torch.autocast(rows0.device.type, enabled=False):
-            return self._match_fp32(rows0.float(), rows1.float(), junc0, junc1, with_lines)
+            return self._match_fp32(rows0.float(), rows1.float(), junc0, junc1, with_lines, valid, line_valid)
 
     def _match_fp32(self, rows0: Tensor, rows1: Tensor, junc0: Tensor, junc1: Tensor,
-                    with_lines: bool) -> dict[str, Tensor]:
+                    with_lines: bool, valid: tuple[Tensor, Tensor] | None = None,
+                    line_valid: tuple[Tensor, Tensor] | None = None) -> dict[str, Tensor]:
         dim, thr = self.conf["descriptor_dim"], self.conf["filter_threshold"]
         b, n_lines0, n_lines1 = rows0.shape[0], junc0.shape[1] // 2, junc1.shape[1] // 2
         m0, m1 = conv_rows(self.final_proj, rows0), conv_rows(self.final_proj, rows1)
         scores = m0 @ m1.transpose(1, 2) / dim**0.5  # [B, N0, N1]
+        if valid is not None:  # padded rows and columns take no part in either softmax
+            scores = scores.masked_fill(~(valid[0][:, :, None] & valid[1][:, None, :]), -math.inf)
         log_assignment = log_double_softmax(scores, self.bin_score)
         pred = {"log_assignment": log_assignment}
         pred["matches0"], pred["matches1"], pred["match_scores0"], pred["match_scores1"] = \
-            mutual_matches(log_assignment, thr)
+            _masked(mutual_matches(log_assignment, thr), valid)
         if with_lines:
             # a different projection, on the junction nodes only (rows 0 .. 2L_i - 1)
             l0 = conv_rows(self.final_line_proj, rows0[:, : 2 * n_lines0])
             l1 = conv_rows(self.final_line_proj, rows1[:, : 2 * n_lines1])
             t = l0 @ l1.transpose(1, 2) / dim**0.5  # [B, 2L0, 2L1] node similarities
             raw = line_scores_from_nodes(t, junc0, junc1)
+            if line_valid is not None:
+                raw = raw.masked_fill(~(line_valid[0][:, :, None] & line_valid[1][:, None, :]), -math.inf)
             line_log_assignment = log_double_softmax(raw, self.line_bin_score)
             line_thr = self.conf["line_filter_threshold"]
-            lm0, lm1, ls0, ls1 = mutual_matches(line_log_assignment, thr if line_thr is None else line_thr)
+            lm0, lm1, ls0, ls1 = _masked(mutual_matches(line_log_assignment, thr if line_thr is None else line_thr),
+                                         line_valid)
         else:  # one image without lines: no dustbins, nothing matched
             raw = line_log_assignment = rows0.new_zeros(b, n_lines0, n_lines1)
             lm0, lm1 = junc0.new_full((b, n_lines0), -1), junc0.new_full((b, n_lines1), -1)
@@ -764,6 +842,53 @@ class GlueStick(nn.Module):
             "line_match_scores1": torch.zeros(b, n1, **flt),  # quirk: node count, not line count
             # no raw_line_scores in this branch (as the reference)
         }
+
+
+def _masked(matches: tuple[Tensor, Tensor, Tensor, Tensor], valid: tuple[Tensor, Tensor] | None
+            ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``mutual_matches`` output with padded entries set to no match (-1) and score 0."""
+    if valid is None:
+        return matches
+    m0, m1, s0, s1 = matches
+    return (m0.masked_fill(~valid[0], -1), m1.masked_fill(~valid[1], -1),
+            s0.masked_fill(~valid[0], 0.0), s1.masked_fill(~valid[1], 0.0))
+
+
+PAD_KEYS = ("keypoints", "keypoint_scores", "descriptors", "lines", "lines_junc_idx", "line_scores")
+
+
+def pad_pairs(batches: Sequence[dict[str, Tensor]]) -> dict[str, Tensor]:
+    """Pairs of different sizes -> one padded batch for ``GlueStick.forward``.
+
+    Each input is a batch of one pair with the keys of ``GlueStick`` (keypoints{i} [1,N_i,2],
+    keypoint_scores{i}, descriptors{i} [1,C,N_i], lines{i}, lines_junc_idx{i}, line_scores{i},
+    image_size{i} [1,2]). Image ``i`` is padded to the largest N_i / L_i of the batch with zeros
+    (keypoints at pixel (0, 0), padded lines joining node 0 to itself) and ``mask{i}`` /
+    ``line_mask{i}`` mark the real entries. In eval mode every pair's prediction equals its own
+    unpadded one up to float rounding; in training the BatchNorm statistics pool the real nodes
+    of the whole batch.
+    """
+    if not batches:
+        raise ValueError("pad_pairs needs at least one pair")
+    out: dict[str, Tensor] = {}
+    for i in (0, 1):
+        n = [d[f"keypoints{i}"].shape[1] for d in batches]
+        nl = [d[f"lines{i}"].shape[1] for d in batches]
+        for key in PAD_KEYS:
+            axis = 2 if key == "descriptors" else 1  # descriptors are [1, C, N]
+            size = max(nl) if key.startswith("line") else max(n)
+            parts = []
+            for d in batches:
+                t = d[f"{key}{i}"]
+                pad = [0, 0] * (t.dim() - 1 - axis) + [0, size - t.shape[axis]]
+                parts.append(F.pad(t, pad))
+            out[f"{key}{i}"] = torch.cat(parts)
+        ar, arl = torch.arange(max(n)), torch.arange(max(nl))
+        device = batches[0][f"keypoints{i}"].device
+        out[f"mask{i}"] = (ar[None] < torch.tensor(n)[:, None]).to(device)
+        out[f"line_mask{i}"] = (arl[None] < torch.tensor(nl)[:, None]).to(device)
+        out[f"image_size{i}"] = torch.cat([image_size_wh(d, i, d[f"keypoints{i}"]) for d in batches])
+    return out
 
 
 def merge_conf(defaults: dict[str, Any], conf: Any) -> dict[str, Any]:

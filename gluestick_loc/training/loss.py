@@ -69,41 +69,64 @@ def nll(log_assignment: Tensor, gt0: Tensor, gt1: Tensor, balancing: float | Non
 
 def gluestick_loss(pred: dict[str, Tensor], gt: dict[str, Tensor], balancing: float | None = None
                    ) -> dict[str, Tensor]:
-    """Eq. 8 for a batch of one pair.
+    """Eq. 8, the mean over the pairs of a batch.
 
     Args:
-        pred: network output with ``log_assignment`` [1, N0+1, N1+1] and ``line_log_assignment``
-            [1, L0+1, L1+1] (or [1, L0, L1] zeros without dustbins when an image has no lines).
-        gt: ``gt_matches0`` [N0], ``gt_matches1`` [N1], ``gt_line_matches0`` [L0],
-            ``gt_line_matches1`` [L1] (int64, a leading batch axis of 1 is accepted).
+        pred: network output with ``log_assignment`` [B, N0+1, N1+1] and ``line_log_assignment``
+            [B, L0+1, L1+1] (or [B, L0, L1] zeros without dustbins when an image has no lines).
+            A padded batch (``pad_pairs``) has the padded sizes, its dustbins last.
+        gt: ``gt_matches0`` [B, N0], ``gt_matches1`` [B, N1], ``gt_line_matches0`` [B, L0],
+            ``gt_line_matches1`` [B, L1] (int64; padded entries IGNORE; with B = 1 the batch
+            axis may be left out).
     Returns:
-        ``total`` (scalar), ``points`` and ``lines`` (scalars; ``lines`` is NaN when unused).
+        ``total`` (scalar, the mean of the pairs' losses), ``points`` and ``lines`` (scalars,
+        means over the pairs that have the term; NaN when none has).
     """
-    def lab(key: str) -> Tensor:
-        t = gt[key]
-        return t[0] if t.dim() == 2 else t
+    la_all, lla_all = pred["log_assignment"], pred["line_log_assignment"]
+    if la_all.dim() == 2:
+        raise ValueError("gluestick_loss needs at least one node in each image")
 
-    la = pred["log_assignment"][0]
-    g0, g1 = lab("gt_matches0"), lab("gt_matches1")
+    def lab(key: str, b: int) -> Tensor:
+        t = gt[key]
+        return t[b] if t.dim() == 2 else t
+
+    totals, points, lines = [], [], []
+    for b in range(la_all.shape[0]):
+        total, p, l = pair_loss(la_all[b], lab("gt_matches0", b), lab("gt_matches1", b), lla_all[b],
+                                lab("gt_line_matches0", b), lab("gt_line_matches1", b), balancing)
+        totals.append(total)
+        points.append(p)
+        lines.append(l)
+    nan = la_all.new_tensor(float("nan"))
+
+    def mean(terms: list) -> Tensor:
+        terms = [t.detach() for t in terms if t is not None]
+        return torch.stack(terms).mean() if terms else nan
+    return {"total": torch.stack(totals).mean(), "points": mean(points), "lines": mean(lines)}
+
+
+def pair_loss(la: Tensor, g0: Tensor, g1: Tensor, lla: Tensor, lg0: Tensor, lg1: Tensor,
+              balancing: float | None = None) -> tuple[Tensor, Tensor | None, Tensor | None]:
+    """Eq. 8 for one pair: (total, point NLL or None, line NLL or None).
+
+    la [N0+1, N1+1] and lla [L0+1, L1+1] (or [L0, L1] without dustbins) assignments, labels as
+    in :func:`gluestick_loss` for one pair.
+    """
     if la.shape != (g0.numel() + 1, g1.numel() + 1):  # an image without nodes: no dustbins
         raise ValueError("gluestick_loss needs at least one node in each image")
     points = nll(la, g0, g1, balancing)
-    lg0, lg1 = lab("gt_line_matches0"), lab("gt_line_matches1")
-    lla = pred["line_log_assignment"][0]
     lines = None
     if lla.shape == (lg0.numel() + 1, lg1.numel() + 1) and lg0.numel() and lg1.numel():
         lines = nll(lla, lg0, lg1, balancing)
-    nan = la.new_tensor(float("nan"))
     if points is None and lines is None:
-        total = la.sum() * 0.0  # keeps the graph; nothing to learn from this pair
+        total = la[-1, -1] * 0.0  # keeps the graph (the finite corner: padding is -inf); nothing to learn
     elif lines is None:
         total = points
     elif points is None:
         total = lines
     else:
         total = (points + lines) / 2
-    return {"total": total, "points": nan if points is None else points.detach(),
-            "lines": nan if lines is None else lines.detach()}
+    return total, points, lines
 
 
-__all__ = ["nll_terms", "nll", "gluestick_loss", "IGNORE", "UNMATCHED"]
+__all__ = ["nll_terms", "nll", "gluestick_loss", "pair_loss", "IGNORE", "UNMATCHED"]

@@ -10,7 +10,8 @@ One run = one configuration (``configs/train/*.yaml``), one output folder::
 
 Resume. A run whose output folder holds ``last.pt`` continues from it. The state of step ``s``
 is a pure function of (conf, seed, s): the pair of step ``s`` and its image swap are drawn from
-``default_rng([seed, 99, s])``, model init from ``torch.manual_seed(seed)``, and the checkpoint
+``default_rng([seed, 99, s])`` (with ``train.batch_size: k > 1``, pair ``j > 0`` of the step from
+``default_rng([seed, 99, s, j])``; the k pairs are padded into one batch, ``pad_pairs``), model init from ``torch.manual_seed(seed)``, and the checkpoint
 holds everything that changes (weights, BatchNorm statistics, Adam moments). So a run killed at
 any point and resumed reaches the same weights as an uninterrupted one. Files are written to a
 temporary name, fsynced and renamed, so a SIGKILL never leaves a half-written checkpoint. Metrics
@@ -49,7 +50,8 @@ from tqdm import tqdm
 from ..config import load_config, to_dict
 from ..utils.fs import atomic_write, atomic_write_text
 from ..evaluation.matching import MatchRecord, line_lengths
-from ..models.gluestick import GlueStick, check_state_dict, load_checkpoint, merge_conf, native_bf16
+from ..gt import IGNORE
+from ..models.gluestick import GlueStick, check_state_dict, load_checkpoint, merge_conf, native_bf16, pad_pairs
 from ..models.sift import SIFTWireframe
 from . import data as tdata
 from .cache import build_cache, fingerprint, pack_pair, unpack_pair
@@ -285,6 +287,26 @@ def to_batch(f0: Mapping, f1: Mapping, labels: Mapping, device: torch.device) ->
     return data, gt
 
 
+def to_padded_batch(pairs: Sequence[tuple[Mapping, Mapping, Mapping]], device: torch.device) -> tuple[dict, dict]:
+    """Cached pairs (f0, f1, labels) -> one padded GlueStick batch (``pad_pairs``) and label tensors
+    [B, N_i] / [B, L_i], padded with IGNORE. A pair without lines in one image has its line labels
+    IGNOREd too, so that its loss is the point term alone, as when it is trained on its own."""
+    batches = [to_batch(f0, f1, lab, device) for f0, f1, lab in pairs]
+    data = pad_pairs([d for d, _ in batches])
+    gt = {}
+    for key, size_key in (("gt_matches0", "keypoints0"), ("gt_matches1", "keypoints1"),
+                          ("gt_line_matches0", "lines0"), ("gt_line_matches1", "lines1")):
+        n = data[size_key].shape[1]
+        rows = []
+        for d, g in batches:
+            t = g[key].reshape(-1)
+            if key.startswith("gt_line") and (d["lines0"].shape[1] == 0 or d["lines1"].shape[1] == 0):
+                t = torch.full_like(t, IGNORE)
+            rows.append(torch.cat([t, t.new_full((n - t.numel(),), IGNORE)]))
+        gt[key] = torch.stack(rows)
+    return data, gt
+
+
 def swap_pair(f0: dict, f1: dict, labels: Mapping) -> tuple[dict, dict, dict]:
     """Image 1 becomes image 0 (labels swap with them)."""
     return f1, f0, {"gt_matches0": labels["gt_matches1"], "gt_matches1": labels["gt_matches0"],
@@ -365,6 +387,7 @@ DEFAULT_TRAIN = {
     "curriculum": None,  # [f0, r]: see the module docstring
     "loss_balancing": None,
     "swap_prob": 0.5,
+    "batch_size": 1,  # pairs per step, padded into one batch (GlueStick's padding masks); the loss is their mean
     "log_every": 25,
     "checkpoint_every": 100,
     "max_minutes": None,  # stop (and save) after this wall-clock time; None: run all steps
@@ -479,6 +502,11 @@ class Trainer:
                 f"Cannot resume {path}: it was trained on features of another front-end {json.loads(saved_fe)}, "
                 f"the configuration asks for {frontend(self.conf)}. Use another output_dir, or restore the "
                 f"extractor / max_nodes settings of that run.")
+        saved_bs, bs = int(state.get("batch_size", 1)), int(self.conf["train"]["batch_size"])
+        if saved_bs != bs:
+            raise ResumeError(f"Cannot resume {path}: it was trained with train.batch_size={saved_bs}, the "
+                              f"configuration asks for {bs} (the pairs of every step would change). Use another "
+                              f"output_dir, or restore train.batch_size={saved_bs}.")
         return state
 
     def _log(self, record: dict) -> None:
@@ -509,6 +537,7 @@ class Trainer:
             "elapsed_s": elapsed,
             "model_size": model_size(self.model_conf),
             "frontend": json.dumps(frontend(self.conf)),
+            "batch_size": int(self.train_conf["batch_size"]),
             "model_conf": json.dumps({k: self.model_conf[k] for k in (*MODEL_SIZE_KEYS, "filter_threshold")}),
             "conf": json.dumps(self.conf, default=str),
         }, path)
@@ -534,8 +563,9 @@ class Trainer:
         low = lr * float(tc["lr_min_factor"])
         return low + 0.5 * (lr - low) * (1 + math.cos(math.pi * frac))
 
-    def _sample(self, step: int, total: int) -> tuple[dict, dict, dict]:
-        rng = np.random.default_rng([self.seed, 99, step])
+    def _sample(self, step: int, total: int, j: int = 0) -> tuple[dict, dict, dict]:
+        """Pair ``j`` of step ``step`` (a pure function of seed, step and j)."""
+        rng = np.random.default_rng([self.seed, 99, step] if j == 0 else [self.seed, 99, step, j])
         names = list(self.pools)
         w = np.array([float(self.conf["data"][n].get("weight", tdata.SECTION_KEYS["data"]["weight"])) for n in names])
         name = names[int(rng.choice(len(names), p=w / w.sum()))]
@@ -722,11 +752,12 @@ class Trainer:
             last_val = self.validate()
             self._log({"type": "val", "step": 0, "time_s": 0.0, **last_val})
         while step < total:
-            f0, f1, labels = self._sample(step, total)
+            pairs = [p for p in (self._sample(step, total, j) for j in range(int(tc["batch_size"])))
+                     if len(p[0]["keypoints"]) and len(p[1]["keypoints"])]
             step += 1
             lr = self.lr_at(step, total)
-            if len(f0["keypoints"]) and len(f1["keypoints"]):
-                data, gt = to_batch(f0, f1, labels, self.device)
+            if pairs:
+                data, gt = to_batch(*pairs[0], self.device) if len(pairs) == 1 else to_padded_batch(pairs, self.device)
                 # bf16 autocast covers the GNN's GEMMs; the similarities, the dual-softmax
                 # (GlueStick._match) and the loss stay float32
                 with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.autocast):
