@@ -28,8 +28,9 @@ def test_weightfree_matches_the_real_facade_pair(pair, tmp_path):
     summary = match_pair.main(*pair, tmp_path, config="weightfree", overrides=SMALL)
     assert (tmp_path / "matches.png").is_file() and (tmp_path / "matches.npz").is_file()
     assert json.loads((tmp_path / "summary.json").read_text())["num_point_matches"] == summary["num_point_matches"]
-    # a hard pair for SIFT (repeated facade, 2x zoom): few but correct point matches, many lines
-    assert summary["num_point_matches"] >= 20 and summary["num_line_matches"] >= 15
+    # a hard pair for SIFT (repeated facade, 2x zoom): few but correct point matches (17 locations;
+    # 28 when SIFT's orientation twins were kept and counted twice), many lines
+    assert summary["num_point_matches"] >= 15 and summary["num_line_matches"] >= 15
     npz = np.load(tmp_path / "matches.npz")
     m = npz["matches0"]
     p0, p1 = npz["keypoints0"][m >= 0], npz["keypoints1"][m[m >= 0]]

@@ -170,3 +170,24 @@ def test_one_scale_space_gives_the_descriptors_of_two_passes(size):
     np.testing.assert_array_equal(kpts, a[order, :2])
     _, two_pass = sift.compute(image, [kps[i] for i in order])
     np.testing.assert_array_equal(desc, root_sift(two_pass))
+
+
+def test_one_per_location_keeps_one_orientation_of_each_sift_point(photo):
+    """SIFT gives a location with several orientation peaks one keypoint per peak (a fifth of
+    them on photos); ``one_per_location`` keeps the first of each, descriptor unchanged."""
+    every = SIFTWireframe({"max_num_keypoints": 0})
+    one = SIFTWireframe({"max_num_keypoints": 0, "one_per_location": True})
+    kp_all, _, desc_all, size_all = every.detect(photo)
+    kp_one, _, desc_one, size_one = one.detect(photo)
+    key_all = np.c_[kp_all, size_all]
+    assert len(np.unique(key_all, axis=0)) < len(kp_all)  # the photo has such twins
+    key_one = np.c_[kp_one, size_one]
+    assert len(np.unique(key_one, axis=0)) == len(kp_one) == len(np.unique(key_all, axis=0))
+    # each kept keypoint is the first (strongest, then by angle) of its location, same descriptor
+    first = {}
+    for i, k in enumerate(map(tuple, key_all)):
+        first.setdefault(k, i)
+    idx = np.array([first[tuple(k)] for k in key_one])
+    np.testing.assert_array_equal(np.sort(idx), idx)  # order kept
+    np.testing.assert_array_equal(desc_one, desc_all[:, idx])
+    check_feature_dict(one(photo), (photo.shape[1], photo.shape[0]))

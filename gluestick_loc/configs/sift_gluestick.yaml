@@ -9,6 +9,8 @@ extractor:
   resize_max: null
   max_num_keypoints: 2048       # the caps of `weightfree` (training used 512 / 128; see the model card)
   max_n_lines: 300
+  one_per_location: true        # one keypoint per SIFT location: its orientation twins (16-28 % of the
+                                # nodes on photos) are second nodes at the same pixel (docs/model_card.md)
 matcher:
   name: gluestick
   weights: gluestick_loc/assets/gluestick_sift_small.pt

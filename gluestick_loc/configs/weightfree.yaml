@@ -5,6 +5,8 @@
 extractor:
   name: sift_wireframe
   resize_max: null
+  one_per_location: true        # one keypoint per SIFT location: its orientation twins (16-28 % of the
+                                # nodes on photos) are second nodes at the same pixel (docs/model_card.md)
 matcher:
   name: nn_endpoints
   # minimum support: a pair with fewer than 10 mutual point matches gets no match at all (points

@@ -17,6 +17,12 @@ endpoints removed, junction nodes first), with SIFT in place of SuperPoint:
   windows blur the junction's surroundings across scale changes. Upright because a
   junction has no detected orientation of its own and localisation imagery is mostly
   upright; set ``upright: True`` to make the plain keypoints upright as well.
+* one keypoint per location (``one_per_location``): SIFT gives a location whose orientation
+  histogram has several peaks one keypoint per peak, same position, size and response; on four
+  of the project's photos at 512 px, 16-28 % of the wireframe's nodes have such a twin. Kept, a twin is a second node at
+  the same pixel, whose correct match an evaluation with exact GT (mutual nearest within 3 px)
+  counts as wrong and which gives pose estimation the same 2D point twice. The option keeps the
+  first of each location (smallest angle among equal responses).
 * scores: SIFT responses for keypoints, the wireframe's mean normalised line scores for
   junctions.
 
@@ -76,7 +82,8 @@ class SIFTWireframe:
     FeatureDict (descriptors (128, N)). Conf keys (defaults in ``default_conf``):
       max_num_keypoints (keep the strongest by response; <= 0: no limit),
       n_octave_layers, contrast_threshold, edge_threshold, sigma (cv2.SIFT_create),
-      upright, junction_size (px; None: median keypoint size), max_n_lines, min_length,
+      upright, one_per_location (see the module docstring), junction_size (px; None: median
+      keypoint size), max_n_lines, min_length,
       merge_radius, removal_radius, lsd_scales, resize_max.
     """
 
@@ -87,6 +94,7 @@ class SIFTWireframe:
         "edge_threshold": 10.0,
         "sigma": 1.6,
         "upright": False,
+        "one_per_location": False,
         "junction_size": DEFAULT_JUNCTION_SIZE,
         "max_n_lines": 300,
         "min_length": 15,
@@ -119,8 +127,9 @@ class SIFTWireframe:
         arr = _keypoints_to_arrays(kps)
         # Deterministic order whatever OpenCV's thread scheduling: strongest first.
         order = np.lexsort((arr["angle"], arr["size"], arr["pt"][:, 1], arr["pt"][:, 0], -arr["response"]))
-        if self.conf["upright"]:
-            # Keypoints with several orientations would give identical upright descriptors.
+        if self.conf["upright"] or self.conf["one_per_location"]:
+            # Keypoints with several orientations (same position and size): identical upright
+            # descriptors, or twin nodes at one pixel (one_per_location keeps the first).
             key = np.stack([arr["pt"][order, 0], arr["pt"][order, 1], arr["size"][order]], axis=1)
             _, first = np.unique(key, axis=0, return_index=True)
             order = order[np.sort(first)]
