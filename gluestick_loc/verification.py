@@ -41,6 +41,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from .utils.options import merge_options
+
 DEFAULT_CONF: dict[str, Any] = {
     "model": None,  # None: off | "fundamental"
     "max_error": 2.0,  # px: Sampson error of a point inlier; slack of the line overlap test
@@ -61,12 +63,7 @@ MODELS = (None, "fundamental")
 
 def check_conf(conf: Mapping[str, Any] | None) -> dict[str, Any]:
     """Defaults merged with ``conf``; unknown keys or models raise ValueError naming them."""
-    merged = dict(DEFAULT_CONF)
-    if conf:
-        unknown = set(conf) - set(DEFAULT_CONF)
-        if unknown:
-            raise ValueError(f"unknown verification keys {sorted(unknown)}; valid: {sorted(DEFAULT_CONF)}")
-        merged.update(conf)
+    merged = merge_options(DEFAULT_CONF, conf, "verification keys")
     if merged["model"] not in MODELS:
         raise ValueError(f"verification.model must be one of {list(MODELS)}, got {merged['model']!r}")
     if not float(merged["max_error"]) > 0:

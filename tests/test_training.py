@@ -26,6 +26,7 @@ from gluestick_loc.models.sift import SIFTWireframe
 from gluestick_loc.training import data as tdata
 from gluestick_loc.training.cache import build_cache, pack_pair, read_cache
 from gluestick_loc.training.loss import gluestick_loss, nll, nll_terms
+from gluestick_loc.models import gluestick as gluestick_module
 from gluestick_loc.training import trainer as trainer_module
 from gluestick_loc.training.trainer import ResumeError, Trainer, to_batch, to_padded_batch
 
@@ -47,6 +48,16 @@ def tiny_conf(tmp: Path, steps: int = 40, model: dict | None = None) -> dict:
         "val": {"every": 20, "pools": {"hom_val": {**pool, "num_pairs": 2, "seed": 11}}},
         "train": {"steps": steps, "lr": 1e-3, "log_every": 5, "checkpoint_every": 5, "curriculum": [0.5, 0.5]},
     }
+
+
+def run_trainer(conf: dict) -> dict:
+    """``Trainer(conf).run()`` in this process, leaving torch's thread count as it found it (the
+    trainer sets it from the conf)."""
+    threads = torch.get_num_threads()
+    try:
+        return Trainer(conf, progress=False).run()
+    finally:
+        torch.set_num_threads(threads)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -228,11 +239,7 @@ def test_the_loss_of_a_padded_batch_is_the_mean_of_the_pairs_losses():
 def test_training_with_batches_of_pairs_and_resume_with_another_batch_size_refused(tmp_path):
     conf = tiny_conf(tmp_path, steps=6)
     conf["train"]["batch_size"] = 3
-    threads = torch.get_num_threads()
-    try:
-        result = Trainer(conf, progress=False).run()
-    finally:
-        torch.set_num_threads(threads)
+    result = run_trainer(conf)
     assert result["step"] == 6
     recs = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in recs if r["type"] == "train"] == [5]
@@ -256,11 +263,8 @@ def _run_train(conf_path: Path, wait: bool = True) -> subprocess.Popen:
 def test_resume_after_sigkill_matches_an_uninterrupted_run(tmp_path):
     conf = tiny_conf(tmp_path, steps=40)
     conf["val"]["every"] = 100  # validation at step 0 and 40 only
-    threads = torch.get_num_threads()
-    try:  # the uninterrupted reference runs in this process (and builds the shared cache)
-        Trainer({**conf, "output_dir": str(tmp_path / "full")}, progress=False).run()
-    finally:
-        torch.set_num_threads(threads)
+    # the uninterrupted reference runs in this process (and builds the shared cache)
+    run_trainer({**conf, "output_dir": str(tmp_path / "full")})
     ref = torch.load(tmp_path / "full" / "last.pt", weights_only=True)
     assert ref["step"] == 40
 
@@ -463,7 +467,7 @@ def test_negative_pool_bad_input_fails_before_any_work(tmp_path):
 
 def test_training_with_negatives_and_bf16_autocast_then_resume_checks(tmp_path, monkeypatch):
     # the bf16 path is checked on every CPU: the native-bf16 check is bypassed (emulated is only slower)
-    monkeypatch.setattr(trainer_module, "native_bf16", lambda device: (True, "bypassed"))
+    monkeypatch.setattr(gluestick_module, "native_bf16", lambda device: (True, "bypassed"))
     conf = tiny_conf(tmp_path, steps=10)
     conf["autocast"] = "bfloat16"
     conf["data"]["neg"] = {"kind": "negative", "sources": ["hom"], "num_pairs": 8, "weight": 0.5}
@@ -471,11 +475,7 @@ def test_training_with_negatives_and_bf16_autocast_then_resume_checks(tmp_path, 
     conf["val"]["pools"]["neg_val"] = {"kind": "negative", "sources": ["hom_val", "hom_src"], "num_pairs": 2,
                                        "seed": 5}
     conf["val"]["every"] = 10
-    threads = torch.get_num_threads()
-    try:
-        result = Trainer(conf, progress=False).run()
-    finally:
-        torch.set_num_threads(threads)
+    result = run_trainer(conf)
     assert result["step"] == 10
     assert set(result["val"]) == {"hom_val", "neg_val"}  # hom_src only feeds the negative pool
     neg = result["val"]["neg_val"]
@@ -492,11 +492,11 @@ def test_training_with_negatives_and_bf16_autocast_then_resume_checks(tmp_path, 
 def test_autocast_bfloat16_is_refused_where_emulated_and_auto_takes_it_only_where_native(monkeypatch):
     cpu = torch.device("cpu")
     assert trainer_module.resolve_autocast(None, cpu) is False
-    monkeypatch.setattr(trainer_module, "native_bf16", lambda device: (False, "CPU has neither AMX nor AVX512-BF16"))
+    monkeypatch.setattr(gluestick_module, "native_bf16", lambda device: (False, "CPU has neither AMX nor AVX512-BF16"))
     with pytest.raises(ValueError, match=r"autocast: bfloat16 needs native bfloat16.*neither AMX.*'auto'"):
         trainer_module.resolve_autocast("bfloat16", cpu)
     assert trainer_module.resolve_autocast("auto", cpu) is False
-    monkeypatch.setattr(trainer_module, "native_bf16", lambda device: (True, "CPU has AMX"))
+    monkeypatch.setattr(gluestick_module, "native_bf16", lambda device: (True, "CPU has AMX"))
     assert trainer_module.resolve_autocast("auto", cpu) is True
     assert trainer_module.resolve_autocast("bfloat16", cpu) is True
 

@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..utils.geometry import Pose
+from ..utils.options import merge_options
 
 from .refine import RefineParams, pinhole_camera_dict, refine_pose, num_constraints
 from .scoring import MsacParams, ScoringData, best_hypothesis, inlier_masks, msac_costs, score_poses
@@ -200,12 +201,7 @@ def structure_rank(P: np.ndarray) -> int:
 
 def merge_conf(conf: dict | None) -> dict:
     """:data:`DEFAULT_CONF` with ``conf``; ValueError naming an unknown key, solver or rule."""
-    merged = dict(DEFAULT_CONF)
-    if conf:
-        unknown = set(conf) - set(DEFAULT_CONF)
-        if unknown:
-            raise ValueError(f"unknown hybrid RANSAC options {sorted(unknown)}; valid: {sorted(DEFAULT_CONF)}")
-        merged.update(conf)
+    merged = merge_options(DEFAULT_CONF, conf, "hybrid RANSAC options")
     solvers = list(merged["solvers"])
     bad = [s for s in solvers if s not in SOLVER_SPECS]
     if bad:

@@ -80,9 +80,6 @@ DEFAULT_CONF: dict[str, Any] = {
 }
 
 
-MIXED_PRECISION = (None, "bf16", "auto")
-
-
 def native_bf16(device: str | torch.device = "cpu") -> tuple[bool, str]:
     """Whether ``device`` runs bfloat16 matrix products natively, and what says so.
 
@@ -107,19 +104,22 @@ def native_bf16(device: str | torch.device = "cpu") -> tuple[bool, str]:
     return bool(found), ("CPU has " + " and ".join(found)) if found else "CPU has neither AMX nor AVX512-BF16"
 
 
-def resolve_mixed_precision(value: Any, device: str | torch.device = "cpu") -> str | None:
+def resolve_mixed_precision(value: Any, device: str | torch.device = "cpu", key: str = "mixed_precision",
+                            bf16: str = "bf16") -> str | None:
     """The conf's ``mixed_precision`` -> None (fp32) or "bf16" for ``device``; logs the choice
-    of "auto". Raises ValueError for an unknown value or "bf16" on a device without native bf16."""
-    if value not in MIXED_PRECISION:
-        raise ValueError(f"mixed_precision must be one of null, 'bf16', 'auto'; got {value!r}")
+    of "auto". Raises ValueError for an unknown value or "bf16" on a device without native bf16.
+    ``key`` and ``bf16`` name the option and its bf16 value in messages (the trainer's
+    ``autocast: bfloat16`` goes through here too)."""
+    if value not in (None, bf16, "auto"):
+        raise ValueError(f"{key} must be one of null, '{bf16}', 'auto'; got {value!r}")
     if value is None:
         return None
     ok, why = native_bf16(device)
-    if value == "bf16" and not ok:
-        raise ValueError(f"mixed_precision: bf16 needs native bfloat16 and this device has none ({why}); "
-                         f"use 'auto' (bf16 only where native) or null (fp32)")
+    if value == bf16 and not ok:
+        raise ValueError(f"{key}: {bf16} needs native bfloat16 and this device has none ({why}); "
+                         f"use 'auto' ({bf16} only where native) or null (fp32)")
     if value == "auto":
-        logger.info("GlueStick mixed_precision auto: %s (%s)", "bf16" if ok else "fp32", why)
+        logger.info("%s auto: %s (%s)", key, "bf16" if ok else "fp32", why)
     return "bf16" if ok else None
 
 

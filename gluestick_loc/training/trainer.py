@@ -51,7 +51,8 @@ from ..config import load_config, to_dict
 from ..utils.fs import atomic_write, atomic_write_text
 from ..evaluation.matching import MatchRecord, line_lengths
 from ..gt import IGNORE
-from ..models.gluestick import GlueStick, check_state_dict, load_checkpoint, merge_conf, native_bf16, pad_pairs
+from ..models.gluestick import (GlueStick, check_state_dict, load_checkpoint, merge_conf, pad_pairs,
+                                resolve_mixed_precision)
 from ..models.sift import SIFTWireframe
 from . import data as tdata
 from .cache import build_cache, fingerprint, pack_pair, unpack_pair
@@ -434,13 +435,7 @@ def resolve_autocast(value: str | None, device: torch.device) -> bool:
     """Whether the network runs under a bfloat16 autocast: ``bfloat16`` asks for it and is refused
     on a device that would emulate it (slower than float32: a CPU without AMX or AVX512-BF16),
     ``auto`` takes it only where native, ``null`` never (see ``native_bf16``)."""
-    if value is None:
-        return False
-    ok, why = native_bf16(device)
-    if value == "bfloat16" and not ok:
-        raise ValueError(f"autocast: bfloat16 needs native bfloat16 and this device has none ({why}); "
-                         f"use 'auto' (bfloat16 only where native) or null (float32)")
-    return ok
+    return resolve_mixed_precision(value, device, key="autocast", bf16="bfloat16") == "bf16"
 
 
 class Trainer:
