@@ -20,6 +20,14 @@ fits a fundamental matrix to the point matches with PoseLib's LO-RANSAC (Sampson
   homography fits at least 80 % of the fundamental matrix's inliers within 2 px), and there it
   drops true line matches with more parallax than that (line AP 0.685 -> 0.605), so it is an
   option for scenes known to be planar;
+* with ``guided_lines`` (on in ``sift_gluestick``), matches the lines of a verified pair again
+  instead of only dropping: every line pair that the epipolar test accepts (a pair it cannot
+  test, lines along the epipolar lines, is not a candidate) and every kept match are the
+  candidates, the others are removed before the matcher's line assignment is recomputed
+  (GlueStick: its line dual-softmax with its dustbin, ``GlueStickMatcher.rescore_lines``), and a
+  match needs ``guided_line_threshold`` (null: the matcher's line threshold). A line whose
+  network partner failed the test can so find the partner the geometry allows; a kept match
+  stays its lines' mutual best, with a score that can only rise, and needs that threshold too;
 * abstains on the whole pair (no point and no line match) when fewer than ``min_inliers``
   point matches, or fewer than ``min_inlier_ratio`` of them, agree (COLMAP's two-view geometry
   uses the same two rules, with 15 and 0.25).
@@ -57,6 +65,10 @@ DEFAULT_CONF: dict[str, Any] = {
     # below this sine of the angle between a line and the epipolar lines, the cut points are
     # ill-conditioned and the line is kept unchecked
     "min_line_epipolar_sine": 0.05,
+    # guided line matching: the matcher scores the lines again with every geometrically
+    # inconsistent candidate removed (GlueStick: its line dual-softmax over the allowed pairs)
+    "guided_lines": False,
+    "guided_line_threshold": None,  # score a re-matched line needs; null: the matcher's own
 }
 MODELS = (None, "fundamental")
 
@@ -140,13 +152,14 @@ def _hom(p: np.ndarray) -> np.ndarray:
 
 
 def epipolar_overlap(F: np.ndarray, seg0: np.ndarray, seg1: np.ndarray, slack_px: float,
-                     min_sine: float = 0.05) -> np.ndarray:
+                     min_sine: float = 0.05, untestable: bool = True) -> np.ndarray:
     """(K,) bool: segments seg0 (K,2,2) in image 0 and seg1 (K,2,2) in image 1 overlap along F.
 
     The epipolar lines ``F x`` of seg0's endpoints cut seg1's infinite line at two points; the
     interval between them must meet seg1, extended by ``slack_px`` at both ends. The same test
     runs from image 1 to image 0 with ``F^T``. A direction whose epipolar lines are within
-    ``asin(min_sine)`` of parallel to the target line passes (it cannot be tested).
+    ``asin(min_sine)`` of parallel to the target line cannot be tested: it passes, or with
+    ``untestable=False`` fails.
     """
     def one_way(Fm, src, dst):
         a, b = dst[:, 0], dst[:, 1]
@@ -170,13 +183,61 @@ def epipolar_overlap(F: np.ndarray, seg0: np.ndarray, seg1: np.ndarray, slack_px
         slack = slack_px / np.sqrt(length2)
         with np.errstate(invalid="ignore"):
             meets = (hi >= -slack) & (lo <= 1.0 + slack)
-        return ~testable | meets
+        return (~testable & untestable) | (testable & meets)
 
     seg0 = np.asarray(seg0, np.float64).reshape(-1, 2, 2)
     seg1 = np.asarray(seg1, np.float64).reshape(-1, 2, 2)
     if len(seg0) == 0:
         return np.zeros(0, dtype=bool)
     return one_way(F, seg0, seg1) & one_way(F.T, seg1, seg0)
+
+
+def epipolar_overlap_pairwise(F: np.ndarray, lines0: np.ndarray, lines1: np.ndarray, slack_px: float,
+                              min_sine: float = 0.05, untestable: bool = True) -> np.ndarray:
+    """:func:`epipolar_overlap` of every segment of image 0 (L0,2,2) with every segment of image
+    1 (L1,2,2) -> (L0, L1) bool, by broadcasting (no (L0 L1, 2, 2) copies)."""
+    def one_way(Fm, src, dst):  # -> (S, D)
+        a, b = dst[:, 0], dst[:, 1]
+        line = np.cross(_hom(a), _hom(b))  # (D,3)
+        d = b - a
+        length2 = np.maximum((d * d).sum(-1), 1e-12)
+        norm1 = np.linalg.norm(line[:, :2], axis=1)
+        ad = (a * d).sum(-1)
+        testable = np.ones((len(src), len(dst)), dtype=bool)
+        ts = []
+        for end in (0, 1):
+            e = _hom(src[:, end]) @ Fm.T  # (S,3) epipolar lines in the target image
+            e0, e1, e2 = (e[:, k : k + 1] for k in range(3))  # (S,1)
+            l0, l1, l2 = line[:, 0], line[:, 1], line[:, 2]  # (D,)
+            cross = np.abs(l0 * e1 - l1 * e0)
+            testable &= cross > min_sine * np.maximum(np.linalg.norm(e[:, :2], axis=1)[:, None] * norm1, 1e-300)
+            x0, x1, x2 = l1 * e2 - l2 * e1, l2 * e0 - l0 * e2, l0 * e1 - l1 * e0  # cut points (S,D)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ts.append(((x0 / x2) * d[:, 0] + (x1 / x2) * d[:, 1] - ad) / length2)
+        lo, hi = np.minimum(*ts), np.maximum(*ts)
+        slack = slack_px / np.sqrt(length2)
+        with np.errstate(invalid="ignore"):
+            meets = (hi >= -slack) & (lo <= 1.0 + slack)
+        return (~testable & untestable) | (testable & meets)
+
+    lines0 = np.asarray(lines0, np.float64).reshape(-1, 2, 2)
+    lines1 = np.asarray(lines1, np.float64).reshape(-1, 2, 2)
+    if len(lines0) == 0 or len(lines1) == 0:
+        return np.zeros((len(lines0), len(lines1)), dtype=bool)
+    return one_way(F, lines0, lines1) & one_way(F.T, lines1, lines0).T
+
+
+def pairwise_line_consistency(F: np.ndarray | None, H: np.ndarray | None, lines0: np.ndarray,
+                              lines1: np.ndarray, conf: Mapping[str, Any]) -> np.ndarray:
+    """(L0, L1) bool: which line pairs pass the test of a verified match (H if given, else F);
+    a pair that F cannot test (lines along the epipolar lines) does not pass."""
+    if H is None:
+        return epipolar_overlap_pairwise(F, lines0, lines1, float(conf["max_error"]),
+                                         float(conf["min_line_epipolar_sine"]), untestable=False)
+    lines0 = np.asarray(lines0, np.float64).reshape(-1, 2, 2)
+    lines1 = np.asarray(lines1, np.float64).reshape(-1, 2, 2)
+    i, j = np.divmod(np.arange(len(lines0) * len(lines1)), len(lines1))
+    return homography_line_agreement(H, lines0[i], lines1[j], float(conf["max_error"])).reshape(len(lines0), len(lines1))
 
 
 def _drop(out: dict, side: str, keep0: np.ndarray) -> None:
@@ -191,10 +252,14 @@ def _drop(out: dict, side: str, keep0: np.ndarray) -> None:
 
 
 def verify_matches(feats0: Mapping[str, Any], feats1: Mapping[str, Any], matches: Mapping[str, Any],
-                   conf: Mapping[str, Any]) -> dict[str, Any]:
+                   conf: Mapping[str, Any], rescore_lines=None) -> dict[str, Any]:
     """The MatchDict ``matches`` with what fails verification removed (a new dict; see module doc).
 
-    Adds nothing and changes no score of a kept match; ``raw_line_scores`` stays as it is.
+    Without ``guided_lines`` it adds nothing and changes no score of a kept match. With it,
+    ``rescore_lines(raw_line_scores (L0, L1), allowed (L0, L1) bool) -> (line_matches0,
+    line_matches1, line_matching_scores0, line_matching_scores1)`` re-matches the lines of a
+    verified pair among the geometrically consistent candidates only; ``raw_line_scores``
+    stays as it is.
     """
     conf = check_conf(conf)
     out = {k: (np.array(v, copy=True) if isinstance(v, np.ndarray) else v) for k, v in matches.items()}
@@ -231,6 +296,15 @@ def verify_matches(feats0: Mapping[str, Any], feats1: Mapping[str, Any], matches
                 else:
                     keep_l[li] = epipolar_overlap(F, lines0[li], lines1[lm0[li]], float(conf["max_error"]),
                                                   float(conf["min_line_epipolar_sine"]))
+                if conf["guided_lines"] and rescore_lines is not None and "raw_line_scores" in out:
+                    # candidates: the pairs the geometry tests and accepts, and the kept matches
+                    allowed = pairwise_line_consistency(F, H, lines0, lines1, conf)
+                    allowed[li[keep_l[li]], lm0[li[keep_l[li]]]] = True
+                    lm0, lm1, ls0, ls1 = rescore_lines(np.asarray(out["raw_line_scores"]), allowed,
+                                                       conf["guided_line_threshold"])
+                    out.update(line_matches0=lm0, line_matches1=lm1, line_matching_scores0=ls0,
+                               line_matching_scores1=ls1)
+                    return out
             else:
                 keep_l[li] = True
         _drop(out, "line_", keep_l)
@@ -243,9 +317,14 @@ class VerifiedMatcher:
     def __init__(self, matcher, conf: Mapping[str, Any]):
         self.matcher = matcher
         self.verification = check_conf(conf)
+        self.rescore_lines = getattr(matcher, "rescore_lines", None)
+        if self.verification["guided_lines"] and self.rescore_lines is None:
+            raise ValueError(f"verification.guided_lines needs a matcher that can score its lines again "
+                             f"(GlueStick); {type(matcher).__name__} cannot")
 
     def __call__(self, feats0, feats1):
-        return verify_matches(feats0, feats1, self.matcher(feats0, feats1), self.verification)
+        return verify_matches(feats0, feats1, self.matcher(feats0, feats1), self.verification,
+                              self.rescore_lines)
 
     def __getattr__(self, name):  # only called for names this wrapper lacks
         if "matcher" not in self.__dict__:  # e.g. during unpickling

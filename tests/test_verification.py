@@ -201,3 +201,78 @@ def test_a_scene_with_depth_keeps_the_fundamental_matrix():
     with_h = verify_matches(feats0, feats1, matches, PLANAR)
     f_only = verify_matches(feats0, feats1, matches, ON)
     assert all(np.array_equal(with_h[k], f_only[k]) for k in matches)
+
+
+GUIDED = {**ON, "guided_lines": True}
+
+
+def _guided_case(seed: int = 9):
+    """A verified pair of 40 true lines; image 1 also holds, for each of the first 20, a copy
+    moved 250 px across the (near-horizontal) epipolar lines, which the network preferred: raw
+    line scores 45 for the copy, 40 for the true partner (the shipped model's line dustbin
+    scores 22.4), and those 20 lines matched to their copies."""
+    feats0, feats1, matches = _pair(seed, n_true=60, n_wrong=0, n_lines=40)
+    m = 40
+    copies = feats1["lines"][:20] + np.array([0.0, 250.0])
+    feats1["lines"] = np.concatenate([feats1["lines"], copies])
+    raw = np.full((m, m + 20), -5.0, np.float32)
+    raw[np.arange(m), np.arange(m)] = 40.0
+    raw[np.arange(20), m + np.arange(20)] = 45.0
+    lm0 = np.arange(m)
+    lm0[:20] += m
+    lm1 = np.full(m + 20, -1)
+    lm1[lm0] = np.arange(m)
+    matches.update(line_matches0=lm0, line_matches1=lm1, line_matching_scores1=np.ones(m + 20, np.float32),
+                   raw_line_scores=raw)
+    return feats0, feats1, matches
+
+
+def test_guided_line_matching_finds_the_partner_the_geometry_allows():
+    matcher = build_matcher(load_config("sift_gluestick").matcher)  # GlueStick: can score lines again
+    feats0, feats1, matches = _guided_case()
+    plain = verify_matches(feats0, feats1, matches, ON)
+    guided = verify_matches(feats0, feats1, matches, GUIDED, matcher.rescore_lines)
+    lm_plain, lm_guided = plain["line_matches0"], guided["line_matches0"]
+    assert (lm_plain[:20] == np.arange(20)).sum() == 0  # verification alone can only drop them
+    # the true partners, found again, except where a line runs along the epipolar lines (its
+    # candidates cannot be tested, so guidance does not admit them)
+    assert (lm_guided[:20] == np.arange(20)).sum() >= 14
+    assert np.array_equal(lm_guided[20:], np.arange(20, 40))  # verified matches stay
+    assert not ((lm_guided >= 0) & (lm_guided != np.arange(40))).any()
+    ok = lm_guided >= 0
+    assert np.array_equal(guided["line_matches1"][lm_guided[ok]], np.flatnonzero(ok))
+    assert (guided["line_matching_scores0"][~ok] == 0).all() and (guided["line_matching_scores0"][ok] > 0).all()
+    # a pair that abstains stays empty: guidance never adds matches to an unverified pair
+    f0, f1, unrelated = _pair(3, n_true=0, n_wrong=60, n_lines=0, n_wrong_lines=30)
+    unrelated["raw_line_scores"] = np.eye(30, dtype=np.float32) * 40
+    out = verify_matches(f0, f1, unrelated, GUIDED, matcher.rescore_lines)
+    assert (out["line_matches0"] == -1).all()
+
+
+def test_guided_line_threshold_and_matchers_that_cannot_rescore():
+    matcher = build_matcher(load_config("sift_gluestick").matcher)
+    feats0, feats1, matches = _guided_case()
+    def num_lines(threshold):
+        out = verify_matches(feats0, feats1, matches, {**GUIDED, "guided_line_threshold": threshold},
+                             matcher.rescore_lines)
+        return int((out["line_matches0"] >= 0).sum())
+
+    assert num_lines(None) >= 34  # the matcher's own line threshold (0.05)
+    assert num_lines(1.0) == 0  # a score must exceed the threshold, and none exceeds 1
+    with pytest.raises(ValueError, match="guided_lines needs a matcher that can score its lines again"):
+        build_matcher(load_config("weightfree", ["matcher.verification.model=fundamental",
+                                                 "matcher.verification.guided_lines=true"]).matcher)
+
+
+def test_the_pairwise_overlap_test_equals_the_per_pair_one():
+    from gluestick_loc.verification import epipolar_overlap_pairwise, fundamental_inliers
+
+    feats0, feats1, _ = _pair(10, n_true=60, n_wrong=0, n_lines=30, n_wrong_lines=25)
+    F, _ = fundamental_inliers(feats0["keypoints"], feats1["keypoints"], check_conf(ON))
+    l0, l1 = feats0["lines"], feats1["lines"]
+    i, j = np.divmod(np.arange(len(l0) * len(l1)), len(l1))
+    for untestable in (True, False):
+        every = epipolar_overlap_pairwise(F, l0, l1, 2.0, 0.05, untestable)
+        assert every.shape == (55, 55) and 0.05 < every.mean() < 0.95
+        assert np.array_equal(every.ravel(), epipolar_overlap(F, l0[i], l1[j], 2.0, 0.05, untestable))
+    assert epipolar_overlap_pairwise(F, l0[:0], l1, 2.0).shape == (0, 55)

@@ -27,5 +27,7 @@ matcher:
   min_point_matches: 15         # minimum support: a pair with fewer point matches gets no match at all
   # Two-view geometric verification (gluestick_loc/verification.py): a fundamental matrix fitted
   # to the point matches removes the point and line matches that disagree, and the pair abstains
-  # below 15 verified point matches or 25 % of them
-  verification: {model: fundamental}
+  # below 15 verified point matches or 25 % of them. Guided line matching: the lines of a verified
+  # pair are matched again among the candidates the epipolar geometry accepts (threshold chosen on
+  # validation data only, docs/model_card.md "Guided line matching")
+  verification: {model: fundamental, guided_lines: true, guided_line_threshold: 0.1}

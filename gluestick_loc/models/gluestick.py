@@ -984,6 +984,27 @@ class GlueStickMatcher:
             f"image_size{i}": t(size),  # (W, H): a tensor is read as a size
         }
 
+    def rescore_lines(self, raw_line_scores: np.ndarray, allowed: np.ndarray, threshold: float | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The line assignment again, over the ``allowed`` (L0, L1) pairs only (guided matching).
+
+        raw_line_scores (L0, L1) from a prediction; the other pairs get -inf before the line
+        dual-softmax (same dustbin, same threshold), so a line whose candidates were all removed
+        goes to its dustbin. Returns line_matches0 (L0,), line_matches1 (L1,) int64 and their
+        scores (float32, 0 where unmatched).
+        """
+        raw = torch.from_numpy(np.asarray(raw_line_scores, np.float32))[None]
+        ok = torch.from_numpy(np.asarray(allowed, bool))[None]
+        thr = self.model.conf["line_filter_threshold"] if threshold is None else threshold
+        thr = self.model.conf["filter_threshold"] if thr is None else thr
+        with torch.inference_mode():
+            la = log_double_softmax(raw.masked_fill(~ok, -math.inf), self.model.line_bin_score.detach().cpu())
+            m0, m1, s0, s1 = mutual_matches(la, thr)
+        m0, m1 = m0[0].numpy().astype(np.int64), m1[0].numpy().astype(np.int64)
+        s0 = np.where(m0 >= 0, s0[0].numpy(), 0).astype(np.float32)
+        s1 = np.where(m1 >= 0, s1[0].numpy(), 0).astype(np.float32)
+        return m0, m1, s0, s1
+
     def __call__(self, feats0: dict[str, Any], feats1: dict[str, Any]) -> dict[str, Any]:
         data = {**self._to_batch(feats0, 0), **self._to_batch(feats1, 1)}
         with torch.inference_mode():
