@@ -9,7 +9,7 @@ fits a fundamental matrix to the point matches with PoseLib's LO-RANSAC (Sampson
   lines of the two endpoints of one segment cut the other segment's infinite line in an
   interval that must meet that segment (up to ``max_error`` pixels), in both directions.
   A line nearly parallel to the epipolar lines cannot be checked this way and is kept;
-* with ``planar_ratio`` set (off by default), when a homography explains at least that share
+* with ``planar_ratio`` set (0.8 in ``sift_gluestick``, as COLMAP; off by default), when a homography explains at least that share
   of the fundamental matrix's matches (a planar scene or a camera that only rotated: the
   fundamental matrix is then not determined, and a loose one lets wrong matches near its
   epipole through), verifies with the homography instead, as COLMAP's two-view geometry does
@@ -18,8 +18,9 @@ fits a fundamental matrix to the point matches with PoseLib's LO-RANSAC (Sampson
   partner (both directions). On photos warped by homographies this lifts line precision from
   0.89 to 0.97, but 13 of the 24 RGB-D pairs of the 3D room pass for planar too (the
   homography fits at least 80 % of the fundamental matrix's inliers within 2 px), and there it
-  drops true line matches with more parallax than that (line AP 0.685 -> 0.605), so it is an
-  option for scenes known to be planar;
+  drops true line matches with more parallax than that (line AP 0.685 -> 0.605); with
+  ``guided_lines`` those lines are matched again among the pairs the homography accepts, and
+  the RGB-D line AP stays near the fundamental matrix's (docs/model_card.md);
 * with ``guided_lines`` (on in ``sift_gluestick``), matches the lines of a verified pair again
   instead of only dropping: every line pair that the epipolar test accepts (a pair it cannot
   test, lines along the epipolar lines, is not a candidate) and every kept match are the

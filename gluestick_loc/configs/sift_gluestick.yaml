@@ -25,9 +25,10 @@ matcher:
   filter_threshold: 0.4         # points
   line_filter_threshold: 0.05   # lines
   min_point_matches: 15         # minimum support: a pair with fewer point matches gets no match at all
-  # Two-view geometric verification (gluestick_loc/verification.py): a fundamental matrix fitted
-  # to the point matches removes the point and line matches that disagree, and the pair abstains
-  # below 15 verified point matches or 25 % of them. Guided line matching: the lines of a verified
-  # pair are matched again among the candidates the epipolar geometry accepts (threshold chosen on
-  # validation data only, docs/model_card.md "Guided line matching")
-  verification: {model: fundamental, guided_lines: true, guided_line_threshold: 0.1}
+  # Two-view geometric verification (gluestick_loc/verification.py), as COLMAP's two-view geometry:
+  # a fundamental matrix fitted to the point matches, or a homography where one explains 80 % of
+  # its inliers (planar scene, pure rotation), removes the point and line matches that disagree,
+  # and the pair abstains below 15 verified point matches or 25 % of them. Guided line matching:
+  # the lines of a verified pair are matched again among the candidates that geometry accepts
+  # (threshold chosen on validation data only, docs/model_card.md "Guided line matching")
+  verification: {model: fundamental, planar_ratio: 0.8, guided_lines: true, guided_line_threshold: 0.1}
