@@ -257,10 +257,10 @@ def verify_matches(feats0: Mapping[str, Any], feats1: Mapping[str, Any], matches
     """The MatchDict ``matches`` with what fails verification removed (a new dict; see module doc).
 
     Without ``guided_lines`` it adds nothing and changes no score of a kept match. With it,
-    ``rescore_lines(raw_line_scores (L0, L1), allowed (L0, L1) bool) -> (line_matches0,
-    line_matches1, line_matching_scores0, line_matching_scores1)`` re-matches the lines of a
-    verified pair among the geometrically consistent candidates only; ``raw_line_scores``
-    stays as it is.
+    ``rescore_lines(raw_line_scores (L0, L1), allowed (L0, L1) bool, threshold) ->
+    (line_matches0, line_matches1, line_matching_scores0, line_matching_scores1)`` re-matches
+    the lines of a verified pair among the geometrically consistent candidates only
+    (``threshold``: ``guided_line_threshold``); ``raw_line_scores`` stays as it is.
     """
     conf = check_conf(conf)
     out = {k: (np.array(v, copy=True) if isinstance(v, np.ndarray) else v) for k, v in matches.items()}
