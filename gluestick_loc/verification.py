@@ -81,6 +81,9 @@ def check_conf(conf: Mapping[str, Any] | None) -> dict[str, Any]:
         raise ValueError(f"verification.model must be one of {list(MODELS)}, got {merged['model']!r}")
     if not float(merged["max_error"]) > 0:
         raise ValueError(f"verification.max_error must be > 0 px, got {merged['max_error']}")
+    thr = merged["guided_line_threshold"]
+    if thr is not None and not 0.0 <= float(thr) < 1.0:
+        raise ValueError(f"verification.guided_line_threshold must be in [0, 1) (a match score) or null, got {thr}")
     return merged
 
 

@@ -252,13 +252,19 @@ def test_guided_line_matching_finds_the_partner_the_geometry_allows():
 def test_guided_line_threshold_and_matchers_that_cannot_rescore():
     matcher = build_matcher(load_config("sift_gluestick").matcher)
     feats0, feats1, matches = _guided_case()
+    # true partners 1.6 above the line dustbin (22.4): each scores about 0.83 once the copies are gone
+    matches["raw_line_scores"][np.arange(40), np.arange(40)] = 24.0
+
     def num_lines(threshold):
         out = verify_matches(feats0, feats1, matches, {**GUIDED, "guided_line_threshold": threshold},
                              matcher.rescore_lines)
         return int((out["line_matches0"] >= 0).sum())
 
     assert num_lines(None) >= 34  # the matcher's own line threshold (0.05)
-    assert num_lines(1.0) == 0  # a score must exceed the threshold, and none exceeds 1
+    assert num_lines(0.5) == num_lines(None)
+    assert num_lines(0.9) == 0  # a score must exceed the threshold
+    with pytest.raises(ValueError, match="guided_line_threshold must be in \\[0, 1\\)"):
+        check_conf({**GUIDED, "guided_line_threshold": 2})
     with pytest.raises(ValueError, match="guided_lines needs a matcher that can score its lines again"):
         build_matcher(load_config("weightfree", ["matcher.verification.model=fundamental",
                                                  "matcher.verification.guided_lines=true"]).matcher)
