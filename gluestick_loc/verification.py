@@ -27,8 +27,10 @@ fits a fundamental matrix to the point matches with PoseLib's LO-RANSAC (Sampson
   candidates, the others are removed before the matcher's line assignment is recomputed
   (GlueStick: its line dual-softmax with its dustbin, ``GlueStickMatcher.rescore_lines``), and a
   match needs ``guided_line_threshold`` (null: the matcher's line threshold). A line whose
-  network partner failed the test can so find the partner the geometry allows; a kept match
-  stays its lines' mutual best, with a score that can only rise, and needs that threshold too;
+  network partner failed the test can so find the partner the geometry allows; a kept match is
+  its two lines' only candidate, so it stays (its score can only rise; it needs that threshold
+  too); with ``guided_points`` the same for the point matches, whose candidates are the pairs
+  within ``max_error`` of the verified F (Sampson) or H (transfer error);
 * abstains on the whole pair (no point and no line match) when fewer than ``min_inliers``
   point matches, or fewer than ``min_inlier_ratio`` of them, agree (COLMAP's two-view geometry
   uses the same two rules, with 15 and 0.25).
@@ -70,6 +72,10 @@ DEFAULT_CONF: dict[str, Any] = {
     # inconsistent candidate removed (GlueStick: its line dual-softmax over the allowed pairs)
     "guided_lines": False,
     "guided_line_threshold": None,  # score a re-matched line needs; null: the matcher's own
+    # guided point matching: the same for the points, over the pairs within max_error of the
+    # verified geometry (Sampson error for F, transfer error for H)
+    "guided_points": False,
+    "guided_point_threshold": None,  # null: the matcher's point threshold
 }
 MODELS = (None, "fundamental")
 
@@ -81,9 +87,10 @@ def check_conf(conf: Mapping[str, Any] | None) -> dict[str, Any]:
         raise ValueError(f"verification.model must be one of {list(MODELS)}, got {merged['model']!r}")
     if not float(merged["max_error"]) > 0:
         raise ValueError(f"verification.max_error must be > 0 px, got {merged['max_error']}")
-    thr = merged["guided_line_threshold"]
-    if thr is not None and not 0.0 <= float(thr) < 1.0:
-        raise ValueError(f"verification.guided_line_threshold must be in [0, 1) (a match score) or null, got {thr}")
+    for key in ("guided_line_threshold", "guided_point_threshold"):
+        thr = merged[key]
+        if thr is not None and not 0.0 <= float(thr) < 1.0:
+            raise ValueError(f"verification.{key} must be in [0, 1) (a match score) or null, got {thr}")
     return merged
 
 
@@ -244,6 +251,38 @@ def pairwise_line_consistency(F: np.ndarray | None, H: np.ndarray | None, lines0
     return homography_line_agreement(H, lines0[i], lines1[j], float(conf["max_error"])).reshape(len(lines0), len(lines1))
 
 
+def pairwise_point_consistency(F: np.ndarray | None, H: np.ndarray | None, kp0: np.ndarray, kp1: np.ndarray,
+                               max_error: float) -> np.ndarray:
+    """(N0, N1) bool: which keypoint pairs lie within ``max_error`` px of the verified geometry:
+    transfer error ``|H x0 - x1|`` if H is given, else the Sampson error of F (the error
+    PoseLib's estimators threshold)."""
+    kp0 = np.asarray(kp0, np.float64).reshape(-1, 2)
+    kp1 = np.asarray(kp1, np.float64).reshape(-1, 2)
+    if H is not None:
+        q = _hom(kp0) @ H.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            p = q[:, :2] / q[:, 2:3]
+        d2 = (p * p).sum(1)[:, None] + (kp1 * kp1).sum(1)[None] - 2.0 * p @ kp1.T
+        return np.nan_to_num(d2, nan=np.inf) <= max_error**2
+    x0, x1 = _hom(kp0), _hom(kp1)
+    Fx0, Ftx1 = x0 @ F.T, x1 @ F  # (N0,3) epipolar lines in image 1, (N1,3) in image 0
+    # Sampson: (x1^T F x0)^2 <= e^2 (|(F x0)_12|^2 + |(F^T x1)_12|^2), in two (N0, N1) arrays
+    num = Fx0 @ x1.T
+    np.square(num, out=num)
+    e2 = max_error**2
+    den = np.add((e2 * (Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2))[:, None], (e2 * (Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2))[None])
+    return np.less_equal(num, den)
+
+
+def _only_kept(allowed: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Candidates where the kept matches (rows[k], cols[k]) are their rows' and columns' only
+    entry: a kept match stays matched, and guidance only adds matches between the others."""
+    allowed[rows, :] = False
+    allowed[:, cols] = False
+    allowed[rows, cols] = True
+    return allowed
+
+
 def _drop(out: dict, side: str, keep0: np.ndarray) -> None:
     """Unmatch the matches ``i -> j`` of ``{side}matches0`` where ``keep0[i]`` is False."""
     m0, m1 = out[f"{side}matches0"], out[f"{side}matches1"]
@@ -256,17 +295,21 @@ def _drop(out: dict, side: str, keep0: np.ndarray) -> None:
 
 
 def verify_matches(feats0: Mapping[str, Any], feats1: Mapping[str, Any], matches: Mapping[str, Any],
-                   conf: Mapping[str, Any], rescore_lines=None) -> dict[str, Any]:
+                   conf: Mapping[str, Any], rescore_lines=None, rescore_points=None) -> dict[str, Any]:
     """The MatchDict ``matches`` with what fails verification removed (a new dict; see module doc).
 
     Without ``guided_lines`` it adds nothing and changes no score of a kept match. With it,
     ``rescore_lines(raw_line_scores (L0, L1), allowed (L0, L1) bool, threshold) ->
     (line_matches0, line_matches1, line_matching_scores0, line_matching_scores1)`` re-matches
     the lines of a verified pair among the geometrically consistent candidates only
-    (``threshold``: ``guided_line_threshold``); ``raw_line_scores`` stays as it is.
+    (``threshold``: ``guided_line_threshold``); ``raw_line_scores`` stays as it is. With
+    ``guided_points``, ``rescore_points`` does the same for the points, from the
+    ``raw_point_scores`` (N0, N1) of the MatchDict (which the result never carries).
     """
     conf = check_conf(conf)
-    out = {k: (np.array(v, copy=True) if isinstance(v, np.ndarray) else v) for k, v in matches.items()}
+    raw_points = matches.get("raw_point_scores")
+    out = {k: (np.array(v, copy=True) if isinstance(v, np.ndarray) else v) for k, v in matches.items()
+           if k != "raw_point_scores"}
     if conf["model"] is None:
         return out
     m0 = out["matches0"]
@@ -287,6 +330,12 @@ def verify_matches(feats0: Mapping[str, Any], feats1: Mapping[str, Any], matches
     if F is None or n_in < int(conf["min_inliers"]) or n_in < float(conf["min_inlier_ratio"]) * len(idx0):
         keep[:] = False
     _drop(out, "", keep)
+    if conf["guided_points"] and rescore_points is not None and raw_points is not None and keep.any():
+        # candidates: the pairs within max_error of the verified geometry; kept matches stay
+        allowed = _only_kept(pairwise_point_consistency(F, H, kp0, kp1, float(conf["max_error"])),
+                             np.flatnonzero(keep), m0[keep])
+        m0, m1, s0, s1 = rescore_points(np.asarray(raw_points), allowed, conf["guided_point_threshold"])
+        out.update(matches0=m0, matches1=m1, matching_scores0=s0, matching_scores1=s1)
     if "line_matches0" in out:
         lm0 = out["line_matches0"]
         keep_l = np.zeros(len(lm0), dtype=bool)
@@ -301,9 +350,9 @@ def verify_matches(feats0: Mapping[str, Any], feats1: Mapping[str, Any], matches
                     keep_l[li] = epipolar_overlap(F, lines0[li], lines1[lm0[li]], float(conf["max_error"]),
                                                   float(conf["min_line_epipolar_sine"]))
                 if conf["guided_lines"] and rescore_lines is not None and "raw_line_scores" in out:
-                    # candidates: the pairs the geometry tests and accepts, and the kept matches
-                    allowed = pairwise_line_consistency(F, H, lines0, lines1, conf)
-                    allowed[li[keep_l[li]], lm0[li[keep_l[li]]]] = True
+                    # candidates: the pairs the geometry tests and accepts; kept matches stay
+                    kept = li[keep_l[li]]
+                    allowed = _only_kept(pairwise_line_consistency(F, H, lines0, lines1, conf), kept, lm0[kept])
                     lm0, lm1, ls0, ls1 = rescore_lines(np.asarray(out["raw_line_scores"]), allowed,
                                                        conf["guided_line_threshold"])
                     out.update(line_matches0=lm0, line_matches1=lm1, line_matching_scores0=ls0,
@@ -322,13 +371,18 @@ class VerifiedMatcher:
         self.matcher = matcher
         self.verification = check_conf(conf)
         self.rescore_lines = getattr(matcher, "rescore_lines", None)
-        if self.verification["guided_lines"] and self.rescore_lines is None:
-            raise ValueError(f"verification.guided_lines needs a matcher that can score its lines again "
-                             f"(GlueStick); {type(matcher).__name__} cannot")
+        self.rescore_points = getattr(matcher, "rescore_points", None)
+        for kind, fn in (("lines", self.rescore_lines), ("points", self.rescore_points)):
+            if self.verification[f"guided_{kind}"] and fn is None:
+                raise ValueError(f"verification.guided_{kind} needs a matcher that can score its {kind} again "
+                                 f"(GlueStick); {type(matcher).__name__} cannot")
 
     def __call__(self, feats0, feats1):
-        return verify_matches(feats0, feats1, self.matcher(feats0, feats1), self.verification,
-                              self.rescore_lines)
+        if self.verification["guided_points"]:
+            matches = self.matcher(feats0, feats1, point_scores=True)
+        else:
+            matches = self.matcher(feats0, feats1)
+        return verify_matches(feats0, feats1, matches, self.verification, self.rescore_lines, self.rescore_points)
 
     def __getattr__(self, name):  # only called for names this wrapper lacks
         if "matcher" not in self.__dict__:  # e.g. during unpickling

@@ -282,3 +282,72 @@ def test_the_pairwise_overlap_test_equals_the_per_pair_one():
         assert every.shape == (55, 55) and 0.05 < every.mean() < 0.95
         assert np.array_equal(every.ravel(), epipolar_overlap(F, l0[i], l1[j], 2.0, 0.05, untestable))
     assert epipolar_overlap_pairwise(F, l0[:0], l1, 2.0).shape == (0, 55)
+
+
+def _guided_points_case(seed: int = 11):
+    """80 true point matches of which the network sent the first 30 to another true point
+    (raw score 55, the true partner 50; the shipped model's point dustbin scores 29.4)."""
+    feats0, feats1, matches = _pair(seed, n_true=80, n_wrong=0)
+    n = 80
+    wrong = np.roll(np.arange(30), 7)
+    raw = np.full((n, n), -5.0, np.float32)
+    raw[np.arange(n), np.arange(n)] = 50.0
+    raw[np.arange(30), wrong] = 55.0
+    m0 = np.arange(n)
+    m0[:30] = wrong
+    matches.update(matches0=m0, matches1=np.argsort(m0), raw_point_scores=raw)
+    return feats0, feats1, matches
+
+
+def test_guided_point_matching_finds_the_partner_the_geometry_allows():
+    matcher = build_matcher(load_config("sift_gluestick").matcher)
+    feats0, feats1, matches = _guided_points_case()
+    conf = {**ON, "guided_points": True}
+    plain = verify_matches(feats0, feats1, matches, ON)
+    guided = verify_matches(feats0, feats1, matches, conf, rescore_points=matcher.rescore_points)
+    m_plain, m_guided = plain["matches0"], guided["matches0"]
+    assert (m_plain[:30] == np.arange(30)).sum() == 0 and (m_plain[30:] == np.arange(30, 80)).all()
+    assert (m_guided[:30] == np.arange(30)).sum() >= 26  # their true partners, found again
+    assert (m_guided[30:] == np.arange(30, 80)).all()  # verified matches stay
+    assert ((m_guided >= 0) & (m_guided != np.arange(80))).sum() <= 2  # a wrong point can sit on the epipolar line
+    ok = m_guided >= 0
+    assert np.array_equal(guided["matches1"][m_guided[ok]], np.flatnonzero(ok))
+    assert (guided["matching_scores0"][~ok] == 0).all() and (guided["matching_scores0"][ok] > 0).all()
+    assert "raw_point_scores" not in guided and "raw_point_scores" not in plain  # never passed on
+
+
+def test_the_pairwise_point_test_is_the_sampson_or_transfer_error():
+    from gluestick_loc.verification import fundamental_inliers, pairwise_point_consistency
+
+    feats0, feats1, _ = _pair(12, n_true=60, n_wrong=0)
+    kp0, kp1 = feats0["keypoints"], feats1["keypoints"]
+    F, _ = fundamental_inliers(kp0, kp1, check_conf(ON))
+    every = pairwise_point_consistency(F, None, kp0, kp1, 2.0)
+    x0 = np.c_[kp0, np.ones(60)]
+    x1 = np.c_[kp1, np.ones(60)]
+    for i, j in [(0, 0), (3, 3), (5, 9), (10, 2), (59, 59)]:
+        l1, l0 = F @ x0[i], F.T @ x1[j]
+        sampson = (x1[j] @ F @ x0[i]) ** 2 / (l1[0] ** 2 + l1[1] ** 2 + l0[0] ** 2 + l0[1] ** 2)
+        assert every[i, j] == (sampson <= 4.0)
+    assert every[np.arange(60), np.arange(60)].mean() > 0.95 and every.mean() < 0.2
+    H = np.array([[1.0, 0.02, 5.0], [0.0, 1.0, -3.0], [0.0, 0.0, 1.0]])
+    moved = kp0 @ H[:2, :2].T + H[:2, 2]
+    near = pairwise_point_consistency(None, H, kp0, moved + 1.5, 2.0)  # 2.1 px off: fails
+    assert np.diag(pairwise_point_consistency(None, H, kp0, moved + 1.0, 2.0)).all() and not np.diag(near).any()
+
+
+def test_the_default_matcher_guides_its_points_and_passes_no_score_matrix_on():
+    from gluestick_loc import Matcher
+
+    m = Matcher("sift_gluestick")
+    assert m.matcher.verification["guided_points"]
+    off = Matcher("sift_gluestick", ["matcher.verification.guided_points=false"])
+    pair = m(ASSETS / "gluestick_pair_img1.jpg", ASSETS / "gluestick_pair_img2.jpg")
+    plain = off(ASSETS / "gluestick_pair_img1.jpg", ASSETS / "gluestick_pair_img2.jpg")
+    assert "raw_point_scores" not in pair.matches
+    kept = plain.matches["matches0"] >= 0
+    assert (pair.matches["matches0"][kept] == plain.matches["matches0"][kept]).all()  # verified matches stay
+    assert len(pair.point_matches) >= len(plain.point_matches)
+    with pytest.raises(ValueError, match="guided_points needs a matcher that can score its points again"):
+        build_matcher(load_config("weightfree", ["matcher.verification.model=fundamental",
+                                                 "matcher.verification.guided_points=true"]).matcher)

@@ -29,6 +29,7 @@ matcher:
   # a fundamental matrix fitted to the point matches, or a homography where one explains 80 % of
   # its inliers (planar scene, pure rotation), removes the point and line matches that disagree,
   # and the pair abstains below 15 verified point matches or 25 % of them. Guided line matching:
-  # the lines of a verified pair are matched again among the candidates that geometry accepts
+  # the lines (and points) of a verified pair are matched again among the candidates that geometry accepts
   # (threshold chosen on validation data only, docs/model_card.md "Guided line matching")
-  verification: {model: fundamental, planar_ratio: 0.8, guided_lines: true, guided_line_threshold: 0.1}
+  verification: {model: fundamental, planar_ratio: 0.8, guided_lines: true, guided_line_threshold: 0.1,
+                 guided_points: true}

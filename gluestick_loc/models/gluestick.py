@@ -630,7 +630,8 @@ class GlueStick(nn.Module):
     line_mask{i} [B,L_i] (bool, True = real; padded lines point at node 0); padded entries of
     the outputs are -1 (matches), 0 (scores) or -inf (log assignments).
     Outputs: log_assignment [B,N0+1,N1+1], matches0/1, match_scores0/1, line_log_assignment
-    [B,L0+1,L1+1], line_matches0/1, line_match_scores0/1, raw_line_scores [B,L0,L1]
+    [B,L0+1,L1+1], line_matches0/1, line_match_scores0/1, raw_line_scores [B,L0,L1],
+    raw_point_scores [B,N0,N1] (the similarities before the point dual-softmax)
     (edge cases: see ``_empty_prediction`` and ``_match``).
 
     ``device``: where the model will run, for ``mixed_precision`` (see ``resolve_mixed_precision``).
@@ -800,7 +801,7 @@ class GlueStick(nn.Module):
         if valid is not None:  # padded rows and columns take no part in either softmax
             scores = scores.masked_fill(~(valid[0][:, :, None] & valid[1][:, None, :]), -math.inf)
         log_assignment = log_double_softmax(scores, self.bin_score)
-        pred = {"log_assignment": log_assignment}
+        pred = {"log_assignment": log_assignment, "raw_point_scores": scores}
         pred["matches0"], pred["matches1"], pred["match_scores0"], pred["match_scores1"] = \
             _masked(mutual_matches(log_assignment, thr), valid)
         if with_lines:
@@ -984,28 +985,44 @@ class GlueStickMatcher:
             f"image_size{i}": t(size),  # (W, H): a tensor is read as a size
         }
 
-    def rescore_lines(self, raw_line_scores: np.ndarray, allowed: np.ndarray, threshold: float | None = None
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The line assignment again, over the ``allowed`` (L0, L1) pairs only (guided matching).
-
-        raw_line_scores (L0, L1) from a prediction; the other pairs get -inf before the line
-        dual-softmax (same dustbin, same threshold), so a line whose candidates were all removed
-        goes to its dustbin. Returns line_matches0 (L0,), line_matches1 (L1,) int64 and their
-        scores (float32, 0 where unmatched).
-        """
-        raw = torch.from_numpy(np.asarray(raw_line_scores, np.float32))[None]
+    def _rescore(self, raw: np.ndarray, allowed: np.ndarray, bin_score: Tensor, threshold: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Dual-softmax with ``bin_score`` over the ``allowed`` entries of ``raw`` (M, N) only,
+        then mutual matches above ``threshold``: matches0 (M,), matches1 (N,) int64, scores
+        (float32, 0 where unmatched)."""
+        raw_t = torch.from_numpy(np.asarray(raw, np.float32))[None]
         ok = torch.from_numpy(np.asarray(allowed, bool))[None]
-        thr = self.model.conf["line_filter_threshold"] if threshold is None else threshold
-        thr = self.model.conf["filter_threshold"] if thr is None else thr
         with torch.inference_mode():
-            la = log_double_softmax(raw.masked_fill(~ok, -math.inf), self.model.line_bin_score.detach().cpu())
-            m0, m1, s0, s1 = mutual_matches(la, thr)
+            la = log_double_softmax(raw_t.masked_fill(~ok, -math.inf), bin_score.detach().cpu())
+            m0, m1, s0, s1 = mutual_matches(la, threshold)
         m0, m1 = m0[0].numpy().astype(np.int64), m1[0].numpy().astype(np.int64)
         s0 = np.where(m0 >= 0, s0[0].numpy(), 0).astype(np.float32)
         s1 = np.where(m1 >= 0, s1[0].numpy(), 0).astype(np.float32)
         return m0, m1, s0, s1
 
-    def __call__(self, feats0: dict[str, Any], feats1: dict[str, Any]) -> dict[str, Any]:
+    def rescore_lines(self, raw_line_scores: np.ndarray, allowed: np.ndarray, threshold: float | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The line assignment again, over the ``allowed`` (L0, L1) pairs only (guided matching).
+
+        raw_line_scores (L0, L1) from a prediction; the other pairs get -inf before the line
+        dual-softmax (same dustbin; ``threshold`` None: the line threshold), so a line whose
+        candidates were all removed goes to its dustbin. Returns line_matches0 (L0,),
+        line_matches1 (L1,) int64 and their scores (float32, 0 where unmatched).
+        """
+        thr = self.model.conf["line_filter_threshold"] if threshold is None else threshold
+        thr = self.model.conf["filter_threshold"] if thr is None else thr
+        return self._rescore(raw_line_scores, allowed, self.model.line_bin_score, thr)
+
+    def rescore_points(self, raw_point_scores: np.ndarray, allowed: np.ndarray, threshold: float | None = None
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``rescore_lines`` for the points: raw_point_scores (N0, N1) from ``__call__(...,
+        point_scores=True)``, the point dustbin, ``threshold`` None: ``filter_threshold``."""
+        thr = self.model.conf["filter_threshold"] if threshold is None else threshold
+        return self._rescore(raw_point_scores, allowed, self.model.bin_score, thr)
+
+    def __call__(self, feats0: dict[str, Any], feats1: dict[str, Any], point_scores: bool = False) -> dict[str, Any]:
+        """Match one pair; ``point_scores``: also return ``raw_point_scores`` (N0, N1) float32,
+        for guided point matching (``rescore_points``)."""
         data = {**self._to_batch(feats0, 0), **self._to_batch(feats1, 1)}
         with torch.inference_mode():
             pred = self.model(data)
@@ -1024,6 +1041,9 @@ class GlueStickMatcher:
             "line_matching_scores0": np_("line_match_scores0", "float32"),
             "line_matching_scores1": np_("line_match_scores1", "float32"),
         }
+        if point_scores:
+            out["raw_point_scores"] = (np_("raw_point_scores", "float32") if "raw_point_scores" in pred
+                                       else np.zeros((len(out["matches0"]), len(out["matches1"])), np.float32))
         if "raw_line_scores" in pred:
             out["raw_line_scores"] = np_("raw_line_scores", "float32")
         else:  # early return (an image without nodes): no lines can match
