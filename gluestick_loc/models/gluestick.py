@@ -630,9 +630,9 @@ class GlueStick(nn.Module):
     line_mask{i} [B,L_i] (bool, True = real; padded lines point at node 0); padded entries of
     the outputs are -1 (matches), 0 (scores) or -inf (log assignments).
     Outputs: log_assignment [B,N0+1,N1+1], matches0/1, match_scores0/1, line_log_assignment
-    [B,L0+1,L1+1], line_matches0/1, line_match_scores0/1, raw_line_scores [B,L0,L1],
-    raw_point_scores [B,N0,N1] (the similarities before the point dual-softmax)
-    (edge cases: see ``_empty_prediction`` and ``_match``).
+    [B,L0+1,L1+1], line_matches0/1, line_match_scores0/1, raw_line_scores [B,L0,L1]
+    (edge cases: see ``_empty_prediction`` and ``_match``); with ``forward(data,
+    point_scores=True)`` also raw_point_scores [B,N0,N1].
 
     ``device``: where the model will run, for ``mixed_precision`` (see ``resolve_mixed_precision``).
     ``conf`` (dict or OmegaConf) is merged over ``default_conf``; ``weights`` (a path) loads a
@@ -681,7 +681,9 @@ class GlueStick(nn.Module):
         self.load_state_dict(state, strict=True)
 
     # ---------------------------------------------------------------------------------------
-    def forward(self, data: dict[str, Tensor]) -> dict[str, Tensor]:
+    def forward(self, data: dict[str, Tensor], point_scores: bool = False) -> dict[str, Tensor]:
+        """``point_scores``: also return ``raw_point_scores`` [B, N0, N1], the similarities before
+        the point dual-softmax (not a reference output; for guided matching)."""
         kpts0, kpts1 = data["keypoints0"], data["keypoints1"]
         b, n0, n1 = kpts0.shape[0], kpts0.shape[1], kpts1.shape[1]
         n_lines0, n_lines1 = data["lines0"].shape[1], data["lines1"].shape[1]
@@ -714,7 +716,10 @@ class GlueStick(nn.Module):
         lenc = self.lenc((lines0, lines1), (data["line_scores0"], data["line_scores1"]), endpoints) \
             if with_lines else None
         x = self.gnn(x, sizes, lenc, junc0, junc1, self.compute_dtype, nodes, endpoints)
-        return self._match(x[:, :n0], x[:, n0:], junc0, junc1, with_lines, valid, line_valid)
+        pred = self._match(x[:, :n0], x[:, n0:], junc0, junc1, with_lines, valid, line_valid)
+        if not point_scores:
+            pred.pop("raw_point_scores")
+        return pred
 
     @staticmethod
     def _masks(data: dict[str, Tensor], b: int, n: tuple[int, int], n_lines: tuple[int, int],
@@ -1025,7 +1030,7 @@ class GlueStickMatcher:
         for guided point matching (``rescore_points``)."""
         data = {**self._to_batch(feats0, 0), **self._to_batch(feats1, 1)}
         with torch.inference_mode():
-            pred = self.model(data)
+            pred = self.model(data, point_scores=point_scores)
         n_lines0, n_lines1 = data["lines0"].shape[1], data["lines1"].shape[1]
 
         def np_(key, dtype):
