@@ -127,6 +127,26 @@ def homography_inliers(kp0: np.ndarray, kp1: np.ndarray, conf: Mapping[str, Any]
     return H, inliers
 
 
+def _homography_one_way(Hm: np.ndarray, src: np.ndarray, dst: np.ndarray, tol_px: float) -> np.ndarray:
+    """Segments src (..., 2, 2) mapped by Hm against dst (..., 2, 2), broadcast -> (...) bool (see
+    :func:`homography_line_agreement`); component-wise, like :func:`_overlap_one_way`."""
+    ax, ay, bx, by = dst[..., 0, 0], dst[..., 0, 1], dst[..., 1, 0], dst[..., 1, 1]
+    dx, dy = bx - ax, by - ay
+    length = np.maximum(np.hypot(dx, dy), 1e-12)
+    ok, ts, side = True, [], None
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for end in (0, 1):
+            px, py = src[..., end, 0], src[..., end, 1]
+            u, v, w = (Hm[k, 0] * px + Hm[k, 1] * py + Hm[k, 2] for k in range(3))
+            side = np.sign(w) if side is None else side
+            ok = ok & (w * side > 1e-12)  # both endpoints on one side of the horizon
+            mx, my = u / w - ax, v / w - ay
+            ok = ok & (np.abs(mx * -dy + my * dx) / length <= tol_px)  # distance to dst's line
+            ts.append((mx * dx + my * dy) / length**2)  # 0 at a, 1 at b
+        slack = tol_px / length
+        return ok & (np.maximum(*ts) >= -slack) & (np.minimum(*ts) <= 1.0 + slack)
+
+
 def homography_line_agreement(H: np.ndarray, seg0: np.ndarray, seg1: np.ndarray, tol_px: float) -> np.ndarray:
     """(K,) bool: seg0 (K,2,2) mapped by H lies on seg1's (K,2,2) line and meets seg1, and back.
 
@@ -134,32 +154,42 @@ def homography_line_agreement(H: np.ndarray, seg0: np.ndarray, seg1: np.ndarray,
     segment must overlap the partner (extended by ``tol_px`` at both ends); an endpoint mapped
     through the horizon (behind the camera) fails.
     """
-    def one_way(Hm, src, dst):
-        q = _hom(src) @ Hm.T  # (K,2,3)
-        w = q[..., 2]
-        ok = (w * np.sign(w[:, :1]) > 1e-12).all(axis=1)  # both endpoints on one side of the horizon
-        with np.errstate(divide="ignore", invalid="ignore"):
-            m = q[..., :2] / w[..., None]
-            a, b = dst[:, 0], dst[:, 1]
-            d = b - a
-            length = np.maximum(np.linalg.norm(d, axis=-1), 1e-12)
-            normal = np.stack([-d[:, 1], d[:, 0]], -1) / length[:, None]
-            off = np.abs(((m - a[:, None]) * normal[:, None]).sum(-1))  # (K,2) distances to the line
-            t = ((m - a[:, None]) * d[:, None]).sum(-1) / (length**2)[:, None]
-            slack = tol_px / length
-            ok &= (off <= tol_px).all(axis=1)
-            ok &= (t.max(axis=1) >= -slack) & (t.min(axis=1) <= 1.0 + slack)
-        return ok
-
     seg0 = np.asarray(seg0, np.float64).reshape(-1, 2, 2)
     seg1 = np.asarray(seg1, np.float64).reshape(-1, 2, 2)
     if len(seg0) == 0:
         return np.zeros(0, dtype=bool)
-    return one_way(H, seg0, seg1) & one_way(np.linalg.inv(H), seg1, seg0)
+    return _homography_one_way(H, seg0, seg1, tol_px) & _homography_one_way(np.linalg.inv(H), seg1, seg0, tol_px)
 
 
 def _hom(p: np.ndarray) -> np.ndarray:
     return np.concatenate([p, np.ones_like(p[..., :1])], axis=-1)
+
+
+def _overlap_one_way(Fm: np.ndarray, src: np.ndarray, dst: np.ndarray, slack_px: float, min_sine: float,
+                     untestable: bool) -> np.ndarray:
+    """Segments src (..., 2, 2) and dst (..., 2, 2), broadcast against each other -> (...) bool:
+    the epipolar lines ``Fm x`` of src's endpoints cut dst's infinite line in an interval that
+    meets dst (see :func:`epipolar_overlap`). Component-wise, so (K,) against (K,) tests K pairs
+    and (L0, 1) against (1, L1) every pair without (L0 L1, 2, 2) copies."""
+    ax, ay, bx, by = dst[..., 0, 0], dst[..., 0, 1], dst[..., 1, 0], dst[..., 1, 1]
+    l0, l1, l2 = ay - by, bx - ax, ax * by - ay * bx  # dst's infinite line, (a, 1) x (b, 1)
+    dx, dy = bx - ax, by - ay
+    length2 = np.maximum(dx * dx + dy * dy, 1e-12)
+    norm_l = np.hypot(l0, l1)
+    testable, ts = True, []
+    for end in (0, 1):
+        px, py = src[..., end, 0], src[..., end, 1]
+        e0, e1, e2 = (Fm[k, 0] * px + Fm[k, 1] * py + Fm[k, 2] for k in range(3))  # epipolar line
+        cross = np.abs(l0 * e1 - l1 * e0)
+        testable = testable & (cross > min_sine * np.maximum(np.hypot(e0, e1) * norm_l, 1e-300))
+        x0, x1, x2 = l1 * e2 - l2 * e1, l2 * e0 - l0 * e2, l0 * e1 - l1 * e0  # cut point, homogeneous
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ts.append(((x0 / x2 - ax) * dx + (x1 / x2 - ay) * dy) / length2)  # 0 at a, 1 at b
+    lo, hi = np.minimum(*ts), np.maximum(*ts)
+    slack = slack_px / np.sqrt(length2)
+    with np.errstate(invalid="ignore"):
+        meets = (hi >= -slack) & (lo <= 1.0 + slack)
+    return (~testable & untestable) | (testable & meets)
 
 
 def epipolar_overlap(F: np.ndarray, seg0: np.ndarray, seg1: np.ndarray, slack_px: float,
@@ -172,83 +202,40 @@ def epipolar_overlap(F: np.ndarray, seg0: np.ndarray, seg1: np.ndarray, slack_px
     ``asin(min_sine)`` of parallel to the target line cannot be tested: it passes, or with
     ``untestable=False`` fails.
     """
-    def one_way(Fm, src, dst):
-        a, b = dst[:, 0], dst[:, 1]
-        line = np.cross(_hom(a), _hom(b))  # (K,3) the target segment's infinite line
-        testable = np.ones(len(src), dtype=bool)
-        ts = []
-        d = b - a
-        length2 = np.maximum((d * d).sum(-1), 1e-12)
-        for end in (0, 1):
-            epi = _hom(src[:, end]) @ Fm.T  # (K,3) epipolar lines in the target image
-            n1, n2 = line[:, :2], epi[:, :2]
-            cross = np.abs(n1[:, 0] * n2[:, 1] - n1[:, 1] * n2[:, 0])
-            norms = np.linalg.norm(n1, axis=1) * np.linalg.norm(n2, axis=1)
-            testable &= cross > min_sine * np.maximum(norms, 1e-300)
-            x = np.cross(line, epi)  # (K,3) cut point, homogeneous
-            with np.errstate(divide="ignore", invalid="ignore"):
-                p = x[:, :2] / x[:, 2:3]
-                ts.append(((p - a) * d).sum(-1) / length2)  # 0 at a, 1 at b
-        t0, t1 = ts
-        lo, hi = np.minimum(t0, t1), np.maximum(t0, t1)
-        slack = slack_px / np.sqrt(length2)
-        with np.errstate(invalid="ignore"):
-            meets = (hi >= -slack) & (lo <= 1.0 + slack)
-        return (~testable & untestable) | (testable & meets)
-
     seg0 = np.asarray(seg0, np.float64).reshape(-1, 2, 2)
     seg1 = np.asarray(seg1, np.float64).reshape(-1, 2, 2)
     if len(seg0) == 0:
         return np.zeros(0, dtype=bool)
-    return one_way(F, seg0, seg1) & one_way(F.T, seg1, seg0)
+    return (_overlap_one_way(F, seg0, seg1, slack_px, min_sine, untestable)
+            & _overlap_one_way(F.T, seg1, seg0, slack_px, min_sine, untestable))
 
 
 def epipolar_overlap_pairwise(F: np.ndarray, lines0: np.ndarray, lines1: np.ndarray, slack_px: float,
                               min_sine: float = 0.05, untestable: bool = True) -> np.ndarray:
     """:func:`epipolar_overlap` of every segment of image 0 (L0,2,2) with every segment of image
-    1 (L1,2,2) -> (L0, L1) bool, by broadcasting (no (L0 L1, 2, 2) copies)."""
-    def one_way(Fm, src, dst):  # -> (S, D)
-        a, b = dst[:, 0], dst[:, 1]
-        line = np.cross(_hom(a), _hom(b))  # (D,3)
-        d = b - a
-        length2 = np.maximum((d * d).sum(-1), 1e-12)
-        norm1 = np.linalg.norm(line[:, :2], axis=1)
-        ad = (a * d).sum(-1)
-        testable = np.ones((len(src), len(dst)), dtype=bool)
-        ts = []
-        for end in (0, 1):
-            e = _hom(src[:, end]) @ Fm.T  # (S,3) epipolar lines in the target image
-            e0, e1, e2 = (e[:, k : k + 1] for k in range(3))  # (S,1)
-            l0, l1, l2 = line[:, 0], line[:, 1], line[:, 2]  # (D,)
-            cross = np.abs(l0 * e1 - l1 * e0)
-            testable &= cross > min_sine * np.maximum(np.linalg.norm(e[:, :2], axis=1)[:, None] * norm1, 1e-300)
-            x0, x1, x2 = l1 * e2 - l2 * e1, l2 * e0 - l0 * e2, l0 * e1 - l1 * e0  # cut points (S,D)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ts.append(((x0 / x2) * d[:, 0] + (x1 / x2) * d[:, 1] - ad) / length2)
-        lo, hi = np.minimum(*ts), np.maximum(*ts)
-        slack = slack_px / np.sqrt(length2)
-        with np.errstate(invalid="ignore"):
-            meets = (hi >= -slack) & (lo <= 1.0 + slack)
-        return (~testable & untestable) | (testable & meets)
-
-    lines0 = np.asarray(lines0, np.float64).reshape(-1, 2, 2)
-    lines1 = np.asarray(lines1, np.float64).reshape(-1, 2, 2)
-    if len(lines0) == 0 or len(lines1) == 0:
-        return np.zeros((len(lines0), len(lines1)), dtype=bool)
-    return one_way(F, lines0, lines1) & one_way(F.T, lines1, lines0).T
+    1 (L1,2,2) -> (L0, L1) bool, by broadcasting."""
+    lines0 = np.asarray(lines0, np.float64).reshape(-1, 1, 2, 2)
+    lines1 = np.asarray(lines1, np.float64).reshape(1, -1, 2, 2)
+    if lines0.shape[0] == 0 or lines1.shape[1] == 0:
+        return np.zeros((lines0.shape[0], lines1.shape[1]), dtype=bool)
+    return (_overlap_one_way(F, lines0, lines1, slack_px, min_sine, untestable)
+            & _overlap_one_way(F.T, lines1, lines0, slack_px, min_sine, untestable))
 
 
 def pairwise_line_consistency(F: np.ndarray | None, H: np.ndarray | None, lines0: np.ndarray,
                               lines1: np.ndarray, conf: Mapping[str, Any]) -> np.ndarray:
-    """(L0, L1) bool: which line pairs pass the test of a verified match (H if given, else F);
-    a pair that F cannot test (lines along the epipolar lines) does not pass."""
+    """(L0, L1) bool: which line pairs pass the test of a verified match (H if given, else F),
+    every pair at once by broadcasting; a pair that F cannot test (lines along the epipolar
+    lines) does not pass."""
     if H is None:
         return epipolar_overlap_pairwise(F, lines0, lines1, float(conf["max_error"]),
                                          float(conf["min_line_epipolar_sine"]), untestable=False)
-    lines0 = np.asarray(lines0, np.float64).reshape(-1, 2, 2)
-    lines1 = np.asarray(lines1, np.float64).reshape(-1, 2, 2)
-    i, j = np.divmod(np.arange(len(lines0) * len(lines1)), len(lines1))
-    return homography_line_agreement(H, lines0[i], lines1[j], float(conf["max_error"])).reshape(len(lines0), len(lines1))
+    l0 = np.asarray(lines0, np.float64).reshape(-1, 1, 2, 2)
+    l1 = np.asarray(lines1, np.float64).reshape(1, -1, 2, 2)
+    if l0.shape[0] == 0 or l1.shape[1] == 0:
+        return np.zeros((l0.shape[0], l1.shape[1]), dtype=bool)
+    tol = float(conf["max_error"])
+    return _homography_one_way(H, l0, l1, tol) & _homography_one_way(np.linalg.inv(H), l1, l0, tol)
 
 
 def pairwise_point_consistency(F: np.ndarray | None, H: np.ndarray | None, kp0: np.ndarray, kp1: np.ndarray,

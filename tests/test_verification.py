@@ -271,7 +271,7 @@ def test_guided_line_threshold_and_matchers_that_cannot_rescore():
 
 
 def test_the_pairwise_overlap_test_equals_the_per_pair_one():
-    from gluestick_loc.verification import epipolar_overlap_pairwise, fundamental_inliers
+    from gluestick_loc.verification import epipolar_overlap_pairwise, fundamental_inliers, homography_inliers
 
     feats0, feats1, _ = _pair(10, n_true=60, n_wrong=0, n_lines=30, n_wrong_lines=25)
     F, _ = fundamental_inliers(feats0["keypoints"], feats1["keypoints"], check_conf(ON))
@@ -282,6 +282,18 @@ def test_the_pairwise_overlap_test_equals_the_per_pair_one():
         assert every.shape == (55, 55) and 0.05 < every.mean() < 0.95
         assert np.array_equal(every.ravel(), epipolar_overlap(F, l0[i], l1[j], 2.0, 0.05, untestable))
     assert epipolar_overlap_pairwise(F, l0[:0], l1, 2.0).shape == (0, 55)
+    # the homography test, every pair at once, equals the per-pair one too
+    from gluestick_loc.verification import homography_line_agreement, pairwise_line_consistency
+
+    pf0, pf1, _ = _planar_pair(13, n_true=40, n_wrong=0, n_lines=30)
+    H, _ = homography_inliers(pf0["keypoints"], pf1["keypoints"], check_conf(ON))
+    d = pf1["lines"][:, 1] - pf1["lines"][:, 0]
+    normal = np.stack([-d[:, 1], d[:, 0]], -1) / np.linalg.norm(d, axis=1, keepdims=True)
+    shifted = pf1["lines"] + (3.0 * normal * (np.arange(30) % 2)[:, None])[:, None]  # odd ones 3 px off their line
+    every = pairwise_line_consistency(None, H, pf0["lines"], shifted, check_conf(ON))
+    i, j = np.divmod(np.arange(30 * 30), 30)
+    assert np.array_equal(every.ravel(), homography_line_agreement(H, pf0["lines"][i], shifted[j], 2.0))
+    assert every[np.arange(0, 30, 2), np.arange(0, 30, 2)].all() and not every[np.arange(1, 30, 2), np.arange(1, 30, 2)].any()
 
 
 def _guided_points_case(seed: int = 11):
