@@ -13,8 +13,9 @@ $(BIN)/python:
 
 # torch first, pinned to the local CPU build, and only when it is missing:
 # an unpinned `torch` from a dependency resolver would pull a multi-GB CUDA build.
-# Editable, so that gluestick_loc/configs/*.yaml stay editable in the checkout.
-$(STAMP): pyproject.toml constraints.txt | $(BIN)/python
+# Editable, so that gluestick_loc/configs/*.yaml stay editable in the checkout. The install also
+# compiles the RANSAC loop (setup.py); a change to its source reinstalls.
+$(STAMP): pyproject.toml setup.py constraints.txt gluestick_loc/localization/_ransac_core.cpp | $(BIN)/python
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/python -m pip install -q torch==2.13.0
 	$(BIN)/python -m pip install -q -c constraints.txt -e ".[test,dask]"

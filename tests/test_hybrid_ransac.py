@@ -282,14 +282,14 @@ def test_outlier_free_input_keeps_sampling_until_min_iterations():
 
 
 # ------------------------------------------------------------------------------------------
-# Batched loop (default) against the sequential reference loop (batch_size: 1)
+# Batched Python loop against the sequential reference loop (batch_size: 1)
 # ------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("num_points,num_lines,outlier_ratio,seed", [(400, 100, 0.5, 21), (300, 60, 0.85, 22)])
 def test_batched_loop_agrees_with_the_sequential_reference(num_points, num_lines, outlier_ratio, seed):
     q = make_synthetic_query(np.random.default_rng(seed), num_points, num_lines, outlier_ratio)
     args = (q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera)
-    ref_pose, ref = estimate_pose(*args, {"batch_size": 1})
-    pose, info = estimate_pose(*args)
+    ref_pose, ref = estimate_pose(*args, {"backend": "python", "batch_size": 1})
+    pose, info = estimate_pose(*args, {"backend": "python"})
     assert ref["success"] and info["success"]
     for key in ("inliers_points", "inliers_lines"):
         assert np.mean(info[key] != ref[key]) <= 0.01, key

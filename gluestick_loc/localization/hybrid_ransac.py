@@ -47,6 +47,7 @@ import numpy as np
 from ..utils.geometry import Pose
 from ..utils.options import merge_options
 
+from . import compiled_loop
 from .refine import RefineParams, pinhole_camera_dict, refine_pose, num_constraints
 from .scoring import MsacParams, ScoringData, best_hypothesis, inlier_masks, msac_costs, score_poses
 from .solvers import (
@@ -75,8 +76,12 @@ DEFAULT_CONF: dict = {
     "stopping": "per_solver",
     "initial_inlier_ratio": 0.1,  # used for solver selection / stopping until a model exists
     "seed": 0,
-    # hypotheses drawn, solved and scored together per round (solver choice and stopping are
-    # updated between rounds); 1 = the sequential reference loop, one sample at a time
+    # "auto": the compiled loop (C++ extension around PoseLib's solvers) where it was built,
+    # else the Python loop with one warning; "compiled": that loop or an error; "python": always
+    # the Python loop (the reference the tests compare with)
+    "backend": "auto",
+    # Python loop only: hypotheses drawn, solved and scored together per round (solver choice
+    # and stopping are updated between rounds); 1 = the sequential reference loop
     "batch_size": 64,
     "min_inliers": 10,  # points + lines supporting the final pose (pure outliers reach ~7)
     "local_optimization": True,
@@ -211,6 +216,11 @@ def merge_conf(conf: dict | None) -> dict:
         raise ValueError(f"success_prob must be in (0, 1), got {merged['success_prob']}")
     if merged["stopping"] not in STOPPING_RULES:
         raise ValueError(f"unknown stopping rule {merged['stopping']!r}; valid: {list(STOPPING_RULES)}")
+    if merged["backend"] not in compiled_loop.BACKENDS:
+        raise ValueError(f"unknown backend {merged['backend']!r}; valid: {list(compiled_loop.BACKENDS)}")
+    if merged["backend"] == "compiled" and compiled_loop.load() is None:
+        raise ValueError(f"backend 'compiled' asked, but the compiled RANSAC loop is unavailable: "
+                         f"{compiled_loop.unavailable_reason()}; use backend 'auto' or 'python'")
     return merged
 
 
@@ -446,8 +456,28 @@ def estimate_pose(
             return log_miss_probability() <= log_fail
         return any(counts[name] >= required[name] for name in solvers)
 
+    core = compiled_loop.load() if cfg["backend"] != "python" else None
     batch_size = int(cfg["batch_size"])
-    if batch_size <= 1:  # the sequential reference loop: one sample, then its score, at a time
+    if core is not None:  # the compiled loop; back here for each new best model only
+        P_rows, L_rows = compiled_loop.pack(inputs, xn, ln)
+        index = {name: i for i, name in enumerate(SOLVER_SPECS)}
+        mask = sum(1 << index[name] for name in solvers)
+        points_first = msac.point_weight * n_p * msac.point_threshold**2 >= msac.line_weight * n_l * msac.line_threshold**2
+        iparams = np.array([mask, min_iters, max_iters, joint_stop, points_first, 0], dtype=np.int64)
+        state = np.zeros(9, dtype=np.int64)  # iterations, counts[4], rng[4]
+        state[5:] = compiled_loop.rng_state(int(cfg["seed"]))
+        out = np.empty(13)
+        priors = [log_priors.get(name, 0.0) for name in SOLVER_SPECS]
+        while iterations < max_iters:
+            fparams = np.array([intrinsics[0], intrinsics[1], msac.point_threshold**2, msac.line_threshold**2,
+                                msac.point_weight, msac.line_weight, ratio_p, ratio_l, best_cost, log_fail,
+                                *priors])
+            status = core.run(P_rows, n_p, L_rows, n_l, fparams, iparams, state, out)
+            iterations = int(state[0])
+            counts.update(zip(SOLVER_SPECS, state[1:5].tolist()))
+            if status != compiled_loop.FOUND or consider(out[:9].reshape(1, 3, 3), out[9:12].reshape(1, 3)):
+                break
+    elif batch_size <= 1:  # the sequential reference loop: one sample, then its score, at a time
         while iterations < max_iters:
             log_w = solver_log_weights()
             top = max(log_w)

@@ -1,0 +1,128 @@
+"""The compiled inner loop of the hybrid RANSAC (optional C++ extension ``_ransac_core``).
+
+``_ransac_core.run`` does what the sequential Python loop of
+:func:`~gluestick_loc.localization.hybrid_ransac.estimate_pose` does per iteration -- solver
+choice, sampling, one of PoseLib's minimal solvers, cheirality, truncated MSAC scoring -- and
+returns to Python only when a sample beats the best cost (local optimisation and the new inlier
+ratios stay in Python) or the loop ends. The solvers are PoseLib's own functions, looked up in
+the ``poselib`` extension module, so both loops solve with identical code; the random draws are
+the extension's own (xoshiro256**), so the two loops visit different samples.
+
+The extension is built by ``pip install`` where a C++ compiler is present (``setup.py``,
+``optional=True``). Where it is missing, or PoseLib's binary does not match what the extension
+expects (checked here against PoseLib's Python binding, bit for bit), :func:`load` returns None
+and says why once; ``backend: auto`` then runs the Python loop.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+from functools import lru_cache
+from types import ModuleType
+
+import numpy as np
+import poselib
+
+from .solvers import SOLVER_SPECS, SolverInputs, seed_c_rand, solve_minimal
+
+logger = logging.getLogger(__name__)
+
+BACKENDS = ("auto", "compiled", "python")
+
+# Status codes of _ransac_core.run.
+FOUND, STOPPED, BUDGET_SPENT, NO_SOLVER = 0, 1, 2, 3
+
+
+@lru_cache(maxsize=1)
+def _load() -> tuple[ModuleType | None, str]:
+    try:
+        core = importlib.import_module(f"{__package__}._ransac_core")
+    except ImportError as e:
+        return None, f"the extension is not built ({e}); `pip install` with a C++ compiler builds it"
+    try:
+        core.bind(poselib._core.__file__)
+        _self_check(core)
+    except (ImportError, AttributeError, RuntimeError, ValueError) as e:
+        return None, str(e)
+    return core, ""
+
+
+def load() -> ModuleType | None:
+    """The bound extension module, or None (with one warning in the log saying why)."""
+    core, why = _load()
+    if core is None and not getattr(load, "_warned", False):
+        load._warned = True
+        logger.warning("hybrid RANSAC: compiled loop unavailable, using the Python loop: %s", why)
+    return core
+
+
+def unavailable_reason() -> str:
+    """Why :func:`load` returns None ('' when it does not)."""
+    return _load()[1]
+
+
+def pack(inputs: SolverInputs, xn: np.ndarray, ln: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-query tables in the extension's row layout.
+
+    points (N,8): bearing, world point, normalised observation;
+    lines (M,16): homogeneous 2D line, world endpoints A and B, unit direction, normalised
+    observed endpoints q1, q2.
+    """
+    P = np.concatenate([inputs.bearings, inputs.points3d, xn], axis=1)
+    L = np.concatenate(
+        [inputs.lines2d_h, inputs.lines3d[:, 0], inputs.lines3d[:, 1], inputs.line_V, ln.reshape(-1, 4)], axis=1
+    )
+    return np.ascontiguousarray(P, dtype=np.float64), np.ascontiguousarray(L, dtype=np.float64)
+
+
+def rng_state(seed: int) -> np.ndarray:
+    """xoshiro256** state (4,) int64 from a seed, by splitmix64 (as its authors recommend)."""
+    mask = (1 << 64) - 1
+    x = int(seed) & mask
+    out = []
+    for _ in range(4):
+        x = (x + 0x9E3779B97F4A7C15) & mask
+        z = x
+        z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & mask
+        z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & mask
+        out.append(z ^ (z >> 31))
+    return np.array(out, dtype=np.uint64).view(np.int64)
+
+
+def solve(core: ModuleType, s: int, P: np.ndarray, L: np.ndarray, ip: np.ndarray, il: np.ndarray):
+    """The extension's solver call for solver index s (order of SOLVER_SPECS): R (H,3,3), t (H,3)."""
+    Rt = np.frombuffer(
+        core.solve(s, P, len(P), L, len(L), np.ascontiguousarray(ip, np.int64), np.ascontiguousarray(il, np.int64)),
+        dtype=np.float64,
+    ).reshape(-1, 12)
+    return Rt[:, :9].reshape(-1, 3, 3), Rt[:, 9:]
+
+
+def _self_check(core: ModuleType) -> None:
+    """Every solver through the extension gives PoseLib's Python binding's poses, bit for bit, on
+    a fixed, exactly consistent sample (a layout mismatch would give garbage or crash here)."""
+    rng = np.random.default_rng(12345)
+    X = rng.uniform(-1, 1, (3, 3)) + [0, 0, 5]
+    A = rng.uniform(-1, 1, (3, 3)) + [0, 0, 5]
+    B = A + rng.uniform(-1, 1, (3, 3))
+    x = X / np.linalg.norm(X, axis=1, keepdims=True)
+    l = np.cross(A, B)
+    l /= np.linalg.norm(l, axis=1, keepdims=True)
+    V = (B - A) / np.linalg.norm(B - A, axis=1, keepdims=True)
+    xn, q = X[:, :2] / X[:, 2:], np.concatenate([A[:, :2] / A[:, 2:], B[:, :2] / B[:, 2:]], axis=1)
+    inputs = SolverInputs(bearings=x, points3d=X, lines2d_h=l, lines3d=np.stack([A, B], 1), line_X=A, line_V=V)
+    P, L = pack(inputs, xn, q)
+    for s, (name, spec) in enumerate(SOLVER_SPECS.items()):
+        ip, il = np.arange(spec.num_points), np.arange(spec.num_lines)
+        seed_c_rand(1)
+        R_ref, t_ref = solve_minimal(name, inputs, ip, il)
+        seed_c_rand(1)
+        R, t = solve(core, s, P, L, ip, il)
+        if R.shape != R_ref.shape or not (np.array_equal(R, R_ref) and np.array_equal(t, t_ref)):
+            raise RuntimeError(
+                f"PoseLib {getattr(poselib, '__version__', '?')}'s {name} called from the extension "
+                "does not reproduce its Python binding (binary layout differs)"
+            )
+        if not len(R):
+            raise RuntimeError(f"self-check sample gave no {name} solution")
