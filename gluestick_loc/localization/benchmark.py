@@ -1,7 +1,7 @@
 """Synthetic benchmark: hybrid point+line RANSAC vs PoseLib's union-sampling PnPL RANSAC.
 
     python -m gluestick_loc.localization.benchmark [--trials 10] [--cases default,low_inlier]
-        [--out results.json]
+        [--out results.json] [--backend auto|compiled|python]
 
 Each trial draws a random world-to-camera pose, point and line correspondences at ~5 m depth in
 front of a 640x480 PINHOLE camera (f = 500 px), 1 px Gaussian noise on every 2D observation and
@@ -25,6 +25,7 @@ import poselib
 
 from ..utils.geometry import rotation_error_deg
 
+from .compiled_loop import BACKENDS, load
 from .hybrid_ransac import estimate_pose
 from ..cli import cli_errors
 
@@ -147,19 +148,24 @@ def run_poselib(q: SyntheticQuery, threshold: float) -> tuple[np.ndarray, np.nda
     return np.asarray(pose.R), np.asarray(pose.t), (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
 
 
-def run_ours(q: SyntheticQuery, threshold: float, seed: int) -> tuple[np.ndarray, np.ndarray, float, float, dict]:
+def run_ours(q: SyntheticQuery, threshold: float, seed: int, backend: str = "auto"
+             ) -> tuple[np.ndarray, np.ndarray, float, float, dict]:
     """Our hybrid RANSAC; returns R, t, wall-clock ms, process CPU ms, info."""
     t0, c0 = time.perf_counter(), time.process_time()
     pose, info = estimate_pose(
         q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera,
-        {"point_threshold": threshold, "line_threshold": threshold, "seed": seed},
+        {"point_threshold": threshold, "line_threshold": threshold, "seed": seed, "backend": backend},
     )
     return pose.R, pose.t, (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3, info
 
 
 def benchmark(trials: int = 10, seed: int = 0, threshold: float = 5.0, num_points: int = 1000,
-              num_lines: int = 200, outlier_ratio: float = 0.5, noise_px: float = 1.0) -> dict:
-    """Run both estimators on the same synthetic queries; returns per-method medians."""
+              num_lines: int = 200, outlier_ratio: float = 0.5, noise_px: float = 1.0,
+              backend: str = "auto") -> dict:
+    """Run both estimators on the same synthetic queries; returns per-method medians.
+
+    ``backend``: our RANSAC's loop (``auto``: the compiled one where it is built)."""
+    backend = resolve_backend(backend)
     rng = np.random.default_rng(seed)
     rows: dict[str, dict[str, list]] = {
         m: {"ms": [], "cpu_ms": [], "rot_deg": [], "trans_m": []} for m in ("hybrid", "poselib")
@@ -167,7 +173,7 @@ def benchmark(trials: int = 10, seed: int = 0, threshold: float = 5.0, num_point
     iters = []
     for i in range(trials):
         q = make_synthetic_query(rng, num_points, num_lines, outlier_ratio, noise_px)
-        R, t, ms, cpu, info = run_ours(q, threshold, seed + i)
+        R, t, ms, cpu, info = run_ours(q, threshold, seed + i, backend)
         iters.append(info["iterations"])
         for name, (Re, te, mse, cpue) in (("hybrid", (R, t, ms, cpu)), ("poselib", run_poselib(q, threshold))):
             rows[name]["ms"].append(mse)
@@ -182,10 +188,19 @@ def benchmark(trials: int = 10, seed: int = 0, threshold: float = 5.0, num_point
     return {
         "setup": {"trials": trials, "seed": seed, "threshold_px": threshold, "num_points": num_points,
                   "num_lines": num_lines, "outlier_ratio": outlier_ratio, "noise_px": noise_px,
-                  "camera": CAMERA},
+                  "camera": CAMERA, "backend": backend},
         "results": summary,
         "per_trial": rows,
     }
+
+
+def resolve_backend(backend: str) -> str:
+    """The loop ``backend`` names: ``auto`` becomes ``compiled`` or ``python``."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; valid: {list(BACKENDS)}")
+    if backend == "auto":
+        return "compiled" if load() is not None else "python"
+    return backend
 
 
 def _peak_rss_mb() -> float | None:
@@ -223,6 +238,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threshold", type=float, default=5.0, help="point and line threshold, px")
     parser.add_argument("--cases", default=",".join(CASES), help=f"comma-separated, of {list(CASES)}")
     parser.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
+    parser.add_argument("--backend", default="auto", choices=BACKENDS,
+                        help="our RANSAC's loop: auto = the compiled one where it is built")
     args = parser.parse_args(argv)
     cases = [c for c in args.cases.split(",") if c]
     unknown = [c for c in cases if c not in CASES]
@@ -233,10 +250,11 @@ def main(argv: list[str] | None = None) -> None:
     results = {}
     for case in cases:
         result = results[case] = benchmark(trials=args.trials, seed=args.seed, threshold=args.threshold,
-                                           **CASES[case])
+                                           backend=args.backend, **CASES[case])
         s = result["setup"]
         print(f"\n{case}: {s['num_points']} points + {s['num_lines']} lines, {s['outlier_ratio']:.0%} outliers, "
-              f"{s['noise_px']} px noise, {s['trials']} trials, threshold {s['threshold_px']} px")
+              f"{s['noise_px']} px noise, {s['trials']} trials, threshold {s['threshold_px']} px, "
+              f"our loop: {s['backend']}")
         print(to_markdown(result))
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -34,6 +34,12 @@ non-linear refinement on its inliers. After ``min_iterations``, the loop stops (
   seeds) stopping that early keeps a wrong step's pose more often.
 
 The winner gets a final joint point+line refinement on its inliers.
+
+Loops (``backend``): the sampling loop runs in compiled code (:mod:`.compiled_loop`, PoseLib's
+own solvers called from C++) and comes back to Python for each new best model only; the Python
+loop (``backend: python``; ``batch_size`` samples per round, 1 = strictly sequential) is the
+reference the tests compare it with. The two draw different random samples, so they agree on
+the result, not on every bit.
 """
 
 from __future__ import annotations
