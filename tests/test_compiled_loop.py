@@ -156,3 +156,24 @@ def test_run_checks_its_buffers():
         core.run(P, 20, L, 2, fparams, np.array([8, 10, 10, 0, 1, 0], np.int64), state, out)
     with pytest.raises(IndexError):
         compiled_loop.solve(core, 0, P, L, np.array([0, 1, 99]), np.zeros(0, np.int64))
+
+
+@needs_core
+def test_the_first_query_of_a_fresh_process_equals_a_later_one(tmp_path):
+    # Loading the extension checks its solvers, which draw from rand(); that must happen before
+    # the query seeds rand(), or a resumed run (new process) differs from an uninterrupted one.
+    import subprocess
+
+    code = (
+        "import numpy as np, sys\n"
+        "from gluestick_loc.localization.benchmark import make_synthetic_query\n"
+        "from gluestick_loc.localization.hybrid_ransac import estimate_pose\n"
+        "q = make_synthetic_query(np.random.default_rng(36), 60, 120, 0.6)\n"
+        "pose, _ = estimate_pose(q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera,"
+        " {'seed': 3, 'solvers': ['p1p2l', 'p3l']})\n"
+        "sys.stdout.write(pose.R.tobytes().hex() + pose.t.tobytes().hex())\n"
+    )
+    fresh = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    q = make_synthetic_query(np.random.default_rng(36), 60, 120, 0.6)
+    pose, _ = estimate_pose(*_args(q), {"seed": 3, "solvers": ["p1p2l", "p3l"]})
+    assert fresh == pose.R.tobytes().hex() + pose.t.tobytes().hex()

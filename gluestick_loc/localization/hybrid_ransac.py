@@ -309,6 +309,8 @@ def estimate_pose(
     """
     t0 = time.perf_counter()
     cfg = merge_conf(conf)
+    # Loading the compiled loop runs its self-check, which draws from rand(): before the seeding.
+    core = compiled_loop.load() if cfg["backend"] != "python" else None
     seed_c_rand(int(cfg["seed"]))  # PoseLib's line solvers draw from rand(): same seed, same bits
     x_pix = _as_array(points2D, (2,), "points2D")
     X = _as_array(points3D, (3,), "points3D")
@@ -462,7 +464,6 @@ def estimate_pose(
             return log_miss_probability() <= log_fail
         return any(counts[name] >= required[name] for name in solvers)
 
-    core = compiled_loop.load() if cfg["backend"] != "python" else None
     batch_size = int(cfg["batch_size"])
     if core is not None:  # the compiled loop; back here for each new best model only
         P_rows, L_rows = compiled_loop.pack(inputs, xn, ln)
