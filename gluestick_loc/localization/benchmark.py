@@ -1,7 +1,7 @@
 """Synthetic benchmark: hybrid point+line RANSAC vs PoseLib's union-sampling PnPL RANSAC.
 
     python -m gluestick_loc.localization.benchmark [--trials 10] [--cases default,low_inlier]
-        [--out results.json] [--backend auto|compiled|python]
+        [--out results.json] [--backend auto|compiled|python] [--stopping per_solver|joint]
 
 Each trial draws a random world-to-camera pose, point and line correspondences at ~5 m depth in
 front of a 640x480 PINHOLE camera (f = 500 px), 1 px Gaussian noise on every 2D observation and
@@ -26,7 +26,7 @@ import poselib
 from ..utils.geometry import rotation_error_deg
 
 from .compiled_loop import BACKENDS, load
-from .hybrid_ransac import estimate_pose
+from .hybrid_ransac import STOPPING_RULES, estimate_pose
 from ..cli import cli_errors
 
 CAMERA = {"model": "PINHOLE", "width": 640, "height": 480, "params": [500.0, 500.0, 320.5, 240.5]}
@@ -148,23 +148,25 @@ def run_poselib(q: SyntheticQuery, threshold: float) -> tuple[np.ndarray, np.nda
     return np.asarray(pose.R), np.asarray(pose.t), (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
 
 
-def run_ours(q: SyntheticQuery, threshold: float, seed: int, backend: str = "auto"
-             ) -> tuple[np.ndarray, np.ndarray, float, float, dict]:
+def run_ours(q: SyntheticQuery, threshold: float, seed: int, backend: str = "auto",
+             stopping: str = "per_solver") -> tuple[np.ndarray, np.ndarray, float, float, dict]:
     """Our hybrid RANSAC; returns R, t, wall-clock ms, process CPU ms, info."""
     t0, c0 = time.perf_counter(), time.process_time()
     pose, info = estimate_pose(
         q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera,
-        {"point_threshold": threshold, "line_threshold": threshold, "seed": seed, "backend": backend},
+        {"point_threshold": threshold, "line_threshold": threshold, "seed": seed, "backend": backend,
+         "stopping": stopping},
     )
     return pose.R, pose.t, (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3, info
 
 
 def benchmark(trials: int = 10, seed: int = 0, threshold: float = 5.0, num_points: int = 1000,
               num_lines: int = 200, outlier_ratio: float = 0.5, noise_px: float = 1.0,
-              backend: str = "auto") -> dict:
+              backend: str = "auto", stopping: str = "per_solver") -> dict:
     """Run both estimators on the same synthetic queries; returns per-method medians.
 
-    ``backend``: our RANSAC's loop (``auto``: the compiled one where it is built)."""
+    ``backend``: our RANSAC's loop (``auto``: the compiled one where it is built); ``stopping``:
+    its stopping rule."""
     backend = resolve_backend(backend)
     rng = np.random.default_rng(seed)
     rows: dict[str, dict[str, list]] = {
@@ -173,7 +175,7 @@ def benchmark(trials: int = 10, seed: int = 0, threshold: float = 5.0, num_point
     iters = []
     for i in range(trials):
         q = make_synthetic_query(rng, num_points, num_lines, outlier_ratio, noise_px)
-        R, t, ms, cpu, info = run_ours(q, threshold, seed + i, backend)
+        R, t, ms, cpu, info = run_ours(q, threshold, seed + i, backend, stopping)
         iters.append(info["iterations"])
         for name, (Re, te, mse, cpue) in (("hybrid", (R, t, ms, cpu)), ("poselib", run_poselib(q, threshold))):
             rows[name]["ms"].append(mse)
@@ -188,7 +190,7 @@ def benchmark(trials: int = 10, seed: int = 0, threshold: float = 5.0, num_point
     return {
         "setup": {"trials": trials, "seed": seed, "threshold_px": threshold, "num_points": num_points,
                   "num_lines": num_lines, "outlier_ratio": outlier_ratio, "noise_px": noise_px,
-                  "camera": CAMERA, "backend": backend},
+                  "camera": CAMERA, "backend": backend, "stopping": stopping},
         "results": summary,
         "per_trial": rows,
     }
@@ -240,6 +242,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     parser.add_argument("--backend", default="auto", choices=BACKENDS,
                         help="our RANSAC's loop: auto = the compiled one where it is built")
+    parser.add_argument("--stopping", default="per_solver", choices=STOPPING_RULES, help="our RANSAC's stopping rule")
     args = parser.parse_args(argv)
     cases = [c for c in args.cases.split(",") if c]
     unknown = [c for c in cases if c not in CASES]
@@ -250,11 +253,11 @@ def main(argv: list[str] | None = None) -> None:
     results = {}
     for case in cases:
         result = results[case] = benchmark(trials=args.trials, seed=args.seed, threshold=args.threshold,
-                                           backend=args.backend, **CASES[case])
+                                           backend=args.backend, stopping=args.stopping, **CASES[case])
         s = result["setup"]
         print(f"\n{case}: {s['num_points']} points + {s['num_lines']} lines, {s['outlier_ratio']:.0%} outliers, "
               f"{s['noise_px']} px noise, {s['trials']} trials, threshold {s['threshold_px']} px, "
-              f"our loop: {s['backend']}")
+              f"our loop: {s['backend']}, stopping: {s['stopping']}")
         print(to_markdown(result))
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
