@@ -85,3 +85,20 @@ def test_package_data_ships_every_config_and_asset():
 
 def test_configs_live_in_the_package_only():
     assert not (ROOT / "configs").exists(), "configs belong in gluestick_loc/configs/ (package data)"
+
+
+def test_a_failed_build_of_the_ransac_extension_leaves_a_working_install(tmp_path):
+    # No usable C++ compiler: setup.py's build warns and goes on (optional=True), no half-built
+    # module is left, and the package then runs the Python loop (tests/test_compiled_loop.py).
+    import os
+    import subprocess
+
+    env = {**os.environ, "CC": "false", "CXX": "false"}
+    run = subprocess.run(
+        [sys.executable, "setup.py", "-q", "build_ext", "--build-lib", str(tmp_path / "lib"),
+         "--build-temp", str(tmp_path / "tmp")],
+        cwd=ROOT, env=env, capture_output=True, text=True,
+    )
+    assert run.returncode == 0, run.stderr
+    assert 'building extension "gluestick_loc.localization._ransac_core" failed' in run.stdout + run.stderr
+    assert not list(tmp_path.rglob("*.so")) and not list(tmp_path.rglob("*.pyd"))
