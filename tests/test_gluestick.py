@@ -499,3 +499,43 @@ def test_a_padded_pair_without_nodes_or_with_a_wrong_mask_is_refused(small_model
         small_model(batch)
     with pytest.raises(ValueError, match="at least one pair"):
         pad_pairs([])
+
+
+# ------------------------------------------------------------------------------------------
+# Guided matching: the dual-softmax over allowed entries only equals the dense masked form
+# ------------------------------------------------------------------------------------------
+def _dense_masked(raw, allowed, z, threshold):
+    import math
+
+    from gluestick_loc.models.gluestick import log_double_softmax, mutual_matches
+
+    scores = torch.from_numpy(raw)[None].masked_fill(~torch.from_numpy(allowed)[None], -math.inf)
+    m0, m1, s0, s1 = mutual_matches(log_double_softmax(scores, torch.tensor(z)), threshold)
+    m0, m1 = m0[0].numpy().astype(np.int64), m1[0].numpy().astype(np.int64)
+    return m0, m1, np.where(m0 >= 0, s0[0].numpy(), 0), np.where(m1 >= 0, s1[0].numpy(), 0)
+
+
+@pytest.mark.parametrize("density", [0.0, 0.003, 0.02, 0.2, 1.0])
+def test_masked_mutual_matches_equals_the_dense_masked_dual_softmax(density):
+    from gluestick_loc.models.gluestick import masked_mutual_matches
+
+    rng = np.random.default_rng(int(density * 1000))
+    M, N = 300, 260
+    raw = rng.normal(0, 3, (M, N)).astype(np.float32)
+    raw[np.arange(120), np.arange(120)] += 9  # true matches to find
+    raw[5] = raw[4]  # exact ties: two identical rows, as lines sharing junctions give
+    raw[:, 7] = raw[:, 6]
+    allowed = rng.random((M, N)) < density
+    allowed[np.arange(0, 120, 2), np.arange(0, 120, 2)] = density > 0
+    allowed[5], allowed[:, 7] = allowed[4], allowed[:, 6]
+    allowed[200:] = False  # rows without a candidate go to the dustbin
+    got, want = masked_mutual_matches(raw, allowed, 1.3, 0.2), _dense_masked(raw, allowed, 1.3, 0.2)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
+    np.testing.assert_allclose(got[2], want[2], atol=1e-6)
+    np.testing.assert_allclose(got[3], want[3], atol=1e-6)
+    assert got[0].dtype == np.int64 and got[2].dtype == np.float32
+    if density > 0:
+        assert (got[0] >= 0).sum() >= 40
+    else:
+        assert (got[0] < 0).all() and (got[1] < 0).all()
