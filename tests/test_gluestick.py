@@ -539,3 +539,36 @@ def test_masked_mutual_matches_equals_the_dense_masked_dual_softmax(density):
         assert (got[0] >= 0).sum() >= 40
     else:
         assert (got[0] < 0).all() and (got[1] < 0).all()
+
+
+# ------------------------------------------------------------------------------------------
+# Inference reuses the derived GEMM weights while the parameters stay as they are
+# ------------------------------------------------------------------------------------------
+def test_reused_derived_weights_are_exact_and_follow_every_change():
+    torch.manual_seed(0)
+    model = GlueStick({"GNN_layers": ["self", "cross"]}).eval()
+    data = random_pair(120, 30)
+
+    def run(grad: bool):
+        with torch.set_grad_enabled(grad):
+            return {k: v.detach() for k, v in model(data).items() if torch.is_tensor(v)}
+
+    def same(a, b):
+        return all(torch.equal(a[k], b[k]) for k in a)
+
+    fresh = run(grad=True)  # autograd on: derived on every call
+    assert same(run(grad=False), fresh) and same(run(grad=False), fresh)  # derived once, reused
+    layer = next(m for m in model.modules() if hasattr(m, "derive") and m.KEYS)
+    assert "_derived" in layer.__dict__
+    with torch.no_grad():  # an in-place update (as an optimizer step) bumps the version
+        next(layer.parameters()).mul_(1.5)
+    changed = run(grad=False)
+    assert same(changed, run(grad=True)) and not same(changed, fresh)
+    model.load_state_dict({k: v.clone() for k, v in model.state_dict().items()})  # new tensors
+    assert same(run(grad=False), changed)
+    model.train()  # BatchNorm on batch statistics: nothing folded, nothing reused from eval
+    train_out = run(grad=False)  # (which also moves the running statistics, in place)
+    assert same(train_out, run(grad=True)) and not same(train_out, changed)
+    model.eval()
+    after = run(grad=False)
+    assert same(after, run(grad=True)) and not same(after, changed)

@@ -479,9 +479,12 @@ class MultiHeadedAttention(nn.Module):
 class DerivedWeights(nn.Module):
     """A module whose forward runs on GEMM weights derived from its parameters (``derive``).
 
-    Unfused they are derived on every call (differentiable, cheap next to the GEMMs);
-    ``freeze`` (via ``GlueStick.fuse``) stores them once as non-persistent buffers, which move
-    with ``.to()`` and stay out of the state dict.
+    Unfused they are derived on every call while autograd records (training), and without
+    it (inference) once per state of the parameters: the last derivation is reused while no
+    parameter, buffer or train/eval flag of the module has changed (in-place updates bump a
+    tensor's version), so the weights are those ``derive`` gives, bit for bit. ``freeze`` (via
+    ``GlueStick.fuse``) stores them once as non-persistent buffers, which move with ``.to()`` and
+    stay out of the state dict.
     """
 
     KEYS: tuple[str, ...] = ()
@@ -490,9 +493,26 @@ class DerivedWeights(nn.Module):
     def derive(self) -> dict[str, Tensor]:
         raise NotImplementedError
 
+    def _state_key(self, dtype: torch.dtype) -> tuple | None:
+        """What the derived weights depend on; None where it cannot be known (parameters made
+        inside ``torch.inference_mode`` carry no version counter)."""
+        tensors = [*self.parameters(), *self.buffers()]
+        if any(t.is_inference() for t in tensors):
+            return None
+        return (dtype, tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in tensors),
+                tuple(m.training for m in self.modules()))
+
     def weights(self, dtype: torch.dtype) -> dict[str, Tensor]:
-        w = {k: getattr(self, "fused_" + k) for k in self.KEYS} if self.frozen else self.derive()
-        return {k: v.to(dtype) for k, v in w.items()}
+        if self.frozen:
+            return {k: getattr(self, "fused_" + k).to(dtype) for k in self.KEYS}
+        key = None if torch.is_grad_enabled() else self._state_key(dtype)
+        if key is None:
+            return {k: v.to(dtype) for k, v in self.derive().items()}
+        cached = self.__dict__.get("_derived")
+        if cached is None or cached[0] != key:
+            cached = (key, {k: v.to(dtype) for k, v in self.derive().items()})
+            self.__dict__["_derived"] = cached
+        return cached[1]
 
     def freeze(self, dtype: torch.dtype) -> None:
         with torch.no_grad():
