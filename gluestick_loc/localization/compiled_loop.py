@@ -90,6 +90,49 @@ def rng_state(seed: int) -> np.ndarray:
     return np.array(out, dtype=np.uint64).view(np.int64)
 
 
+class Loop:
+    """One query's compiled sampling loop; state (RNG, counts, iterations) persists across runs.
+
+    Args:
+        core: the module :func:`load` returned.
+        inputs, xn (N,2), ln (M,2,2): the query's solver inputs and normalised observations.
+        focal: (fx, fy) px; msac: thresholds (px) and weights; solvers: the enabled names.
+        log_priors: log C(n_p, k_p) C(n_l, k_l) per enabled solver; log_fail: log(1 - success_prob).
+        min_iterations, max_iterations, joint (stopping rule), seed.
+    """
+
+    def __init__(self, core: ModuleType, inputs: SolverInputs, xn: np.ndarray, ln: np.ndarray,
+                 focal: tuple[float, float], msac, solvers: list[str], log_priors: dict[str, float],
+                 log_fail: float, min_iterations: int, max_iterations: int, joint: bool, seed: int):
+        self.core = core
+        self.P, self.L = pack(inputs, xn, ln)
+        n_p, n_l = len(self.P), len(self.L)
+        tp2, tl2 = msac.point_threshold**2, msac.line_threshold**2
+        mask = sum(1 << i for i, name in enumerate(SOLVER_SPECS) if name in solvers)
+        points_first = msac.point_weight * n_p * tp2 >= msac.line_weight * n_l * tl2  # prunes more
+        self.iparams = np.array([mask, min_iterations, max_iterations, joint, points_first, 0], dtype=np.int64)
+        self.fixed = [focal[0], focal[1], tp2, tl2, msac.point_weight, msac.line_weight]
+        self.tail = [log_fail, *(log_priors.get(name, 0.0) for name in SOLVER_SPECS)]
+        self.state = np.zeros(9, dtype=np.int64)  # iterations, counts (4), xoshiro state (4)
+        self.state[5:] = rng_state(seed)
+        self.out = np.empty(13)
+
+    @property
+    def iterations(self) -> int:
+        return int(self.state[0])
+
+    @property
+    def counts(self) -> dict[str, int]:
+        return dict(zip(SOLVER_SPECS, self.state[1:5].tolist()))
+
+    def run(self, ratio_p: float, ratio_l: float, best_cost: float) -> tuple[bool, np.ndarray, np.ndarray]:
+        """Sample until a hypothesis beats ``best_cost`` (True, R (1,3,3), t (1,3)) or the loop
+        ends: stopping rule, iteration budget, or no solver able to draw (False, ...)."""
+        fparams = np.array([*self.fixed, ratio_p, ratio_l, best_cost, *self.tail])
+        status = self.core.run(self.P, len(self.P), self.L, len(self.L), fparams, self.iparams, self.state, self.out)
+        return status == FOUND, self.out[:9].reshape(1, 3, 3).copy(), self.out[9:12].reshape(1, 3).copy()
+
+
 def solve(core: ModuleType, s: int, P: np.ndarray, L: np.ndarray, ip: np.ndarray, il: np.ndarray):
     """The extension's solver call for solver index s (order of SOLVER_SPECS): R (H,3,3), t (H,3)."""
     Rt = np.frombuffer(

@@ -466,23 +466,13 @@ def estimate_pose(
 
     batch_size = int(cfg["batch_size"])
     if core is not None:  # the compiled loop; back here for each new best model only
-        P_rows, L_rows = compiled_loop.pack(inputs, xn, ln)
-        index = {name: i for i, name in enumerate(SOLVER_SPECS)}
-        mask = sum(1 << index[name] for name in solvers)
-        points_first = msac.point_weight * n_p * msac.point_threshold**2 >= msac.line_weight * n_l * msac.line_threshold**2
-        iparams = np.array([mask, min_iters, max_iters, joint_stop, points_first, 0], dtype=np.int64)
-        state = np.zeros(9, dtype=np.int64)  # iterations, counts[4], rng[4]
-        state[5:] = compiled_loop.rng_state(int(cfg["seed"]))
-        out = np.empty(13)
-        priors = [log_priors.get(name, 0.0) for name in SOLVER_SPECS]
+        loop = compiled_loop.Loop(core, inputs, xn, ln, (intrinsics[0], intrinsics[1]), msac, solvers, log_priors,
+                                  log_fail, min_iters, max_iters, joint_stop, int(cfg["seed"]))
         while iterations < max_iters:
-            fparams = np.array([intrinsics[0], intrinsics[1], msac.point_threshold**2, msac.line_threshold**2,
-                                msac.point_weight, msac.line_weight, ratio_p, ratio_l, best_cost, log_fail,
-                                *priors])
-            status = core.run(P_rows, n_p, L_rows, n_l, fparams, iparams, state, out)
-            iterations = int(state[0])
-            counts.update(zip(SOLVER_SPECS, state[1:5].tolist()))
-            if status != compiled_loop.FOUND or consider(out[:9].reshape(1, 3, 3), out[9:12].reshape(1, 3)):
+            found, R, t = loop.run(ratio_p, ratio_l, best_cost)
+            iterations = loop.iterations
+            counts.update(loop.counts)
+            if not found or consider(R, t):
                 break
     elif batch_size <= 1:  # the sequential reference loop: one sample, then its score, at a time
         while iterations < max_iters:
