@@ -22,7 +22,9 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <exception>
 #include <limits>
+#include <new>
 #include <vector>
 
 namespace {
@@ -462,10 +464,22 @@ PyObject* py_run(PyObject*, PyObject* args) {
   return PyLong_FromLong(status);
 }
 
+// No C++ exception may cross into Python (an allocation failure in a solver would abort).
+template <PyObject* (*F)(PyObject*, PyObject*)>
+PyObject* guarded(PyObject* self, PyObject* args) {
+  try {
+    return F(self, args);
+  } catch (const std::bad_alloc&) {
+    return PyErr_NoMemory();
+  } catch (const std::exception& e) {
+    return PyErr_Format(PyExc_RuntimeError, "RANSAC core: %s", e.what());
+  }
+}
+
 PyMethodDef kMethods[] = {
-    {"bind", py_bind, METH_VARARGS, "bind(path): look up PoseLib's minimal solvers in its extension module"},
-    {"solve", py_solve, METH_VARARGS, "solve(s, points, N, lines, M, point_idx, line_idx) -> bytes"},
-    {"run", py_run, METH_VARARGS, "run(points, N, lines, M, fparams, iparams, state, out) -> status"},
+    {"bind", guarded<py_bind>, METH_VARARGS, "bind(path): look up PoseLib's minimal solvers in its extension module"},
+    {"solve", guarded<py_solve>, METH_VARARGS, "solve(s, points, N, lines, M, point_idx, line_idx) -> bytes"},
+    {"run", guarded<py_run>, METH_VARARGS, "run(points, N, lines, M, fparams, iparams, state, out) -> status"},
     {nullptr, nullptr, 0, nullptr},
 };
 
