@@ -39,7 +39,7 @@ def _inputs(q):
 
 def test_the_extension_is_built_where_a_compiler_is():
     # `pip install` builds it on every machine this project supports; a silent fallback would
-    # make every query ~7x slower at low inlier ratios.
+    # make every query 4-10x slower.
     assert core is not None, compiled_loop.unavailable_reason()
 
 
