@@ -127,7 +127,6 @@ def test_without_the_extension_auto_warns_once_and_compiled_is_refused(monkeypat
     # What a machine without a C++ compiler sees: the module cannot be imported.
     monkeypatch.setitem(sys.modules, "gluestick_loc.localization._ransac_core", None)
     compiled_loop._load.cache_clear()
-    monkeypatch.setattr(compiled_loop.load, "_warned", False, raising=False)
     try:
         q = make_synthetic_query(np.random.default_rng(34), 200, 40, 0.3)
         with caplog.at_level(logging.WARNING, logger=compiled_loop.__name__):
@@ -149,11 +148,11 @@ def test_run_checks_its_buffers():
     inputs, xn, ln = _inputs(q)
     P, L = compiled_loop.pack(inputs, xn, ln)
     state, out = np.zeros(9, np.int64), np.empty(13)
-    fparams, iparams = np.zeros(14), np.array([1, 10, 10, 0, 1, 0], np.int64)
+    fparams, iparams = np.zeros(14), np.array([1, 10, 10, 0, 1], np.int64)
     with pytest.raises(ValueError, match="points"):
         core.run(P[:5], 20, L, 5, fparams, iparams, state, out)
     with pytest.raises(ValueError, match="solver 3 needs more"):
-        core.run(P, 20, L, 2, fparams, np.array([8, 10, 10, 0, 1, 0], np.int64), state, out)
+        core.run(P, 20, L, 2, fparams, np.array([8, 10, 10, 0, 1], np.int64), state, out)
     with pytest.raises(IndexError):
         compiled_loop.solve(core, 0, P, L, np.array([0, 1, 99]), np.zeros(0, np.int64))
 

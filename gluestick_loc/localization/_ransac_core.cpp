@@ -309,14 +309,14 @@ PyObject* py_solve(PyObject*, PyObject* args) {
   Buffers b;
   Problem pr{};
   pr.P = b.get<double>(po, N * PW, false, "points");
-  if (!pr.P && PyErr_Occurred()) return nullptr;
+  if (PyErr_Occurred()) return nullptr;
   pr.L = b.get<double>(lo, M * LW, false, "lines");
-  if (!pr.L && PyErr_Occurred()) return nullptr;
+  if (PyErr_Occurred()) return nullptr;
   pr.N = N, pr.M = M;
   const int64_t* ip = b.get<int64_t>(ipo, kPoints[s], false, "point_idx");
-  if (!ip && PyErr_Occurred()) return nullptr;
+  if (PyErr_Occurred()) return nullptr;
   const int64_t* il = b.get<int64_t>(ilo, kLines[s], false, "line_idx");
-  if (!il && PyErr_Occurred()) return nullptr;
+  if (PyErr_Occurred()) return nullptr;
   for (int i = 0; i < kPoints[s]; ++i)
     if (ip[i] < 0 || ip[i] >= N) return PyErr_Format(PyExc_IndexError, "point index out of range");
   for (int j = 0; j < kLines[s]; ++j)
@@ -330,8 +330,7 @@ PyObject* py_solve(PyObject*, PyObject* args) {
 
 // run(points, N, lines, M, fparams, iparams, state, out) -> status
 //   fparams (14): fx, fy, tp2, tl2, wp, wl, ratio_p, ratio_l, best_cost, log_fail, log_prior[4]
-//   iparams (6): solver mask (bit s), min_iterations, max_iterations, joint stop, points first,
-//                unused
+//   iparams (5): solver mask (bit s), min_iterations, max_iterations, joint stop, points first
 //   state (9, int64, updated): iterations, counts[4], rng[4]
 //   out (13, float64, written on status 0): R row-major (9), t (3), cost
 // Status: 0 a sample beat best_cost (out holds its best hypothesis), 1 the stopping rule holds,
@@ -349,7 +348,7 @@ PyObject* py_run(PyObject*, PyObject* args) {
   if (PyErr_Occurred()) return nullptr;
   const double* fp = b.get<double>(fo, 14, false, "fparams");
   if (PyErr_Occurred()) return nullptr;
-  const int64_t* ipar = b.get<int64_t>(io, 6, false, "iparams");
+  const int64_t* ipar = b.get<int64_t>(io, 5, false, "iparams");
   if (PyErr_Occurred()) return nullptr;
   int64_t* st = b.get<int64_t>(so, 9, true, "state");
   if (PyErr_Occurred()) return nullptr;

@@ -36,25 +36,26 @@ FOUND, STOPPED, BUDGET_SPENT, NO_SOLVER = 0, 1, 2, 3
 
 @lru_cache(maxsize=1)
 def _load() -> tuple[ModuleType | None, str]:
+    """Import, bind and check the extension once per process; warns once where it cannot."""
     try:
         core = importlib.import_module(f"{__package__}._ransac_core")
+        why = ""
     except ImportError as e:
-        return None, f"the extension is not built ({e}); `pip install` with a C++ compiler builds it"
-    try:
-        core.bind(poselib._core.__file__)
-        _self_check(core)
-    except (ImportError, AttributeError, RuntimeError, ValueError) as e:
-        return None, str(e)
-    return core, ""
+        core, why = None, f"the extension is not built ({e}); `pip install` with a C++ compiler builds it"
+    if core is not None:
+        try:
+            core.bind(poselib._core.__file__)
+            _self_check(core)
+        except (ImportError, AttributeError, RuntimeError, ValueError) as e:
+            core, why = None, str(e)
+    if core is None:
+        logger.warning("hybrid RANSAC: compiled loop unavailable, using the Python loop: %s", why)
+    return core, why
 
 
 def load() -> ModuleType | None:
-    """The bound extension module, or None (with one warning in the log saying why)."""
-    core, why = _load()
-    if core is None and not getattr(load, "_warned", False):
-        load._warned = True
-        logger.warning("hybrid RANSAC: compiled loop unavailable, using the Python loop: %s", why)
-    return core
+    """The bound extension module, or None (the log says why, once)."""
+    return _load()[0]
 
 
 def unavailable_reason() -> str:
@@ -110,7 +111,7 @@ class Loop:
         tp2, tl2 = msac.point_threshold**2, msac.line_threshold**2
         mask = sum(1 << i for i, name in enumerate(SOLVER_SPECS) if name in solvers)
         points_first = msac.point_weight * n_p * tp2 >= msac.line_weight * n_l * tl2  # prunes more
-        self.iparams = np.array([mask, min_iterations, max_iterations, joint, points_first, 0], dtype=np.int64)
+        self.iparams = np.array([mask, min_iterations, max_iterations, joint, points_first], dtype=np.int64)
         self.fixed = [focal[0], focal[1], tp2, tl2, msac.point_weight, msac.line_weight]
         self.tail = [log_fail, *(log_priors.get(name, 0.0) for name in SOLVER_SPECS)]
         self.state = np.zeros(9, dtype=np.int64)  # iterations, counts (4), xoshiro state (4)
