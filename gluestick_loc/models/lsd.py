@@ -1,7 +1,8 @@
 """LSD line segments as the GlueStick reference front-end detects them.
 
 pytlsd (Grompone von Gioi's LSD) runs on the uint8 image at increasing scales until one
-scale yields enough raw segments; short segments are dropped and the longest kept.
+scale yields enough raw segments (through :mod:`.lsd_core`, which gives pytlsd's output bit for
+bit with a faster sub-sampling); short segments are dropped and the longest kept.
 Coordinates are full-resolution pixels with pixel centres at integers (pytlsd divides
 by the scale and adds no offset), endpoints ordered as LSD returns them.
 """
@@ -16,7 +17,8 @@ import sys
 from typing import Sequence
 
 import numpy as np
-import pytlsd
+
+from . import lsd_core
 
 DEFAULT_SCALES: tuple[float, ...] = (0.3, 0.4, 0.5, 0.7, 0.8, 1.0)
 
@@ -27,12 +29,12 @@ DEFAULT_SCALES: tuple[float, ...] = (0.3, 0.4, 0.5, 0.7, 0.8, 1.0)
 # hands the memory back. GLUESTICK_LOC_LSD_IN_PROCESS=1 runs it in this process instead.
 TASKS_PER_WORKER = 16
 # start_lsd_lines returns before the helper has answered, so the caller's detector runs meanwhile,
-# where this process may use more than one core (see _overlap). False: it waits for the lines
+# where this process may use more than one core (see overlap_enabled). False: it waits for the lines
 # first (the sequential order; `benchmark --frontend` times both).
 OVERLAP = True
 
 
-def _overlap() -> bool:
+def overlap_enabled() -> bool:
     """Overlap LSD with the caller's detector only where this process may use more than one core.
     torch's intra-op thread count is that budget (the executors give each Dask worker its
     ``threads_per_worker``): a one-thread worker runs the two one after the other, so N workers
@@ -63,6 +65,7 @@ class _LsdWorker:
         self.pending = False  # a request was sent and its reply not read yet
 
     def _start(self) -> subprocess.Popen:
+        lsd_core.load()  # here too, so that a fallback's one warning reaches this process's log
         # the package's own root first, so the helper imports this very code
         root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
@@ -154,7 +157,7 @@ def run_lsd_multiscale(image_u8: np.ndarray, min_count: int,
     segs = np.zeros((0, 5), np.float32)
     scale = float(scales[-1])
     for scale in scales:
-        segs = pytlsd.lsd(image_u8, scale=float(scale))
+        segs = lsd_core.lsd_segments(image_u8, float(scale))
         if len(segs) >= min_count:
             break
     return np.asarray(segs, dtype=np.float32).reshape(-1, 5), float(scale)
@@ -180,7 +183,7 @@ class PendingLines:
                 self._segs, _ = run_lsd_multiscale(image_u8, self.max_n_lines, tuple(scales))
             else:
                 self._worker.submit(image_u8, self.max_n_lines, tuple(scales))
-                if not _overlap():
+                if not overlap_enabled():
                     self._segs, _ = self._worker.receive()
 
     def result(self) -> tuple[np.ndarray, np.ndarray]:

@@ -32,14 +32,16 @@ independent of OpenCV's threading.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Mapping
 
 import cv2
 import numpy as np
 
 from ..utils.io import resize_max as _resize_max
-from .lsd import DEFAULT_SCALES, start_lsd_lines
-from .wireframe import build_wireframe, check_image, merge_conf, rescale_features
+from .lsd import DEFAULT_SCALES, PendingLines, overlap_enabled, start_lsd_lines
+from .wireframe import (build_wireframe, check_image, merge_conf, merge_endpoints, normalise_line_scores,
+                        rescale_features)
 
 DEFAULT_JUNCTION_SIZE = 5.0  # px, see the module docstring
 
@@ -107,8 +109,35 @@ class SIFTWireframe:
     def __init__(self, conf: Mapping[str, Any] | Any | None = None):
         self.conf = merge_conf(self.default_conf, conf)
         c = self.conf
-        self.sift = cv2.SIFT_create(0, int(c["n_octave_layers"]), float(c["contrast_threshold"]),
-                                    float(c["edge_threshold"]), float(c["sigma"]), cv2.CV_32F, True)
+        self.sift = self._sift(0)
+        # Describing only the strongest keypoints saves most of SIFT's descriptor time on large
+        # images. OpenCV keeps every keypoint at least as strong as the cap-th (ties included), so
+        # the max_num_keypoints strongest are among them; one_per_location needs more, since
+        # orientation twins share a location's response (see detect).
+        k = int(c["max_num_keypoints"])
+        self.cap = 0 if k <= 0 or c["upright"] else (-(-3 * k // 2) if c["one_per_location"] else k)
+        self.sift_capped = self._sift(self.cap) if self.cap else self.sift
+        self.sift_junctions = self._sift(0)  # used by the junction thread only
+        self._thread: ThreadPoolExecutor | None = None
+
+    def _sift(self, nfeatures: int) -> cv2.SIFT:
+        c = self.conf
+        return cv2.SIFT_create(nfeatures, int(c["n_octave_layers"]), float(c["contrast_threshold"]),
+                               float(c["edge_threshold"]), float(c["sigma"]), cv2.CV_32F, True)
+
+    def _order(self, kps: tuple[cv2.KeyPoint, ...]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """The keypoints as arrays and their indices strongest first, twins removed where asked
+        (not yet cut to max_num_keypoints)."""
+        arr = _keypoints_to_arrays(kps)
+        # Deterministic order whatever OpenCV's thread scheduling: strongest first.
+        order = np.lexsort((arr["angle"], arr["size"], arr["pt"][:, 1], arr["pt"][:, 0], -arr["response"]))
+        if self.conf["upright"] or self.conf["one_per_location"]:
+            # Keypoints with several orientations (same position and size): identical upright
+            # descriptors, or twin nodes at one pixel (one_per_location keeps the first).
+            key = np.stack([arr["pt"][order, 0], arr["pt"][order, 1], arr["size"][order]], axis=1)
+            _, first = np.unique(key, axis=0, return_index=True)
+            order = order[np.sort(first)]
+        return arr, order
 
     def detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """SIFT on a uint8 (H, W) image.
@@ -120,20 +149,16 @@ class SIFTWireframe:
         if self.conf["upright"]:
             kps, desc = self.sift.detect(image, None), None
         else:  # one scale space for detection and description (detect, then compute, builds it twice)
-            kps, desc = self.sift.detectAndCompute(image, None)
+            kps, desc = self.sift_capped.detectAndCompute(image, None)
         if len(kps) == 0:
             return (np.zeros((0, 2), np.float32), np.zeros((0,), np.float32),
                     np.zeros((128, 0), np.float32), np.zeros((0,), np.float32))
-        arr = _keypoints_to_arrays(kps)
-        # Deterministic order whatever OpenCV's thread scheduling: strongest first.
-        order = np.lexsort((arr["angle"], arr["size"], arr["pt"][:, 1], arr["pt"][:, 0], -arr["response"]))
-        if self.conf["upright"] or self.conf["one_per_location"]:
-            # Keypoints with several orientations (same position and size): identical upright
-            # descriptors, or twin nodes at one pixel (one_per_location keeps the first).
-            key = np.stack([arr["pt"][order, 0], arr["pt"][order, 1], arr["size"][order]], axis=1)
-            _, first = np.unique(key, axis=0, return_index=True)
-            order = order[np.sort(first)]
+        arr, order = self._order(kps)
         k = int(self.conf["max_num_keypoints"])
+        if self.cap and len(order) < k and len(kps) >= self.cap:
+            # the cap may have cut locations among the k strongest: describe them all
+            kps, desc = self.sift.detectAndCompute(image, None)
+            arr, order = self._order(kps)
         if k > 0:
             order = order[:k]
         if desc is not None:
@@ -144,13 +169,23 @@ class SIFTWireframe:
             raise RuntimeError(f"OpenCV SIFT returned {len(kps_out)} descriptors for {len(kps)} keypoints")
         return arr["pt"][order], arr["response"][order], root_sift(desc), arr["size"][order]
 
-    def junction_descriptors(self, image: np.ndarray, junctions: np.ndarray, size: float) -> np.ndarray:
+    def junction_descriptors(self, image: np.ndarray, junctions: np.ndarray, size: float,
+                             sift: cv2.SIFT | None = None) -> np.ndarray:
         """Upright RootSIFT (128, J) at sub-pixel junctions (J, 2) (x, y), fixed keypoint size."""
         kps = _upright_keypoints(junctions, np.full(len(junctions), size, np.float32))
-        kps_out, desc = self.sift.compute(image, kps)
+        kps_out, desc = (sift or self.sift).compute(image, kps)
         if len(kps_out) != len(kps):
             raise RuntimeError(f"OpenCV SIFT returned {len(kps_out)} descriptors for {len(kps)} junctions")
         return root_sift(desc)
+
+    def _lines_and_junctions(self, pending: PendingLines, image: np.ndarray, size: float):
+        """The LSD lines, their junctions (as build_wireframe merges them) and the junctions'
+        descriptors; run in a second thread while SIFT runs (OpenCV releases the GIL)."""
+        lines, raw_scores = pending.result()
+        lines = np.asarray(lines, dtype=np.float32).reshape(-1, 2, 2)
+        junctions = merge_endpoints(lines, normalise_line_scores(raw_scores), self.conf["merge_radius"])[0]
+        desc = self.junction_descriptors(image, junctions, size, self.sift_junctions) if len(junctions) else None
+        return lines, raw_scores, junctions, desc
 
     def __call__(self, image: np.ndarray) -> dict[str, Any]:
         image = check_image(image)
@@ -159,13 +194,28 @@ class SIFTWireframe:
         # LSD runs in its helper process while SIFT runs here.
         pending = start_lsd_lines(image_small, self.conf["max_n_lines"], self.conf["min_length"],
                                   tuple(self.conf["lsd_scales"]))
-        kpts, scores, desc, sizes = self.detect(image_small)
         size = self.conf["junction_size"]
-        if size is None:
-            size = float(np.median(sizes)) if len(sizes) else DEFAULT_JUNCTION_SIZE
-        lines, raw_scores = pending.result()
-        feats = build_wireframe(
-            kpts, scores, desc, lines, raw_scores,
-            lambda junctions: self.junction_descriptors(image_small, junctions, size), (w, h),
-            removal_radius=self.conf["removal_radius"], merge_radius=self.conf["merge_radius"])
+        early = None
+        if size is not None and overlap_enabled():
+            # The lines come back well before SIFT is done: a second thread describes their
+            # junctions meanwhile, on a SIFT object of its own (same descriptors).
+            if self._thread is None:
+                self._thread = ThreadPoolExecutor(1, thread_name_prefix="sift-junctions")
+            early = self._thread.submit(self._lines_and_junctions, pending, image_small, float(size))
+        kpts, scores, desc, sizes = self.detect(image_small)
+        if early is not None:
+            lines, raw_scores, junctions, junction_desc = early.result()
+        else:
+            if size is None:
+                size = float(np.median(sizes)) if len(sizes) else DEFAULT_JUNCTION_SIZE
+            lines, raw_scores = pending.result()
+            junctions = junction_desc = None
+
+        def sample(at: np.ndarray) -> np.ndarray:
+            if junction_desc is not None and np.array_equal(at, junctions):
+                return junction_desc
+            return self.junction_descriptors(image_small, at, size)
+
+        feats = build_wireframe(kpts, scores, desc, lines, raw_scores, sample, (w, h),
+                                removal_radius=self.conf["removal_radius"], merge_radius=self.conf["merge_radius"])
         return rescale_features(feats, scale, (w, h))
