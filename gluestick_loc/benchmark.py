@@ -3,7 +3,7 @@
     python -m gluestick_loc.benchmark [--repeats 5] [--threads 2] [--bf16] [--fused] [--json FILE]
         [--matcher-config sift_gluestick]
     python -m gluestick_loc.benchmark --localization [--outputs outputs] [--queries 5]
-    python -m gluestick_loc.benchmark --frontend [--repeats 5]   (LSD overlapped vs sequential)
+    python -m gluestick_loc.benchmark --frontend [--repeats 5]   (the front-ends against variants)
     python -m gluestick_loc.benchmark --scale [--sizes 100 300 1000] ...   (gluestick_loc.benchmark_scale)
 
 Prints median milliseconds and peak resident memory for
@@ -183,12 +183,23 @@ def time_frontend(repeats: int = 5, image: np.ndarray | None = None, num_threads
     }
 
 
-def time_frontend_overlap(repeats: int = 5, num_threads: int = 2) -> list[dict]:
-    """LSD in its helper process overlapped with the keypoint detector against the sequential
-    order (:data:`gluestick_loc.models.lsd.OVERLAP`), alternating per call in this one run, for
-    SIFTWireframe (the default) at 640x480 and 1600x1200 (the shipped facade photo resized) and
-    SuperPointWireframe (random weights) at 640x480. Rows: extractor, size, median ms of both
-    orders, their ratio, and whether both gave the same features."""
+FRONTEND_VARIANTS = {  # name: (LSD through lsd_core's direct call, LSD overlapped with the detector)
+    "default": (True, True),
+    "sequential": (True, False),
+    "pytlsd": (False, True),
+}
+
+
+def time_frontend_variants(repeats: int = 5, num_threads: int = 2) -> list[dict]:
+    """The front-ends as shipped against two variants, alternating call by call in this one run:
+    ``sequential`` waits for the LSD lines before running the keypoint detector
+    (:data:`gluestick_loc.models.lsd.OVERLAP`), ``pytlsd`` lets ``pytlsd.lsd`` sub-sample the
+    image itself (``GLUESTICK_LOC_LSD_DIRECT=0``, its own LSD helper process).
+
+    Cases: SIFTWireframe (the default) at 640x480 and 1600x1200 (the shipped facade photo
+    resized) and SuperPointWireframe (random weights) at 640x480. Rows: extractor, size,
+    median ms per variant, the speed-up of the default over each, whether every variant gave
+    the default's features bit for bit, and the process's peak resident MB over the rows."""
     from .models import lsd
     from .models.sift import SIFTWireframe
     from .utils.io import read_image
@@ -196,27 +207,37 @@ def time_frontend_overlap(repeats: int = 5, num_threads: int = 2) -> list[dict]:
     photo = read_image(Path(__file__).resolve().parent / "assets" / "train_images" / FRONTEND_PHOTO)
     previous = torch.get_num_threads()
     torch.set_num_threads(num_threads)
+    helpers = {direct: lsd._LsdWorker({"GLUESTICK_LOC_LSD_DIRECT": "1" if direct else "0"}) for direct in (True, False)}
+    saved = lsd._worker
     rows = []
     try:
         cases = [("SIFTWireframe", SIFTWireframe(), (640, 480)), ("SIFTWireframe", SIFTWireframe(), (1600, 1200)),
                  ("SuperPointWireframe", SuperPointWireframe({"allow_random_weights": True}), (640, 480))]
         for name, extractor, size in cases:
             image = cv2.resize(photo, size, interpolation=cv2.INTER_AREA)
-            times: dict[bool, list[float]] = {True: [], False: []}
-            out: dict[bool, dict] = {}
+            times: dict[str, list[float]] = {v: [] for v in FRONTEND_VARIANTS}
+            out: dict[str, dict] = {}
+            _reset_peak_rss()
             for i in range(repeats + 1):
-                for overlap in (True, False) if i % 2 == 0 else (False, True):
-                    lsd.OVERLAP = overlap
+                names = list(FRONTEND_VARIANTS)
+                for v in names[i % len(names):] + names[:i % len(names)]:  # rotate the order
+                    direct, lsd.OVERLAP = FRONTEND_VARIANTS[v]
+                    lsd._worker = helpers[direct]
                     t0 = time.perf_counter()
-                    out[overlap] = extractor(image)
-                    if i:  # the first round warms up
-                        times[overlap].append(time.perf_counter() - t0)
-            same = all(np.array_equal(np.asarray(out[True][k]), np.asarray(out[False][k])) for k in out[True])
-            rows.append({"extractor": name, "size": list(size), "overlap_ms": 1e3 * statistics.median(times[True]),
-                         "sequential_ms": 1e3 * statistics.median(times[False]), "same_features": bool(same)})
-            rows[-1]["speedup"] = rows[-1]["sequential_ms"] / rows[-1]["overlap_ms"]
+                    out[v] = extractor(image)
+                    if i:  # the first round warms up (and starts both helpers)
+                        times[v].append(time.perf_counter() - t0)
+            ref = out["default"]
+            same = all(np.array_equal(np.asarray(ref[k]), np.asarray(o[k])) for o in out.values() for k in ref)
+            ms = {v: 1e3 * statistics.median(t) for v, t in times.items()}
+            rows.append({"extractor": name, "size": list(size), "median_ms": ms,
+                         "speedup": {v: ms[v] / ms["default"] for v in ms if v != "default"},
+                         "same_features": bool(same), "peak_mem_mb": _rss_mb("VmHWM")})
     finally:
         lsd.OVERLAP = True
+        lsd._worker = saved
+        for helper in helpers.values():
+            helper.close()
         torch.set_num_threads(previous)
     return rows
 
@@ -305,7 +326,7 @@ def main(argv=None) -> dict:
     p.add_argument("--outputs", type=Path, default=Path("outputs"), help="--localization: the demo's --outputs")
     p.add_argument("--queries", type=int, default=5, help="--localization: number of queries timed")
     p.add_argument("--frontend", action="store_true",
-                   help="only the front-ends: LSD overlapped with the keypoint detector against the sequential order")
+                   help="only the front-ends, against LSD run before the detector and LSD's own sub-sampling")
     p.add_argument("--bf16", action="store_true", help="also time mixed_precision=bf16")
     p.add_argument("--fused", action="store_true", help="also time the model after GlueStick.fuse()")
     p.add_argument("--json", type=Path, help="write the results here")
@@ -318,15 +339,18 @@ def main(argv=None) -> dict:
     if a.repeats < 1:
         raise ValueError(f"--repeats must be >= 1, got {a.repeats}")
     if a.frontend:
-        rows = time_frontend_overlap(a.repeats, a.threads)
-        print(f"torch {torch.__version__}, {a.threads} threads; both orders alternate in this run")
-        print("| extractor | image | LSD overlapped ms | sequential ms | speed-up | same features |\n|---|---|---|---|---|---|")
+        rows = time_frontend_variants(a.repeats, a.threads)
+        print(f"torch {torch.__version__}, {a.threads} threads; the variants alternate call by call in this run")
+        print("| extractor | image | default ms | LSD sequential ms | pytlsd sub-sampling ms | speed-up over each "
+              "| same features | peak MB |\n|---|---|---|---|---|---|---|---|")
         for r in rows:
-            print(f"| {r['extractor']} | {r['size'][0]}x{r['size'][1]} | {r['overlap_ms']:.0f} | {r['sequential_ms']:.0f} | "
-                  f"{r['speedup']:.2f}x | {'yes' if r['same_features'] else 'NO'} |")
+            m, up = r["median_ms"], r["speedup"]
+            print(f"| {r['extractor']} | {r['size'][0]}x{r['size'][1]} | {m['default']:.0f} | {m['sequential']:.0f} | "
+                  f"{m['pytlsd']:.0f} | {up['sequential']:.2f}x / {up['pytlsd']:.2f}x | "
+                  f"{'yes' if r['same_features'] else 'NO'} | {r['peak_mem_mb'] or float('nan'):.0f} |")
         if a.json:
-            a.json.write_text(json.dumps({"frontend_overlap": rows}, indent=2))
-        return {"frontend_overlap": rows}
+            a.json.write_text(json.dumps({"frontend": rows}, indent=2))
+        return {"frontend": rows}
     if a.localization:
         if a.queries < 1:
             raise ValueError(f"--queries must be >= 1, got {a.queries}")

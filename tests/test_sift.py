@@ -191,3 +191,41 @@ def test_one_per_location_keeps_one_orientation_of_each_sift_point(photo):
     np.testing.assert_array_equal(np.sort(idx), idx)  # order kept
     np.testing.assert_array_equal(desc_one, desc_all[:, idx])
     check_feature_dict(one(photo), (photo.shape[1], photo.shape[0]))
+
+
+def _uncapped(conf: dict) -> SIFTWireframe:
+    ext = SIFTWireframe(conf)
+    ext.cap, ext.sift_capped = 0, ext.sift  # describe every detected keypoint, then cut
+    return ext
+
+
+@pytest.mark.parametrize("conf", [{"max_num_keypoints": 300}, {"max_num_keypoints": 300, "one_per_location": True},
+                                  {"max_num_keypoints": 2048, "one_per_location": True}])
+def test_describing_only_the_keypoints_that_can_be_kept_changes_nothing(conf):
+    """OpenCV's nfeatures cap keeps every keypoint as strong as the cap-th, so the strongest
+    max_num_keypoints (and, with one_per_location, their locations) are all among them."""
+    image = cv2.resize(read_image(DATA / "sacre_coeur" / "03903474_1471484089.jpg"), (800, 515),
+                       interpolation=cv2.INTER_AREA)
+    capped = SIFTWireframe(conf)
+    assert capped.cap >= conf["max_num_keypoints"]
+    want = _uncapped(conf).detect(image)
+    for got, ref in zip(capped.detect(image), want):
+        np.testing.assert_array_equal(got, ref)
+    # a cap so small that twins leave too few locations: all keypoints are described again
+    capped.cap, capped.sift_capped = 10, capped._sift(10)
+    for got, ref in zip(capped.detect(image), want):
+        np.testing.assert_array_equal(got, ref)
+
+
+def test_junctions_described_in_a_second_thread_give_the_sequential_features(photo, monkeypatch):
+    from gluestick_loc.models import sift
+
+    monkeypatch.setattr(sift, "overlap_enabled", lambda: True)  # as where torch may use 2 threads
+    ext = SIFTWireframe({"max_num_keypoints": 500, "max_n_lines": 150})
+    threaded = ext(photo)
+    assert ext._thread is not None  # the second thread ran
+    monkeypatch.setattr(sift, "overlap_enabled", lambda: False)  # one thread: lines first, then SIFT
+    sequential = SIFTWireframe({"max_num_keypoints": 500, "max_n_lines": 150})(photo)
+    assert threaded["num_junctions"] > 20
+    for key, value in sequential.items():
+        np.testing.assert_array_equal(np.asarray(threaded[key]), np.asarray(value), err_msg=key)

@@ -58,7 +58,8 @@ def _read_exactly(stream, n: int) -> bytes:
 class _LsdWorker:
     """One helper process answering run_lsd_multiscale requests over its stdin / stdout."""
 
-    def __init__(self) -> None:
+    def __init__(self, env: dict[str, str] | None = None) -> None:
+        self.env = dict(env or {})  # set in the helper's environment on top of this process's
         self.proc: subprocess.Popen | None = None
         self.pid = os.getpid()
         self.calls = 0
@@ -68,7 +69,7 @@ class _LsdWorker:
         lsd_core.load()  # here too, so that a fallback's one warning reaches this process's log
         # the package's own root first, so the helper imports this very code
         root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
+        env = {**os.environ, **self.env, "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
         return subprocess.Popen([sys.executable, "-m", __name__], stdin=subprocess.PIPE,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
 
