@@ -74,13 +74,16 @@ def _kernels(n_out: int, size: int, scale: float, sigma_scale: float) -> tuple[n
     return weights, idx
 
 
-def gaussian_sample(image: np.ndarray, scale: float, sigma_scale: float = SIGMA_SCALE) -> np.ndarray:
-    """LSD's Gaussian sub-sampling of a float64 image (H, W) to (ceil(H * scale), ceil(W * scale)).
+def gaussian_sample(image: np.ndarray, scale: float, sigma_scale: float = SIGMA_SCALE,
+                    block: int = 64) -> np.ndarray:
+    """LSD's Gaussian sub-sampling of an image (H, W) (uint8 or float, taken as float64) to a
+    float64 (ceil(H * scale), ceil(W * scale)) image.
 
     Separable: first along x, then along y, each output sample the kernel-weighted sum of its
-    taps in tap order, so that the result equals the C implementation's to the last bit.
+    taps in tap order, so that the result equals the C implementation's to the last bit. The x
+    pass runs on ``block`` image rows at a time, which keeps its operands in cache.
     """
-    image = np.asarray(image, dtype=np.float64)
+    image = np.asarray(image)
     if image.ndim != 2 or image.size == 0:
         raise ValueError(f"gaussian_sample expects a non-empty (H, W) image, got shape {image.shape}")
     if not scale > 0:
@@ -88,12 +91,15 @@ def gaussian_sample(image: np.ndarray, scale: float, sigma_scale: float = SIGMA_
     h, w = image.shape
     out_w, out_h = int(math.ceil(w * scale)), int(math.ceil(h * scale))
     kx, jx = _kernels(out_w, w, scale, sigma_scale)
-    src = np.ascontiguousarray(image.T)  # (W, H): each tap gathers whole rows
+    src = np.ascontiguousarray(image.T)  # (W, H), before the conversion: each tap gathers rows
     aux = np.zeros((out_w, h))
-    tmp = np.empty_like(aux)
-    for i in range(kx.shape[1]):
-        np.multiply(src[jx[:, i]], kx[:, i, None], out=tmp)
-        aux += tmp
+    for r0 in range(0, h, block):
+        rows = src[:, r0:r0 + block].astype(np.float64)
+        acc = aux[:, r0:r0 + block]
+        tmp = np.empty_like(acc)
+        for i in range(kx.shape[1]):
+            np.multiply(rows[jx[:, i]], kx[:, i, None], out=tmp)
+            acc += tmp
     src = np.ascontiguousarray(aux.T)  # (H, out_w)
     ky, jy = _kernels(out_h, h, scale, sigma_scale)
     out = np.zeros((out_h, out_w))
@@ -192,7 +198,7 @@ def load() -> Callable[[np.ndarray], np.ndarray] | None:
         run = _direct_call()
         image = _self_check_image()
         for scale in (0.3, 0.4, 0.5, 0.7, 0.8, 1.0):
-            sampled = image.astype(np.float64) if scale == 1.0 else gaussian_sample(image.astype(np.float64), scale)
+            sampled = image.astype(np.float64) if scale == 1.0 else gaussian_sample(image, scale)
             got = _segments_from_raw(run(sampled), scale)
             want = np.asarray(pytlsd.lsd(image, scale=scale), np.float32).reshape(-1, 5)
             if got.shape != want.shape or not np.array_equal(got, want):
@@ -216,6 +222,6 @@ def lsd_segments(image_u8: np.ndarray, scale: float) -> np.ndarray:
     run = load()
     if run is None:
         return np.asarray(pytlsd.lsd(image_u8, scale=float(scale)), np.float32).reshape(-1, 5)
-    image = np.asarray(image_u8, dtype=np.float64)
     scale = float(scale)
-    return _segments_from_raw(run(image if scale == 1.0 else gaussian_sample(image, scale)), scale)
+    sampled = np.asarray(image_u8, np.float64) if scale == 1.0 else gaussian_sample(image_u8, scale)
+    return _segments_from_raw(run(sampled), scale)
