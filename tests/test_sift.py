@@ -1,5 +1,8 @@
 """The weight-free RootSIFT + wireframe front-end."""
 
+import os
+import select
+import signal
 from pathlib import Path
 
 import cv2
@@ -229,3 +232,26 @@ def test_junctions_described_in_a_second_thread_give_the_sequential_features(pho
     assert threaded["num_junctions"] > 20
     for key, value in sequential.items():
         np.testing.assert_array_equal(np.asarray(threaded[key]), np.asarray(value), err_msg=key)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_an_extractor_used_after_a_fork_starts_its_own_junction_thread(photo, monkeypatch):
+    from gluestick_loc.models import sift
+
+    monkeypatch.setattr(sift, "overlap_enabled", lambda: True)
+    ext = SIFTWireframe({"max_num_keypoints": 200, "max_n_lines": 50})
+    want = ext(photo)  # the parent's thread exists now
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # child: the copied executor has no thread of its own
+        try:
+            ok = np.array_equal(ext(photo)["descriptors"], want["descriptors"])
+            os.write(write, b"1" if ok else b"0")
+        finally:
+            os._exit(0)
+    os.close(write)
+    answered, _, _ = select.select([read], [], [], 60)
+    if not answered:  # the work waited for a thread that only the parent has
+        os.kill(pid, signal.SIGKILL)
+    os.waitpid(pid, 0)
+    assert answered and os.read(read, 1) == b"1"

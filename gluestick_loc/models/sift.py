@@ -32,6 +32,7 @@ independent of OpenCV's threading.
 
 from __future__ import annotations
 
+import os
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Mapping
 
@@ -119,6 +120,7 @@ class SIFTWireframe:
         self.sift_capped = self._sift(self.cap) if self.cap else self.sift
         self.sift_junctions = self._sift(0)  # used by the junction thread only
         self._thread: ThreadPoolExecutor | None = None
+        self._thread_pid = 0
 
     def _sift(self, nfeatures: int) -> cv2.SIFT:
         c = self.conf
@@ -199,8 +201,8 @@ class SIFTWireframe:
         if size is not None and overlap_enabled():
             # The lines come back well before SIFT is done: a second thread describes their
             # junctions meanwhile, on a SIFT object of its own (same descriptors).
-            if self._thread is None:
-                self._thread = ThreadPoolExecutor(1, thread_name_prefix="sift-junctions")
+            if self._thread is None or self._thread_pid != os.getpid():  # none yet, or a fork's copy without its thread
+                self._thread, self._thread_pid = ThreadPoolExecutor(1, thread_name_prefix="sift-junctions"), os.getpid()
             early = self._thread.submit(self._lines_and_junctions, pending, image_small, float(size))
         kpts, scores, desc, sizes = self.detect(image_small)
         if early is not None:
