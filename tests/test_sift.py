@@ -255,3 +255,23 @@ def test_an_extractor_used_after_a_fork_starts_its_own_junction_thread(photo, mo
         os.kill(pid, signal.SIGKILL)
     os.waitpid(pid, 0)
     assert answered and os.read(read, 1) == b"1"
+
+
+def test_a_failed_detection_leaves_the_lsd_reply_to_its_thread(photo, monkeypatch):
+    from gluestick_loc.models import sift
+
+    monkeypatch.setattr(sift, "overlap_enabled", lambda: True)
+    ext = SIFTWireframe({"max_num_keypoints": 200, "max_n_lines": 50})
+    want = ext(photo)
+    real = ext.detect
+
+    def fails(image):
+        raise RuntimeError("detector failed")
+
+    ext.detect = fails
+    with pytest.raises(RuntimeError, match="detector failed"):
+        ext(photo[::-1].copy())  # another image's lines are being read when the detector fails
+    ext.detect = real
+    got = ext(photo)  # its own lines, not the failed call's
+    for key, value in want.items():
+        np.testing.assert_array_equal(np.asarray(got[key]), np.asarray(value), err_msg=key)

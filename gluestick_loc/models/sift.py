@@ -33,7 +33,7 @@ independent of OpenCV's threading.
 from __future__ import annotations
 
 import os
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from typing import Any, Mapping
 
 import cv2
@@ -204,7 +204,12 @@ class SIFTWireframe:
             if self._thread is None or self._thread_pid != os.getpid():  # none yet, or a fork's copy without its thread
                 self._thread, self._thread_pid = ThreadPoolExecutor(1, thread_name_prefix="sift-junctions"), os.getpid()
             early = self._thread.submit(self._lines_and_junctions, pending, image_small, float(size))
-        kpts, scores, desc, sizes = self.detect(image_small)
+        try:
+            kpts, scores, desc, sizes = self.detect(image_small)
+        except BaseException:
+            if early is not None:  # the thread reads LSD's reply: no later call may read before it
+                wait([early])
+            raise
         if early is not None:
             lines, raw_scores, junctions, junction_desc = early.result()
         else:
