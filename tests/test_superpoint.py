@@ -9,6 +9,7 @@ import torch
 from gluestick_loc.models.superpoint import (
     SuperPoint,
     _simple_nms_torch,
+    max_pool_2x2,
     sample_descriptors,
     simple_nms,
 )
@@ -166,3 +167,15 @@ def test_zero_budget_batch_and_bad_input(golden):
         SuperPoint({"nms_radus": 3})
     with pytest.raises(ValueError, match=r"\[B, 1 or 3, H, W\]"):
         SuperPoint()(image[0])
+
+
+@pytest.mark.parametrize("shape", [(1, 64, 48, 64), (2, 3, 7, 9), (1, 128, 15, 20)])
+def test_max_pool_2x2_equals_max_pool2d(shape):
+    torch.manual_seed(0)
+    x = torch.randn(shape).contiguous(memory_format=torch.channels_last)
+    x[0, 0, 0, :4] = torch.tensor([float("nan"), 1.0, -float("inf"), 2.0])  # NaN and -inf as max_pool2d
+    got = max_pool_2x2(x)
+    want = torch.nn.functional.max_pool2d(x, 2, 2)
+    assert got.shape == want.shape
+    assert torch.equal(torch.nan_to_num(got, nan=7.0), torch.nan_to_num(want, nan=7.0))
+    assert torch.isnan(got).equal(torch.isnan(want))

@@ -38,6 +38,16 @@ _ENCODER = [("conv1a", 1, 64), ("conv1b", 64, 64), ("conv2a", 64, 64), ("conv2b"
             ("conv3a", 64, 128), ("conv3b", 128, 128), ("conv4a", 128, 128), ("conv4b", 128, 128)]
 
 
+def max_pool_2x2(x: torch.Tensor) -> torch.Tensor:
+    """``F.max_pool2d(x, 2, 2)`` of [B, C, H, W] -> [B, C, H // 2, W // 2], bit for bit, as the
+    maximum of the four strided views: on CPU that skips the int64 indices max_pool2d writes too
+    (about half the time at full resolution). Odd trailing rows / columns are dropped, as there."""
+    h, w = x.shape[-2] // 2 * 2, x.shape[-1] // 2 * 2
+    x = x[..., :h, :w]
+    return torch.maximum(torch.maximum(x[..., 0::2, 0::2], x[..., 1::2, 0::2]),
+                         torch.maximum(x[..., 0::2, 1::2], x[..., 1::2, 1::2]))
+
+
 def _max_pool_torch(x: torch.Tensor, radius: int) -> torch.Tensor:
     # max_pool2d pads with -inf, so the padding never wins.
     return F.max_pool2d(x, kernel_size=2 * radius + 1, stride=1, padding=radius)
@@ -147,7 +157,6 @@ class SuperPoint(nn.Module):
             raise ValueError("force_num_keypoints needs max_num_keypoints > 0")
 
         self.relu = nn.ReLU(inplace=True)
-        self.pool = nn.MaxPool2d(kernel_size=2, stride=2)
         for name, cin, cout in _ENCODER:
             setattr(self, name, nn.Conv2d(cin, cout, kernel_size=3, stride=1, padding=1))
         c4, c5 = 128, 256
@@ -192,7 +201,7 @@ class SuperPoint(nn.Module):
             x = getattr(self, name)(x)
             if i in (1, 3, 5):
                 # relu and max-pool commute exactly; pooling first runs relu on 4x fewer values.
-                x = self.pool(x)
+                x = max_pool_2x2(x)
             x = self.relu(x)
         return x
 
