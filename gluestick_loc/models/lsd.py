@@ -20,7 +20,7 @@ import numpy as np
 
 from . import lsd_core
 
-DEFAULT_SCALES: tuple[float, ...] = (0.3, 0.4, 0.5, 0.7, 0.8, 1.0)
+DEFAULT_SCALES = lsd_core.DEFAULT_SCALES
 
 # pytlsd 0.0.2, the build on PyPI, leaks the gradient buffers of every call (about 50 MB per
 # 640x480 image through all six scales; a known bug fixed upstream after that release). So LSD

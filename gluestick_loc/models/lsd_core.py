@@ -38,6 +38,9 @@ logger = logging.getLogger(__name__)
 # degrees, detection threshold log10(1/NFA), density threshold, number of pseudo-ordering bins.
 _QUANT, _ANG_TH, _LOG_EPS, _DENSITY_TH, _N_BINS = 2.0, 22.5, 0.0, 0.0, 1024
 SIGMA_SCALE = 0.6  # pytlsd's default: sigma = SIGMA_SCALE / scale below scale 1
+# The reference front-end's multi-scale retry (:func:`gluestick_loc.models.lsd.run_lsd_multiscale`);
+# the self-check covers each of them.
+DEFAULT_SCALES: tuple[float, ...] = (0.3, 0.4, 0.5, 0.7, 0.8, 1.0)
 
 # double *LineSegmentDetection(int *n_out, double *img, int X, int Y, double scale,
 #     double sigma_scale, double quant, double ang_th, double log_eps, double density_th,
@@ -197,7 +200,7 @@ def load() -> Callable[[np.ndarray], np.ndarray] | None:
     try:
         run = _direct_call()
         image = _self_check_image()
-        for scale in (0.3, 0.4, 0.5, 0.7, 0.8, 1.0):
+        for scale in DEFAULT_SCALES:  # 6 to 14 segments at each
             sampled = image.astype(np.float64) if scale == 1.0 else gaussian_sample(image, scale)
             got = _segments_from_raw(run(sampled), scale)
             want = np.asarray(pytlsd.lsd(image, scale=scale), np.float32).reshape(-1, 5)
