@@ -15,7 +15,8 @@ ground truth the results are written but not evaluated.
 
 3D points and lines come from ``XYZcut`` mapped to the world by ``P_after_GICP``. Query cameras:
 SIMPLE_PINHOLE, f = 4032 * 28 / 36 px scaled to the image size, c = image centre. Thresholds
-12 / 12 px (config). ``results.txt`` names queries by their basename (``IMG_0801.JPG``), as hloc.
+48 / 48 px at the iPhone's 4032 px width, as hloc's, scaled to each query's width
+(``localization.threshold_width``): 12 px for the synthetic layout's 1008 px queries. ``results.txt`` names queries by their basename (``IMG_0801.JPG``), as hloc.
 A failed query gets the pose of its top-1 cutout, recovered by PnP between the cutout's pixels
 and its XYZcut (:func:`gluestick_loc.localization.scene.cutout_pose`).
 """

@@ -165,6 +165,34 @@ def test_bad_options_are_rejected():
         LocalizeConfig.make({"use_points": False, "use_lines": False})
 
 
+def test_threshold_width_scales_the_pixel_thresholds_to_the_query_width(scene):
+    """InLoc's config: hloc's 48 px at 4032 px is 12 px at the synthetic 1008 px queries, and the
+    same localization as 12 px given directly."""
+    conf = LocalizeConfig.make({"threshold_width": 4032, "ransac": {"point_threshold": 48.0, "line_threshold": 48.0}})
+    for width, px in ((4032, 48.0), (1008, 12.0), (1600, 48.0 * 1600 / 4032)):
+        r = conf.ransac_conf({"width": width, "height": 3 * width // 4})
+        assert r["point_threshold"] == pytest.approx(px) and r["line_threshold"] == pytest.approx(px)
+    assert conf.ransac["point_threshold"] == 48.0  # the config itself is unchanged
+    X, L, query, items = scene
+    camera = dict(CAMERA)
+    direct = {"ransac": {"seed": 0, "point_threshold": camera["width"] / 4032 * 48.0,
+                         "line_threshold": camera["width"] / 4032 * 48.0}}
+    scaled = {"threshold_width": 4032, "ransac": {"seed": 0, "point_threshold": 48.0, "line_threshold": 48.0}}
+    a, b = localize("q.png", query, camera, items, direct), localize("q.png", query, camera, items, scaled)
+    assert a[1]["success"] and a[1]["qvec"] == b[1]["qvec"] and a[1]["tvec"] == b[1]["tvec"]
+    assert a[1]["num_inliers_points"] == b[1]["num_inliers_points"]
+
+
+@pytest.mark.parametrize("conf, message", [
+    ({"threshold_width": 0, "ransac": {"point_threshold": 1.0, "line_threshold": 1.0}}, "positive number"),
+    ({"threshold_width": "4032", "ransac": {"point_threshold": 1.0, "line_threshold": 1.0}}, "positive number"),
+    ({"threshold_width": 4032, "ransac": {"point_threshold": 48.0}}, "ransac.line_threshold"),
+])
+def test_bad_threshold_width_is_rejected(conf, message):
+    with pytest.raises(ValueError, match=message):
+        LocalizeConfig.make(conf)
+
+
 # ---------------------------------------------------------------------------- lifting stage
 
 

@@ -89,6 +89,10 @@ class LocalizeConfig:
     dedup: str = "best"
     query_line_key: str = "orig_lines"
     ransac: dict = field(default_factory=dict)
+    # ransac.point_threshold / line_threshold are pixels of a query this wide and scale with the
+    # query's width (InLoc: hloc's 48 px at the iPhone's 4032 px is 12 px at 1008 px); None: the
+    # thresholds are pixels of every query as it is.
+    threshold_width: int | None = None
 
     @classmethod
     def make(cls, conf: "LocalizeConfig | Mapping[str, Any] | None") -> "LocalizeConfig":
@@ -99,11 +103,27 @@ class LocalizeConfig:
             raise ValueError(f"dedup must be one of {DEDUP_MODES}, got {out.dedup!r}")
         if not (out.use_points or out.use_lines):
             raise ValueError("At least one of use_points / use_lines must be true")
+        if out.threshold_width is not None:
+            if isinstance(out.threshold_width, bool) or not isinstance(out.threshold_width, int) \
+                    or out.threshold_width <= 0:
+                raise ValueError(f"localization.threshold_width must be a positive number of pixels or null, "
+                                 f"got {out.threshold_width!r}")
+            missing = [k for k in ("point_threshold", "line_threshold") if k not in out.ransac]
+            if missing:
+                raise ValueError(f"localization.threshold_width scales ransac.{' and ransac.'.join(missing)}, "
+                                 f"which the config does not set")
         return out
 
-    def ransac_conf(self) -> dict:
-        """RANSAC options with the solvers restricted to the enabled correspondence types."""
+    def ransac_conf(self, camera: Mapping | None = None) -> dict:
+        """RANSAC options with the solvers restricted to the enabled correspondence types and,
+        with ``threshold_width``, the pixel thresholds scaled to the query ``camera``'s width."""
         conf = dict(self.ransac)
+        if self.threshold_width is not None:
+            if camera is None or "width" not in camera:
+                raise ValueError("localization.threshold_width needs the query camera's width")
+            factor = float(camera["width"]) / float(self.threshold_width)
+            for key in ("point_threshold", "line_threshold"):
+                conf[key] = float(conf[key]) * factor
         solvers = list(conf.get("solvers", ["p3p", "p2p1l", "p1p2l", "p3l"]))
         if not self.use_lines:
             solvers = [s for s in solvers if s == "p3p"]
@@ -254,7 +274,7 @@ def estimate(corr: Correspondences, camera: Mapping, conf: LocalizeConfig | Mapp
         return None, {"success": False, "reason": "no correspondences", "num_inliers_points": 0,
                       "num_inliers_lines": 0, "iterations": 0, "solver_counts": {},
                       "inliers_points": np.zeros(0, bool), "inliers_lines": np.zeros(0, bool)}
-    pose, info = estimate_pose(pts, P3, lns, L3, dict(camera), conf.ransac_conf())
+    pose, info = estimate_pose(pts, P3, lns, L3, dict(camera), conf.ransac_conf(camera))
     return (Pose.from_any(pose) if info.get("success") else None), info
 
 
@@ -360,7 +380,7 @@ def localize_query(name: str, dbs: Sequence[str], camera_of: Callable[[str], Map
         t1 = time.perf_counter()
         corr = gather(q_feats, items, conf)
         t2 = time.perf_counter()
-        ransac = conf.ransac
+        ransac = conf.ransac_conf(camera)
         pose, info = baseline.estimate(corr, camera, max_error=float(ransac.get("point_threshold", 5.0)),
                                        min_inliers=int(ransac.get("min_inliers", 6)), seed=int(ransac.get("seed", 0)))
         entry = {**base, "success": pose is not None, "reason": info.get("reason", "") if pose is None else "",

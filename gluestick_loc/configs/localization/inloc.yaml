@@ -1,5 +1,6 @@
 # InLoc localization with points and lines (LIMAP's settings on hloc conventions).
-# 3D from the cutouts' XYZcut; thresholds 12 px for points and lines.
+# 3D from the cutouts' XYZcut; thresholds hloc's 48 px at the iPhone queries' 4032 px width,
+# scaled to the query's width (12 px for the synthetic layout's 1008 px queries).
 features: sift_gluestick
 matcher:                # localization leaves out the features config's geometric verification:
   verification:         # with it, the synthetic stairs fell from 75 to 60 % (points+lines) as
@@ -15,9 +16,10 @@ localization:
   min_match_score: 0.0
   dedup: best
   query_line_key: orig_lines
+  threshold_width: 4032   # the thresholds below are pixels at this query width
   ransac:
-    point_threshold: 12.0
-    line_threshold: 12.0
+    point_threshold: 48.0
+    line_threshold: 48.0
     min_inliers: 10        # a random pose gathers ~7 inliers by chance among outliers
     seed: 0
 variants:
