@@ -3,7 +3,7 @@
 import pytest
 from omegaconf import OmegaConf
 
-from gluestick_loc.config import CONFIG_DIR, ConfigError, find_config, kind_of, known_configs, load_config
+from gluestick_loc.config import CONFIG_DIR, ConfigError, find_config, kind_of, known_configs, load_config, to_dict
 
 
 def test_every_shipped_config_loads_and_is_struct():
@@ -234,3 +234,22 @@ def test_a_variant_can_set_its_own_ransac_options_and_their_values_are_checked()
         load_config("localization/inloc", ["localization.ransac.solvers=[p3p,p4p]"], kind="localization")
     with pytest.raises(ConfigError, match="variants.points_lines.ransac: success_prob must be in"):
         load_config("localization/sevenscenes", ["variants.points_lines.ransac.success_prob=1.5"], kind="localization")
+
+
+def test_inloc_config_follows_hloc_on_real_query_sizes_and_keeps_the_synthetic_ones():
+    """Real InLoc: 4032 px iPhone queries are detected at 1600 px (hloc) and judged with 48 px
+    thresholds; the synthetic layout's 1008 px queries keep their size and get 12 px."""
+    import numpy as np
+
+    from gluestick_loc.localization.localize import LocalizeConfig
+    from gluestick_loc.utils.io import resize_max
+
+    conf = load_config("localization/inloc", kind="localization")
+    real, scale = resize_max(np.zeros((3024, 4032), np.uint8), conf.extractor.resize_max)
+    assert real.shape == (1200, 1600) and scale.tolist() == [2.52, 2.52]
+    synthetic, scale = resize_max(np.zeros((756, 1008), np.uint8), conf.extractor.resize_max)
+    assert synthetic.shape == (756, 1008) and scale.tolist() == [1.0, 1.0]
+    lconf = LocalizeConfig.make(to_dict(conf.localization))
+    assert lconf.ransac_conf({"width": 4032})["point_threshold"] == 48.0
+    synthetic_px = lconf.ransac_conf({"width": 1008})
+    assert synthetic_px["point_threshold"] == synthetic_px["line_threshold"] == 12.0

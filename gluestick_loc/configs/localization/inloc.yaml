@@ -2,6 +2,9 @@
 # 3D from the cutouts' XYZcut; thresholds hloc's 48 px at the iPhone queries' 4032 px width,
 # scaled to the query's width (12 px for the synthetic layout's 1008 px queries).
 features: sift_gluestick
+extractor:
+  resize_max: 1600      # hloc's InLoc setting: the 4032 px iPhone queries are detected at 1600 px
+                        # (the cutouts' size); the synthetic layout's 1008 / 640 px images are kept
 matcher:                # localization leaves out the features config's geometric verification:
   verification:         # with it, the synthetic stairs fell from 75 to 60 % (points+lines) as
     model: null         # point-poor pairs abstained and took their line matches with them; the
