@@ -296,6 +296,15 @@ struct Buffers {
     }
     return static_cast<T*>(v.buf);
   }
+  // The correspondence buffers of a Problem: points (N x PW) and lines (M x LW) float64.
+  bool correspondences(PyObject* po, Py_ssize_t N, PyObject* lo, Py_ssize_t M, Problem& pr) {
+    pr.P = get<double>(po, N * PW, false, "points");  // an empty buffer may have a null pointer
+    if (PyErr_Occurred()) return false;
+    pr.L = get<double>(lo, M * LW, false, "lines");
+    if (PyErr_Occurred()) return false;
+    pr.N = N, pr.M = M;
+    return true;
+  }
 };
 
 // solve(s, points, lines, point_idx, line_idx) -> float64 (H*12) bytes: R row-major, t.
@@ -308,11 +317,7 @@ PyObject* py_solve(PyObject*, PyObject* args) {
   if (s < 0 || s > 3) return PyErr_Format(PyExc_ValueError, "solver index %d not in 0..3", s);
   Buffers b;
   Problem pr{};
-  pr.P = b.get<double>(po, N * PW, false, "points");
-  if (PyErr_Occurred()) return nullptr;
-  pr.L = b.get<double>(lo, M * LW, false, "lines");
-  if (PyErr_Occurred()) return nullptr;
-  pr.N = N, pr.M = M;
+  if (!b.correspondences(po, N, lo, M, pr)) return nullptr;
   const int64_t* ip = b.get<int64_t>(ipo, kPoints[s], false, "point_idx");
   if (PyErr_Occurred()) return nullptr;
   const int64_t* il = b.get<int64_t>(ilo, kLines[s], false, "line_idx");
@@ -342,10 +347,7 @@ PyObject* py_run(PyObject*, PyObject* args) {
   if (!bound_ok()) return PyErr_Format(PyExc_RuntimeError, "PoseLib solvers not bound");
   Buffers b;
   Problem pr{};
-  pr.P = b.get<double>(po, N * PW, false, "points");
-  if (PyErr_Occurred()) return nullptr;
-  pr.L = b.get<double>(lo, M * LW, false, "lines");
-  if (PyErr_Occurred()) return nullptr;
+  if (!b.correspondences(po, N, lo, M, pr)) return nullptr;
   const double* fp = b.get<double>(fo, 14, false, "fparams");
   if (PyErr_Occurred()) return nullptr;
   const int64_t* ipar = b.get<int64_t>(io, 5, false, "iparams");
@@ -355,7 +357,6 @@ PyObject* py_run(PyObject*, PyObject* args) {
   double* out = b.get<double>(oo, 13, true, "out");
   if (PyErr_Occurred()) return nullptr;
 
-  pr.N = N, pr.M = M;
   pr.fx = fp[0], pr.fy = fp[1], pr.tp2 = fp[2], pr.tl2 = fp[3], pr.wp = fp[4], pr.wl = fp[5];
   pr.points_first = ipar[4] != 0;
   const double ratio_p = fp[6], ratio_l = fp[7], best_cost = fp[8], log_fail = fp[9];
