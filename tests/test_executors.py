@@ -147,6 +147,7 @@ def test_second_writer_is_refused_naming_the_lock(images, tmp_path):
     finally:
         holder.kill()
         holder.wait()
+        holder.stdout.close()
     extract.main(CONF, images, out, image_list=["db/im00.png"])  # a killed holder frees the lock
     assert out.exists() and not out.with_name("features.h5.lock").exists()
 

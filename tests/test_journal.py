@@ -156,6 +156,7 @@ def test_a_torn_journal_record_is_not_applied(tmp_path):
     # a crash while the journal's records were being written: the file itself is untouched
     jf._journal.write(journal._RECORD.pack(0, 4096, 0) + b"x" * 100)
     jf._journal.flush()
+    jf._journal.close()  # the process is gone: its handles with it
     os.close(jf._fd)
     jf._done = True
     assert journal.rollback(path)

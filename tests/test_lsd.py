@@ -143,3 +143,28 @@ def test_lines_started_early_equal_lines_detected_at_once():
     start_lsd_lines(a, 250)  # a caller that failed before taking its lines
     again = start_lsd_lines(b, 250).result()  # gets b's lines, not a's stale reply
     np.testing.assert_array_equal(again[0], want_b[0])
+
+
+def test_a_dead_helper_is_reported_reaped_and_replaced():
+    """A helper that dies mid-request gives one clear error; its pipes are closed, the process
+    reaped, and the next request starts a new helper with the same lines."""
+    from gluestick_loc.models.lsd import _LsdWorker
+
+    image = read_image(DATA / "gluestick_pair" / "img1.jpg")
+    worker = _LsdWorker()
+    try:
+        want = worker(image, 250, DEFAULT_SCALES)
+        dead = worker.proc
+        dead.kill()
+        dead.wait()
+        with pytest.raises(RuntimeError, match="The LSD helper process failed"):
+            worker(image, 250, DEFAULT_SCALES)
+        assert worker.proc is None and dead.returncode is not None
+        assert dead.stdin.closed and dead.stdout.closed and dead.stderr.closed
+        again = worker(image, 250, DEFAULT_SCALES)
+        assert worker.proc is not dead
+        np.testing.assert_array_equal(again[0], want[0])
+    finally:
+        helper = worker.proc
+        worker.close()
+    assert helper.returncode == 0 and helper.stdout.closed and helper.stderr.closed

@@ -279,6 +279,7 @@ def test_resume_after_sigkill_matches_an_uninterrupted_run(tmp_path):
         time.sleep(0.01)
     p.send_signal(signal.SIGKILL)
     p.wait()
+    p.stdout.close()
     mid = torch.load(tmp_path / "killed" / "last.pt", weights_only=True)
     assert 0 < mid["step"] < 40, "the run was not interrupted mid-way"
     _run_train(killed)

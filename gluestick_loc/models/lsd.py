@@ -75,9 +75,19 @@ class _LsdWorker:
 
     def close(self) -> None:
         if self.proc is not None and self.pid == os.getpid():
-            self.proc.stdin.close()
+            self._close_pipes(stdin_only=True)  # the helper's loop ends at end of input
             self.proc.wait()
+            self._close_pipes()
         self.proc = None
+
+    def _close_pipes(self, stdin_only: bool = False) -> None:
+        pipes = (self.proc.stdin,) if stdin_only else (self.proc.stdin, self.proc.stdout, self.proc.stderr)
+        for pipe in pipes:
+            if pipe is not None and not pipe.closed:
+                try:
+                    pipe.close()
+                except BrokenPipeError:  # buffered request bytes of a helper that is gone (closed anyway)
+                    pass
 
     def submit(self, image_u8: np.ndarray, min_count: int, scales: Sequence[float]) -> None:
         """Send one request; the helper works on it while this process goes on (:meth:`receive`)."""
@@ -111,6 +121,9 @@ class _LsdWorker:
 
     def _failed(self, err: BaseException):
         stderr = self.proc.stderr.read().decode(errors="replace")[-2000:]
+        self.proc.kill()  # it closed its end of a pipe: dead or about to be; reap it
+        self.proc.wait()
+        self._close_pipes()
         self.proc = None
         raise RuntimeError(f"The LSD helper process failed:\n{stderr}") from err
 
