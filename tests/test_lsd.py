@@ -168,3 +168,18 @@ def test_a_dead_helper_is_reported_reaped_and_replaced():
         helper = worker.proc
         worker.close()
     assert helper.returncode == 0 and helper.stdout.closed and helper.stderr.closed
+
+
+def test_closing_with_an_unread_reply_does_not_wait_for_the_helper():
+    """At exit a request may be pending (its caller failed): the helper is killed, not waited
+    for, since a reply larger than the pipe's buffer would keep it blocked on writing."""
+    import signal
+
+    from gluestick_loc.models.lsd import _LsdWorker
+
+    worker = _LsdWorker()
+    worker.submit(read_image(DATA / "gluestick_pair" / "img1.jpg"), 250, DEFAULT_SCALES)
+    helper = worker.proc
+    worker.close()
+    assert helper.returncode == -signal.SIGKILL and not worker.pending
+    assert helper.stdin.closed and helper.stdout.closed and helper.stderr.closed

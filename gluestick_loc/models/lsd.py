@@ -75,10 +75,12 @@ class _LsdWorker:
 
     def close(self) -> None:
         if self.proc is not None and self.pid == os.getpid():
+            if self.pending:  # nobody wants that reply; a large one would block the helper on a full pipe
+                self.proc.kill()
             self._close_pipes(stdin_only=True)  # the helper's loop ends at end of input
             self.proc.wait()
             self._close_pipes()
-        self.proc = None
+        self.proc, self.pending = None, False
 
     def _close_pipes(self, stdin_only: bool = False) -> None:
         pipes = (self.proc.stdin,) if stdin_only else (self.proc.stdin, self.proc.stdout, self.proc.stderr)
