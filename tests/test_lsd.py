@@ -148,6 +148,8 @@ def test_lines_started_early_equal_lines_detected_at_once():
 def test_a_dead_helper_is_reported_reaped_and_replaced():
     """A helper that dies mid-request gives one clear error; its pipes are closed, the process
     reaped, and the next request starts a new helper with the same lines."""
+    import signal
+
     from gluestick_loc.models.lsd import _LsdWorker
 
     image = read_image(DATA / "gluestick_pair" / "img1.jpg")
@@ -155,11 +157,10 @@ def test_a_dead_helper_is_reported_reaped_and_replaced():
     try:
         want = worker(image, 250, DEFAULT_SCALES)
         dead = worker.proc
-        dead.kill()
-        dead.wait()
+        dead.kill()  # not waited for here: the worker must reap it
         with pytest.raises(RuntimeError, match="The LSD helper process failed"):
             worker(image, 250, DEFAULT_SCALES)
-        assert worker.proc is None and dead.returncode is not None
+        assert worker.proc is None and dead.returncode == -signal.SIGKILL
         assert dead.stdin.closed and dead.stdout.closed and dead.stderr.closed
         again = worker(image, 250, DEFAULT_SCALES)
         assert worker.proc is not dead

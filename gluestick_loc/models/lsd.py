@@ -55,6 +55,14 @@ def _read_exactly(stream, n: int) -> bytes:
     return data
 
 
+def _close_pipe(pipe) -> None:
+    if pipe is not None and not pipe.closed:
+        try:
+            pipe.close()
+        except BrokenPipeError:  # buffered request bytes of a helper that is gone (closed anyway)
+            pass
+
+
 class _LsdWorker:
     """One helper process answering run_lsd_multiscale requests over its stdin / stdout."""
 
@@ -77,19 +85,14 @@ class _LsdWorker:
         if self.proc is not None and self.pid == os.getpid():
             if self.pending:  # nobody wants that reply; a large one would block the helper on a full pipe
                 self.proc.kill()
-            self._close_pipes(stdin_only=True)  # the helper's loop ends at end of input
+            _close_pipe(self.proc.stdin)  # the helper's loop ends at end of input
             self.proc.wait()
             self._close_pipes()
         self.proc, self.pending = None, False
 
-    def _close_pipes(self, stdin_only: bool = False) -> None:
-        pipes = (self.proc.stdin,) if stdin_only else (self.proc.stdin, self.proc.stdout, self.proc.stderr)
-        for pipe in pipes:
-            if pipe is not None and not pipe.closed:
-                try:
-                    pipe.close()
-                except BrokenPipeError:  # buffered request bytes of a helper that is gone (closed anyway)
-                    pass
+    def _close_pipes(self) -> None:
+        for pipe in (self.proc.stdin, self.proc.stdout, self.proc.stderr):
+            _close_pipe(pipe)
 
     def submit(self, image_u8: np.ndarray, min_count: int, scales: Sequence[float]) -> None:
         """Send one request; the helper works on it while this process goes on (:meth:`receive`)."""
