@@ -242,11 +242,14 @@ def time_frontend_variants(repeats: int = 5, num_threads: int = 2) -> list[dict]
     return rows
 
 
-def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5) -> dict:
+def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5, pair_threads: int | None = None
+                      ) -> dict:
     """Time ``num_queries`` queries end to end against the database built in ``scene_out``.
 
     scene_out: a scene folder of ``pipelines.sevenscenes`` (config.yaml, features.h5, lifted.h5,
     pairs.txt); scene_data: its dataset folder (the query images, synthetic.json's camera).
+    The top-10 pairs are matched ``pair_threads`` at a time (default: the scene config's, as the
+    match stage does; see :func:`gluestick_loc.match.match_concurrently`).
     Returns per-step median ms (extract, read_db, match, gather, ransac, total), the per-query
     rows and the peak resident memory during the timed queries.
     """
@@ -255,6 +258,7 @@ def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5) -
     from .datasets.pairs import pairs_by_query, parse_pairs
     from .features import from_storage
     from .localization.lift_db import read_lifted
+    from .match import match_concurrently
     from .localization.localize import LocalizeConfig, estimate, gather
     from .models import build_extractor, build_matcher
     from .utils.h5 import open_h5, read_group
@@ -275,6 +279,7 @@ def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5) -
     conf = OmegaConf.load(scene_out / "config.yaml")
     extractor, matcher = build_extractor(conf.extractor), build_matcher(conf.matcher)
     lconf = LocalizeConfig.make(OmegaConf.to_container(conf.localization, resolve=True))
+    pair_threads = int(conf.get("pair_threads", 1) if pair_threads is None else pair_threads)
     retrieved = pairs_by_query(parse_pairs(scene_out / "pairs.txt"))
     queries = sorted(retrieved)[:num_queries]
     if not queries:
@@ -288,7 +293,8 @@ def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5) -
             dbs = [d for d in retrieved[q][: lconf.num_db] if d in lh]
             db = [(d, from_storage(read_group(fh, d, fh.filename), d), read_lifted(lh, d)) for d in dbs]
             t.append(time.perf_counter())
-            items = [(d, matcher(feats, f), lifted) for d, f, lifted in db]
+            preds = match_concurrently(matcher, [(feats, f) for _, f, _ in db], pair_threads)
+            items = [(d, pred, lifted) for (d, _, lifted), pred in zip(db, preds)]
             t.append(time.perf_counter())
             corr = gather(feats, items, lconf)
             t.append(time.perf_counter())
@@ -305,7 +311,7 @@ def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5) -
         peak = _rss_mb("VmHWM")
     steps = ("extract", "read_db", "match", "gather", "ransac", "total")
     return {"median_ms": {k: float(np.median([r[k] for r in rows])) for k in steps}, "queries": rows,
-            "peak_mem_mb": peak, "threads": torch.get_num_threads(),
+            "peak_mem_mb": peak, "threads": torch.get_num_threads(), "pair_threads": pair_threads,
             "extractor": str(conf.extractor.name), "matcher": str(conf.matcher.name)}
 
 
@@ -325,6 +331,8 @@ def main(argv=None) -> dict:
                    help="time single queries end to end against the demo's built stairs database")
     p.add_argument("--outputs", type=Path, default=Path("outputs"), help="--localization: the demo's --outputs")
     p.add_argument("--queries", type=int, default=5, help="--localization: number of queries timed")
+    p.add_argument("--pair-threads", type=int, default=None,
+                   help="--localization: pairs matched at once (default: the scene config's pair_threads)")
     p.add_argument("--frontend", action="store_true",
                    help="only the front-ends, against LSD run before the detector and LSD's own sub-sampling")
     p.add_argument("--bf16", action="store_true", help="also time mixed_precision=bf16")
@@ -354,11 +362,14 @@ def main(argv=None) -> dict:
     if a.localization:
         if a.queries < 1:
             raise ValueError(f"--queries must be >= 1, got {a.queries}")
+        if a.pair_threads is not None and a.pair_threads < 1:
+            raise ValueError(f"--pair-threads must be >= 1, got {a.pair_threads}")
         torch.set_num_threads(a.threads)
         r = time_localization(a.outputs / "demo" / "stairs" / "stairs", a.outputs / "data" / "7scenes" / "stairs",
-                              a.queries)
+                              a.queries, a.pair_threads)
         m = r["median_ms"]
-        print(f"torch {torch.__version__}, {r['threads']} threads; {r['extractor']} + {r['matcher']}, "
+        print(f"torch {torch.__version__}, {r['threads']} threads, pairs {r['pair_threads']} at a time; "
+              f"{r['extractor']} + {r['matcher']}, "
               f"{len(r['queries'])} queries, {sum(q['success'] for q in r['queries'])} localized")
         print("| step | median ms |\n|---|---|")
         for k in ("extract", "read_db", "match", "gather", "ransac", "total"):

@@ -270,6 +270,7 @@ def _features_fields(extractor: type, matcher: type) -> list:
         ("extractor", extractor, field(default_factory=extractor)),
         ("matcher", matcher, field(default_factory=matcher)),
         ("rotations", int, field(default=1)),  # 1, or 4: also match image 1 turned by 90/180/270 degrees
+        ("pair_threads", int, field(default=2)),  # pairs matched at once in one process (gluestick_loc.match)
         ("executor", executor, field(default_factory=executor)),  # gluestick_loc.executors.ExecutorConfig
     ]
 
@@ -537,6 +538,8 @@ def _check_values(conf: DictConfig, kind: str | None = None, layers: list[tuple[
         raise ConfigError(f"localization.dedup: {conf.localization.dedup!r} is not one of {DEDUP_MODES}")
     if "rotations" in conf and conf.rotations not in (1, 4):
         raise ConfigError(f"rotations must be 1 or 4, got {conf.rotations}")
+    if "pair_threads" in conf and conf.pair_threads < 1:
+        raise ConfigError(f"pair_threads must be >= 1, got {conf.pair_threads}")
 
 
 def _refuse_forbidden(node, source: str, prefix: str = "") -> None:

@@ -12,6 +12,10 @@ those that hold point matches only (as hloc's ``match_features`` writes them): t
 again, with a warning. Writing is crash-safe. The units (pairs) run in this process, on Dask or
 as one shard of a job array (``gluestick_loc.executors``).
 
+In one process, ``pair_threads`` pairs are matched at once (:func:`match_concurrently`), each
+with an equal share of torch's threads: the matcher's GEMMs and attention are small, so two
+single-threaded pairs on two cores beat one pair on both. The matches are the same bits.
+
 A pair matched with a rotated image (``rotations: 4``) stores its matches under
 ``rotated_matches0`` ... (indices into the ``keypoints1`` / ``lines1`` stored in the group, not
 into features.h5), so that hloc's ``get_matches`` refuses the pair instead of pairing them with
@@ -22,11 +26,15 @@ from __future__ import annotations
 
 import argparse
 import logging
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
+import torch
 
 from . import executors, provenance
 from .config import DEFAULT_CONFIG, load_config, to_dict
@@ -144,6 +152,54 @@ def pair_key(pair: tuple[str, str]) -> str:
     return names_to_pair(*pair)
 
 
+@contextmanager
+def split_torch_threads(k: int) -> Iterator[int]:
+    """Share this process's torch threads among ``k`` concurrent callers for the block.
+
+    Yields the number of callers that get at least one thread, ``min(k, torch threads)``; torch
+    runs ``threads // that`` threads per op meanwhile (the setting is process-wide) and gets its
+    previous count back on exit.
+    """
+    if int(k) < 1:
+        raise ValueError(f"pair_threads must be >= 1, got {k}")
+    before = torch.get_num_threads()
+    callers = min(int(k), before)
+    if callers > 1:
+        torch.set_num_threads(before // callers)
+    try:
+        yield callers
+    finally:
+        if callers > 1:
+            torch.set_num_threads(before)
+
+
+def match_concurrently(matcher: Callable[[Mapping, Mapping], dict], items: Iterable[tuple[Mapping, Mapping]],
+                       pair_threads: int = 1) -> Iterator[dict]:
+    """``matcher(feats0, feats1)`` of every item, in the order of ``items``.
+
+    ``pair_threads`` pairs run at once in threads of this process (torch releases the GIL), with
+    the torch threads split among them (:func:`split_torch_threads`); 1: one after the other.
+    ``items`` is consumed in the calling thread, at most two pairs per thread ahead of the
+    results, so a lazy reader of features (HDF5) stays in one thread.
+    """
+    with split_torch_threads(pair_threads) as k:
+        if k == 1:
+            yield from (matcher(f0, f1) for f0, f1 in items)
+            return
+        pending: deque = deque()
+        with ThreadPoolExecutor(k, thread_name_prefix="match") as pool:
+            try:
+                for f0, f1 in items:
+                    pending.append(pool.submit(matcher, f0, f1))
+                    if len(pending) >= 2 * k:
+                        yield pending.popleft().result()
+                while pending:
+                    yield pending.popleft().result()
+            finally:  # an error or an abandoned generator: drop what has not started
+                for fut in pending:
+                    fut.cancel()
+
+
 @dataclass
 class MatchWork:
     """Matches of pairs of images, read from ``features_path`` (what a worker gets: settings and paths).
@@ -163,20 +219,26 @@ class MatchWork:
         extractor = executors.cached("extractor", self.conf["extractor"], build_extractor) if rotations > 1 else None
         cache: dict[str, dict] = {}
         with open_h5(self.features_path) as fh:
-            for a, b in pairs:
+            def feats(name: str) -> dict:
                 # Queries come in runs (hloc pairs files are sorted by query): keep the last few.
-                for name in (a, b):
-                    if name not in cache:
-                        if len(cache) > 64:
-                            cache.pop(next(iter(cache)))
-                        cache[name] = from_storage(read_group(fh, name, self.features_path),
-                                                   f"{self.features_path}:{name}")
-                if rotations == 1:
-                    yield names_to_pair(a, b), to_stored(matcher(cache[a], cache[b]))
-                    continue
-                gray1 = read_image(Path(self.image_dir) / b)
-                k, feats1, pred = match_rotations(extractor, matcher, cache[a], gray1, rotations,
-                                                  upright1=cache[b])
+                if name not in cache:
+                    if len(cache) > 64:
+                        cache.pop(next(iter(cache)))
+                    cache[name] = from_storage(read_group(fh, name, self.features_path),
+                                               f"{self.features_path}:{name}")
+                return cache[name]
+
+            if rotations == 1:
+                preds = match_concurrently(matcher, ((feats(a), feats(b)) for a, b in pairs),
+                                           int(self.conf.get("pair_threads", 1) or 1))
+                for (a, b), pred in zip(pairs, preds):
+                    yield names_to_pair(a, b), to_stored(pred)
+                return
+            # The extractor (OpenCV, the LSD helper) serves one caller at a time: one pair after another.
+            for a, b in pairs:
+                f0, f1 = feats(a), feats(b)
+                k, feats1, pred = match_rotations(extractor, matcher, f0, read_image(Path(self.image_dir) / b),
+                                                  rotations, upright1=f1)
                 yield names_to_pair(a, b), to_stored(pred, k, feats1)
 
 
@@ -205,6 +267,8 @@ def main(conf, pairs_path: str | Path, features_path: str | Path, export_path: s
     rotations = int(conf.get("rotations", 1))
     if rotations not in (1, 4):
         raise ValueError(f"rotations must be 1 or 4, got {rotations}")
+    if int(conf.get("pair_threads", 1)) < 1:
+        raise ValueError(f"pair_threads must be >= 1, got {conf.pair_threads}")
     if rotations > 1 and image_dir is None:
         raise ValueError("Rotation-robust matching (rotations=4) re-extracts rotated images: pass image_dir")
     pairs = unique_pairs(parse_pairs(pairs_path))
@@ -226,7 +290,8 @@ def main(conf, pairs_path: str | Path, features_path: str | Path, export_path: s
         if todo:
             provenance.begin(export_path, prov)
             work = MatchWork({"matcher": to_dict(conf.matcher), "extractor": to_dict(conf.extractor),
-                              "rotations": rotations}, str(features_path),
+                              "rotations": rotations, "pair_threads": int(conf.get("pair_threads", 1))},
+                             str(features_path),
                              None if image_dir is None else str(image_dir), matcher)
             executors.run(work, todo, store, ex, desc="match", unit="pair")
     if ex.shard is None:  # a shard leaves its parts to the merging run

@@ -13,6 +13,7 @@ import logging
 import h5py
 import numpy as np
 import pytest
+import torch
 
 from gluestick_loc import match
 from gluestick_loc.config import load_config
@@ -152,3 +153,81 @@ def test_old_rotation_layout_is_matched_again(features, tmp_path, caplog):
         pairs, done = match.stored_pairs([(NAMES[1], NAMES[0]), (NAMES[0], NAMES[2])], store, out)
     assert pairs == [tuple(NAMES[:2]), (NAMES[0], NAMES[2])] and not done  # in the stored order
     assert "old rotation layout" in caplog.text
+
+
+@pytest.fixture()
+def two_torch_threads():
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(before)
+
+
+def stored(path):
+    with h5py.File(path, "r") as h5:
+        out = {}
+        h5.visititems(lambda name, obj: out.__setitem__(name, obj[()]) if isinstance(obj, h5py.Dataset) else None)
+    return out
+
+
+def test_pairs_matched_two_at_a_time_give_the_same_file(data_dir, tmp_path, two_torch_threads):
+    from gluestick_loc.models import build_extractor
+    from gluestick_loc.utils.io import read_image
+
+    conf = load_config("sift_gluestick")  # the shipped learned model: GEMMs and attention in threads
+    assert conf.pair_threads == 2  # the default
+    extractor = build_extractor({**conf.extractor, "resize_max": 640, "max_num_keypoints": 512})
+    photos = [data_dir / "gluestick_pair" / "img1.jpg", data_dir / "gluestick_pair" / "img2.jpg",
+              sorted((data_dir / "sacre_coeur").glob("*.jpg"))[0]]
+    features = tmp_path / "features.h5"
+    with H5Store(features) as store:
+        for name, photo in zip(NAMES, photos):
+            store.write(name, to_storage(extractor(read_image(photo, grayscale=True))))
+    pairs = pairs_file(tmp_path, [(a, b) for a in NAMES for b in NAMES if a < b])
+    one = match.main(load_config("sift_gluestick", ["pair_threads=1"]), pairs, features, tmp_path / "one.h5")
+    two = match.main(conf, pairs, features, tmp_path / "two.h5")
+    a, b = stored(one), stored(two)
+    assert sorted(a) == sorted(b) and len(a) == 3 * len(match.STORED_KEYS)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    assert (a[names_to_pair(NAMES[0], NAMES[1]) + "/matches0"] >= 0).sum() > 20  # the facade pair matches
+    assert torch.get_num_threads() == 2
+
+
+def test_match_concurrently_keeps_the_order_and_shares_the_torch_threads(two_torch_threads):
+    seen = []
+
+    def matcher(f0, f1):  # any callable of two feature dicts
+        seen.append(torch.get_num_threads())
+        return {"sum": f0["x"] + f1["x"]}
+
+    items = [({"x": i}, {"x": 10 * i}) for i in range(9)]
+    assert [p["sum"] for p in match.match_concurrently(matcher, items, 2)] == [11 * i for i in range(9)]
+    assert seen == [1] * 9 and torch.get_num_threads() == 2
+    seen.clear()
+    assert [p["sum"] for p in match.match_concurrently(matcher, items, 1)] == [11 * i for i in range(9)]
+    assert seen == [2] * 9
+    # more callers than threads: as many as there are threads
+    assert len(list(match.match_concurrently(matcher, items, 8))) == 9 and torch.get_num_threads() == 2
+
+
+def test_a_failing_pair_stops_concurrent_matching_with_its_error(two_torch_threads):
+    def matcher(f0, f1):
+        if f0["x"] == 3:
+            raise ValueError("pair 3 has no keypoints")
+        return f0["x"]
+
+    got = []
+    with pytest.raises(ValueError, match="pair 3"):
+        for r in match.match_concurrently(matcher, [({"x": i}, {}) for i in range(50)], 2):
+            got.append(r)
+    assert got == [0, 1, 2] and torch.get_num_threads() == 2
+
+
+def test_pair_threads_below_one_is_refused_before_any_work(features, tmp_path):
+    from gluestick_loc.config import ConfigError
+
+    with pytest.raises(ConfigError, match="pair_threads must be >= 1"):
+        load_config("sift_gluestick", ["pair_threads=0"])
+    with pytest.raises(ValueError, match="pair_threads must be >= 1"):
+        list(match.match_concurrently(lambda a, b: None, [({}, {})], 0))
