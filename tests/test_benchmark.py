@@ -8,6 +8,7 @@ from gluestick_loc import benchmark
 @pytest.mark.parametrize("argv,message", [
     (["--threads", "0"], "--threads must be >= 1, got 0"),
     (["--repeats", "0"], "--repeats must be >= 1, got 0"),
+    (["--localization", "--pair-threads", "0"], "--pair-threads must be >= 1, got 0"),
 ])
 def test_bad_options_exit_2_with_one_line(argv, message, capsys):
     with pytest.raises(SystemExit) as exc:
