@@ -184,3 +184,41 @@ def test_closing_with_an_unread_reply_does_not_wait_for_the_helper():
     worker.close()
     assert helper.returncode == -signal.SIGKILL and not worker.pending
     assert helper.stdin.closed and helper.stdout.closed and helper.stderr.closed
+
+
+def test_a_forked_child_leaves_the_helper_to_its_parent():
+    """A child forked while a helper runs (a DataLoader worker, a fork pool) gets a helper of its
+    own, and holds no copy of the parent's pipes: the parent's helper still answers the parent,
+    and closing it does not wait for the child to exit."""
+    import os
+    import time
+
+    from gluestick_loc.models.lsd import _LsdWorker
+
+    image = read_image(DATA / "gluestick_pair" / "img1.jpg")
+    worker = _LsdWorker()
+    want = worker(image, 250, DEFAULT_SCALES)
+    parents_helper = worker.proc
+    report_r, report_w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: the same lines from a helper of its own, then it stays alive a while
+        try:
+            segs, _ = worker(image, 250, DEFAULT_SCALES)
+            own = worker.proc is not parents_helper and worker.proc.pid != parents_helper.pid
+            worker.close()
+            os.write(report_w, b"ok" if own and np.array_equal(segs, want[0]) else b"no")
+            time.sleep(10)
+        finally:
+            os._exit(0)
+    os.close(report_w)
+    try:
+        assert os.read(report_r, 2) == b"ok"  # the child's own checks
+        np.testing.assert_array_equal(worker(image, 250, DEFAULT_SCALES)[0], want[0])
+        t0 = time.perf_counter()
+        worker.close()
+        assert time.perf_counter() - t0 < 5  # not until the child's 10 s are over
+        assert parents_helper.returncode == 0
+    finally:
+        os.close(report_r)
+        os.kill(pid, 9)
+        os.waitpid(pid, 0)

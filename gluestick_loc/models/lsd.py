@@ -14,6 +14,7 @@ import os
 import struct
 import subprocess
 import sys
+import weakref
 from typing import Sequence
 
 import numpy as np
@@ -64,7 +65,11 @@ def _close_pipe(pipe) -> None:
 
 
 class _LsdWorker:
-    """One helper process answering run_lsd_multiscale requests over its stdin / stdout."""
+    """One helper process answering run_lsd_multiscale requests over its stdin / stdout.
+
+    It belongs to the process that made it: a forked child lets go of its pipes at the fork
+    (:func:`_release_inherited`) and starts a helper of its own when it needs one.
+    """
 
     def __init__(self, env: dict[str, str] | None = None) -> None:
         self.env = dict(env or {})  # set in the helper's environment on top of this process's
@@ -72,6 +77,7 @@ class _LsdWorker:
         self.pid = os.getpid()
         self.calls = 0
         self.pending = False  # a request was sent and its reply not read yet
+        _WORKERS.add(self)
 
     def _start(self) -> subprocess.Popen:
         lsd_core.load()  # here too, so that a fallback's one warning reaches this process's log
@@ -96,6 +102,8 @@ class _LsdWorker:
 
     def submit(self, image_u8: np.ndarray, min_count: int, scales: Sequence[float]) -> None:
         """Send one request; the helper works on it while this process goes on (:meth:`receive`)."""
+        if self.pid != os.getpid():  # inherited through a fork: that helper is the parent's
+            self.proc, self.pid, self.calls, self.pending = None, os.getpid(), 0, False
         if self.pending:  # a request whose reply nobody took (its caller failed): drop the reply
             try:
                 self.receive()
@@ -151,6 +159,32 @@ def _serve(stdin, stdout) -> None:
         stdout.flush()
 
 
+_WORKERS: "weakref.WeakSet[_LsdWorker]" = weakref.WeakSet()
+
+
+def _release_inherited() -> None:
+    """In a forked child: drop the copies of the parent's helper pipes.
+
+    A child holding the write end of a helper's stdin would keep that helper from seeing the end
+    of its input, so the parent, closing it (every TASKS_PER_WORKER images, at exit), would wait
+    for as long as the child lives. The descriptors are pointed at /dev/null rather than closed:
+    the inherited file objects (whose locks another thread may have held at the fork) are not
+    touched, and closing them later closes /dev/null.
+    """
+    inherited = [w.proc for w in list(_WORKERS) if w.proc is not None and w.pid != os.getpid()]
+    if not inherited:
+        return
+    null = os.open(os.devnull, os.O_RDWR)
+    try:
+        for proc in inherited:
+            for pipe in (proc.stdin, proc.stdout, proc.stderr):
+                if pipe is not None and not pipe.closed:
+                    os.dup2(null, pipe.fileno())
+    finally:
+        os.close(null)
+
+
+os.register_at_fork(after_in_child=_release_inherited)
 _worker: _LsdWorker | None = None
 
 
