@@ -41,6 +41,7 @@ from .datasets.pairs import write_pairs
 from .extract import ExtractWork
 from .localization.lift_db import LiftWork
 from .match import MatchWork, pair_key
+from .utils.fs import atomic_write_json
 from .utils.h5 import H5Store
 
 logger = logging.getLogger(__name__)
@@ -51,15 +52,16 @@ STAGES = ("extract", "match", "lift", "localize")
 def dataset(root: Path, num_db: int, num_query: int, scale: float, seed: int = 0) -> Path:
     """The synthetic InLoc database of ``num_db`` cutouts below ``root`` (generated when absent)."""
     meta = root / "synthetic.json"
-    if meta.is_file():
-        m = json.loads(meta.read_text())
+    if meta.is_file() and not (root / synthetic.INCOMPLETE).exists():
+        try:
+            m = json.loads(meta.read_text())
+        except ValueError:  # not a finished generation's: generate again
+            m = {}
         if m.get("num_db") == num_db and m.get("num_query") == num_query and m.get("bench_scale") == scale:
             return root
     t0 = time.time()
     synthetic.generate("inloc", "room", root, seed, num_db, num_query, scale=scale, cutout_pitches=PITCHES)
-    m = json.loads(meta.read_text())
-    m["bench_scale"] = scale
-    meta.write_text(json.dumps(m, indent=2) + "\n")
+    atomic_write_json(meta, {**json.loads(meta.read_text()), "bench_scale": scale})
     logger.info("Generated %d cutouts + %d queries in %s (%.0f s)", num_db, num_query, root, time.time() - t0)
     return root
 

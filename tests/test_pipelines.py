@@ -245,3 +245,26 @@ def test_cli_unreachable_scheduler_fails_fast_and_writes_nothing(mini7, tmp_path
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert "No Dask scheduler answers" in proc.stderr.strip().splitlines()[-1]
     assert not (tmp_path / "out").exists()
+
+
+def test_demo_regenerates_a_scene_a_stopped_run_left_half_generated(tmp_path, monkeypatch):
+    """``make demo`` keeps a generated stairs scene, but one a stopped generation left behind
+    (its INCOMPLETE marker, split files already written) is removed and generated again."""
+    from pipelines import demo
+
+    calls = []
+
+    def generate(layout, scene, out_dir, **kw):  # records what the demo asks for (a real one takes ~20 s)
+        calls.append((layout, scene, kw.get("seed")))
+        (Path(out_dir) / scene).mkdir(parents=True)
+        (Path(out_dir) / scene / "TestSplit.txt").write_text("sequence3\n")
+
+    monkeypatch.setattr(synthetic, "generate", generate)
+    scene = tmp_path / "data" / "7scenes" / "stairs"
+    scene.mkdir(parents=True)
+    (scene / "TestSplit.txt").write_text("sequence3\n")
+    (scene / synthetic.INCOMPLETE).write_text("generation started, not finished\n")
+    (scene / "seq-03").mkdir()
+    assert demo.demo_data(tmp_path) == tmp_path / "data" / "7scenes"
+    assert calls == [("7scenes", "stairs", 0)] and not (scene / "seq-03").exists()
+    assert demo.demo_data(tmp_path) == tmp_path / "data" / "7scenes" and len(calls) == 1  # finished: kept
