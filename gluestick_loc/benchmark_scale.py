@@ -52,13 +52,9 @@ STAGES = ("extract", "match", "lift", "localize")
 def dataset(root: Path, num_db: int, num_query: int, scale: float, seed: int = 0) -> Path:
     """The synthetic InLoc database of ``num_db`` cutouts below ``root`` (generated when absent)."""
     meta = root / "synthetic.json"
-    if meta.is_file() and not (root / synthetic.INCOMPLETE).exists():
-        try:
-            m = json.loads(meta.read_text())
-        except ValueError:  # not a finished generation's: generate again
-            m = {}
-        if m.get("num_db") == num_db and m.get("num_query") == num_query and m.get("bench_scale") == scale:
-            return root
+    m = synthetic.finished_metadata(root) or {}
+    if m.get("num_db") == num_db and m.get("num_query") == num_query and m.get("bench_scale") == scale:
+        return root
     t0 = time.time()
     synthetic.generate("inloc", "room", root, seed, num_db, num_query, scale=scale, cutout_pitches=PITCHES)
     atomic_write_json(meta, {**json.loads(meta.read_text()), "bench_scale": scale})

@@ -232,3 +232,23 @@ def test_msac_finds_the_consensus_model_and_polishes_it():
     none, mask = msac(len(y), 1, lambda idx: np.full((len(idx), 1), np.nan), residuals, 0.05,
                       lambda m: y[m].mean(keepdims=True), 100, 0.999, 0, 64)
     assert none is None and not mask.any()  # non-finite models are never kept
+
+
+def test_a_scene_generated_with_other_settings_or_left_unfinished_is_generated_afresh(tmp_path):
+    from gluestick_loc.datasets import synthetic
+    from gluestick_loc.evaluation import depth_pairs
+
+    root = depth_pairs.prepare_dataset(tmp_path, "room", 3, num_frames=9, scale=0.25)
+    assert len(depth_pairs.load_frames(root)[0]) == 9
+    root = depth_pairs.prepare_dataset(tmp_path, "room", 3, num_frames=6, scale=0.25)
+    assert len(depth_pairs.load_frames(root)[0]) == 6  # no frame of the 9-frame scene is left
+    marker = root / "kept"
+    marker.write_text("")
+    depth_pairs.prepare_dataset(tmp_path, "room", 3, num_frames=6, scale=0.25)
+    assert marker.exists()  # same settings: reused
+    (root / synthetic.INCOMPLETE).write_text("generation started, not finished\n")
+    depth_pairs.prepare_dataset(tmp_path, "room", 3, num_frames=6, scale=0.25)
+    assert not marker.exists() and not (root / synthetic.INCOMPLETE).exists()
+    (tmp_path / "stairs").mkdir()  # somebody's folder, not a generated scene
+    with pytest.raises(FileExistsError, match="not a generated synthetic scene"):
+        depth_pairs.prepare_dataset(tmp_path, "stairs", 3, num_frames=6, scale=0.25)

@@ -537,6 +537,20 @@ def generate_inloc(spec: SceneSpec, root: Path, seed: int, num_db: int, num_quer
     return root
 
 
+def finished_metadata(root: str | Path) -> dict | None:
+    """The ``synthetic.json`` of a dataset root whose generation finished; None when there is
+    none, the generation was stopped (INCOMPLETE) or the file cannot be parsed (cut short)."""
+    root = Path(root)
+    path = root / "synthetic.json"
+    if (root / INCOMPLETE).exists() or not path.is_file():
+        return None
+    try:
+        meta = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError):
+        return None
+    return meta if isinstance(meta, dict) else None
+
+
 def read_metadata(root: str | Path) -> dict:
     """The ``synthetic.json`` of a generated dataset root (cameras, seed, counts)."""
     path = Path(root) / "synthetic.json"

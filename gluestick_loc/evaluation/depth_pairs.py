@@ -24,6 +24,8 @@ and every prediction of it is ignored.
 from __future__ import annotations
 
 import json
+import logging
+import shutil
 import time
 from pathlib import Path
 from typing import Callable, Sequence
@@ -34,6 +36,8 @@ from .. import gt as gtlib
 from ..datasets import sevenscenes
 from ..lifting import hloc_intrinsics
 from .matching import OVERLAP_BINS, MatchRecord, line_lengths
+
+logger = logging.getLogger(__name__)
 
 GRID_STEP = 16  # px, overlap grid
 
@@ -50,19 +54,25 @@ def prepare_dataset(data_dir: str | Path, scene: str = "room", seed: int = 0, nu
     """Generate (or reuse, when ``synthetic.json`` records the same settings) the synthetic scene.
 
     Frames go to the database split (two sequences around the room) plus a third of them to the
-    query split, so overlaps range from near-duplicates to none. Returns the scene root.
+    query split, so overlaps range from near-duplicates to none. Returns the scene root. A scene
+    generated with other settings, or left unfinished by a stopped run, is removed first (its
+    extra frames would otherwise stay); a folder there that is no generated scene is refused.
     """
     from ..datasets import synthetic
 
     num_query = max(1, num_frames // 3)
     num_db = max(1, num_frames - num_query)
     root = Path(data_dir) / scene
-    meta = root / "synthetic.json"
-    if meta.is_file():
-        m = json.loads(meta.read_text())
-        if (m.get("seed"), m.get("num_db"), m.get("num_query"), m.get("camera", {}).get("width")) == (
-                seed, num_db, num_query, int(round(synthetic.SEVENSCENES_SIZE[0] * scale))):
-            return root
+    m = synthetic.finished_metadata(root)  # None: absent, or left unfinished by a stopped run
+    if m is not None and (m.get("seed"), m.get("num_db"), m.get("num_query"), m.get("camera", {}).get("width")) == (
+            seed, num_db, num_query, int(round(synthetic.SEVENSCENES_SIZE[0] * scale))):
+        return root
+    if root.exists():
+        if not ((root / "synthetic.json").is_file() or (root / synthetic.INCOMPLETE).exists()):
+            raise FileExistsError(f"{root} exists and is not a generated synthetic scene (no synthetic.json): "
+                                  f"choose another data folder")
+        logger.warning("%s was generated with other settings or not finished: generating it again", root)
+        shutil.rmtree(root)
     return synthetic.generate("7scenes", scene, data_dir, seed=seed, num_db=num_db, num_query=num_query,
                               scale=scale)
 

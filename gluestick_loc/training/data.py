@@ -396,6 +396,7 @@ def prepare_depth_scenes(conf: Mapping[str, Any]) -> list[tuple[Path, str, str, 
     ``pairs_per_scene``, ``min_overlap``, ``max_overlap``; ``generate`` (default True: generate
     a missing scene; False: a missing scene is an error).
     """
+    from ..datasets import synthetic
     from ..evaluation import depth_pairs
 
     data_dir = Path(conf["data_dir"])
@@ -408,10 +409,9 @@ def prepare_depth_scenes(conf: Mapping[str, Any]) -> list[tuple[Path, str, str, 
         name, seed = str(sc["name"]), int(sc["seed"])
         sub = data_dir / f"{name}_seed{seed}"
         root = sub / name
-        if not (root / "synthetic.json").is_file():
-            if not generate:
-                raise MissingDataError(f"RGB-D scene not found: {root} (no synthetic.json; set "
-                                       f"depth.generate=true or point depth.data_dir to the data)")
+        if not generate and synthetic.finished_metadata(root) is None:
+            raise MissingDataError(f"RGB-D scene not found: {root} (no synthetic.json, or a generation "
+                                   f"left unfinished; set depth.generate=true or point depth.data_dir to the data)")
         root = depth_pairs.prepare_dataset(sub, name, seed, int(conf.get("num_frames", DEPTH["num_frames"])),
                                            float(conf.get("scale", DEPTH["scale"])))
         pairs = depth_pairs.find_pairs(root, int(conf.get("pairs_per_scene", DEPTH["pairs_per_scene"])),
@@ -424,6 +424,7 @@ def prepare_depth_scenes(conf: Mapping[str, Any]) -> list[tuple[Path, str, str, 
 def depth_sample(root: Path, name0: str, name1: str) -> dict[str, Any]:
     """Grayscale images, depth maps (metres, NaN invalid), K (COLMAP) and T_1_from_0 of one pair."""
     from ..datasets import sevenscenes
+    from ..datasets import synthetic
     from ..evaluation import depth_pairs
 
     _, camera, _ = depth_pairs.load_frames(root)
