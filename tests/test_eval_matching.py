@@ -250,5 +250,6 @@ def test_a_scene_generated_with_other_settings_or_left_unfinished_is_generated_a
     depth_pairs.prepare_dataset(tmp_path, "room", 3, num_frames=6, scale=0.25)
     assert not marker.exists() and not (root / synthetic.INCOMPLETE).exists()
     (tmp_path / "stairs").mkdir()  # somebody's folder, not a generated scene
-    with pytest.raises(FileExistsError, match="not a generated synthetic scene"):
+    (tmp_path / "stairs" / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="holds no generated dataset"):
         depth_pairs.prepare_dataset(tmp_path, "stairs", 3, num_frames=6, scale=0.25)

@@ -256,6 +256,7 @@ def test_demo_regenerates_a_scene_a_stopped_run_left_half_generated(tmp_path, mo
 
     def generate(layout, scene, out_dir, **kw):  # records what the demo asks for (a real one takes ~20 s)
         calls.append((layout, scene, kw.get("seed")))
+        shutil.rmtree(Path(out_dir) / scene, ignore_errors=True)  # as generate() replaces an earlier one
         (Path(out_dir) / scene).mkdir(parents=True)
         (Path(out_dir) / scene / "TestSplit.txt").write_text("sequence3\n")
 
@@ -264,7 +265,6 @@ def test_demo_regenerates_a_scene_a_stopped_run_left_half_generated(tmp_path, mo
     scene.mkdir(parents=True)
     (scene / "TestSplit.txt").write_text("sequence3\n")
     (scene / synthetic.INCOMPLETE).write_text("generation started, not finished\n")
-    (scene / "seq-03").mkdir()
     assert demo.demo_data(tmp_path) == tmp_path / "data" / "7scenes"
-    assert calls == [("7scenes", "stairs", 0)] and not (scene / "seq-03").exists()
+    assert calls == [("7scenes", "stairs", 0)]
     assert demo.demo_data(tmp_path) == tmp_path / "data" / "7scenes" and len(calls) == 1  # finished: kept

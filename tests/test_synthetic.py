@@ -345,3 +345,15 @@ def test_a_generation_stopped_half_way_is_redone_not_trusted(tmp_path, monkeypat
     assert not (scene / synthetic.INCOMPLETE).exists()
     assert (scene / "TestSplit.txt").is_file() and (scene / "synthetic.json").is_file()
     assert len(list(scene.glob("seq-*/frame-*.color.png"))) == 3
+
+
+def test_generating_again_replaces_an_earlier_generation_and_refuses_other_folders(tmp_path):
+    first = synthetic.generate("7scenes", "stairs", tmp_path, seed=1, num_db=4, num_query=2, scale=0.15)
+    again = synthetic.generate("7scenes", "stairs", tmp_path, seed=1, num_db=2, num_query=1, scale=0.15)
+    assert again == first and len(sevenscenes.list_frames(again)) == 3  # none of the 6 earlier frames stays
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("not a dataset")
+    with pytest.raises(FileExistsError, match="holds no generated dataset"):
+        synthetic.generate("inloc", "room", mine, seed=1, num_db=2, num_query=1, scale=0.15)
+    assert (mine / "notes.txt").read_text() == "not a dataset"

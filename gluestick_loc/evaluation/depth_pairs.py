@@ -24,8 +24,6 @@ and every prediction of it is ignored.
 from __future__ import annotations
 
 import json
-import logging
-import shutil
 import time
 from pathlib import Path
 from typing import Callable, Sequence
@@ -36,8 +34,6 @@ from .. import gt as gtlib
 from ..datasets import sevenscenes
 from ..lifting import hloc_intrinsics
 from .matching import OVERLAP_BINS, MatchRecord, line_lengths
-
-logger = logging.getLogger(__name__)
 
 GRID_STEP = 16  # px, overlap grid
 
@@ -55,8 +51,7 @@ def prepare_dataset(data_dir: str | Path, scene: str = "room", seed: int = 0, nu
 
     Frames go to the database split (two sequences around the room) plus a third of them to the
     query split, so overlaps range from near-duplicates to none. Returns the scene root. A scene
-    generated with other settings, or left unfinished by a stopped run, is removed first (its
-    extra frames would otherwise stay); a folder there that is no generated scene is refused.
+    generated with other settings, or left unfinished by a stopped run, is generated again.
     """
     from ..datasets import synthetic
 
@@ -67,12 +62,6 @@ def prepare_dataset(data_dir: str | Path, scene: str = "room", seed: int = 0, nu
     if m is not None and (m.get("seed"), m.get("num_db"), m.get("num_query"), m.get("camera", {}).get("width")) == (
             seed, num_db, num_query, int(round(synthetic.SEVENSCENES_SIZE[0] * scale))):
         return root
-    if root.exists():
-        if not ((root / "synthetic.json").is_file() or (root / synthetic.INCOMPLETE).exists()):
-            raise FileExistsError(f"{root} exists and is not a generated synthetic scene (no synthetic.json): "
-                                  f"choose another data folder")
-        logger.warning("%s was generated with other settings or not finished: generating it again", root)
-        shutil.rmtree(root)
     return synthetic.generate("7scenes", scene, data_dir, seed=seed, num_db=num_db, num_query=num_query,
                               scale=scale)
 
