@@ -41,6 +41,7 @@ import torch
 from .models.gluestick import GlueStick
 from .models.wireframe import SuperPointWireframe
 from .cli import cli_errors
+from .utils.fs import atomic_write_text
 
 IMAGE_WH = (640, 480)
 MATCHER_SIZES = ((512, 128), (1000, 250), (2000, 500))
@@ -357,7 +358,7 @@ def main(argv=None) -> dict:
                   f"{m['pytlsd']:.0f} | {up['sequential']:.2f}x / {up['pytlsd']:.2f}x | "
                   f"{'yes' if r['same_features'] else 'NO'} | {r['peak_mem_mb'] or float('nan'):.0f} |")
         if a.json:
-            a.json.write_text(json.dumps({"frontend": rows}, indent=2))
+            atomic_write_text(a.json, json.dumps({"frontend": rows}, indent=2))
         return {"frontend": rows}
     if a.localization:
         if a.queries < 1:
@@ -376,7 +377,7 @@ def main(argv=None) -> dict:
             print(f"| {k} | {m[k]:.0f} |")
         print(f"| peak MB (process) | {r['peak_mem_mb'] or float('nan'):.0f} |")
         if a.json:
-            a.json.write_text(json.dumps(r, indent=2))
+            atomic_write_text(a.json, json.dumps(r, indent=2))
         return r
     base, title = {}, "full model"
     if a.matcher_config:
@@ -404,7 +405,7 @@ def main(argv=None) -> dict:
     print(f"| front-end 640x480 ({fr['num_nodes']} nodes, {fr['num_lines']} lines) | fp32 | "
           f"{fr['median_ms']:.0f} | {fr['peak_mem_mb']:.0f} |")
     if a.json:
-        a.json.write_text(json.dumps(results, indent=2))
+        atomic_write_text(a.json, json.dumps(results, indent=2))
     return results
 
 

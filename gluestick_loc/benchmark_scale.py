@@ -41,7 +41,7 @@ from .datasets.pairs import write_pairs
 from .extract import ExtractWork
 from .localization.lift_db import LiftWork
 from .match import MatchWork, pair_key
-from .utils.fs import atomic_write_json
+from .utils.fs import atomic_write_json, atomic_write_text
 from .utils.h5 import H5Store
 
 logger = logging.getLogger(__name__)
@@ -413,13 +413,13 @@ def main(argv=None) -> dict:
     a.out.mkdir(parents=True, exist_ok=True)
     if a.kill_trials:
         res = kill_trials(a.kill_trials, a, conf)
-        (a.out / "kill_trials.json").write_text(json.dumps(res, indent=2) + "\n")
+        atomic_write_text(a.out / "kill_trials.json", json.dumps(res, indent=2) + "\n")
         print(f"{res['identical']}/{len(res['trials'])} trials with a killed worker gave files identical to the "
               "undisturbed run")
         return res
     if a.merge_cost:
         rows = merge_cost(a.out)
-        (a.out / "merge_cost.json").write_text(json.dumps({"rows": rows, "loadavg": os.getloadavg()}, indent=2) + "\n")
+        atomic_write_text(a.out / "merge_cost.json", json.dumps({"rows": rows, "loadavg": os.getloadavg()}, indent=2) + "\n")
         print("| entries in file | file MB | merge of 10 (journal) s | copy + append (before) s |\n|---|---|---|---|")
         for r in rows:
             print(f"| {r['num_entries']} | {r['file_mb']:.0f} | {r['journaled_merge_s']:.3f} | {r['copy_then_append_s']:.3f} |")
@@ -430,10 +430,10 @@ def main(argv=None) -> dict:
     for n in a.sizes:
         for w in ((1, 2) if n in speed_sizes else (2,)):
             report["runs"].append(run_size(n, w, a, conf))
-            (a.out / "scale.json").write_text(json.dumps(report, indent=2) + "\n")
+            atomic_write_text(a.out / "scale.json", json.dumps(report, indent=2) + "\n")
     report["incremental"] = incremental(a.incremental_size or max(a.sizes), a, conf)
     report["uptime_end"] = Path("/proc/loadavg").read_text().strip()
-    (a.out / "scale.json").write_text(json.dumps(report, indent=2) + "\n")
+    atomic_write_text(a.out / "scale.json", json.dumps(report, indent=2) + "\n")
     plot(report["runs"], a.out / "scale.png")
     md = table(report["runs"])
     inc = report["incremental"]

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from .api import Matcher
 from .config import DEFAULT_CONFIG
+from .utils.fs import atomic_write_text
 from .utils.io import read_image
 from .viz.matches import draw_matches
 from .cli import add_common_flags, cli_errors
@@ -46,7 +47,7 @@ def main(image0: str | Path, image1: str | Path, out_dir: str | Path, config=DEF
     title = f"{len(p0)} point / {len(l0)} line matches"
     draw_matches(rgb0, rgb1, p0, p1, l0, l1, out_dir / "matches.png", title=title)
     res.save(out_dir / "matches.npz")
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=2))
     logger.info("%s -> %s", title, out_dir)
     return summary
 

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import poselib
 
+from ..utils.fs import atomic_write_text
 from ..utils.geometry import rotation_error_deg
 
 from .compiled_loop import BACKENDS, load
@@ -261,7 +262,7 @@ def main(argv: list[str] | None = None) -> None:
         print(to_markdown(result))
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(results, indent=2))
+        atomic_write_text(args.out, json.dumps(results, indent=2))
 
 
 if __name__ == "__main__":
