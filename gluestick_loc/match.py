@@ -166,6 +166,9 @@ def split_torch_threads(k: int) -> Iterator[int]:
     callers = min(int(k), before)
     if callers > 1:
         torch.set_num_threads(before // callers)
+        if torch.get_num_threads() != before // callers:  # a build whose thread pool is fixed once used
+            torch.set_num_threads(before)
+            callers = 1
     try:
         yield callers
     finally:
