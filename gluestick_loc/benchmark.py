@@ -295,7 +295,7 @@ def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5, p
             db = [(d, from_storage(read_group(fh, d, fh.filename), d), read_lifted(lh, d)) for d in dbs]
             t.append(time.perf_counter())
             preds = match_concurrently(matcher, [(feats, f) for _, f, _ in db], pair_threads)
-            items = [(d, pred, lifted) for (d, _, lifted), pred in zip(db, preds)]
+            items = [(d, pred, lifted) for pred, (d, _, lifted) in zip(preds, db)]
             t.append(time.perf_counter())
             corr = gather(feats, items, lconf)
             t.append(time.perf_counter())

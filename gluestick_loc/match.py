@@ -183,7 +183,8 @@ def match_concurrently(matcher: Callable[[Mapping, Mapping], dict], items: Itera
     ``pair_threads`` pairs run at once in threads of this process (torch releases the GIL), with
     the torch threads split among them (:func:`split_torch_threads`); 1: one after the other.
     ``items`` is consumed in the calling thread, at most two pairs per thread ahead of the
-    results, so a lazy reader of features (HDF5) stays in one thread.
+    results, so a lazy reader of features (HDF5) stays in one thread. Until the iterator ends
+    (or is closed), torch runs the reduced thread count in the whole process.
     """
     with split_torch_threads(pair_threads) as k:
         if k == 1:
@@ -234,7 +235,7 @@ class MatchWork:
             if rotations == 1:
                 preds = match_concurrently(matcher, ((feats(a), feats(b)) for a, b in pairs),
                                            int(self.conf.get("pair_threads", 1) or 1))
-                for (a, b), pred in zip(pairs, preds):
+                for pred, (a, b) in zip(preds, pairs):  # preds first: run to its end, threads restored
                     yield names_to_pair(a, b), to_stored(pred)
                 return
             # The extractor (OpenCV, the LSD helper) serves one caller at a time: one pair after another.

@@ -231,3 +231,10 @@ def test_pair_threads_below_one_is_refused_before_any_work(features, tmp_path):
         load_config("sift_gluestick", ["pair_threads=0"])
     with pytest.raises(ValueError, match="pair_threads must be >= 1"):
         list(match.match_concurrently(lambda a, b: None, [({}, {})], 0))
+
+
+def test_the_torch_threads_come_back_when_the_results_are_zipped_with_their_pairs(two_torch_threads):
+    pairs = [("a", "b"), ("a", "c"), ("b", "c")]
+    preds = match.match_concurrently(lambda f0, f1: f0 + f1, ((a, b) for a, b in pairs), 2)
+    assert [(p, a + b) for p, (a, b) in zip(preds, pairs)] == [("ab", "ab"), ("ac", "ac"), ("bc", "bc")]
+    assert torch.get_num_threads() == 2  # the generator ran to its end: no need to wait for its collection
