@@ -259,7 +259,7 @@ def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5, p
     from .datasets.pairs import pairs_by_query, parse_pairs
     from .features import from_storage
     from .localization.lift_db import read_lifted
-    from .match import match_concurrently
+    from .match import PAIR_THREADS, match_concurrently
     from .localization.localize import LocalizeConfig, estimate, gather
     from .models import build_extractor, build_matcher
     from .utils.h5 import open_h5, read_group
@@ -280,7 +280,7 @@ def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5, p
     conf = OmegaConf.load(scene_out / "config.yaml")
     extractor, matcher = build_extractor(conf.extractor), build_matcher(conf.matcher)
     lconf = LocalizeConfig.make(OmegaConf.to_container(conf.localization, resolve=True))
-    pair_threads = int(conf.get("pair_threads", 1) if pair_threads is None else pair_threads)
+    pair_threads = int(conf.get("pair_threads", PAIR_THREADS) if pair_threads is None else pair_threads)
     retrieved = pairs_by_query(parse_pairs(scene_out / "pairs.txt"))
     queries = sorted(retrieved)[:num_queries]
     if not queries:

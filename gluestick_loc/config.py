@@ -264,13 +264,14 @@ class BatchConf:
 def _features_fields(extractor: type, matcher: type) -> list:
     """FeaturesConf: what the extract and match stages read."""
     from .executors import ExecutorConfig
+    from .match import PAIR_THREADS
 
     executor = schema("ExecutorConf", ExecutorConfig())
     return [
         ("extractor", extractor, field(default_factory=extractor)),
         ("matcher", matcher, field(default_factory=matcher)),
         ("rotations", int, field(default=1)),  # 1, or 4: also match image 1 turned by 90/180/270 degrees
-        ("pair_threads", int, field(default=2)),  # pairs matched at once in one process (gluestick_loc.match)
+        ("pair_threads", int, field(default=PAIR_THREADS)),  # pairs matched at once in one process (gluestick_loc.match)
         ("executor", executor, field(default_factory=executor)),  # gluestick_loc.executors.ExecutorConfig
     ]
 

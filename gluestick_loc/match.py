@@ -54,6 +54,8 @@ MATCH_KEYS = ("matches0", "matching_scores0", "line_matches0", "line_matching_sc
 STORED_KEYS = MATCH_KEYS + tuple(k.replace("0", "1") for k in MATCH_KEYS)
 
 
+PAIR_THREADS = 2  # default of the pair_threads key: pairs matched at once in one process
+
 ROTATED = "rotated_"  # prefix of the match datasets of a pair matched with a rotated image
 LINE_KEYS = ("lines", "lines_junc_idx", "num_junctions")
 
@@ -234,7 +236,7 @@ class MatchWork:
 
             if rotations == 1:
                 preds = match_concurrently(matcher, ((feats(a), feats(b)) for a, b in pairs),
-                                           int(self.conf.get("pair_threads", 1) or 1))
+                                           int(self.conf.get("pair_threads", PAIR_THREADS)))
                 for pred, (a, b) in zip(preds, pairs):  # preds first: run to its end, threads restored
                     yield names_to_pair(a, b), to_stored(pred)
                 return
@@ -271,8 +273,9 @@ def main(conf, pairs_path: str | Path, features_path: str | Path, export_path: s
     rotations = int(conf.get("rotations", 1))
     if rotations not in (1, 4):
         raise ValueError(f"rotations must be 1 or 4, got {rotations}")
-    if int(conf.get("pair_threads", 1)) < 1:
-        raise ValueError(f"pair_threads must be >= 1, got {conf.pair_threads}")
+    pair_threads = int(conf.get("pair_threads", PAIR_THREADS))
+    if pair_threads < 1:
+        raise ValueError(f"pair_threads must be >= 1, got {pair_threads}")
     if rotations > 1 and image_dir is None:
         raise ValueError("Rotation-robust matching (rotations=4) re-extracts rotated images: pass image_dir")
     pairs = unique_pairs(parse_pairs(pairs_path))
@@ -294,7 +297,7 @@ def main(conf, pairs_path: str | Path, features_path: str | Path, export_path: s
         if todo:
             provenance.begin(export_path, prov)
             work = MatchWork({"matcher": to_dict(conf.matcher), "extractor": to_dict(conf.extractor),
-                              "rotations": rotations, "pair_threads": int(conf.get("pair_threads", 1))},
+                              "rotations": rotations, "pair_threads": pair_threads},
                              str(features_path),
                              None if image_dir is None else str(image_dir), matcher)
             executors.run(work, todo, store, ex, desc="match", unit="pair")
