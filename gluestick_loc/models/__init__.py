@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import importlib
 
-from ..config import to_dict
-
 EXTRACTORS = {
     "superpoint_wireframe": ("gluestick_loc.models.wireframe", "SuperPointWireframe"),
     "sift_wireframe": ("gluestick_loc.models.sift", "SIFTWireframe"),
@@ -21,6 +19,9 @@ MATCHERS = {
 
 
 def _build(registry: dict, kind: str, conf):
+    # imported here: the LSD helper process imports this package and needs no config machinery
+    from ..config import to_dict
+
     conf = to_dict(conf)
     name = conf.pop("name", None)
     if name not in registry:
@@ -37,6 +38,7 @@ def build_extractor(conf):
 def build_matcher(conf):
     """``conf.name`` in MATCHERS; the other keys go to the matcher, except ``verification``: with
     ``verification.model`` set, its MatchDicts pass through ``gluestick_loc.verification``."""
+    from ..config import to_dict
     from ..verification import VerifiedMatcher
 
     conf = to_dict(conf)
