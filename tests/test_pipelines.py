@@ -268,3 +268,21 @@ def test_demo_regenerates_a_scene_a_stopped_run_left_half_generated(tmp_path, mo
     assert demo.demo_data(tmp_path) == tmp_path / "data" / "7scenes"
     assert calls == [("7scenes", "stairs", 0)]
     assert demo.demo_data(tmp_path) == tmp_path / "data" / "7scenes" and len(calls) == 1  # finished: kept
+
+
+def test_localization_benchmark_times_queries_against_a_built_database(mini7, run7):
+    """benchmark --localization's core on a built scene: every step timed, the queries localized,
+    the top-k pairs matched two at a time as the scene config says, or one at a time when asked."""
+    from gluestick_loc import benchmark
+
+    two = benchmark.time_localization(run7 / "room", mini7 / "room", num_queries=2)
+    one = benchmark.time_localization(run7 / "room", mini7 / "room", num_queries=2, pair_threads=1)
+    assert (two["pair_threads"], one["pair_threads"]) == (2, 1)
+    for r in (two, one):
+        assert set(r["median_ms"]) == {"extract", "read_db", "match", "gather", "ransac", "total"}
+        assert all(v > 0 for k, v in r["median_ms"].items() if k != "gather")
+        assert len(r["queries"]) == 2 and all(q["num_db"] == 4 for q in r["queries"])
+        assert r["peak_mem_mb"] is None or r["peak_mem_mb"] > 0
+    # the same matches either way, so the same queries localize
+    assert [q["success"] for q in two["queries"]] == [q["success"] for q in one["queries"]]
+    assert any(q["success"] for q in two["queries"])
