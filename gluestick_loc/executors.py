@@ -171,6 +171,9 @@ class RunStats:
 
 
 _CLIENTS: dict[tuple, Any] = {}
+# The scheduler of a LocalCluster serves HTTP (health, metrics) even without a dashboard, by
+# default on 8787: a free port instead, since 8787 may be another cluster's.
+FREE_HTTP_PORT = {"dashboard_address": ":0"}
 
 
 def _import_distributed():
@@ -181,13 +184,16 @@ def _import_distributed():
     return distributed
 
 
+def _client_key(conf: ExecutorConfig) -> tuple:
+    if conf.scheduler:
+        return ("scheduler", conf.scheduler)
+    return ("local", int(conf.workers), int(conf.threads_per_worker))
+
+
 def get_client(conf: ExecutorConfig):
     """A Dask client for ``conf`` (one per process and settings, reused by later stages)."""
     distributed = _import_distributed()
-    if conf.scheduler:
-        key = ("scheduler", conf.scheduler)
-    else:
-        key = ("local", int(conf.workers), int(conf.threads_per_worker))
+    key = _client_key(conf)
     client = _CLIENTS.get(key)
     if client is not None and client.status == "running":
         return client
@@ -199,24 +205,36 @@ def get_client(conf: ExecutorConfig):
                                  f"({type(err).__name__}: {err}). Nothing was written.") from None
     else:
         cluster = distributed.LocalCluster(n_workers=int(conf.workers), threads_per_worker=1, processes=True,
-                                           dashboard_address=None, silence_logs=logging.ERROR)
+                                           dashboard_address=None, scheduler_kwargs=FREE_HTTP_PORT,
+                                           silence_logs=logging.ERROR)
         client = distributed.Client(cluster, set_as_default=False)
         logger.info("Started a Dask LocalCluster of %d worker processes.", conf.workers)
     _CLIENTS[key] = client
     return client
 
 
+def disconnect(conf: ExecutorConfig) -> None:
+    """Close this process's client of ``conf`` (and the LocalCluster it started), if any: e.g.
+    before the cluster at ``conf.scheduler`` goes away."""
+    client = _CLIENTS.pop(_client_key(conf), None)
+    if client is not None:
+        _close(client)
+
+
 def shutdown() -> None:
     """Close the Dask clients (and LocalClusters) this process started."""
     while _CLIENTS:
-        _, client = _CLIENTS.popitem()
-        cluster = client.cluster
-        try:
-            client.close()
-            if cluster is not None:
-                cluster.close()
-        except Exception as err:  # closing at exit must not raise
-            logger.debug("Closing a Dask client: %s", err)
+        _close(_CLIENTS.popitem()[1])
+
+
+def _close(client) -> None:
+    cluster = client.cluster
+    try:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    except Exception as err:  # closing at exit must not raise
+        logger.debug("Closing a Dask client: %s", err)
 
 
 atexit.register(shutdown)

@@ -69,12 +69,26 @@ def reference(images, pairs_file, tmp_path_factory):
 def cluster():
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
-                                  silence_logs=40) as c:
+                                  scheduler_kwargs=executors.FREE_HTTP_PORT, silence_logs=40) as c:
         # the very client the stages use (one client per process: two would share futures' events)
         client = executors.get_client(ExecutorConfig.make({"scheduler": c.scheduler_address}))
         client.wait_for_workers(2, timeout=120)
         yield c, client
         executors.shutdown()
+
+
+@pytest.fixture()
+def cluster_to_kill():
+    """A cluster of its own for a test that kills one of its workers: the tests after it need
+    not wait for the nanny to restart that worker."""
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  scheduler_kwargs=executors.FREE_HTTP_PORT, silence_logs=40) as c:
+        conf = ExecutorConfig.make({"scheduler": c.scheduler_address})
+        client = executors.get_client(conf)
+        client.wait_for_workers(2, timeout=120)
+        yield c, client
+        executors.disconnect(conf)
 
 
 def read_all(path):
@@ -213,8 +227,8 @@ def _kill_one_worker_when(pid: int, parts: Path, delay: float, killed: list):
 
 
 @pytest.mark.parametrize("stage", ["extract", "match"])
-def test_worker_killed_mid_run_changes_nothing(cluster, images, pairs_file, reference, tmp_path, stage):
-    c, client = cluster
+def test_worker_killed_mid_run_changes_nothing(cluster_to_kill, images, pairs_file, reference, tmp_path, stage):
+    c, client = cluster_to_kill
     ex = {"scheduler": c.scheduler_address, "chunk_size": 1}
     undisturbed = tmp_path / "undisturbed.h5"
     out = tmp_path / "disturbed.h5"
@@ -230,7 +244,6 @@ def test_worker_killed_mid_run_changes_nothing(cluster, images, pairs_file, refe
     killer.join()
     assert killed, "no worker was killed"
     assert_same(out, undisturbed)
-    client.wait_for_workers(2, timeout=120)  # the nanny restarts the killed worker
 
 
 def test_imap_returns_small_results_locally_and_on_dask(cluster):
@@ -327,8 +340,8 @@ def _kill_when_file_appears(pid: int, folder: Path, pattern: str, killed: list):
     killed.append(pid)
 
 
-def test_worker_killed_during_localization_changes_nothing(cluster, room):
-    c, client = cluster
+def test_worker_killed_during_localization_changes_nothing(cluster_to_kill, room):
+    c, client = cluster_to_kill
     ref = room[3] / "points_lines"
     out = room[3].parent / "loc_killed"
     killed: list = []
@@ -340,7 +353,6 @@ def test_worker_killed_during_localization_changes_nothing(cluster, room):
     assert killed, "no worker was killed"
     assert (out / "results.txt").read_bytes() == (ref / "results.txt").read_bytes()
     assert _without_timings(out / "logs.jsonl") == _without_timings(ref / "logs.jsonl")
-    client.wait_for_workers(2, timeout=120)
 
 
 def test_pipeline_as_a_job_array_one_stage_at_a_time(room, tmp_path):
