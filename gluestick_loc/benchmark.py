@@ -259,8 +259,8 @@ def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5, p
     from .datasets.pairs import pairs_by_query, parse_pairs
     from .features import from_storage
     from .localization.lift_db import read_lifted
-    from .match import PAIR_THREADS, match_concurrently
     from .localization.localize import LocalizeConfig, estimate, gather
+    from .match import PAIR_THREADS, match_concurrently
     from .models import build_extractor, build_matcher
     from .utils.h5 import open_h5, read_group
     from .utils.io import read_image

@@ -51,13 +51,12 @@ STAGES = ("extract", "match", "lift", "localize")
 
 def dataset(root: Path, num_db: int, num_query: int, scale: float, seed: int = 0) -> Path:
     """The synthetic InLoc database of ``num_db`` cutouts below ``root`` (generated when absent)."""
-    meta = root / "synthetic.json"
     m = synthetic.finished_metadata(root) or {}
-    if m.get("num_db") == num_db and m.get("num_query") == num_query and m.get("bench_scale") == scale:
+    if (m.get("seed"), m.get("num_db"), m.get("num_query"), m.get("bench_scale")) == (seed, num_db, num_query, scale):
         return root
     t0 = time.time()
     synthetic.generate("inloc", "room", root, seed, num_db, num_query, scale=scale, cutout_pitches=PITCHES)
-    atomic_write_json(meta, {**json.loads(meta.read_text()), "bench_scale": scale})
+    atomic_write_json(root / "synthetic.json", {**synthetic.read_metadata(root), "bench_scale": scale})
     logger.info("Generated %d cutouts + %d queries in %s (%.0f s)", num_db, num_query, root, time.time() - t0)
     return root
 

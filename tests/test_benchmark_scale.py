@@ -24,3 +24,6 @@ def test_the_database_is_kept_when_finished_and_generated_again_when_not(tmp_pat
     (root / "synthetic.json").write_text('{"num_db": 12, "num_q')  # unreadable without the marker
     benchmark_scale.dataset(root, 12, 1, 0.2)
     assert json.loads((root / "synthetic.json").read_text())["num_query"] == 1
+    marker.write_text("")
+    benchmark_scale.dataset(root, 12, 1, 0.2, seed=1)  # another seed: another scene
+    assert not marker.exists() and json.loads((root / "synthetic.json").read_text())["seed"] == 1

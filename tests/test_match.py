@@ -224,7 +224,7 @@ def test_a_failing_pair_stops_concurrent_matching_with_its_error(two_torch_threa
     assert got == [0, 1, 2] and torch.get_num_threads() == 2
 
 
-def test_pair_threads_below_one_is_refused_before_any_work(features, tmp_path):
+def test_pair_threads_below_one_is_refused():
     from gluestick_loc.config import ConfigError
 
     with pytest.raises(ConfigError, match="pair_threads must be >= 1"):

@@ -192,7 +192,7 @@ def _get_worker() -> _LsdWorker | None:
     global _worker
     if os.environ.get("GLUESTICK_LOC_LSD_IN_PROCESS") == "1":
         return None
-    if _worker is None or _worker.pid != os.getpid():  # none yet, or inherited through a fork
+    if _worker is None:  # one inherited through a fork starts its own helper (_LsdWorker.submit)
         _worker = _LsdWorker()
         atexit.register(_worker.close)
     return _worker

@@ -424,7 +424,6 @@ def prepare_depth_scenes(conf: Mapping[str, Any]) -> list[tuple[Path, str, str, 
 def depth_sample(root: Path, name0: str, name1: str) -> dict[str, Any]:
     """Grayscale images, depth maps (metres, NaN invalid), K (COLMAP) and T_1_from_0 of one pair."""
     from ..datasets import sevenscenes
-    from ..datasets import synthetic
     from ..evaluation import depth_pairs
 
     _, camera, _ = depth_pairs.load_frames(root)
