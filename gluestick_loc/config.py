@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional
 
 import yaml  # omegaconf's own YAML reader
-from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 from omegaconf.errors import OmegaConfBaseException
 
 from .cli import BadInput
@@ -60,6 +60,17 @@ FORBIDDEN_KEYS = {
     "allow_pickle": "pickled checkpoints can run arbitrary code; they load only with the command "
                     "line's --allow-pickle flag, never from a config",
 }
+# Keys of an earlier layout and what replaced them (an old config fails with the new key's name).
+RENAMED_KEYS = {
+    "matcher.min_point_matches": "matcher.support.min_support (joint point-line support; "
+                                 "matcher.support.line_weight=0 counts points only, as the old key did)",
+}
+# Matcher keys whose value depends on the use: two-view pair matching (``matcher``: Matcher,
+# match_pair, the hloc plug-in, the matching evaluation) or localization (``localization_matcher``,
+# applied over ``matcher`` by the localization pipelines; see gluestick_loc/abstention.py).
+# Localization never verifies pairs two-view: its hybrid RANSAC against the 3D map does.
+TWO_VIEW_ONLY = ("verification",)
+PER_USE = ("support", "filter_threshold", "line_filter_threshold", "line_threshold", "ratio_threshold")
 
 
 class ConfigError(BadInput):
@@ -194,10 +205,12 @@ def _variant_schema(kind: str, name) -> type:
         raise ConfigError(f"{kind}.name: unknown {kind} {name!r}; choose one of {sorted(registry)}")
     module, cls = registry[name]
     defaults = {**getattr(importlib.import_module(module), cls).default_conf, "name": name}
-    if kind == "matcher":  # every matcher can be followed by geometric verification
+    if kind == "matcher":  # every matcher can be followed by geometric verification and abstention
+        from .abstention import SupportConf
         from .verification import DEFAULT_CONF as VERIFICATION
 
         defaults["verification"] = VERIFICATION
+        defaults["support"] = SupportConf().to_dict()
     return schema(f"{kind}_{name}", defaults)
 
 
@@ -270,6 +283,8 @@ def _features_fields(extractor: type, matcher: type) -> list:
     return [
         ("extractor", extractor, field(default_factory=extractor)),
         ("matcher", matcher, field(default_factory=matcher)),
+        # the matcher keys localization sets over ``matcher`` (PER_USE); checked against its schema
+        ("localization_matcher", Dict[str, Any], field(default_factory=dict)),
         ("rotations", int, field(default=1)),  # 1, or 4: also match image 1 turned by 90/180/270 degrees
         ("pair_threads", int, field(default=PAIR_THREADS)),  # pairs matched at once in one process (gluestick_loc.match)
         ("executor", executor, field(default_factory=executor)),  # gluestick_loc.executors.ExecutorConfig
@@ -360,6 +375,9 @@ def _explain(err: OmegaConfBaseException, conf: DictConfig, source: str, prefix:
     last = str(key).split(".")[-1]
     if last in FORBIDDEN_KEYS:
         return ConfigError(f"{prefix}{key} ({source}) is not allowed in a config: {FORBIDDEN_KEYS[last]}")
+    for old, new in RENAMED_KEYS.items():
+        if f"{prefix}{key}".endswith(old):
+            return ConfigError(f"Config key '{prefix}{key}' ({source}) was replaced by {new}")
     where, valid = _valid_keys(conf, key)
     if prefix:
         where = prefix.rstrip(".") if where == "the top level" else prefix + where
@@ -537,6 +555,8 @@ def _check_values(conf: DictConfig, kind: str | None = None, layers: list[tuple[
         _check_ransac_values(conf)
     if "localization" in conf and conf.localization.dedup not in DEDUP_MODES:
         raise ConfigError(f"localization.dedup: {conf.localization.dedup!r} is not one of {DEDUP_MODES}")
+    if "matcher" in conf:
+        _check_support(conf.matcher, "matcher", layers)
     if "rotations" in conf and conf.rotations not in (1, 4):
         raise ConfigError(f"rotations must be 1 or 4, got {conf.rotations}")
     if "pair_threads" in conf and conf.pair_threads < 1:
@@ -584,10 +604,13 @@ def load_config(name_or_path: str | os.PathLike | DictConfig | dict | None = Non
     layers += _dotlist(overrides)
     for source, layer in layers:
         _refuse_forbidden(layer, source)
+    n_feature_layers = 0
     if kind == "localization":
         plain = OmegaConf.merge(*[c for _, c in layers]) if layers else OmegaConf.create()
         features = plain.get("features") or DEFAULT_CONFIG
         layers.insert(0, (str(find_config(features)), _read(features, str(features))))
+        n_feature_layers = 1
+    _refuse_other_use(kind, layers, n_feature_layers)
     cls = _schema_of(kind, layers)
     if cls is None:
         return OmegaConf.merge(OmegaConf.create(), *[c for _, c in layers])
@@ -605,7 +628,70 @@ def load_config(name_or_path: str | os.PathLike | DictConfig | dict | None = Non
         except TypeError as err:  # e.g. a mapping given where the schema has a list
             raise ConfigError(f"Config {source}: {err} (a mapping where a list is expected, or the reverse)") from None
     _check_values(conf, kind, layers)
+    if kind == "localization":
+        conf = _localization_matcher(conf, layers)
     return conf
+
+
+def _refuse_other_use(kind: str | None, layers: list[tuple[str, DictConfig]], n_feature_layers: int) -> None:
+    """A localization config's own layers (its file and overrides, not the features config it
+    names) may not set two-view matcher keys; a two-view command's overrides may not set
+    ``localization_matcher``. Each refusal names the key and the section it belongs to."""
+    if kind == "features":
+        for source, layer in layers:
+            if source.startswith("override") and "localization_matcher" in layer:
+                raise ConfigError(f"localization_matcher ({source}) is a localization setting (pipelines.sevenscenes, "
+                                  f"pipelines.inloc, pipelines.run); two-view matching reads matcher.*")
+    if kind != "localization":
+        return
+    for source, layer in layers[n_feature_layers:]:
+        matcher = layer.get("matcher")
+        if not isinstance(matcher, DictConfig):
+            continue
+        for key in matcher:
+            if key in TWO_VIEW_ONLY:
+                raise ConfigError(f"matcher.{key} ({source}) is a two-view setting (features configs: Matcher, "
+                                  f"match_pair, the hloc plug-in); localization never verifies pairs two-view, its "
+                                  f"hybrid RANSAC against the 3D map does")
+            if key in PER_USE:
+                raise ConfigError(f"matcher.{key} ({source}) is the two-view setting; localization has its own: "
+                                  f"localization_matcher.{key}")
+    for source, layer in layers:
+        own = layer.get("localization_matcher")
+        if isinstance(own, DictConfig):
+            for key in own:
+                if key in TWO_VIEW_ONLY:
+                    raise ConfigError(f"localization_matcher.{key} ({source}): localization never verifies pairs "
+                                      f"two-view (a two-view setting: matcher.{key})")
+
+
+def _localization_matcher(conf: DictConfig, layers: list[tuple[str, DictConfig]]) -> DictConfig:
+    """``matcher`` with ``localization_matcher`` merged over it and verification off: what the
+    localization pipelines match with. Its keys are checked against the matcher's schema."""
+    own = conf.get("localization_matcher") or {}
+    for key in own:
+        if key not in conf.matcher:
+            raise ConfigError(f"Unknown config key 'localization_matcher.{key}' ({_origin(layers, 'localization_matcher.' + str(key))}); "
+                              f"valid keys: the keys of matcher {conf.matcher.name!r}, {sorted(conf.matcher.keys())}")
+    checked = _merge_checked(conf.matcher, own, "localization_matcher.", sorted(conf.matcher.keys()),
+                             _origin(layers, "localization_matcher"))
+    _check_support(checked, "localization_matcher", layers)
+    checked.verification.model = None
+    with open_dict(conf):
+        conf.matcher = checked
+    return conf
+
+
+def _check_support(matcher: DictConfig, section: str, layers: list[tuple[str, DictConfig]]) -> None:
+    """``<section>.support`` against :class:`gluestick_loc.abstention.SupportConf`'s ranges."""
+    from .abstention import SupportConf
+
+    if "support" not in matcher:
+        return
+    try:
+        SupportConf.make(to_dict(matcher.support))
+    except ValueError as err:
+        raise ConfigError(f"{section}.{err} ({_origin(layers, section + '.support')})") from None
 
 
 def to_dict(conf: DictConfig | dict | None) -> dict:

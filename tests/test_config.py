@@ -74,8 +74,44 @@ def test_pipeline_config_is_checked_whole_before_any_work():
 def test_pipeline_config_takes_extractor_and_matcher_from_its_features_config():
     conf = load_config("localization/sevenscenes", ["features=weightfree"], kind="localization")
     assert conf.matcher.name == "nn_endpoints" and conf.retrieval.num_pairs == 10
-    conf = load_config("localization/sevenscenes", ["matcher.filter_threshold=0.3"], kind="localization")
+    conf = load_config("localization/sevenscenes", ["localization_matcher.filter_threshold=0.3"], kind="localization")
     assert conf.matcher.name == "gluestick" and conf.matcher.filter_threshold == 0.3
+
+
+def test_localization_matches_with_its_own_matcher_settings_and_never_verifies():
+    two_view = load_config("sift_gluestick")
+    loc = load_config("localization/sevenscenes", kind="localization")
+    own = two_view.localization_matcher
+    assert loc.matcher.verification.model is None and two_view.matcher.verification.model == "fundamental"
+    assert loc.matcher.filter_threshold == own.filter_threshold
+    assert {k: float(v) for k, v in loc.matcher.support.items()} == {**two_view.matcher.support, **own.support}
+    assert loc.matcher.weights == two_view.matcher.weights  # the network is shared
+
+
+@pytest.mark.parametrize("override, named", [
+    ("matcher.verification.model=null", "matcher.verification .*two-view setting"),
+    ("matcher.filter_threshold=0.2", "localization_matcher.filter_threshold"),
+    ("matcher.support.min_support=3", "localization_matcher.support"),
+    ("localization_matcher.verification.model=fundamental", "never verifies"),
+    ("localization_matcher.no_such_key=1", "localization_matcher.no_such_key"),
+    ("localization_matcher.support.min_support=-1", "localization_matcher.support.min_support must be >= 0"),
+    ("localization_matcher.support.line_threshold=1.5", r"localization_matcher.support.line_threshold must be in \[0, 1\)"),
+])
+def test_localization_config_refuses_two_view_keys_naming_the_section(override, named):
+    with pytest.raises(ConfigError, match=named):
+        load_config("localization/sevenscenes", [override], kind="localization")
+
+
+@pytest.mark.parametrize("override, named", [
+    ("localization_matcher.filter_threshold=0.2", "localization_matcher .*is a localization setting"),
+    ("matcher.support.min_support=-2", "matcher.support.min_support must be >= 0"),
+    ("matcher.support.line_weight=-1", "matcher.support.line_weight must be >= 0"),
+    ("matcher.support.line_threshold=1.0", r"matcher.support.line_threshold must be in \[0, 1\)"),
+    ("matcher.min_point_matches=15", "replaced by matcher.support.min_support"),
+])
+def test_two_view_config_refuses_localization_keys_and_bad_support(override, named):
+    with pytest.raises(ConfigError, match=named):
+        load_config("sift_gluestick", [override])
 
 
 def test_mistake_in_a_yaml_file_names_the_file(tmp_path):

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from gluestick_loc.abstention import SupportedMatcher
 from gluestick_loc.models.nn_endpoints import NNEndpointsMatcher, dual_softmax
 
 
@@ -298,12 +299,12 @@ def test_minimum_support_abstains_on_an_unrelated_pair():
     other = {**feats1, "descriptors": _random_desc(rng, 256, feats1["descriptors"].shape[1], "superpoint")}
     plain = NNEndpointsMatcher({"ratio_threshold": None})(feats0, other)
     assert (plain["line_matches0"] >= 0).sum() > 0 and (plain["matches0"] >= 0).sum() > 0
-    strict = NNEndpointsMatcher({"ratio_threshold": None, "min_point_matches": 1000})(feats0, other)
+    strict = SupportedMatcher(NNEndpointsMatcher({"ratio_threshold": None}), {"min_support": 1000})(feats0, other)
     _check_consistent(strict, *(len(f["keypoints"]) for f in (feats0, other)),
                       *(len(f["lines_junc_idx"]) for f in (feats0, other)))
     assert (strict["matches0"] >= 0).sum() == 0 and (strict["line_matches0"] >= 0).sum() == 0
     # the related pair has the support and keeps every match
-    out = NNEndpointsMatcher({"min_point_matches": 10})(feats0, feats1)
+    out = SupportedMatcher(NNEndpointsMatcher(), {"min_support": 10, "line_weight": 0.0})(feats0, feats1)
     np.testing.assert_array_equal(out["matches0"], gt_nodes0)
     np.testing.assert_array_equal(out["line_matches0"], gt_lines0)
 

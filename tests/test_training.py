@@ -536,6 +536,7 @@ def test_shallower_model_starts_from_the_first_blocks_of_the_shipped_one(tmp_pat
 
 
 def test_glue_stick_matcher_abstains_below_the_minimum_support():
+    from gluestick_loc.abstention import SupportedMatcher
     from gluestick_loc.models.gluestick import GlueStickMatcher
 
     asset = REPO / "gluestick_loc" / "assets" / "gluestick_sift_small.pt"
@@ -547,9 +548,10 @@ def test_glue_stick_matcher_abstains_below_the_minimum_support():
     plain = GlueStickMatcher(conf)(f0, f1)
     n = int((plain["matches0"] >= 0).sum())
     assert n > 5 and (plain["line_matches0"] >= 0).sum() > 0
-    same = GlueStickMatcher({**conf, "min_point_matches": n})(f0, f1)
+    points_only = {"line_weight": 0.0}
+    same = SupportedMatcher(GlueStickMatcher(conf), {**points_only, "min_support": n})(f0, f1)
     assert all(np.array_equal(same[k], plain[k]) for k in ("matches0", "line_matches0", "line_matching_scores0"))
-    none = GlueStickMatcher({**conf, "min_point_matches": n + 1})(f0, f1)
+    none = SupportedMatcher(GlueStickMatcher(conf), {**points_only, "min_support": n + 1})(f0, f1)
     assert (none["matches0"] == -1).all() and (none["matches1"] == -1).all()
     assert (none["line_matches0"] == -1).all() and (none["line_matches1"] == -1).all()
     assert not none["matching_scores0"].any() and not none["line_matching_scores1"].any()

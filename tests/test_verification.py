@@ -5,6 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gluestick_loc.abstention import SupportedMatcher
 from gluestick_loc.config import ConfigError, load_config
 from gluestick_loc.models import build_matcher
 from gluestick_loc.verification import VerifiedMatcher, check_conf, epipolar_overlap, verify_matches
@@ -141,9 +142,11 @@ def test_bad_settings_name_the_key():
 def test_a_config_with_verification_builds_a_verified_matcher():
     conf = load_config("weightfree", ["matcher.verification.model=fundamental"])
     m = build_matcher(conf.matcher)
-    assert isinstance(m, VerifiedMatcher) and m.verification["min_inliers"] == 15
-    assert m.conf["min_point_matches"] == 10  # attributes of the wrapped matcher
-    assert not isinstance(build_matcher(load_config("weightfree").matcher), VerifiedMatcher)
+    # verification first, then the pair's joint support decides on the verified matches
+    assert isinstance(m, SupportedMatcher) and isinstance(m.matcher, VerifiedMatcher)
+    assert m.verification["min_inliers"] == 15 and m.support.min_support == 10
+    assert m.conf["ratio_threshold"] == 0.8  # attributes of the wrapped matcher
+    assert not isinstance(build_matcher(load_config("weightfree").matcher).matcher, VerifiedMatcher)
 
 
 def test_default_matcher_keeps_the_facade_pair_and_refuses_another_place():

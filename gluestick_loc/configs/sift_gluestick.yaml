@@ -24,7 +24,10 @@ matcher:
   # point and one line match per pair (0.2, the paper's eta, let 14 points and 22 lines through)
   filter_threshold: 0.4         # points
   line_filter_threshold: 0.05   # lines
-  min_point_matches: 15         # minimum support: a pair with fewer point matches gets no match at all
+  support:                      # pair-level abstention (gluestick_loc/abstention.py): a pair whose
+    min_support: 15             # point matches + line_weight x line matches scoring >= line_threshold
+    line_weight: 0.0            # (after verification: the consistent ones) fall short gets no match
+    line_threshold: 0.0
   # Two-view geometric verification (gluestick_loc/verification.py), as COLMAP's two-view geometry:
   # a fundamental matrix fitted to the point matches, or a homography where one explains 80 % of
   # its inliers (planar scene, pure rotation), removes the point and line matches that disagree,
@@ -33,3 +36,9 @@ matcher:
   # (threshold chosen on validation data only, docs/model_card.md "Guided line matching")
   verification: {model: fundamental, planar_ratio: 0.8, guided_lines: true, guided_line_threshold: 0.1,
                  guided_points: true}
+# Localization's own matcher settings, over `matcher` above (the localization pipelines; no
+# two-view verification there: the hybrid RANSAC against the 3D map verifies). Chosen on
+# localization validation scenes, default and hard (docs/abstention.md).
+localization_matcher:
+  filter_threshold: 0.4
+  support: {min_support: 15, line_weight: 0.0, line_threshold: 0.0}

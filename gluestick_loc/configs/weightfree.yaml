@@ -9,7 +9,7 @@ extractor:
                                 # nodes on photos) are second nodes at the same pixel (docs/model_card.md)
 matcher:
   name: nn_endpoints
-  # minimum support: a pair with fewer than 10 mutual point matches gets no match at all (points
-  # and lines): the localization configs need 10 inliers, and unrelated images share a few chance
-  # nearest neighbours but rarely 10 (docs/model_card.md, "unrelated pairs")
-  min_point_matches: 10
+  # minimum support (gluestick_loc/abstention.py): a pair with fewer than 10 mutual point matches
+  # gets no match at all (points and lines): unrelated images share a few chance nearest
+  # neighbours but rarely 10 (docs/model_card.md, "unrelated pairs")
+  support: {min_support: 10, line_weight: 0.0, line_threshold: 0.0}

@@ -55,13 +55,15 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, List, Mapping, Optional, Sequence
+from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import cv2
 import numpy as np
 import scipy.io
 
+from . import difficulty as difficulty_mod
 from . import inloc, render, sevenscenes
+from .difficulty import Difficulty
 from .render import Material, Scene, look_at
 from ..cli import cli_errors
 
@@ -92,14 +94,16 @@ class SceneSpec:
     scene: Scene
     paths: object
     scan_positions: object
+    difficulty: Difficulty = Difficulty()
 
 
 def _mat(scene: Scene, image: np.ndarray, tile: bool) -> int:
     return scene.add_material(Material.from_image(image, tile))
 
 
-def build_room(rng: np.random.Generator) -> SceneSpec:
-    """The textured room. Cameras stay in x in [2, 4], y in [1.8, 3.2], z in [1.2, 1.7]."""
+def build_room(rng: np.random.Generator, repeated: bool = False) -> SceneSpec:
+    """The textured room. Cameras stay in x in [2, 4], y in [1.8, 3.2], z in [1.2, 1.7].
+    ``repeated``: every poster shows the first one's picture and every wall is brick."""
     W, D, H = 6.0, 5.0, 2.8
     s = Scene(lights=np.array([[2.0, 2.5, 2.6], [4.2, 2.5, 2.6]]), ambient=0.5, light_gain=0.45)
     floor = _mat(s, render.tiles(rng, n=4, tile_px=64), True)
@@ -110,6 +114,8 @@ def build_room(rng: np.random.Generator) -> SceneSpec:
     X, Y, Z = np.eye(3)
     s.add_quad((0, 0, 0), W * X, D * Y, floor, texels_per_metre=220)
     s.add_quad((0, 0, H), W * X, D * Y, ceiling, texels_per_metre=100)
+    if repeated:
+        plaster = plaster2 = brick
     s.add_quad((0, 0, 0), W * X, H * Z, plaster, texels_per_metre=150)  # y = 0
     s.add_quad((0, D, 0), W * X, H * Z, brick, texels_per_metre=200)  # y = D
     s.add_quad((0, 0, 0), D * Y, H * Z, brick, texels_per_metre=200)  # x = 0
@@ -117,6 +123,7 @@ def build_room(rng: np.random.Generator) -> SceneSpec:
 
     # Posters, 5 mm off the walls: (wall origin, along-wall axis, offset normal, position along).
     walls = [((0, 0, 0), X, Y, W), ((0, D, 0), X, -Y, W), ((0, 0, 0), Y, X, D), ((W, 0, 0), Y, -X, D)]
+    first_poster = None
     for k in range(10):
         origin, along, normal, length = walls[k % 4]
         w = float(rng.uniform(0.5, 0.9))
@@ -124,7 +131,9 @@ def build_room(rng: np.random.Generator) -> SceneSpec:
         a = float(rng.uniform(0.3, length - w - 0.3))
         z = float(rng.uniform(1.0, H - h - 0.1))
         p = np.asarray(origin, float) + a * along + z * Z + 0.005 * normal + 0.001 * k * normal
-        img = render.poster(rng)
+        img = render.poster(rng)  # drawn in every case, so the rest of the scene stays the same
+        first_poster = img if first_poster is None else first_poster
+        img = first_poster if repeated else img
         # Textures map (u, v) to (x right, y down) in the image: start at the top-left corner.
         s.add_quad(p + h * Z, w * along, -h * Z, _mat(s, img, False))
 
@@ -176,8 +185,9 @@ def _stairs_height(y: np.ndarray) -> np.ndarray:
     return np.clip(k + 1, 0, NUM_STEPS) * STEP_RISE
 
 
-def build_stairs(rng: np.random.Generator) -> SceneSpec:
-    """The stairwell. Cameras stay in x in [0.6, 2.0], y in [0.7, 5.8], z in [1.3, 1.8]."""
+def build_stairs(rng: np.random.Generator, repeated: bool = False) -> SceneSpec:
+    """The stairwell. Cameras stay in x in [0.6, 2.0], y in [0.7, 5.8], z in [1.3, 1.8].
+    ``repeated``: all walls share one colour and the floor tiles are one tile."""
     W, D, H = 4.0, 8.0, 5.0
     s = Scene(lights=np.array([[1.2, 2.0, 4.6], [2.5, 6.5, 4.6]]), ambient=0.35, light_gain=0.9,
               light_range=3.5)
@@ -193,6 +203,8 @@ def build_stairs(rng: np.random.Generator) -> SceneSpec:
     door = _mat(s, render.flat(rng, (0.55, 0.45, 0.35), contrast=0.03), True)
     frame = _mat(s, render.flat(rng, (0.95, 0.95, 0.95), contrast=0.01), True)
     skirting = _mat(s, render.flat(rng, (0.35, 0.33, 0.3), contrast=0.01), True)
+    if repeated:
+        wall_b = wall_a
 
     s.add_quad((0, 0, 0), W * X, D * Y, floor, texels_per_metre=110)
     s.add_quad((0, 0, H), W * X, D * Y, ceiling, texels_per_metre=40)
@@ -266,30 +278,45 @@ def build_stairs(rng: np.random.Generator) -> SceneSpec:
     return SceneSpec("stairs", s, paths, scan_positions)
 
 
-def build_scene(name: str, seed: int) -> SceneSpec:
-    """The named scene; textures and layout details are drawn from ``seed``."""
+def build_scene(name: str, seed: int, diff: Difficulty | None = None) -> SceneSpec:
+    """The named scene; textures and layout details are drawn from ``seed``. ``diff`` (None: the
+    default difficulty) repeats textures, lowers their contrast and moves the query paths."""
     if name not in SCENES:
         raise ValueError(f"Unknown synthetic scene {name!r}; choose from {SCENES}")
+    diff = diff or Difficulty()
     rng = np.random.default_rng([seed, SCENES.index(name)])
-    if name == "room":
-        return build_room(rng)
-    if name == "stairs":
-        return build_stairs(rng)
-    raise ValueError(f"Unknown synthetic scene {name!r}; choose from {SCENES}")
+    spec = (build_room if name == "room" else build_stairs)(rng, repeated=diff.repeated_textures)
+    if diff.texture_contrast != 1.0:
+        spec.scene.materials[:] = [Material.from_image(difficulty_mod.reduce_contrast(m.pyramid[0], diff.texture_contrast),
+                                                       m.tile) for m in spec.scene.materials]
+    if diff.query_offset != 0.0:
+        paths = spec.paths
+
+        def moved(kind: str, k: int, n: int) -> np.ndarray:
+            poses = paths(kind, k, n)
+            return difficulty_mod.offset_poses(poses, diff.query_offset) if kind == "query" else poses
+
+        spec.paths = moved
+    spec.difficulty = diff
+    return spec
 
 
 # ----------------------------------------------------------------------------- sensor effects
 
 
-def photometric(rgb: np.ndarray, rng: np.random.Generator, blur_sigma: float = 0.6) -> np.ndarray:
-    """Camera effects on a linear (H, W, 3) render: optics blur, gain, white balance, gamma,
-    noise; returns uint8 RGB."""
-    img = cv2.GaussianBlur(rgb.astype(np.float32), (0, 0), blur_sigma) if blur_sigma > 0 else rgb
-    gain = rng.uniform(0.85, 1.15)
+def photometric(rgb: np.ndarray, rng: np.random.Generator, blur_sigma: float = 0.6, *, motion_blur: float = 0.0,
+                exposure: float = 1.0, gamma: float = 1.0, noise: float = 1.5) -> np.ndarray:
+    """Camera effects on a linear (H, W, 3) render: motion blur (px), optics blur, gain (times
+    ``exposure``), white balance, gamma (times ``gamma``), noise (``noise`` 8-bit levels);
+    returns uint8 RGB. The keyword defaults are the generator's ordinary frames
+    (:class:`~gluestick_loc.datasets.difficulty.Difficulty` sets them per sequence)."""
+    img = difficulty_mod.motion_blur(rgb, motion_blur, rng)
+    img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), blur_sigma) if blur_sigma > 0 else img
+    gain = rng.uniform(0.85, 1.15) * exposure
     wb = rng.uniform(0.94, 1.06, 3).astype(np.float32)
-    gamma = rng.uniform(0.88, 1.12)
-    img = np.clip(img * gain * wb, 0, 1) ** gamma
-    img = img + rng.normal(0, 1.5 / 255, img.shape).astype(np.float32)
+    gam = rng.uniform(0.88, 1.12) * gamma
+    img = np.clip(img * gain * wb, 0, 1) ** gam
+    img = img + rng.normal(0, noise / 255, img.shape).astype(np.float32)
     return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
@@ -378,6 +405,14 @@ def write_colmap_model(model_dir: Path, camera: tuple, frames: list[tuple[str, n
     return rec
 
 
+def _sensor(diff: Difficulty, kind: str, scale: float) -> dict[str, float]:
+    """``photometric``'s keyword arguments for a ``kind`` ("db" | "query") frame at ``scale``
+    (motion blur is given in pixels of the full-size frames)."""
+    out = diff.sequence(kind)
+    out["motion_blur"] *= scale
+    return out
+
+
 def generate_7scenes(spec: SceneSpec, root: Path, seed: int, num_db: int, num_query: int,
                      scale: float = 1.0, *, hloc: bool = True) -> Path:
     """Write ``root`` = ``{out}/{scene}`` in the 7-Scenes layout (see the module docstring), and
@@ -385,6 +420,7 @@ def generate_7scenes(spec: SceneSpec, root: Path, seed: int, num_db: int, num_qu
     w, h = int(round(SEVENSCENES_SIZE[0] * scale)), int(round(SEVENSCENES_SIZE[1] * scale))
     f = SEVENSCENES_FOCAL * scale
     cam = (w, h, f, f, w / 2, h / 2)
+    sensor = {kind: _sensor(spec.difficulty, kind, scale) for kind in ("db", "query")}
     n_train_seq = 2 if num_db >= 2 else 1
     n_test_seq = 2 if num_query >= 2 else 1
     split = {"train": [], "test": []}
@@ -402,7 +438,7 @@ def generate_7scenes(spec: SceneSpec, root: Path, seed: int, num_db: int, num_qu
                 rng = _frame_rng(seed, spec.name, seq_id, i)
                 view = render.render_view(spec.scene, T, *cam)
                 stem = seq_dir / f"frame-{i:06d}"
-                rgb = photometric(view.rgb, rng, blur_sigma=0.6 * max(scale, 0.5))
+                rgb = photometric(view.rgb, rng, blur_sigma=0.6 * max(scale, 0.5), **sensor[kind])
                 cv2.imwrite(f"{stem}.color.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
                 cv2.imwrite(f"{stem}.depth.png", depth_to_png16(view.depth, rng, MAX_DEPTH[spec.name]))
                 Path(f"{stem}.pose.txt").write_text(format_pose_7scenes(T))
@@ -419,6 +455,7 @@ def generate_7scenes(spec: SceneSpec, root: Path, seed: int, num_db: int, num_qu
         (model / "list_test.txt").write_text("".join(f"{name}\n" for name, _ in frames["test"]))
     _write_json(root / "synthetic.json", {
         "layout": "7scenes", "scene": spec.name, "seed": seed, "num_db": num_db, "num_query": num_query,
+        "difficulty": spec.difficulty.to_dict(),
         "camera": {"model": "PINHOLE", "width": w, "height": h, "params": [f, f, w / 2, h / 2]},
         "depth": "uint16 mm z-depth registered to colour; 0 = invalid, 65535 = beyond max_depth",
         "max_depth": MAX_DEPTH[spec.name],
@@ -470,6 +507,7 @@ def generate_inloc(spec: SceneSpec, root: Path, seed: int, num_db: int, num_quer
     floor = {"room": "DUC1", "stairs": "DUC2"}[spec.name]
     bldg = "DUC"
     views = [(yaw, int(p)) for p in pitches for yaw in range(0, 360, int(yaw_step))]
+    sensor = {kind: _sensor(spec.difficulty, kind, scale) for kind in ("db", "query")}
     num_scans = max(1, -(-num_db // len(views)))
     cw, ch = int(round(CUTOUT_SIZE_INLOC[0] * scale)), int(round(CUTOUT_SIZE_INLOC[1] * scale))
     cut_cam = inloc.cutout_camera(cw, ch)
@@ -498,7 +536,7 @@ def generate_inloc(spec: SceneSpec, root: Path, seed: int, num_db: int, num_quer
             rng = _frame_rng(seed, spec.name, 1000 + s, yaw) if pitch == 0 else \
                 _frame_rng(seed, spec.name, 1000 + s, yaw, 1000 + pitch)
             name = f"{bldg}_cutout_{scan}_{yaw}_{pitch}.jpg"
-            rgb = photometric(view.rgb, rng, blur_sigma=0.5 * max(scale, 0.5))
+            rgb = photometric(view.rgb, rng, blur_sigma=0.5 * max(scale, 0.5), **sensor["db"])
             cv2.imwrite(str(cdir / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
                         [cv2.IMWRITE_JPEG_QUALITY, 92])
             pts = view.points.reshape(-1, 3)
@@ -522,13 +560,15 @@ def generate_inloc(spec: SceneSpec, root: Path, seed: int, num_db: int, num_quer
         for T in spec.paths("query", k, n):
             name = f"IMG_{801 + idx:04d}.JPG"
             view = render.render_view(spec.scene, T, qw, qh, qf, qf, qcx, qcy)
-            rgb = photometric(view.rgb, _frame_rng(seed, spec.name, 5000, idx), blur_sigma=0.7 * max(scale, 0.5))
+            rgb = photometric(view.rgb, _frame_rng(seed, spec.name, 5000, idx), blur_sigma=0.7 * max(scale, 0.5),
+                              **sensor["query"])
             cv2.imwrite(str(qdir / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
             gt[name] = np.linalg.inv(T)  # cam_from_world
             idx += 1
     inloc.write_poses(root / inloc.GT_POSES_FILE, gt)
     _write_json(root / "synthetic.json", {
         "layout": "inloc", "scene": spec.name, "seed": seed, "num_db": num_db, "num_query": num_query,
+        "difficulty": spec.difficulty.to_dict(),
         "floor": floor, "cutout_camera": cut_cam, "query_camera": q_cam,
         "query_poses": "query_poses_gt.txt: name qw qx qy qz tx ty tz, world-to-camera",
         "cutouts": f"yaw 0..359 step {int(yaw_step)}, pitch {', '.join(map(str, pitches))}; XYZcut in the scan frame, "
@@ -559,16 +599,17 @@ def read_metadata(root: str | Path) -> dict:
     return json.loads(path.read_text())
 
 
-def generate(layout: str, scene: str, out_dir: str | Path, seed: int = 0, num_db: int = 40,
+def generate(layout: str, scene: str, out_dir: str | Path, seed: int = 0, num_db: int | None = None,
              num_query: int = 20, *, scale: float = 1.0, cutout_yaw_step: int = 30,
-             cutout_pitches: Sequence[int] = (0,), hloc: bool = True) -> Path:
+             cutout_pitches: Sequence[int] = (0,), hloc: bool = True, preset: str | None = None,
+             difficulty: Mapping[str, Any] | None = None) -> Path:
     """Generate one synthetic dataset and return its root.
 
     Args:
         layout: "7scenes" (root ``{out_dir}/{scene}``) or "inloc" (root ``{out_dir}``).
         scene: "room" or "stairs".
         num_db: database frames (7-Scenes: split over 2 training sequences) or cutouts (InLoc:
-            12 per scan position).
+            12 per scan position); None: the preset's (40 by default, 24 for ``hard``).
         num_query: query frames (7-Scenes: split over 2 test sequences) or query images (InLoc).
         scale: image size factor (1.0 = 640x480 7-Scenes frames); intrinsics scale with it.
             Small values make miniature datasets for tests.
@@ -576,12 +617,17 @@ def generate(layout: str, scene: str, out_dir: str | Path, seed: int = 0, num_db
             default 30 / (0,) gives 12 per scan, InLoc's own 30 / (-30, 0, 30) gives 36.
         hloc: 7-Scenes layout only: also write hloc's COLMAP model, ``list_test.txt`` and
             rendered depth in ``out_dir`` (see the module docstring).
+        preset: a difficulty preset of :data:`gluestick_loc.datasets.difficulty.PRESETS`
+            ("default" | "hard"; None: "default").
+        difficulty: keys of :class:`~gluestick_loc.datasets.difficulty.Difficulty` over the preset's.
     """
     if layout not in LAYOUTS:
         raise ValueError(f"Unknown layout {layout!r}; choose from {LAYOUTS}")
+    diff = difficulty_mod.resolve(preset, difficulty)
+    num_db = difficulty_mod.PRESETS[preset or "default"][1] if num_db is None else num_db
     if num_db < 1 or num_query < 1:
         raise ValueError(f"num_db and num_query must be >= 1, got {num_db}, {num_query}")
-    spec = build_scene(scene, seed)
+    spec = build_scene(scene, seed, diff)
     out_dir = Path(out_dir)
     root = out_dir / scene if layout == "7scenes" else out_dir
     if root.is_dir() and any(root.iterdir()):
@@ -618,6 +664,8 @@ class GenerateConf:
     num_db: Optional[int] = None
     num_query: Optional[int] = None
     scale: Optional[float] = None
+    preset: Optional[str] = None  # difficulty preset: default | hard
+    difficulty: Optional[Dict[str, Any]] = None  # Difficulty keys over the preset's
 
 
 def ensure_dataset(path: str | Path, dataset_type: str, generate_conf: Mapping[str, Any] | None = None,
@@ -636,7 +684,8 @@ def ensure_dataset(path: str | Path, dataset_type: str, generate_conf: Mapping[s
         gen = dict(generate_conf)
         layout = gen.get("layout") or ("7scenes" if dataset_type == "sevenscenes" else "inloc")
         scenes = list(gen.get("scenes") or [gen.get("scene") or "room"])
-        kw = {k: gen[k] for k in ("seed", "num_db", "num_query", "scale") if gen.get(k) is not None}
+        kw = {k: gen[k] for k in ("seed", "num_db", "num_query", "scale", "preset", "difficulty")
+              if gen.get(k) is not None}
         for scene in scenes:
             target = path / scene if layout == "7scenes" else path
             if (target / INCOMPLETE).exists():  # generate() replaces it
@@ -657,18 +706,23 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--scene", choices=SCENES, required=True)
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--num-db", type=int, default=40)
+    parser.add_argument("--num-db", type=int, default=None, help="database frames (default: the preset's, 40 / hard 24)")
     parser.add_argument("--num-query", type=int, default=20)
     parser.add_argument("--scale", type=float, default=1.0, help="image size factor")
     parser.add_argument("--cutout-yaw-step", type=int, default=30, help="InLoc: degrees between cutout yaws")
     parser.add_argument("--cutout-pitches", type=int, nargs="+", default=[0], help="InLoc: cutout pitches (degrees)")
+    parser.add_argument("--preset", choices=sorted(difficulty_mod.PRESETS), default="default",
+                        help="difficulty: hard = motion-blurred database, darker noisier queries beside its "
+                             "trajectory, weak repeated textures, 24 database frames")
+    parser.add_argument("--difficulty", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="Difficulty keys over the preset's, e.g. query_exposure=0.4 db_motion_blur=9")
     parser.add_argument("--no-hloc", dest="hloc", action="store_false",
                         help="7-Scenes: skip hloc's COLMAP model, list_test.txt and rendered depth")
     args = parser.parse_args(argv)
     start = time.time()
     root = generate(args.layout, args.scene, args.out, args.seed, args.num_db, args.num_query,
                     scale=args.scale, cutout_yaw_step=args.cutout_yaw_step, cutout_pitches=args.cutout_pitches,
-                    hloc=args.hloc)
+                    hloc=args.hloc, preset=args.preset, difficulty=difficulty_mod.parse_overrides(args.difficulty))
     print(f"Wrote {args.layout} scene {args.scene!r} to {root} in {time.time() - start:.1f} s")
 
 

@@ -36,12 +36,17 @@ def build_extractor(conf):
 
 
 def build_matcher(conf):
-    """``conf.name`` in MATCHERS; the other keys go to the matcher, except ``verification``: with
-    ``verification.model`` set, its MatchDicts pass through ``gluestick_loc.verification``."""
+    """``conf.name`` in MATCHERS; the other keys go to the matcher, except ``verification`` and
+    ``support``: with ``verification.model`` set, its MatchDicts pass through
+    ``gluestick_loc.verification``, then, with ``support.min_support`` > 0, through the joint
+    point-line abstention of ``gluestick_loc.abstention`` (on the verified matches)."""
+    from ..abstention import SupportConf, SupportedMatcher
     from ..config import to_dict
     from ..verification import VerifiedMatcher
 
     conf = to_dict(conf)
     verification = conf.pop("verification", None) or {}
+    support = SupportConf.make(conf.pop("support", None))
     matcher = _build(MATCHERS, "matcher", conf)
-    return VerifiedMatcher(matcher, verification) if verification.get("model") else matcher
+    matcher = VerifiedMatcher(matcher, verification) if verification.get("model") else matcher
+    return SupportedMatcher(matcher, support) if support.active else matcher

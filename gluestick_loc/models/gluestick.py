@@ -996,9 +996,9 @@ class GlueStickMatcher:
 
     conf: every GlueStick key plus ``device`` ('cpu' | 'cuda' | 'auto') and
     ``allow_random_weights`` (False: ``weights: None`` means "find the released checkpoint"
-    via ``gluestick_loc.weights``; True: keep the random init, for tests and training) and
-    ``min_point_matches`` (0: off; k: a pair with fewer than k point matches returns no point
-    and no line match, the abstention rule of the shipped configuration).
+    via ``gluestick_loc.weights``; True: keep the random init, for tests and training). Whether
+    a pair abstains is decided after it, from its point and line matches together
+    (``matcher.support``, :mod:`gluestick_loc.abstention`).
 
     FeatureDict fields used: keypoints (N,2), scores (N,), descriptors (D,N), image_size (W,H),
     lines (L,2,2), line_scores (L,), lines_junc_idx (L,2) (the line fields may be absent: no lines).
@@ -1007,16 +1007,12 @@ class GlueStickMatcher:
     has one entry per image-1 line.
     """
 
-    default_conf: dict[str, Any] = {**DEFAULT_CONF, "device": "auto", "allow_random_weights": False,
-                                    "min_point_matches": 0}
+    default_conf: dict[str, Any] = {**DEFAULT_CONF, "device": "auto", "allow_random_weights": False}
 
     def __init__(self, conf: dict[str, Any] | None = None):
         conf = merge_conf(self.default_conf, conf)
         device = conf.pop("device")
         allow_random = conf.pop("allow_random_weights")
-        # minimum support: a pair with fewer point matches than this gets no match at all (as
-        # nn_endpoints' min_point_matches; 0 = off, the reference behaviour)
-        self.min_point_matches = int(conf.pop("min_point_matches") or 0)
         if conf["weights"] is not None or not allow_random:
             from gluestick_loc.weights import resolve_weights
 
@@ -1024,8 +1020,7 @@ class GlueStickMatcher:
             conf["weights"] = str(resolve_weights("gluestick_md", conf["weights"]))
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
-        self.conf = {**conf, "device": device, "allow_random_weights": allow_random,
-                     "min_point_matches": self.min_point_matches}
+        self.conf = {**conf, "device": device, "allow_random_weights": allow_random}
         self.device = torch.device(device)
         # unfused: callers (training tools, tests) read this model's state dict; fuse() is opt-in
         self.model = GlueStick(conf, device=self.device).eval().to(self.device)
@@ -1122,9 +1117,4 @@ class GlueStickMatcher:
         else:  # early return (an image without nodes): no lines can match
             out["raw_line_scores"] = np.zeros((n_lines0, n_lines1), np.float32)
             out["line_matching_scores1"] = np.zeros(n_lines1, np.float32)
-        if int((out["matches0"] >= 0).sum()) < self.min_point_matches:
-            for k in ("matches0", "matches1", "line_matches0", "line_matches1"):
-                out[k][:] = -1
-            for k in ("matching_scores0", "matching_scores1", "line_matching_scores0", "line_matching_scores1"):
-                out[k][:] = 0
         return out

@@ -66,10 +66,9 @@ class NNEndpointsMatcher:
     * ``line_point_consistency`` (False): a line match is dropped when one of its endpoint
       junctions is matched, as a point, to a node that is not an endpoint of the partner line
       (the point and line matches contradict each other).
-    * ``min_point_matches`` (0): minimum support. A pair with fewer mutual point matches than
-      this gets no match at all, neither points nor lines: images of two different places still
-      share a few chance nearest neighbours, but rarely this many, and a pair this weak is of
-      no use to pose estimation anyway.
+
+    Whether a pair abstains is decided after the matcher, from its point and line matches
+    together (``matcher.support``, :mod:`gluestick_loc.abstention`).
 
     Scores (all in [0, 1], and exactly 0 wherever the match is -1):
 
@@ -89,7 +88,6 @@ class NNEndpointsMatcher:
         "line_dustbin": None,
         "line_ratio_threshold": None,
         "line_point_consistency": False,
-        "min_point_matches": 0,
     }
 
     def __init__(self, conf: Mapping[str, Any] | None = None):
@@ -152,8 +150,6 @@ class NNEndpointsMatcher:
         m0, m1, s0, s1 = match_points(
             sim, self.conf["ratio_threshold"], self.conf["distance_threshold"]
         )
-        if int((m0 >= 0).sum()) < int(self.conf["min_point_matches"]):
-            return out  # too little support: abstain on the whole pair
         out["matches0"], out["matches1"] = m0.numpy(), m1.numpy()
         out["matching_scores0"], out["matching_scores1"] = s0.numpy(), s1.numpy()
 

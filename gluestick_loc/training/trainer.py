@@ -647,11 +647,13 @@ class Trainer:
         self.model.train()
         return out
 
-    def baseline(self, matcher_conf: Mapping[str, Any] | None = None) -> dict[str, dict[str, float]]:
-        """The heuristic matcher (``NNEndpointsMatcher(matcher_conf)``) on the validation pools (same metrics)."""
+    def baseline(self, matcher_conf: Mapping[str, Any] | None = None, min_points: int = 0) -> dict[str, dict[str, float]]:
+        """The heuristic matcher (``NNEndpointsMatcher(matcher_conf)``) on the validation pools (same
+        metrics); a pair with fewer than ``min_points`` point matches abstains."""
+        from ..abstention import SupportedMatcher
         from ..models.nn_endpoints import NNEndpointsMatcher
 
-        matcher = NNEndpointsMatcher(matcher_conf)
+        matcher = SupportedMatcher(NNEndpointsMatcher(matcher_conf), {"min_support": min_points, "line_weight": 0.0})
         out = {}
         for name, entries in self.scored_val_pools().items():
             scores = PairScores()
@@ -673,7 +675,7 @@ class Trainer:
         records = self.sweep_thresholds(list(points), list(lines), min_points)
         for t in lines:
             for k in min_points:
-                for pool, m in self.baseline({"line_threshold": t, "min_point_matches": k}).items():
+                for pool, m in self.baseline({"line_threshold": t}, min_points=k).items():
                     records.append({"pool": pool, "matcher": "nn_endpoints", "line_threshold": t,
                                     "min_point_matches": k, **m})
         return records

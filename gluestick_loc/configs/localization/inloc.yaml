@@ -5,10 +5,6 @@ features: sift_gluestick
 extractor:
   resize_max: 1600      # hloc's InLoc setting: the 4032 px iPhone queries are detected at 1600 px
                         # (the cutouts' size); the synthetic layout's 1008 / 640 px images are kept
-matcher:                # localization leaves out the features config's geometric verification:
-  verification:         # with it, the synthetic stairs fell from 75 to 60 % (points+lines) as
-    model: null         # point-poor pairs abstained and took their line matches with them; the
-                        # hybrid RANSAC against 3D already rejects what does not fit
 dataset: {}
 retrieval:              # weight-free global descriptor, used when no --pairs is given
   num_pairs: 40

@@ -2,10 +2,6 @@
 # Extractor + matcher come from the `features` config (configs/<name>.yaml); the weight-free
 # one runs without any download. Override anything on the command line: key=value.
 features: sift_gluestick
-matcher:                # localization leaves out the features config's geometric verification:
-  verification:         # with it, the synthetic stairs fell from 75 to 60 % (points+lines) as
-    model: null         # point-poor pairs abstained and took their line matches with them; the
-                        # hybrid RANSAC against 3D already rejects what does not fit
 dataset:
   scenes: null          # scene folders of --dataset; null: every folder with a TrainSplit.txt
   camera: null          # {model, width, height, params}; null: synthetic.json's, else PINHOLE f=525 c=(320,240)
