@@ -33,7 +33,13 @@ fits a fundamental matrix to the point matches with PoseLib's LO-RANSAC (Sampson
   within ``max_error`` of the verified F (Sampson) or H (transfer error);
 * abstains on the whole pair (no point and no line match) when fewer than ``min_inliers``
   point matches, or fewer than ``min_inlier_ratio`` of them, agree (COLMAP's two-view geometry
-  uses the same two rules, with 15 and 0.25).
+  uses the same two rules, with 15 and 0.25);
+* with ``joint_homography`` (on in ``sift_gluestick``), a pair that fails those point rules --
+  blurred, dark or texture-poor images with few points and many lines -- gets a second chance:
+  one homography fitted to its point and line matches together
+  (:func:`gluestick_loc.joint_homography.joint_homography`); the points and lines consistent
+  with it are kept when they are ``min_inliers`` or more together, and the pair-level support
+  (``matcher.support``, :mod:`gluestick_loc.abstention`) decides on them.
 
 Chance agreement grows with the number of matches: the best of RANSAC's fundamental matrices
 fits 13 / 16 / 20 / 25 of 60 / 120 / 250 / 500 uniformly random matches within 2 px (18 / 28 / 39
@@ -76,6 +82,10 @@ DEFAULT_CONF: dict[str, Any] = {
     # verified geometry (Sampson error for F, transfer error for H)
     "guided_points": False,
     "guided_point_threshold": None,  # null: the matcher's point threshold
+    # a pair whose points fail the rules above is verified again with one homography fitted to
+    # its point and line matches together (gluestick_loc/joint_homography.py): its consistent
+    # points and lines are kept when they are min_inliers or more, counted together
+    "joint_homography": False,
 }
 MODELS = (None, "fundamental")
 
@@ -314,8 +324,11 @@ def verify_matches(feats0: Mapping[str, Any], feats1: Mapping[str, Any], matches
     keep = np.zeros(len(m0), dtype=bool)
     keep[idx0[inl]] = True
     n_in = int(keep.sum())
+    keep_l = None  # line matches already decided by the joint homography
     if F is None or n_in < int(conf["min_inliers"]) or n_in < float(conf["min_inlier_ratio"]) * len(idx0):
         keep[:] = False
+        if conf["joint_homography"] and "line_matches0" in out:
+            F, H, keep, keep_l = _joint_fallback(feats0, feats1, out, kp0, kp1, idx0, conf)
     _drop(out, "", keep)
     if conf["guided_points"] and rescore_points is not None and raw_points is not None and keep.any():
         # candidates: the pairs within max_error of the verified geometry; kept matches stay
@@ -323,6 +336,11 @@ def verify_matches(feats0: Mapping[str, Any], feats1: Mapping[str, Any], matches
                              np.flatnonzero(keep), m0[keep])
         m0, m1, s0, s1 = rescore_points(np.asarray(raw_points), allowed, conf["guided_point_threshold"])
         out.update(matches0=m0, matches1=m1, matching_scores0=s0, matching_scores1=s1)
+    if "line_matches0" in out and keep_l is not None:
+        _drop(out, "line_", keep_l)
+        if conf["guided_lines"] and rescore_lines is not None and "raw_line_scores" in out and keep_l.any():
+            _guide_lines(feats0, feats1, out, None, H, keep_l, rescore_lines, conf)
+        return out
     if "line_matches0" in out:
         lm0 = out["line_matches0"]
         keep_l = np.zeros(len(lm0), dtype=bool)
@@ -338,17 +356,48 @@ def verify_matches(feats0: Mapping[str, Any], feats1: Mapping[str, Any], matches
                                                   float(conf["min_line_epipolar_sine"]))
                 if conf["guided_lines"] and rescore_lines is not None and "raw_line_scores" in out:
                     # candidates: the pairs the geometry tests and accepts; kept matches stay
-                    kept = li[keep_l[li]]
-                    allowed = _only_kept(pairwise_line_consistency(F, H, lines0, lines1, conf), kept, lm0[kept])
-                    lm0, lm1, ls0, ls1 = rescore_lines(np.asarray(out["raw_line_scores"]), allowed,
-                                                       conf["guided_line_threshold"])
-                    out.update(line_matches0=lm0, line_matches1=lm1, line_matching_scores0=ls0,
-                               line_matching_scores1=ls1)
+                    _guide_lines(feats0, feats1, out, F, H, keep_l, rescore_lines, conf)
                     return out
             else:
                 keep_l[li] = True
         _drop(out, "line_", keep_l)
     return out
+
+
+def _joint_fallback(feats0, feats1, out, kp0, kp1, idx0, conf):
+    """The joint point-line homography of a pair whose points failed: (None, H or None, point keep
+    (N0,), line keep (L0,)); nothing kept below ``min_inliers`` consistent matches in all."""
+    from .joint_homography import joint_homography
+
+    m0, lm0 = out["matches0"], out["line_matches0"]
+    li = np.flatnonzero(lm0 >= 0)
+    lines0 = np.asarray(feats0["lines"], np.float64).reshape(-1, 2, 2)
+    lines1 = np.asarray(feats1["lines"], np.float64).reshape(-1, 2, 2)
+    keep = np.zeros(len(m0), dtype=bool)
+    keep_l = np.zeros(len(lm0), dtype=bool)
+    H, in_p, in_l = joint_homography(kp0[idx0], kp1[m0[idx0]], lines0[li], lines1[lm0[li]],
+                                     float(conf["max_error"]), seed=int(conf["seed"]))
+    if H is None:
+        return None, None, keep, keep_l
+    in_l &= homography_line_agreement(H, lines0[li], lines1[lm0[li]], float(conf["max_error"]))
+    if int(in_p.sum() + in_l.sum()) < int(conf["min_inliers"]):
+        return None, None, keep, keep_l
+    keep[idx0[in_p]] = True
+    keep_l[li[in_l]] = True
+    return None, H, keep, keep_l
+
+
+def _guide_lines(feats0, feats1, out, F, H, keep_l, rescore_lines, conf) -> None:
+    """Guided line matching (see the module doc) around the kept line matches ``keep_l`` (L0,),
+    in place: the candidates are the line pairs the geometry (H if given, else F) accepts, a kept
+    match its two lines' only candidate."""
+    lm0 = out["line_matches0"]
+    lines0 = np.asarray(feats0["lines"], np.float64).reshape(-1, 2, 2)
+    lines1 = np.asarray(feats1["lines"], np.float64).reshape(-1, 2, 2)
+    kept = np.flatnonzero(keep_l)
+    allowed = _only_kept(pairwise_line_consistency(F, H, lines0, lines1, conf), kept, lm0[kept])
+    lm0, lm1, ls0, ls1 = rescore_lines(np.asarray(out["raw_line_scores"]), allowed, conf["guided_line_threshold"])
+    out.update(line_matches0=lm0, line_matches1=lm1, line_matching_scores0=ls0, line_matching_scores1=ls1)
 
 
 class VerifiedMatcher:

@@ -46,24 +46,28 @@ def camera_matrix(camera: dict) -> np.ndarray:
 
 
 def prepare_dataset(data_dir: str | Path, scene: str = "room", seed: int = 0, num_frames: int = 36,
-                    scale: float = 1.0) -> Path:
+                    scale: float = 1.0, preset: str | None = None) -> Path:
     """Generate (or reuse, when ``synthetic.json`` records the same settings) the synthetic scene.
 
     Frames go to the database split (two sequences around the room) plus a third of them to the
-    query split, so overlaps range from near-duplicates to none. Returns the scene root. A scene
-    generated with other settings, or left unfinished by a stopped run, is generated again.
+    query split, so overlaps range from near-duplicates to none. ``preset``: the difficulty
+    preset (None: default; ``hard``: the query third darker and beside the database's path, the
+    database blurred). Returns the scene root. A scene generated with other settings, or left
+    unfinished by a stopped run, is generated again.
     """
-    from ..datasets import synthetic
+    from ..datasets import difficulty, synthetic
 
     num_query = max(1, num_frames // 3)
     num_db = max(1, num_frames - num_query)
     root = Path(data_dir) / scene
     m = synthetic.finished_metadata(root)  # None: absent, or left unfinished by a stopped run
-    if m is not None and (m.get("seed"), m.get("num_db"), m.get("num_query"), m.get("camera", {}).get("width")) == (
-            seed, num_db, num_query, int(round(synthetic.SEVENSCENES_SIZE[0] * scale))):
+    diff = difficulty.resolve(preset).to_dict()
+    if m is not None and (m.get("seed"), m.get("num_db"), m.get("num_query"), m.get("camera", {}).get("width"),
+                          m.get("difficulty", difficulty.Difficulty().to_dict())) == (
+            seed, num_db, num_query, int(round(synthetic.SEVENSCENES_SIZE[0] * scale)), diff):
         return root
     return synthetic.generate("7scenes", scene, data_dir, seed=seed, num_db=num_db, num_query=num_query,
-                              scale=scale)
+                              scale=scale, preset=preset)
 
 
 def load_frames(root: str | Path) -> tuple[list[str], dict, dict[str, np.ndarray]]:

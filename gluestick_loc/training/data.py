@@ -70,6 +70,7 @@ POOL_KINDS = ("homography", "depth", "negative")
 class DepthScene:
     name: str = MISSING  # synthetic scene (room | stairs)
     seed: int = MISSING  # its generator seed
+    preset: Optional[str] = None  # difficulty preset (gluestick_loc.datasets.difficulty); null: default
 
 
 @dataclass
@@ -406,14 +407,14 @@ def prepare_depth_scenes(conf: Mapping[str, Any]) -> list[tuple[Path, str, str, 
                                f"generate the synthetic scenes there)")
     out = []
     for sc in conf["scenes"]:
-        name, seed = str(sc["name"]), int(sc["seed"])
-        sub = data_dir / f"{name}_seed{seed}"
+        name, seed, preset = str(sc["name"]), int(sc["seed"]), sc.get("preset") or None
+        sub = data_dir / (f"{name}_seed{seed}" + (f"_{preset}" if preset else ""))
         root = sub / name
         if not generate and synthetic.finished_metadata(root) is None:
             raise MissingDataError(f"RGB-D scene not found: {root} (no synthetic.json, or a generation "
                                    f"left unfinished; set depth.generate=true or point depth.data_dir to the data)")
         root = depth_pairs.prepare_dataset(sub, name, seed, int(conf.get("num_frames", DEPTH["num_frames"])),
-                                           float(conf.get("scale", DEPTH["scale"])))
+                                           float(conf.get("scale", DEPTH["scale"])), preset=preset)
         pairs = depth_pairs.find_pairs(root, int(conf.get("pairs_per_scene", DEPTH["pairs_per_scene"])),
                                        float(conf.get("min_overlap", DEPTH["min_overlap"])),
                                        float(conf.get("max_overlap", DEPTH["max_overlap"])))
