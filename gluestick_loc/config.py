@@ -98,13 +98,15 @@ def known_configs() -> list[str]:
 
 def kind_of(name: str) -> str | None:
     """The schema kind of a shipped config: ``localization/*`` -> "localization", ``train/*`` ->
-    "train", ``batch`` -> "batch", ``matching_eval`` -> "matching_eval", any other -> "features"."""
+    "train", ``batch`` and ``batch_*`` -> "batch", ``matching_eval`` -> "matching_eval", any other -> "features"."""
     name = Path(name).with_suffix("").as_posix().removeprefix("configs/")
     if name.startswith("localization/"):
         return "localization"
     if name.startswith("train/"):
         return "train"
-    if name in ("batch", "matching_eval"):
+    if name == "batch" or name.startswith("batch_"):
+        return "batch"
+    if name == "matching_eval":
         return name
     return "features"
 

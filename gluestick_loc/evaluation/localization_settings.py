@@ -96,11 +96,11 @@ def filter_matches(src: Path, dst: Path, cand: Candidate) -> None:
             g = fin[name]
             m = {k: g[k][()] for k in g.keys()}
             if "matches0" in m:
-                low = m["matching_scores0"] < cand.point_threshold
+                low = m["matching_scores0"] <= cand.point_threshold  # the network keeps score > threshold
                 m["matches0"] = np.where(low, -1, m["matches0"])
                 m["matching_scores0"] = np.where(low, 0, m["matching_scores0"]).astype(np.float32)
             if "line_matches0" in m:
-                low = m["line_matching_scores0"] < cand.line_threshold
+                low = m["line_matching_scores0"] <= cand.line_threshold
                 m["line_matches0"] = np.where(low, -1, m["line_matches0"])
                 m["line_matching_scores0"] = np.where(low, 0, m["line_matching_scores0"]).astype(np.float32)
             apply(m, cand.support)
