@@ -667,6 +667,17 @@ def _refuse_other_use(kind: str | None, layers: list[tuple[str, DictConfig]], n_
                                       f"two-view (a two-view setting: matcher.{key})")
 
 
+USES = ("two_view", "localization")
+
+
+def for_localization(conf: DictConfig) -> DictConfig:
+    """A loaded features (or localization) config with the matcher localization matches with:
+    ``localization_matcher`` over ``matcher``, verification off (a no-op on a localization config,
+    whose matcher is that already). For stages run outside the pipelines, e.g. ``gluestick_loc.match
+    --use localization`` before hloc's ``localize_sfm``."""
+    return _localization_matcher(conf, [])
+
+
 def _localization_matcher(conf: DictConfig, layers: list[tuple[str, DictConfig]]) -> DictConfig:
     """``matcher`` with ``localization_matcher`` merged over it and verification off: what the
     localization pipelines match with. Its keys are checked against the matcher's schema."""

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from . import executors, provenance
-from .config import DEFAULT_CONFIG, load_config, to_dict
+from .config import DEFAULT_CONFIG, USES, for_localization, load_config, to_dict
 from .datasets.pairs import parse_pairs, unique_pairs
 from .features import FEATURE_KEYS, from_storage
 from .api import match_rotations
@@ -367,6 +367,9 @@ def parse_args(argv=None):
     p.add_argument("--config", default=DEFAULT_CONFIG)
     p.add_argument("--images", type=Path, help="image root, needed with rotations=4")
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--use", choices=USES, default="two_view",
+                   help="matcher settings: two_view (the config's matcher, verified) or localization (its "
+                        "localization_matcher, unverified: for hloc's localize_sfm and other 2D-3D RANSAC)")
     add_common_flags(p)
     p.add_argument("overrides", nargs="*")
     executors.add_cli_options(p)
@@ -378,6 +381,8 @@ def cli(argv=None) -> None:
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s] %(message)s")
     args = parse_args(argv)
     conf = load_config(args.config, args.overrides)
+    if args.use == "localization":
+        conf = for_localization(conf)
     main(conf, args.pairs, args.features, args.export, args.overwrite, image_dir=args.images,
          executor=executors.from_conf(conf, None, **executors.cli_overrides(args)))
 

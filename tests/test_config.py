@@ -3,7 +3,8 @@
 import pytest
 from omegaconf import OmegaConf
 
-from gluestick_loc.config import CONFIG_DIR, ConfigError, find_config, kind_of, known_configs, load_config, to_dict
+from gluestick_loc.config import (CONFIG_DIR, ConfigError, find_config, for_localization, kind_of, known_configs,
+                                  load_config, to_dict)
 
 
 def test_every_shipped_config_loads_and_is_struct():
@@ -86,6 +87,8 @@ def test_localization_matches_with_its_own_matcher_settings_and_never_verifies()
     assert loc.matcher.filter_threshold == own.filter_threshold
     assert {k: float(v) for k, v in loc.matcher.support.items()} == {**two_view.matcher.support, **own.support}
     assert loc.matcher.weights == two_view.matcher.weights  # the network is shared
+    # the same matcher for a stage run outside the pipelines (gluestick_loc.match --use localization)
+    assert for_localization(load_config("sift_gluestick")).matcher == loc.matcher
 
 
 @pytest.mark.parametrize("override, named", [

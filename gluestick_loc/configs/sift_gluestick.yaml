@@ -25,17 +25,19 @@ matcher:
   filter_threshold: 0.4         # points
   line_filter_threshold: 0.05   # lines
   support:                      # pair-level abstention (gluestick_loc/abstention.py): a pair whose
-    min_support: 15             # point matches + line_weight x line matches scoring >= line_threshold
-    line_weight: 0.0            # (after verification: the consistent ones) fall short gets no match
-    line_threshold: 0.0
+    min_support: 20             # point matches + line_weight x line matches scoring >= line_threshold
+    line_weight: 0.5            # (after verification: the consistent ones) fall short gets no match;
+    line_threshold: 0.1         # chosen by evaluation.support_sweep on validation pools (docs/abstention.md)
   # Two-view geometric verification (gluestick_loc/verification.py), as COLMAP's two-view geometry:
   # a fundamental matrix fitted to the point matches, or a homography where one explains 80 % of
   # its inliers (planar scene, pure rotation), removes the point and line matches that disagree,
   # and the pair abstains below 15 verified point matches or 25 % of them. Guided line matching:
   # the lines (and points) of a verified pair are matched again among the candidates that geometry accepts
   # (threshold chosen on validation data only, docs/model_card.md "Guided line matching")
+  # A pair whose points fail (blurred, dark, texture-poor frames) is verified again with one
+  # homography fitted to its point and line matches together (joint_homography).
   verification: {model: fundamental, planar_ratio: 0.8, guided_lines: true, guided_line_threshold: 0.1,
-                 guided_points: true}
+                 guided_points: true, joint_homography: true}
 # Localization's own matcher settings, over `matcher` above (the localization pipelines; no
 # two-view verification there: the hybrid RANSAC against the 3D map verifies). Chosen on
 # localization validation scenes, default and hard (docs/abstention.md).
