@@ -58,8 +58,10 @@ def test_hard_preset_blurs_the_database_darkens_the_queries_and_moves_them(tmp_p
 
 def test_hard_preset_has_fewer_database_frames_unless_given(tmp_path):
     root = synthetic.generate("inloc", "stairs", tmp_path / "i", seed=0, num_query=1, scale=0.15, preset="hard")
-    assert json.loads((root / "synthetic.json").read_text())["num_db"] == difficulty.PRESETS["hard"][1]
-    assert len(list((root / "database" / "cutouts").rglob("*.jpg"))) == difficulty.PRESETS["hard"][1]
+    assert json.loads((root / "synthetic.json").read_text())["num_db"] == difficulty.PRESETS["hard"][1]["inloc"] == 36
+    assert len(list((root / "database" / "cutouts").rglob("*.jpg"))) == 36
+    small = synthetic.generate("7scenes", "room", tmp_path / "s", seed=0, num_query=1, scale=0.15, preset="hard")
+    assert json.loads((small / "synthetic.json").read_text())["num_db"] == difficulty.PRESETS["hard"][1]["7scenes"] == 24
 
 
 def test_lower_texture_contrast_and_repeated_textures():

@@ -39,8 +39,8 @@ matcher:
   verification: {model: fundamental, planar_ratio: 0.8, guided_lines: true, guided_line_threshold: 0.1,
                  guided_points: true, joint_homography: true}
 # Localization's own matcher settings, over `matcher` above (the localization pipelines; no
-# two-view verification there: the hybrid RANSAC against the 3D map verifies). Chosen on
-# localization validation scenes, default and hard (docs/abstention.md).
+# two-view verification there: the hybrid RANSAC against the 3D map verifies). Chosen by
+# evaluation.localization_settings on validation scenes, default and hard (docs/abstention.md).
 localization_matcher:
-  filter_threshold: 0.4
-  support: {min_support: 15, line_weight: 0.0, line_threshold: 0.0}
+  filter_threshold: 0.3
+  support: {min_support: 10, line_weight: 0.5, line_threshold: 0.3}

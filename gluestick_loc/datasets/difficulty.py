@@ -72,12 +72,14 @@ class Difficulty:
         return asdict(self)
 
 
-# Named presets: the difficulty and the number of database frames of the generator's CLI and of
-# a batch entry that names the preset (an explicit num_db wins).
-PRESETS: dict[str, tuple[Difficulty, int]] = {
-    "default": (Difficulty(), 40),
+# Named presets: the difficulty and the number of database frames per layout of the generator's
+# CLI and of a batch entry that names the preset (an explicit num_db wins). The InLoc layout
+# keeps its 36 cutouts (three scans): fewer scans leave parts of the scene with no database view.
+PRESETS: dict[str, tuple[Difficulty, dict[str, int]]] = {
+    "default": (Difficulty(), {"7scenes": 40, "inloc": 40}),
     "hard": (Difficulty(db_motion_blur=7.0, db_noise=2.5, query_exposure=0.5, query_gamma=1.25,
-                        query_noise=5.0, texture_contrast=0.5, repeated_textures=True, query_offset=0.2), 24),
+                        query_noise=5.0, texture_contrast=0.5, repeated_textures=True, query_offset=0.2),
+             {"7scenes": 24, "inloc": 36}),
 }
 
 

@@ -609,7 +609,7 @@ def generate(layout: str, scene: str, out_dir: str | Path, seed: int = 0, num_db
         layout: "7scenes" (root ``{out_dir}/{scene}``) or "inloc" (root ``{out_dir}``).
         scene: "room" or "stairs".
         num_db: database frames (7-Scenes: split over 2 training sequences) or cutouts (InLoc:
-            12 per scan position); None: the preset's (40 by default, 24 for ``hard``).
+            12 per scan position); None: the preset's (40; ``hard``: 24 frames, 36 cutouts).
         num_query: query frames (7-Scenes: split over 2 test sequences) or query images (InLoc).
         scale: image size factor (1.0 = 640x480 7-Scenes frames); intrinsics scale with it.
             Small values make miniature datasets for tests.
@@ -624,7 +624,7 @@ def generate(layout: str, scene: str, out_dir: str | Path, seed: int = 0, num_db
     if layout not in LAYOUTS:
         raise ValueError(f"Unknown layout {layout!r}; choose from {LAYOUTS}")
     diff = difficulty_mod.resolve(preset, difficulty)
-    num_db = difficulty_mod.PRESETS[preset or "default"][1] if num_db is None else num_db
+    num_db = difficulty_mod.PRESETS[preset or "default"][1][layout] if num_db is None else num_db
     if num_db < 1 or num_query < 1:
         raise ValueError(f"num_db and num_query must be >= 1, got {num_db}, {num_query}")
     spec = build_scene(scene, seed, diff)
@@ -713,7 +713,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--cutout-pitches", type=int, nargs="+", default=[0], help="InLoc: cutout pitches (degrees)")
     parser.add_argument("--preset", choices=sorted(difficulty_mod.PRESETS), default="default",
                         help="difficulty: hard = motion-blurred database, darker noisier queries beside its "
-                             "trajectory, weak repeated textures, 24 database frames")
+                             "trajectory, weak repeated textures, 24 database frames (InLoc: 36 cutouts)")
     parser.add_argument("--difficulty", nargs="*", default=[], metavar="KEY=VALUE",
                         help="Difficulty keys over the preset's, e.g. query_exposure=0.4 db_motion_blur=9")
     parser.add_argument("--no-hloc", dest="hloc", action="store_false",

@@ -196,6 +196,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="layout/scene pairs, e.g. 7scenes/stairs inloc/stairs")
     p.add_argument("--num-query", type=int, default=None, help="queries per scene (default: 20 for 7-Scenes, 10 for InLoc)")
     p.add_argument("--scale", type=float, default=1.0)
+    p.add_argument("--candidates", nargs="+", type=int, help="indices into CANDIDATES (default: all); with "
+                   "--seeds of reported tables this compares settings, it does not choose them")
     p.add_argument("--quick", action="store_true", help="smoke-test sizes (numbers not meaningful)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s %(levelname)s] %(message)s",
@@ -208,21 +210,22 @@ def main(argv: list[str] | None = None) -> int:
                              f"and scene in {synthetic.SCENES}")
         scenes.append((layout, scene))
     scale = 0.4 if args.quick else args.scale
+    candidates = [CANDIDATES[i] for i in args.candidates] if args.candidates else CANDIDATES
     records: list[dict] = []
     for seed in args.seeds:
         for preset in args.presets:
             for layout, scene in scenes:
                 n = 3 if args.quick else args.num_query or (20 if layout == "7scenes" else 10)
                 records += run_validation_scene(layout, scene, preset, seed, args.out, args.features,
-                                                CANDIDATES, n, scale)
-    chosen, means = pick(records, CANDIDATES)
+                                                candidates, n, scale)
+    chosen, means = pick(records, candidates)
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.out / "results.json", {
         "features": args.features, "seeds": args.seeds, "presets": args.presets, "scenes": args.scenes,
         "candidates": [{"name": c.name, "point_threshold": c.point_threshold, "line_threshold": c.line_threshold,
-                        "support": c.support.to_dict()} for c in CANDIDATES],
+                        "support": c.support.to_dict()} for c in candidates],
         "records": records, "means": means, "chosen": chosen})
-    md = markdown(records, CANDIDATES, chosen, means)
+    md = markdown(records, candidates, chosen, means)
     atomic_write_text(args.out / "results.md", md)
     print(md)
     return 0
@@ -230,3 +233,10 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+def markdown_from_json(data: Mapping[str, Any]) -> str:
+    """:func:`markdown` of a ``results.json`` this module wrote (the docs' tables are made so)."""
+    cands = [Candidate(c["name"], c["point_threshold"], c["line_threshold"], SupportConf.make(c["support"]))
+             for c in data["candidates"]]
+    return markdown(data["records"], cands, data["chosen"], data["means"])

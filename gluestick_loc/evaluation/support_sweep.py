@@ -164,3 +164,10 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+def markdown_from_json(data: dict) -> str:
+    """:func:`markdown` of a ``results.json`` this module wrote (the docs' tables are made so)."""
+    results = data["results"]
+    chosen = next(i for i, r in enumerate(results) if r["label"] == data["chosen"]["label"])
+    return markdown(results, chosen)

@@ -153,3 +153,77 @@ def jsonable(x):
     if isinstance(x, Path):
         return str(x)
     return x
+
+
+# ------------------------------------------------------------------------ two-view summary (docs)
+def two_view_bundle(runs: list[tuple[str, str, Path]], command: str = "") -> dict:
+    """The key two-view figures of matching-evaluation runs, for a docs table: ``runs`` =
+    [(setting label, config name, results.json of ``pipelines.matching_eval``)]."""
+    import json
+    import time
+
+    rows = []
+    for label, config, path in runs:
+        res = json.loads(Path(path).read_text())["results"][config]
+        row: dict = {"setting": label, "config": config}
+        if "unrelated" in res:
+            u = res["unrelated"]["all"]
+            row["unrelated"] = {k: u[k]["mean_per_pair"] for k in ("points", "lines")}
+            row["unrelated_pairs_ge15"] = u["points"]["share_pairs_ge15"]
+        if "homography" in res:
+            h = res["homography"]["upright"]
+            row["homography"] = {"auc": [h["variants"]["points"][f"auc@{t}"] for t in (3, 5, 10)],
+                                 "point_precision": h["points"]["precision"], "point_recall": h["points"]["recall"],
+                                 "line_precision": h["lines"]["precision"], "line_recall": h["lines"]["recall"]}
+        if "depth" in res:
+            row["depth"] = {"line_ap": res["depth"]["lines"]["all"]["ap"],
+                            "point_precision": res["depth"]["points"]["precision"]}
+        rows.append(row)
+    return {"date": time.strftime("%Y-%m-%d"), "command": command, "rows": rows}
+
+
+def two_view_markdown(bundle: dict) -> str:
+    """One row per setting: unrelated pairs, upright homographies (held-out photos), RGB-D pairs."""
+    out = [f"{bundle['date']}: `{bundle['command']}`.", "",
+           "| setting | unrelated: points / lines per pair (pairs >= 15 points) | homography AUC@3/5/10 (points) "
+           "| photos: point P / R | photos: line P / R | RGB-D: line AP / point P |", "|---|---|---|---|---|---|"]
+    for r in bundle["rows"]:
+        u = (f"{r['unrelated']['points']:.1f} / {r['unrelated']['lines']:.1f} ({100 * r['unrelated_pairs_ge15']:.0f} %)"
+             if "unrelated" in r else "-")
+        h = r.get("homography")
+        auc = " / ".join(f"{a:.3f}" for a in h["auc"]) if h else "-"
+        pp = f"{h['point_precision']:.3f} / {h['point_recall']:.3f}" if h else "-"
+        lp = f"{h['line_precision']:.3f} / {h['line_recall']:.3f}" if h else "-"
+        d = r.get("depth")
+        dd = f"{d['line_ap']:.3f} / {d['point_precision']:.3f}" if d else "-"
+        out.append(f"| {r['setting']} | {u} | {auc} | {pp} | {lp} | {dd} |")
+    return "\n".join(out) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m gluestick_loc.evaluation.tables --run "LABEL=CONFIG=results.json" ... --json OUT``:
+    the two-view bundle of matching-evaluation runs (:func:`two_view_bundle`), its table printed."""
+    import argparse
+    import json
+
+    from ..utils.fs import atomic_write_text
+
+    p = argparse.ArgumentParser(description=main.__doc__)
+    p.add_argument("--run", action="append", required=True, metavar="LABEL=CONFIG=RESULTS_JSON")
+    p.add_argument("--json", type=Path, required=True)
+    p.add_argument("--command", default="")
+    a = p.parse_args(argv)
+    runs = []
+    for item in a.run:
+        parts = item.split("=", 2)
+        if len(parts) != 3:
+            raise SystemExit(f"--run {item!r} must be LABEL=CONFIG=RESULTS_JSON")
+        runs.append((parts[0], parts[1], Path(parts[2])))
+    bundle = two_view_bundle(runs, a.command)
+    atomic_write_text(a.json, json.dumps(jsonable(bundle), indent=1) + "\n")
+    print(two_view_markdown(bundle))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
