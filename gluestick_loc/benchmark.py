@@ -269,7 +269,7 @@ def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5, p
     missing = [n for n in need if not (scene_out / n).is_file()]
     if missing:
         raise FileNotFoundError(f"{scene_out} lacks {missing}: build the demo database first "
-                                f"(python -m pipelines.demo --outputs <dir>)")
+                                f"(python -m gluestick_loc.pipelines.demo --outputs <dir>)")
     meta = scene_data / "synthetic.json"
     if not meta.is_file():
         raise FileNotFoundError(f"{meta} not found: --localization times the demo's synthetic scene")

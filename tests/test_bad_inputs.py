@@ -21,9 +21,9 @@ import pytest
 
 from gluestick_loc import extract, match, match_pair, weights
 from gluestick_loc.config import PACKAGE_DIR
-from pipelines import inloc as inloc_pipeline
-from pipelines import run as batch
-from pipelines import sevenscenes
+from gluestick_loc.pipelines import inloc as inloc_pipeline
+from gluestick_loc.pipelines import run as batch
+from gluestick_loc.pipelines import sevenscenes
 
 ROOT = Path(__file__).resolve().parents[1]
 PHOTOS = PACKAGE_DIR / "assets" / "train_images"

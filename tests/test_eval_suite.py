@@ -7,7 +7,7 @@ import pytest
 
 from gluestick_loc.config import ConfigError
 from gluestick_loc.evaluation import suite
-from pipelines import matching_eval
+from gluestick_loc.pipelines import matching_eval
 
 
 def test_quick_block_then_the_overrides():

@@ -6,7 +6,7 @@ import importlib.util
 import pytest
 
 from gluestick_loc.evaluation import hloc_7scenes as hloc_eval
-from pipelines import hloc_7scenes
+from gluestick_loc.pipelines import hloc_7scenes
 
 # The text hloc's Cambridge.utils.evaluate logs (its f-strings, filled in).
 EVALUATION = """Results for file results_ours_sparse.txt:

@@ -102,3 +102,33 @@ def test_a_failed_build_of_the_ransac_extension_leaves_a_working_install(tmp_pat
     assert run.returncode == 0, run.stderr
     assert 'building extension "gluestick_loc.localization._ransac_core" failed' in run.stdout + run.stderr
     assert not list(tmp_path.rglob("*.so")) and not list(tmp_path.rglob("*.pyd"))
+
+
+def test_the_distribution_has_one_top_level_package():
+    # What [tool.setuptools.packages.find] puts in the wheel: gluestick_loc and its subpackages,
+    # the dataset pipelines among them, and not the checkout's top-level pipelines/ folder.
+    from setuptools import find_packages
+
+    include = _pyproject()["tool"]["setuptools"]["packages"]["find"]["include"]
+    packages = find_packages(where=str(ROOT), include=include)
+    assert {p.split(".")[0] for p in packages} == {"gluestick_loc"}, packages
+    assert "gluestick_loc.pipelines" in packages
+
+
+def test_every_checkout_pipeline_command_runs_the_packaged_module():
+    # `python -m pipelines.NAME` in a checkout is the module gluestick_loc/pipelines/NAME.py.
+    import subprocess
+
+    pkg = ROOT / "gluestick_loc" / "pipelines"
+    names = sorted(p.stem for p in pkg.glob("*.py") if p.stem not in ("__init__", "common"))
+    assert {"sevenscenes", "inloc", "run", "demo", "hloc_7scenes"} <= set(names)
+    assert not [p.name for p in (ROOT / "pipelines").glob("*.py") if p.name != "__init__.py"], \
+        "the pipelines' code belongs in gluestick_loc/pipelines/"
+    code = ("import importlib, sys; from importlib.util import find_spec; "
+            "print('\\n'.join(find_spec('pipelines.' + n).origin for n in sys.argv[1:]))")
+    run = subprocess.run([sys.executable, "-c", code, *names], cwd=ROOT, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert [Path(o) for o in run.stdout.split()] == [pkg / f"{n}.py" for n in names]
+    help_run = subprocess.run([sys.executable, "-m", "pipelines.sevenscenes", "--help"], cwd=ROOT,
+                              capture_output=True, text=True)
+    assert help_run.returncode == 0 and "--dataset" in help_run.stdout, help_run.stderr

@@ -18,9 +18,9 @@ from gluestick_loc.datasets import inloc, synthetic
 from gluestick_loc.datasets.pairs import parse_pairs, write_pairs
 from gluestick_loc.localization.results import read_hloc_logs, read_results
 from gluestick_loc.localization.scene import cutout_pose
-from pipelines import inloc as inloc_pipeline
-from pipelines import run as batch
-from pipelines import sevenscenes
+from gluestick_loc.pipelines import inloc as inloc_pipeline
+from gluestick_loc.pipelines import run as batch
+from gluestick_loc.pipelines import sevenscenes
 
 pytestmark = pytest.mark.slow
 FAST = ["retrieval.num_pairs=4", "figures.num_queries=1"]
@@ -250,7 +250,7 @@ def test_cli_unreachable_scheduler_fails_fast_and_writes_nothing(mini7, tmp_path
 def test_demo_regenerates_a_scene_a_stopped_run_left_half_generated(tmp_path, monkeypatch):
     """``make demo`` keeps a generated stairs scene, but one a stopped generation left behind
     (its INCOMPLETE marker, split files already written) is removed and generated again."""
-    from pipelines import demo
+    from gluestick_loc.pipelines import demo
 
     calls = []
 

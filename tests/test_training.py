@@ -575,7 +575,7 @@ def test_a_finished_cache_is_read_while_another_run_holds_its_lock(tmp_path):
 
 def test_config_mistakes_fail_before_any_work(tmp_path, capsys):
     from gluestick_loc.config import ConfigError
-    from pipelines import train
+    from gluestick_loc.pipelines import train
 
     conf = tiny_conf(tmp_path, steps=5)
     typo = {**conf, "data": {"hom": {**conf["data"]["hom"], "procedural_fraktion": 1.0}}}
