@@ -22,14 +22,27 @@ from .utils.io import read_image
 ImageLike = "str | os.PathLike | np.ndarray"
 
 
-def _as_gray(image) -> np.ndarray:
+COLOR_ORDERS = ("rgb", "bgr")
+
+
+def _as_gray(image, color_order: str = "rgb") -> np.ndarray:
+    """A path or an array as the uint8 (H, W) grayscale image the extractors take.
+
+    A path is decoded by :func:`~gluestick_loc.utils.io.read_image` (OpenCV's grayscale decode).
+    An array is (H, W) grayscale or (H, W, 3|4) colour in ``color_order``: "rgb" (what
+    ``read_image(path, grayscale=False)`` and PIL give) or "bgr" (what ``cv2.imread`` gives);
+    a fourth (alpha) channel is dropped.
+    """
+    if color_order not in COLOR_ORDERS:
+        raise ValueError(f"color_order must be 'rgb' or 'bgr', got {color_order!r}")
     if isinstance(image, (str, os.PathLike)):
         return read_image(image, grayscale=True)
     image = np.asarray(image)
     if image.ndim == 3 and image.shape[2] in (3, 4):
         import cv2
 
-        image = cv2.cvtColor(np.ascontiguousarray(image[..., :3]), cv2.COLOR_RGB2GRAY)
+        code = cv2.COLOR_RGB2GRAY if color_order == "rgb" else cv2.COLOR_BGR2GRAY
+        image = cv2.cvtColor(np.ascontiguousarray(image[..., :3]), code)
     if image.ndim != 2 or image.dtype != np.uint8 or image.size == 0:
         raise ValueError(f"Expected a non-empty uint8 (H, W) or (H, W, 3) image, got {image.dtype} {image.shape}")
     return image
@@ -145,9 +158,18 @@ class Matcher:
     ``overrides`` are ``key=value`` strings. With ``rotations=4``, image 1 is also matched
     rotated by 90, 180 and 270 degrees and the rotation with the most matches is kept
     (GlueStick is trained for in-plane rotations below 45 degrees).
+
+    Images are paths or uint8 arrays, (H, W) grayscale or (H, W, 3) colour; ``color_order``
+    says how a colour array's channels are ordered: "rgb" (the default; PIL,
+    ``read_image(path, grayscale=False)``) or "bgr" (``cv2.imread``). Both are converted to
+    grayscale before extraction, so passing BGR as RGB changes the matches.
     """
 
-    def __init__(self, config=DEFAULT_CONFIG, overrides: Sequence[str] = (), rotations: int | None = None):
+    def __init__(self, config=DEFAULT_CONFIG, overrides: Sequence[str] = (), rotations: int | None = None,
+                 color_order: str = "rgb"):
+        if color_order not in COLOR_ORDERS:
+            raise ValueError(f"color_order must be 'rgb' or 'bgr', got {color_order!r}")
+        self.color_order = color_order
         self.conf = load_config(config, overrides)
         self.extractor = build_extractor(self.conf.extractor)
         self.matcher = build_matcher(self.conf.matcher)
@@ -155,11 +177,14 @@ class Matcher:
         if self.rotations not in (1, 4):
             raise ValueError(f"rotations must be 1 or 4, got {self.rotations}")
 
-    def extract(self, image) -> dict:
-        return self.extractor(_as_gray(image))
+    def extract(self, image, color_order: str | None = None) -> dict:
+        """Features of one image (a path or an array, see the class docstring)."""
+        return self.extractor(_as_gray(image, color_order or self.color_order))
 
-    def __call__(self, image0, image1) -> TwoViewMatches:
-        gray0, gray1 = _as_gray(image0), _as_gray(image1)
+    def __call__(self, image0, image1, color_order: str | None = None) -> TwoViewMatches:
+        """Match two images; ``color_order`` (default: the matcher's) applies to colour arrays."""
+        order = color_order or self.color_order
+        gray0, gray1 = _as_gray(image0, order), _as_gray(image1, order)
         feats0 = self.extractor(gray0)
         k, feats1, pred = match_rotations(self.extractor, self.matcher, feats0, gray1, self.rotations)
         counts = pred.pop("matches_per_rotation")
