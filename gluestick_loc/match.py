@@ -341,9 +341,10 @@ def read_matches(matches_h5, name0: str, name1: str, lines: bool = True) -> dict
     if state == "points_only" and lines:
         raise PointsOnlyMatchesError(
             f"Matches file {matches_h5.filename}: pair {key} holds point matches only (matches0, no "
-            "line_matches0), as hloc's match_features writes them. Match the pairs with gluestick_loc.match "
-            "(it matches such pairs again, with lines) or gluestick_loc.hloc_adapter.match_features, or read "
-            "points only (lines=False).")
+            "line_matches0), as hloc's match_features writes them. Match the pairs again with lines: "
+            "gluestick_loc.match or gluestick_loc.hloc_adapter.match_features (both redo such pairs), or hloc's "
+            "match_features.main(..., overwrite=True) with the gluestick_loc plug-in (without overwrite=True hloc "
+            "skips every pair already in the file); or read points only (lines=False).")
     keys = MATCH_KEYS if lines else MATCH_KEYS[:2]
     if reverse:
         if prefix + "matches1" not in grp:

@@ -126,7 +126,7 @@ def test_7scenes_writes_what_hlocs_pipeline_reads(room7):
     rec = pycolmap.Reconstruction(str(model))
     train, test = sevenscenes.split_frames(room7, "train"), sevenscenes.split_frames(room7, "test")
     assert sorted(img.name for img in rec.images.values()) == sorted(train + test)
-    assert rec.num_points3D() == 0 and len(rec.cameras) == 1
+    assert rec.num_points3D() > 0 and len(rec.cameras) == 1  # points: tests/test_colmap_points.py
     cam = rec.cameras[1]
     assert cam.model == pycolmap.CameraModelId.PINHOLE and (cam.width, cam.height) == (160, 120)
     np.testing.assert_allclose(cam.params, [525 * SCALE, 525 * SCALE, 80.0, 60.0])

@@ -22,7 +22,9 @@ World frame: metres, z up. Cameras use OpenCV axes and COLMAP pixel centres (+0.
 and beside it, in ``{out}``, what hloc's 7-Scenes pipeline reads (``hloc=False`` skips them)::
 
     7scenes_sfm_triangulated/{scene}/triangulated/   COLMAP model (pycolmap binary): one PINHOLE
-                                    camera, every frame with its known pose, no 3D points
+                                    camera, every frame with its known pose, 3D points lifted
+                                    from the rendered depth with tracks over the database frames
+                                    (:mod:`.colmap_points`)
     7scenes_sfm_triangulated/{scene}/triangulated/list_test.txt   the query frames, one name a line
     depth/7scenes_{scene}/train/depth/seq01_frame-000000.pose.depth.tiff   rendered z-depth of the
                                     database frames, uint16 mm, dense (0 = no surface)
@@ -62,7 +64,7 @@ import numpy as np
 import scipy.io
 
 from . import difficulty as difficulty_mod
-from . import inloc, render, sevenscenes
+from . import colmap_points, inloc, render, sevenscenes
 from .difficulty import Difficulty
 from .render import Material, Scene, look_at
 from ..cli import cli_errors
@@ -452,6 +454,8 @@ def generate_7scenes(spec: SceneSpec, root: Path, seed: int, num_db: int, num_qu
     if hloc:
         model = hloc_model_dir(root.parent, spec.name)
         write_colmap_model(model, cam, frames["train"] + frames["test"])
+        colmap_points.add_depth_points(model, [name for name, _ in frames["train"]], lambda name: sevenscenes.read_depth(
+            name, depth_root=hloc_depth_dir(root.parent, spec.name)))  # tracks over the database frames
         (model / "list_test.txt").write_text("".join(f"{name}\n" for name, _ in frames["test"]))
     _write_json(root / "synthetic.json", {
         "layout": "7scenes", "scene": spec.name, "seed": seed, "num_db": num_db, "num_query": num_query,
