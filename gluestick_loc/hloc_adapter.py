@@ -46,13 +46,38 @@ import h5py
 import numpy as np
 import torch
 
+import logging
+import os
+
+from .api import match_rotations
 from .config import DEFAULT_CONFIG, load_config
 from .features import FEATURE_KEYS, to_storage
 from .match import STORED_KEYS, ForeignFeaturesError, foreign_features_message, read_matches, to_stored
-from .models import build_matcher
-from .utils.h5 import open_h5
+from .models import build_extractor, build_matcher
+from .utils.h5 import names_to_pair, names_to_pair_old, open_h5
+from .utils.io import read_image
+
+logger = logging.getLogger(__name__)
 
 POINT_INPUTS = ["keypoints0", "keypoints1", "descriptors0", "descriptors1"]
+HLOC_LOADER_WORKERS = 5  # hloc's match_features: DataLoader(num_workers=5)
+
+
+def matcher_threads(cores: int | None = None) -> int:
+    """torch threads for the plug-in's matcher: the cores this process may use, less one for
+    hloc's loader workers and writer threads while they are busy, at least 1."""
+    if cores is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores - 1)
+
+
+def find_pair_or_none(h5, a: str, b: str):
+    """The key of pair (a, b) in an open matches file, in either order or hloc's old naming, or None."""
+    for x, y in ((a, b), (b, a)):
+        for key in (names_to_pair(x, y), names_to_pair_old(x, y)):
+            if key in h5:
+                return key
+    return None
 
 
 def _hloc_paths(conf: dict, pairs: Path, features, export_dir, matches, features_ref) -> tuple[Path, Path]:
@@ -142,7 +167,9 @@ def hloc_writer(inp, match_path, hloc_writer_fn=None) -> None:
     pair, pred = inp
     if "line_matches0" not in pred:
         return hloc_writer_fn(inp, match_path)
-    data = to_stored({k: pred[k][0].cpu().numpy() for k in STORED_KEYS})
+    rotation = int(pred["rotation1"][0]) if "rotation1" in pred else 0
+    feats1 = {k: pred[f"rotated_{k}1"][0].cpu().numpy() for k in ("keypoints", "lines")} if rotation else None
+    data = to_stored({k: pred[k][0].cpu().numpy() for k in STORED_KEYS}, rotation, feats1)
     with h5py.File(str(match_path), "a", libver="latest") as fd:
         if pair in fd:
             del fd[pair]
@@ -163,17 +190,57 @@ def install_hloc_writer() -> bool:
     return True
 
 
-class HlocMatcherMixin:
-    """The ``_init`` / ``_forward`` of an hloc ``BaseModel`` running a gluestick_loc matcher."""
+def _warn_points_only(match_path, pairs_path, overwrite: bool = False) -> int:
+    """Log how to get lines for the pairs of ``pairs_path`` that ``match_path`` already holds
+    points only for (hloc skips every stored pair unless ``overwrite=True``). Returns their number."""
+    if overwrite or match_path is None or pairs_path is None or not Path(str(match_path)).is_file():
+        return 0
+    from .datasets.pairs import parse_pairs
+    from .match import group_state
 
-    default_conf = {"config": DEFAULT_CONFIG, "overrides": []}
+    with open_h5(match_path) as h5:
+        keys = [find_pair_or_none(h5, a, b) for a, b in parse_pairs(pairs_path)]
+        count = len({key for key in keys if key is not None and group_state(h5[key].keys()) == "points_only"})
+    if count:
+        logger.warning("%s: %d pairs already hold point matches only (written by another matcher); hloc's "
+                       "match_features skips stored pairs, so they get no lines: pass overwrite=True to "
+                       "match_features.main to match them again with lines.", match_path, count)
+    return count
+
+
+class HlocMatcherMixin:
+    """The ``_init`` / ``_forward`` of an hloc ``BaseModel`` running a gluestick_loc matcher.
+
+    Conf: ``config`` (a features config name or path), ``overrides`` (``key=value``) and, for
+    ``rotations=4``, ``image_dir``: the image root given to hloc's ``extract_features`` (hloc
+    gives a matcher the pair's image names, not the images; the second image is read from there
+    and extracted turned by 90/180/270 degrees). torch runs ``threads`` threads while the matcher
+    runs (default: one per core hloc's loader workers leave free, at least 1) and is restored after.
+    """
+
+    default_conf = {"config": DEFAULT_CONFIG, "overrides": [], "image_dir": None, "threads": None}
     # Lines are checked by _forward, which can say what is wrong and stop hloc's writer threads.
     required_inputs = POINT_INPUTS
 
     def _init(self, conf):
         full = load_config(conf["config"], list(conf.get("overrides", [])))
+        self.rotations = int(full.get("rotations", 1) or 1)
+        self.image_dir = conf.get("image_dir")
+        if self.rotations > 1 and not self.image_dir:
+            raise ValueError(
+                f"gluestick_loc plug-in: rotations={self.rotations} re-extracts the second image of each pair, "
+                "and hloc gives a matcher image names only: add \"image_dir\": <the images folder given to "
+                "extract_features> to the model conf")
+        if self.image_dir and not Path(self.image_dir).is_dir():
+            raise FileNotFoundError(f"gluestick_loc plug-in: image_dir {self.image_dir} is not a folder")
         self.net = build_matcher(full.matcher)
+        self.extractor = build_extractor(full.extractor) if self.rotations > 1 else None
+        self.threads = int(conf.get("threads") or matcher_threads())
         install_hloc_writer()
+        local = _hloc_frame()
+        if local is not None:
+            local = local.f_locals
+            _warn_points_only(local.get("match_path"), local.get("pairs_path"), bool(local.get("overwrite")))
 
     @staticmethod
     def _features(data: dict, i: int) -> dict:
@@ -205,12 +272,37 @@ class HlocMatcherMixin:
                         keys, dtype = sorted(fh[name].keys()), fh[name]["keypoints"].dtype
             raise ForeignFeaturesError(foreign_features_message(path, name, keys, missing, dtype))
 
+    def _pair_names(self) -> tuple[str, str]:
+        frame = _hloc_frame()
+        local = frame.f_locals if frame is not None else {}
+        pairs, idx = local.get("pairs"), local.get("idx")
+        if pairs is None or idx is None:
+            raise RuntimeError("gluestick_loc plug-in: rotations=4 runs inside hloc's match_features only "
+                               "(it reads the pair's image names there)")
+        return pairs[idx]
+
     def _forward(self, data: dict) -> dict:
         self._check(data)
-        pred = self.net(self._features(data, 0), self._features(data, 1))
+        f0, f1 = self._features(data, 0), self._features(data, 1)
+        previous = torch.get_num_threads()
+        torch.set_num_threads(self.threads)
+        try:
+            if self.rotations > 1:
+                name1 = self._pair_names()[1]
+                k, feats1, pred = match_rotations(self.extractor, self.net, f0,
+                                                  read_image(Path(self.image_dir) / name1), self.rotations,
+                                                  upright1=f1)
+            else:
+                k, feats1, pred = 0, None, self.net(f0, f1)
+        finally:
+            torch.set_num_threads(previous)
         out = {}
-        for k in ("matches0", "matches1", "line_matches0", "line_matches1"):
-            out[k] = torch.from_numpy(np.asarray(pred[k], dtype=np.int64))[None]
-        for k in ("matching_scores0", "matching_scores1", "line_matching_scores0", "line_matching_scores1"):
-            out[k] = torch.from_numpy(np.asarray(pred[k], dtype=np.float32))[None]
+        for key in ("matches0", "matches1", "line_matches0", "line_matches1"):
+            out[key] = torch.from_numpy(np.asarray(pred[key], dtype=np.int64))[None]
+        for key in ("matching_scores0", "matching_scores1", "line_matching_scores0", "line_matching_scores1"):
+            out[key] = torch.from_numpy(np.asarray(pred[key], dtype=np.float32))[None]
+        if k:  # indices into the rotated image's nodes: stored with them (see gluestick_loc.match)
+            out["rotation1"] = torch.tensor([k])
+            out["rotated_keypoints1"] = torch.from_numpy(np.asarray(feats1["keypoints"], np.float32))[None]
+            out["rotated_lines1"] = torch.from_numpy(np.asarray(feats1["lines"], np.float32))[None]
         return out

@@ -1,14 +1,13 @@
 """hloc's own 7-Scenes localization on a 7-Scenes layout (e.g. the synthetic scenes), beside ours.
 
-Command line: ``python -m pipelines.hloc_7scenes`` (:func:`run` does the work).
+Command line: ``python -m gluestick_loc.pipelines.hloc_7scenes`` (:func:`run` does the work).
 
 Needs hloc (``pip install -e`` of its checkout; it is not on PyPI) in the same environment as
 gluestick_loc. Reads what the generator writes next to the scene folders
 (``7scenes_sfm_triangulated/{scene}/triangulated/`` with ``list_test.txt``, and
-``depth/7scenes_{scene}/train/depth/``) and runs, with hloc's code throughout (reference model
-without the queries, database pairs from the known poses, ``triangulation.main``,
-``create_gt_sfm.correct_sfm_with_gt_depth``, ``localize_sfm.main`` and the 7-Scenes evaluation
-``Cambridge.utils.evaluate``):
+``depth/7scenes_{scene}/train/depth/``) and runs, with hloc's code but for the depth correction
+(reference model without the queries, database pairs from the known poses, ``triangulation.main``,
+``localize_sfm.main`` and the 7-Scenes evaluation ``Cambridge.utils.evaluate``):
 
 * ``hloc_sift``: hloc's SIFT (``extract_features.confs["sift"]``, colour frames) + ``NN-ratio``;
 * ``ours``: the features.h5 / matches.h5 written by ``gluestick_loc.extract`` and
@@ -16,11 +15,14 @@ without the queries, database pairs from the known poses, ``triangulation.main``
   triangulation and ``localize_sfm`` read the keypoints and ``matches0``;
 
 each localized against the triangulated model (``sparse``) and the depth-corrected one
-(``dense``; database images without any 3D point are left out before the correction, which
-stops on them, and ``localize_sfm`` skips them anyway), with the query pairs of ``--pairs`` (e.g. the ``pairs.txt`` our pipeline wrote, so
-both use the same retrieval). ``--evaluate NAME=FILE`` also scores other results files (ours)
-with hloc's evaluation. Writes ``summary.json`` and ``summary.md`` in ``--outputs``; a step that
-fails in hloc is recorded with its error and the others go on.
+(``dense``: :mod:`gluestick_loc.evaluation.depth_correction`, hloc's rule with the current
+pycolmap API, which hloc's own ``correct_sfm_with_gt_depth`` no longer runs with), with the query
+pairs of ``--pairs`` (e.g. the ``pairs.txt`` our pipeline wrote, so both use the same retrieval).
+The database pairs come from the known poses, ``num_db_pairs`` per image, at most the other
+database images (a smaller scene gets fewer, with a warning). ``--evaluate NAME=FILE`` also scores
+other results files (ours) with hloc's evaluation. Writes ``summary.json`` and ``summary.md`` in
+``--outputs``; a step that fails is recorded in its row as one line (the full error is logged)
+and the other rows go on.
 """
 
 from __future__ import annotations
@@ -33,7 +35,9 @@ import sys
 import time
 from pathlib import Path
 
+from ..datasets import sevenscenes
 from ..utils.fs import atomic_write_json, atomic_write_text
+from .depth_correction import correct_with_depth
 
 logger = logging.getLogger(__name__)
 
@@ -54,12 +58,36 @@ def parse_evaluation(text: str) -> dict:
             "recall": recall}
 
 
+def one_line(err: BaseException | str, limit: int = 200) -> str:
+    """An error as one table cell: ``Type: first line`` (at most ``limit`` characters, no ``|``)."""
+    text = err if isinstance(err, str) else f"{type(err).__name__}: {err}"
+    lines = [s.strip() for s in str(text).splitlines() if s.strip()]
+    first = lines[0] if lines else "error"
+    if len(lines) > 1:
+        first += " (...)"
+    first = first.replace("|", "/")
+    return first if len(first) <= limit else first[: limit - 3] + "..."
+
+
+def clamp_db_pairs(requested: int, num_db: int, scene: str) -> int:
+    """Database pairs per image: ``requested``, at most the ``num_db - 1`` other database images."""
+    if num_db < 2:
+        raise ValueError(f"{scene}: {num_db} database image(s); hloc's database pairs need at least 2")
+    if requested > num_db - 1:
+        logger.warning("%s: --num-db-pairs %d is more than the %d other database images; using %d.",
+                       scene, requested, num_db - 1, num_db - 1)
+        return num_db - 1
+    if requested < 1:
+        raise ValueError(f"--num-db-pairs must be at least 1, got {requested}")
+    return requested
+
+
 def format_summary(rows: dict[str, dict], scene: str) -> str:
     """A Markdown table of :func:`run`'s rows: median error, 1 cm / 1° and 5 cm / 5° recall."""
     lines = [f"| {scene} | median error | 1 cm / 1° | 5 cm / 5° |", "|---|---|---|---|"]
     for name, row in rows.items():
         if "error" in row:
-            lines.append(f"| {name} | fails: {row['error']} | | |")
+            lines.append(f"| {name} | fails: {one_line(row['error'])} | | |")
             continue
         rec = row["recall"]
         lines.append(f"| {name} | {row['median_t_cm']:.1f} cm, {row['median_r_deg']:.2f}° "
@@ -89,22 +117,10 @@ def _evaluate(gt: Path, results: Path, list_file: Path) -> dict:
     return parse_evaluation("\n".join(capture.messages))
 
 
-def _without_empty_images(model: Path, out: Path) -> tuple[Path, list[str]]:
-    """``model``, or a copy in ``out`` without the database images that hold no 3D point.
-
-    hloc's ``correct_sfm_with_gt_depth`` stops on such an image (``need at least one array to
-    stack``); ``localize_sfm`` skips them anyway, so the copy localizes the same."""
-    from hloc.utils.read_write_model import read_model, write_model
-
-    cameras, images, points3D = read_model(model)
-    empty = sorted(im.name for im in images.values() if (im.point3D_ids == -1).all())
-    if not empty:
-        return model, []
-    logger.warning("%s: %d database images without 3D points left out before the depth correction: %s",
-                   model, len(empty), ", ".join(empty))
-    out.mkdir(parents=True, exist_ok=True)
-    write_model(cameras, {i: im for i, im in images.items() if im.name not in empty}, points3D, out)
-    return out, empty
+def _failed(step: str, err: BaseException) -> str:
+    """Log ``err`` in full; return it as one line for the table."""
+    logger.error("%s failed", step, exc_info=err)
+    return one_line(err)
 
 
 def _ours(cmd: list[str]) -> None:
@@ -115,30 +131,38 @@ def run(dataset: Path, scene: str, pairs: Path, outputs: Path, config: str = "si
         evaluate_files: dict[str, Path] | None = None, hloc_sift: bool = True, ours: bool = True,
         num_db_pairs: int = 20) -> dict[str, dict]:
     """Run hloc's localization (see the module docstring); returns ``{row name: metrics}``."""
-    from hloc import extract_features, localize_sfm, match_features, pairs_from_poses, triangulation
+    from hloc import localize_sfm, pairs_from_poses, triangulation
     from hloc.pipelines.Cambridge.utils import create_query_list_with_intrinsics
+    from hloc.utils.read_write_model import read_images_binary
 
     sfm_utils = importlib.import_module("hloc.pipelines.7Scenes.utils")
-    gt_sfm = importlib.import_module("hloc.pipelines.7Scenes.create_gt_sfm")
 
     images = dataset / scene
     gt = dataset / "7scenes_sfm_triangulated" / scene / "triangulated"
-    test_list, depth = gt / "list_test.txt", dataset / f"depth/7scenes_{scene}/train/depth"
+    test_list, depth_root = gt / "list_test.txt", dataset / f"depth/7scenes_{scene}"
     outputs.mkdir(parents=True, exist_ok=True)
     sfm_empty, queries, db_pairs = outputs / "sfm_empty", outputs / "queries.txt", outputs / "pairs-db.txt"
     sfm_utils.create_reference_sfm(gt, sfm_empty, test_list)
     create_query_list_with_intrinsics(gt, queries, test_list)
-    pairs_from_poses.main(sfm_empty, db_pairs, num_matched=num_db_pairs)
+    num_db = len(read_images_binary(sfm_empty / "images.bin"))  # the reference model, as hloc wrote it
+    pairs_from_poses.main(sfm_empty, db_pairs, num_matched=clamp_db_pairs(num_db_pairs, num_db, scene))
 
     inputs = {}  # method -> (features, database matches, query matches)
+    rows: dict[str, dict] = {}
     if hloc_sift:
         t0 = time.time()
-        conf = extract_features.confs["sift"]
-        conf = {**conf, "preprocessing": {**conf["preprocessing"], "globs": ["*.color.png"]}}
-        features = extract_features.main(conf, images, outputs, as_half=True)
-        nn = match_features.confs["NN-ratio"]
-        inputs["hloc_sift"] = (features, match_features.main(nn, db_pairs, conf["output"], outputs),
-                               match_features.main(nn, pairs, conf["output"], outputs), time.time() - t0)
+        try:
+            from hloc import extract_features, match_features
+
+            conf = extract_features.confs["sift"]
+            conf = {**conf, "preprocessing": {**conf["preprocessing"], "globs": ["*.color.png"]}}
+            features = extract_features.main(conf, images, outputs, as_half=True)
+            nn = match_features.confs["NN-ratio"]
+            inputs["hloc_sift"] = (features, match_features.main(nn, db_pairs, conf["output"], outputs),
+                                   match_features.main(nn, pairs, conf["output"], outputs), time.time() - t0)
+        except Exception as err:
+            error = _failed("hloc_sift: hloc's SIFT features and matches", err)
+            rows.update({"hloc_sift sparse": {"error": error}, "hloc_sift dense": {"error": error}})
     if ours:
         t0 = time.time()
         d = outputs / "ours"
@@ -152,34 +176,41 @@ def run(dataset: Path, scene: str, pairs: Path, outputs: Path, config: str = "si
                "--export", str(d / "matches-query.h5"), *cfg])
         inputs["ours"] = (d / "features.h5", d / "matches-db.h5", d / "matches-query.h5", time.time() - t0)
 
-    rows: dict[str, dict] = {}
     for method, (features, sfm_matches, loc_matches, t_match) in inputs.items():
         sparse, dense = outputs / f"sfm_{method}", outputs / f"sfm_{method}+depth"
         t0 = time.time()
-        rec = triangulation.main(sparse, sfm_empty, images, db_pairs, features, sfm_matches,
-                                 estimate_two_view_geometries=True)
-        models, errors = {"sparse": sparse}, {}
-        num_points = {"sparse": rec.num_points3D()}
-        with_points, dropped = _without_empty_images(sparse, outputs / f"sfm_{method}_with_points")
+        models, errors, num_points = {}, {}, {}
         try:
-            gt_sfm.correct_sfm_with_gt_depth(with_points, depth, dense)
-            models["dense"] = dense
-        except Exception as err:  # hloc's own failure, recorded in the table
-            errors["dense"] = f"{type(err).__name__}: {err}"
-            logger.warning("%s: hloc's correct_sfm_with_gt_depth failed: %s", method, err)
+            rec = triangulation.main(sparse, sfm_empty, images, db_pairs, features, sfm_matches,
+                                     estimate_two_view_geometries=True)
+            models["sparse"], num_points["sparse"] = sparse, rec.num_points3D()
+        except Exception as err:  # hloc's failure, one line in the table
+            errors["sparse"] = errors["dense"] = _failed(f"{method}: hloc's triangulation", err)
+        if "sparse" in models:
+            try:
+                stats = correct_with_depth(sparse, lambda n: sevenscenes.read_depth(n, depth_root=depth_root), dense)
+                models["dense"], num_points["dense"] = dense, stats["points_after"]
+            except Exception as err:
+                errors["dense"] = _failed(f"{method}: the depth correction", err)
         for kind in ("sparse", "dense"):
             if kind in errors:
                 rows[f"{method} {kind}"] = {"error": errors[kind]}
                 continue
             results = outputs / f"results_{method}_{kind}.txt"
-            localize_sfm.main(models[kind], queries, pairs, features, loc_matches, results,
-                              covisibility_clustering=False, prepend_camera_name=True)
-            rows[f"{method} {kind}"] = {**_evaluate(gt, results, test_list), "results": str(results),
-                                        "points3D": num_points.get(kind), "features_matches_s": t_match,
-                                        "sfm_localize_s": time.time() - t0,
-                                        "images_without_points": dropped}
+            try:
+                localize_sfm.main(models[kind], queries, pairs, features, loc_matches, results,
+                                  covisibility_clustering=False, prepend_camera_name=True)
+                metrics = _evaluate(gt, results, test_list)
+            except Exception as err:
+                rows[f"{method} {kind}"] = {"error": _failed(f"{method} {kind}: hloc's localize_sfm", err)}
+                continue
+            rows[f"{method} {kind}"] = {**metrics, "results": str(results), "points3D": num_points.get(kind),
+                                        "features_matches_s": t_match, "sfm_localize_s": time.time() - t0}
     for name, results in (evaluate_files or {}).items():
-        rows[name] = {**_evaluate(gt, Path(results), test_list), "results": str(results)}
+        try:
+            rows[name] = {**_evaluate(gt, Path(results), test_list), "results": str(results)}
+        except Exception as err:
+            rows[name] = {"error": _failed(f"{name}: hloc's evaluation of {results}", err)}
 
     atomic_write_json(outputs / "summary.json", rows)
     atomic_write_text(outputs / "summary.md", format_summary(rows, scene))

@@ -1,8 +1,9 @@
 """hloc's own 7-Scenes localization on a 7-Scenes layout, beside ours
 (:mod:`gluestick_loc.evaluation.hloc_7scenes`).
 
-    python -m pipelines.hloc_7scenes --dataset DIR --scene stairs --pairs FILE --outputs DIR
-        [--evaluate NAME=results.txt ...] [--skip-hloc-sift] [--skip-ours]
+    python -m gluestick_loc.pipelines.hloc_7scenes --dataset DIR --scene stairs --pairs FILE --outputs DIR
+        [--config sift_gluestick] [--num-db-pairs 20] [--evaluate NAME=results.txt ...]
+        [--skip-hloc-sift] [--skip-ours]
 
 Needs hloc (``pip install -e`` of its checkout; it is not on PyPI) in the same environment.
 Writes ``summary.json`` and ``summary.md`` in ``--outputs`` and prints the table.
@@ -26,7 +27,11 @@ def parse_args(argv=None):
     p.add_argument("--scene", required=True)
     p.add_argument("--pairs", type=Path, required=True, help="query pairs (hloc pairs file)")
     p.add_argument("--outputs", type=Path, required=True)
-    p.add_argument("--config", default="sift_gluestick", help="gluestick_loc features config")
+    p.add_argument("--config", default="sift_gluestick",
+                   help="the matcher of the 'ours' rows: a features config (sift_gluestick, weightfree, gluestick) "
+                        "or YAML path")
+    p.add_argument("--num-db-pairs", type=int, default=20,
+                   help="database pairs per image for hloc's triangulation (at most the other database images)")
     p.add_argument("--evaluate", nargs="*", default=[], metavar="NAME=FILE",
                    help="more results files to score with hloc's evaluation")
     p.add_argument("--skip-hloc-sift", action="store_true")
@@ -50,7 +55,7 @@ def main(argv=None) -> None:
         sys.exit("hloc is not installed: clone https://github.com/cvg/Hierarchical-Localization "
                  "and pip install -e it into this environment")
     rows = run(a.dataset, a.scene, a.pairs, a.outputs, a.config, a.evaluate, not a.skip_hloc_sift,
-               not a.skip_ours)
+               not a.skip_ours, num_db_pairs=a.num_db_pairs)
     print(format_summary(rows, a.scene), end="")
 
 
