@@ -66,7 +66,8 @@ STAND_IN_MATCH_FEATURES = textwrap.dedent('''
                 t.join()
 
 
-    def match_from_paths(Model, model_conf, pairs, batches, match_path, feature_path_q, feature_path_ref):
+    def match_from_paths(Model, model_conf, pairs, batches, match_path, feature_path_q, feature_path_ref,
+                         pairs_path=None, overwrite=False):
         model = Model(model_conf)
         writer_queue = Writers(partial(writer_fn, match_path=match_path))
         for idx, data in enumerate(batches):
@@ -232,3 +233,89 @@ def test_match_features_takes_hlocs_arguments_and_keeps_lines(tmp_path):
         hloc_adapter.match_features(conf, pairs, tmp_path / "feats-gl.h5")
     with pytest.raises(ValueError, match="one features file"):
         hloc_adapter.match_features(conf, pairs, "feats-gl", export_dir=tmp_path, features_ref=tmp_path / "other.h5")
+
+
+def test_plugin_refuses_rotations_without_the_image_folder(tmp_path):
+    with pytest.raises(ValueError, match=r'rotations=4 re-extracts the second image .* add "image_dir"'):
+        GlueStickLoc({"config": "weightfree", "overrides": ["rotations=4"]})
+    with pytest.raises(FileNotFoundError, match="image_dir .* is not a folder"):
+        GlueStickLoc({"config": "weightfree", "overrides": ["rotations=4"], "image_dir": str(tmp_path / "none")})
+
+
+def test_plugin_matches_a_rotated_pair_as_the_match_stage_does(tmp_path, monkeypatch):
+    import cv2
+
+    from gluestick_loc import extract
+    from gluestick_loc.config import PACKAGE_DIR, load_config
+
+    images = tmp_path / "images"
+    images.mkdir()
+    photos = PACKAGE_DIR / "assets" / "train_images"
+    cv2.imwrite(str(images / "a.png"), cv2.imread(str(photos / "gluestick_pair_img1.jpg")))
+    cv2.imwrite(str(images / "b.png"), np.rot90(cv2.imread(str(photos / "gluestick_pair_img2.jpg"))).copy())
+    conf = load_config("sift_gluestick", ["rotations=4"])
+    feats = extract.main(conf, images, tmp_path / "features.h5")
+    (tmp_path / "pairs.txt").write_text("a.png b.png\n")
+    ours = match.main(conf, tmp_path / "pairs.txt", feats, tmp_path / "stage.h5", image_dir=images)
+    module = stand_in_hloc()
+    monkeypatch.setitem(sys.modules, "hloc.match_features", module)
+    out = tmp_path / "plugin.h5"
+    model_conf = {"config": "sift_gluestick", "overrides": ["rotations=4"], "image_dir": str(images)}
+    module.match_from_paths(GlueStickLoc, model_conf, [("a.png", "b.png")],
+                            [hloc_batch_from_file(feats, "a.png", "b.png")], out, feats, feats)
+    with h5py.File(out, "r") as got, h5py.File(ours, "r") as ref:
+        g, r = got[names_to_pair("a.png", "b.png")], ref[names_to_pair("a.png", "b.png")]
+        assert int(g["rotation1"][()]) == int(r["rotation1"][()]) == 3  # a quarter turn back
+        assert "matches0" not in g  # hloc's get_matches refuses it rather than misreading it
+        assert sorted(g.keys()) == sorted(r.keys())
+        for key in r.keys():
+            np.testing.assert_array_equal(g[key][()], r[key][()], err_msg=key)
+        m = match.read_matches(got, "a.png", "b.png")
+    assert (m["line_matches0"] >= 0).sum() > 10 and (m["matches0"] >= 0).sum() > 20
+
+
+def test_plugin_says_overwrite_true_for_pairs_hloc_wrote_points_only(tmp_path, monkeypatch, caplog):
+    module = stand_in_hloc()
+    monkeypatch.setitem(sys.modules, "hloc.match_features", module)
+    names = ["q/a.png", "db/b.png", "db/c.png"]
+    feats = tmp_path / "features.h5"
+    write_features(feats, names, np.random.default_rng(0))
+    out = tmp_path / "matches.h5"
+    module.writer_fn((names_to_pair("q/a.png", "db/b.png"), {"matches0": torch.tensor([[1, -1]]),
+                                                            "matching_scores0": torch.tensor([[0.5, 0]])}), out)
+    pairs_path = tmp_path / "pairs.txt"
+    pairs_path.write_text("q/a.png db/b.png\nq/a.png db/c.png\n")
+    with caplog.at_level("WARNING", logger="gluestick_loc.hloc_adapter"):
+        # hloc filters the stored pair out and matches the new one
+        module.match_from_paths(GlueStickLoc, {"config": "weightfree"}, [("q/a.png", "db/c.png")],
+                                [hloc_batch_from_file(feats, "q/a.png", "db/c.png")], out, feats, feats,
+                                pairs_path=pairs_path)
+    assert "1 pairs already hold point matches only" in caplog.text and "overwrite=True" in caplog.text
+    hloc_adapter.get_line_matches(out, "q/a.png", "db/c.png")
+    with pytest.raises(match.PointsOnlyMatchesError, match=r"match_features.main\(\.\.\., overwrite=True\)"):
+        hloc_adapter.get_line_matches(out, "q/a.png", "db/b.png")
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="gluestick_loc.hloc_adapter"):  # overwrite=True: nothing to say
+        module.match_from_paths(GlueStickLoc, {"config": "weightfree"}, [("q/a.png", "db/b.png")],
+                                [hloc_batch_from_file(feats, "q/a.png", "db/b.png")], tmp_path / "m2.h5", feats,
+                                feats, pairs_path=pairs_path, overwrite=True)
+    assert "overwrite=True" not in caplog.text
+
+
+def test_plugin_runs_the_matcher_on_its_share_of_torch_threads():
+    assert hloc_adapter.matcher_threads(2) == 1 and hloc_adapter.matcher_threads(16) == 15
+    assert hloc_adapter.matcher_threads(1) == 1
+    rng = np.random.default_rng(0)
+    f0 = toy_features(rng)
+    model = GlueStickLoc({"config": "weightfree", "threads": 1})
+    seen = []
+    net = model.net
+
+    def recording(a, b):
+        seen.append(torch.get_num_threads())
+        return net(a, b)
+
+    model.net = recording
+    before = torch.get_num_threads()
+    model(as_hloc_batch(f0, f0))
+    assert seen == [1] and torch.get_num_threads() == before
