@@ -47,7 +47,7 @@ def run(dataset: Path, outputs: Path, pairs: Path | None = None, gt: Path | None
     """Run the pipeline; returns ``{"inloc": {variant: metrics}}``.
 
     ``conf``: an already loaded pipeline config (``config`` and ``overrides`` are then unused)."""
-    conf = conf if conf is not None else common.load_pipeline_config(config, overrides)
+    conf = conf if conf is not None else common.load_pipeline_config(config, overrides, DEFAULT_CONFIG)
     task = inloc_scene(dataset, pairs, gt, conf.evaluation.thresholds)
     logger.info("InLoc: %d database cutouts, %d queries.", len(task.db_names), len(task.query_names))
     results = {task.name: run_scene(task, conf, Path(outputs), pairs, variants, until)}
@@ -62,7 +62,7 @@ def parse_args(argv=None):
     p.add_argument("--outputs", type=Path, required=True)
     p.add_argument("--pairs", type=Path, help="hloc pairs file, e.g. pairs-query-netvlad40.txt")
     p.add_argument("--gt", type=Path, help="ground-truth query poses (name qw qx qy qz tx ty tz)")
-    p.add_argument("--config", default=DEFAULT_CONFIG, help="localization config name or YAML path")
+    p.add_argument("--config", default=DEFAULT_CONFIG, help=common.CONFIG_HELP)
     p.add_argument("--variants", nargs="+", help="method variants of the config to run (default: all)")
     p.add_argument("--until", choices=STAGES, help="last stage to run (a job array runs one at a time)")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")

@@ -45,7 +45,8 @@ def run_batch(batch_conf, outputs: Path | None = None) -> dict:
             raise ValueError(f"Batch entry {entry.get('name') or entry.type}: unknown type {entry.type!r} "
                              "(sevenscenes or inloc)")
         default = sevenscenes.DEFAULT_CONFIG if entry.type == "sevenscenes" else inloc.DEFAULT_CONFIG
-        confs.append(common.load_pipeline_config(entry.get("config") or default, list(entry.get("overrides") or [])))
+        confs.append(common.load_pipeline_config(entry.get("config") or default, list(entry.get("overrides") or []),
+                                                 default))
     for entry, conf in zip(batch_conf.datasets, confs):
         name = entry.get("name") or entry.type
         root = ensure_dataset(entry.path, entry.type, entry.get("generate"), name)
@@ -70,7 +71,8 @@ def run_batch(batch_conf, outputs: Path | None = None) -> dict:
 @cli_errors
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", default="batch", help="batch config name or YAML path")
+    p.add_argument("--config", default="batch", help="batch config name or YAML path; an entry's matcher is its "
+                   "config's features (config: weightfree or overrides: [features=weightfree])")
     p.add_argument("--outputs", type=Path, help="overrides the config's outputs")
     p.add_argument("overrides", nargs="*", help="batch config overrides key=value")
     a = p.parse_args(argv)

@@ -44,7 +44,7 @@ def run(dataset: Path, outputs: Path, scenes: Sequence[str] | None = None, pairs
     """Run the pipeline on the scenes; returns ``{task name: {variant: metrics}}``.
 
     ``conf``: an already loaded pipeline config (``config`` and ``overrides`` are then unused)."""
-    conf = conf if conf is not None else common.load_pipeline_config(config, overrides)
+    conf = conf if conf is not None else common.load_pipeline_config(config, overrides, DEFAULT_CONFIG)
     scenes = list(scenes or conf.dataset.get("scenes") or list_sevenscenes(dataset))
     results = {}
     for scene in scenes:
@@ -63,7 +63,7 @@ def parse_args(argv=None):
     p.add_argument("--outputs", type=Path, required=True)
     p.add_argument("--scenes", nargs="+", help="scene folder names (default: all)")
     p.add_argument("--pairs", help="hloc pairs file; '{scene}' is replaced by the scene name")
-    p.add_argument("--config", default=DEFAULT_CONFIG, help="localization config name or YAML path")
+    p.add_argument("--config", default=DEFAULT_CONFIG, help=common.CONFIG_HELP)
     p.add_argument("--variants", nargs="+", help="method variants of the config to run (default: all)")
     p.add_argument("--until", choices=STAGES, help="last stage to run (a job array runs one at a time)")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
