@@ -30,6 +30,11 @@ naming the file and what to do, from both ways. hloc starts its writer threads b
 pair and never stops them when the matcher raises, which would leave the process hanging: the
 plug-in stops them before it raises.
 
+The plug-in's conf (:class:`HlocMatcherMixin`) also takes ``image_dir`` (needed for
+``rotations=4``: hloc gives a matcher image names only) and ``threads``. hloc skips pairs already
+in the matches file, also points-only ones: the plug-in logs that ``overwrite=True`` matches them
+again with lines. More in ``docs/hloc.md``.
+
 Readers: :func:`get_line_matches` is hloc's ``get_matches`` for lines; hloc's ``get_matches``
 and ``get_keypoints`` read the point matches as they are. Pairs matched with a rotated image
 (``rotations: 4``) are stored so that hloc's ``get_matches`` refuses them (see
@@ -38,6 +43,8 @@ and ``get_keypoints`` read the point matches as they are. Pairs matched with a r
 
 from __future__ import annotations
 
+import logging
+import os
 import sys
 from functools import partial
 from pathlib import Path
@@ -45,9 +52,6 @@ from pathlib import Path
 import h5py
 import numpy as np
 import torch
-
-import logging
-import os
 
 from .api import match_rotations
 from .config import DEFAULT_CONFIG, load_config
