@@ -31,7 +31,7 @@ pair and never stops them when the matcher raises, which would leave the process
 plug-in stops them before it raises.
 
 The plug-in's conf (:class:`HlocMatcherMixin`) also takes ``image_dir`` (needed for
-``rotations=4``: hloc gives a matcher image names only) and ``threads``. hloc skips pairs already
+``rotations=4``: hloc gives a matcher image names only) and ``pair_threads``. hloc skips pairs already
 in the matches file, also points-only ones: the plug-in logs that ``overwrite=True`` matches them
 again with lines. More in ``docs/hloc.md``.
 
@@ -56,7 +56,8 @@ import torch
 from .api import match_rotations
 from .config import DEFAULT_CONFIG, load_config
 from .features import FEATURE_KEYS, to_storage
-from .match import STORED_KEYS, ForeignFeaturesError, foreign_features_message, read_matches, to_stored
+from .match import (PAIR_THREADS, STORED_KEYS, ForeignFeaturesError, foreign_features_message, match_concurrently,
+                    read_matches, to_stored)
 from .models import build_extractor, build_matcher
 from .utils.h5 import names_to_pair, names_to_pair_old, open_h5
 from .utils.io import read_image
@@ -64,17 +65,6 @@ from .utils.io import read_image
 logger = logging.getLogger(__name__)
 
 POINT_INPUTS = ["keypoints0", "keypoints1", "descriptors0", "descriptors1"]
-HLOC_LOADER_WORKERS = 5  # hloc's match_features: DataLoader(num_workers=5)
-
-
-def matcher_threads(cores: int | None = None) -> int:
-    """torch threads for the plug-in's matcher: the cores this process may use, less one for
-    hloc's loader workers and writer threads while they are busy, at least 1."""
-    if cores is None:
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, cores - 1)
-
-
 def find_pair_or_none(h5, a: str, b: str):
     """The key of pair (a, b) in an open matches file, in either order or hloc's old naming, or None."""
     for x, y in ((a, b), (b, a)):
@@ -218,11 +208,16 @@ class HlocMatcherMixin:
     Conf: ``config`` (a features config name or path), ``overrides`` (``key=value``) and, for
     ``rotations=4``, ``image_dir``: the image root given to hloc's ``extract_features`` (hloc
     gives a matcher the pair's image names, not the images; the second image is read from there
-    and extracted turned by 90/180/270 degrees). torch runs ``threads`` threads while the matcher
-    runs (default: one per core hloc's loader workers leave free, at least 1) and is restored after.
+    and extracted turned by 90/180/270 degrees).
+
+    hloc calls the matcher one pair at a time. As our match stage does, the plug-in matches
+    ``pair_threads`` pairs at once (default: the config's, 2) with torch's threads split among
+    them (:func:`gluestick_loc.match.match_concurrently`): when hloc asks for pair i, it matches
+    i and the next pairs of hloc's list (their features read from hloc's features files) and
+    answers the next calls from those results. Rotation search runs one pair at a time.
     """
 
-    default_conf = {"config": DEFAULT_CONFIG, "overrides": [], "image_dir": None, "threads": None}
+    default_conf = {"config": DEFAULT_CONFIG, "overrides": [], "image_dir": None, "pair_threads": None}
     # Lines are checked by _forward, which can say what is wrong and stop hloc's writer threads.
     required_inputs = POINT_INPUTS
 
@@ -239,7 +234,8 @@ class HlocMatcherMixin:
             raise FileNotFoundError(f"gluestick_loc plug-in: image_dir {self.image_dir} is not a folder")
         self.net = build_matcher(full.matcher)
         self.extractor = build_extractor(full.extractor) if self.rotations > 1 else None
-        self.threads = int(conf.get("threads") or matcher_threads())
+        self.pair_threads = int(conf.get("pair_threads") or full.get("pair_threads", PAIR_THREADS))
+        self._ahead: dict[tuple[int, tuple[str, str]], dict] = {}  # (idx, names) -> prediction
         install_hloc_writer()
         local = _hloc_frame()
         if local is not None:
@@ -257,6 +253,15 @@ class HlocMatcherMixin:
             value = value.detach().cpu().numpy() if torch.is_tensor(value) else np.asarray(value)
             group[key] = value[0]  # hloc's DataLoader adds a batch dimension (and casts to float)
         return to_storage(group)
+
+    def _features_from_file(self, fh, name: str, i: int) -> dict:
+        """What :meth:`_features` makes of hloc's loader output for image ``name`` of an open
+        features file (hloc's dataset: every dataset cast to float, a batch dimension)."""
+        data = {f"{k}{i}": torch.from_numpy(np.asarray(v[()])).float()[None] for k, v in fh[name].items()}
+        missing = [k for k in FEATURE_KEYS if f"{k}{i}" not in data and k != "image_size"]
+        if missing:
+            raise KeyError(f"{name}: no {missing}")
+        return self._features(data, i)
 
     def _check(self, data: dict) -> None:
         """Raise ForeignFeaturesError (after stopping hloc's writers) for features without lines."""
@@ -285,21 +290,46 @@ class HlocMatcherMixin:
                                "(it reads the pair's image names there)")
         return pairs[idx]
 
+    def _hloc_loop(self):
+        """(pairs, idx, features paths) of hloc's matching loop that is calling, or None."""
+        frame = _hloc_frame()
+        local = frame.f_locals if frame is not None else {}
+        if local.get("pairs") is None or local.get("idx") is None:
+            return None
+        return local["pairs"], int(local["idx"]), local.get("feature_path_q"), local.get("feature_path_ref")
+
+    def _match_ahead(self, f0: dict, f1: dict) -> dict:
+        """The prediction of hloc's current pair; with ``pair_threads`` > 1, the next pairs of hloc's
+        list are matched at the same time and kept for the calls that ask for them."""
+        loop = self._hloc_loop() if self.pair_threads > 1 else None
+        if loop is None:
+            return self.net(f0, f1)
+        pairs, idx, path_q, path_r = loop
+        hit = self._ahead.pop((idx, tuple(pairs[idx])), None)
+        if hit is not None:
+            return hit
+        self._ahead.clear()
+        nxt = list(range(idx + 1, min(idx + self.pair_threads, len(pairs))))
+        items = [(f0, f1)]
+        try:
+            with open_h5(path_q) as fq, open_h5(path_r) as fr:
+                items += [(self._features_from_file(fq, pairs[j][0], 0), self._features_from_file(fr, pairs[j][1], 1))
+                          for j in nxt]
+        except Exception:  # a pair hloc's loader will give, then checked like any other
+            items, nxt = items[:1], []
+        preds = list(match_concurrently(self.net, items, self.pair_threads))
+        self._ahead = {(j, tuple(pairs[j])): pred for j, pred in zip(nxt, preds[1:])}
+        return preds[0]
+
     def _forward(self, data: dict) -> dict:
         self._check(data)
         f0, f1 = self._features(data, 0), self._features(data, 1)
-        previous = torch.get_num_threads()
-        torch.set_num_threads(self.threads)
-        try:
-            if self.rotations > 1:
-                name1 = self._pair_names()[1]
-                k, feats1, pred = match_rotations(self.extractor, self.net, f0,
-                                                  read_image(Path(self.image_dir) / name1), self.rotations,
-                                                  upright1=f1)
-            else:
-                k, feats1, pred = 0, None, self.net(f0, f1)
-        finally:
-            torch.set_num_threads(previous)
+        if self.rotations > 1:
+            name1 = self._pair_names()[1]
+            k, feats1, pred = match_rotations(self.extractor, self.net, f0, read_image(Path(self.image_dir) / name1),
+                                              self.rotations, upright1=f1)
+        else:
+            k, feats1, pred = 0, None, self._match_ahead(f0, f1)
         out = {}
         for key in ("matches0", "matches1", "line_matches0", "line_matches1"):
             out[key] = torch.from_numpy(np.asarray(pred[key], dtype=np.int64))[None]

@@ -302,20 +302,45 @@ def test_plugin_says_overwrite_true_for_pairs_hloc_wrote_points_only(tmp_path, m
     assert "overwrite=True" not in caplog.text
 
 
-def test_plugin_runs_the_matcher_on_its_share_of_torch_threads():
-    assert hloc_adapter.matcher_threads(2) == 1 and hloc_adapter.matcher_threads(16) == 15
-    assert hloc_adapter.matcher_threads(1) == 1
-    rng = np.random.default_rng(0)
-    f0 = toy_features(rng)
-    model = GlueStickLoc({"config": "weightfree", "threads": 1})
-    seen = []
-    net = model.net
+def test_plugin_matches_pair_threads_pairs_at_once_with_the_same_results(tmp_path, monkeypatch):
+    """hloc asks for one pair at a time; the plug-in matches the next one with it (as our match
+    stage does, torch's threads split between them) and gives the same matches as one by one."""
+    import threading
 
-    def recording(a, b):
-        seen.append(torch.get_num_threads())
-        return net(a, b)
+    module = stand_in_hloc()
+    monkeypatch.setitem(sys.modules, "hloc.match_features", module)
+    names = ["q/a.png", "db/b.png", "db/c.png", "db/d.png"]
+    feats = tmp_path / "features.h5"
+    write_features(feats, names, np.random.default_rng(3))
+    pairs = [("q/a.png", n) for n in names[1:]]
+    calls = []
 
-    model.net = recording
-    before = torch.get_num_threads()
-    model(as_hloc_batch(f0, f0))
-    assert seen == [1] and torch.get_num_threads() == before
+    class Recording(GlueStickLoc):
+        def _init(self, conf):
+            super()._init(conf)
+            net = self.net
+
+            def recording(f0, f1):
+                calls.append((threading.get_ident(), torch.get_num_threads()))
+                return net(f0, f1)
+
+            self.net = recording
+
+    got = {}
+    for k in (1, 2):
+        out = tmp_path / f"m{k}.h5"
+        calls.clear()
+        module.match_from_paths(Recording, {"config": "weightfree", "pair_threads": k}, pairs,
+                                [hloc_batch_from_file(feats, *pr) for pr in pairs], out, feats, feats)
+        got[k] = (out, list(calls))
+    assert len(got[1][1]) == len(got[2][1]) == 3  # each pair matched once
+    main = threading.get_ident()
+    assert {ident for ident, _ in got[1][1]} == {main}  # one by one, in hloc's loop
+    assert main not in {ident for ident, _ in got[2][1]}  # in match_concurrently's threads ...
+    if torch.get_num_threads() >= 2:  # ... with half of torch's threads each
+        assert {n for _, n in got[2][1]} == {torch.get_num_threads() // 2}
+    with h5py.File(got[1][0], "r") as one, h5py.File(got[2][0], "r") as two:
+        for pr in pairs:
+            key = names_to_pair(*pr)
+            for name in match.STORED_KEYS:
+                np.testing.assert_array_equal(one[key][name][()], two[key][name][()], err_msg=f"{key} {name}")
