@@ -632,13 +632,14 @@ def load_config(name_or_path: str | os.PathLike | DictConfig | dict | None = Non
     _check_values(conf, kind, layers)
     if kind == "localization":
         conf = _localization_matcher(conf, layers)
+        _refuse_two_view_values(conf, layers[:n_feature_layers], layers[n_feature_layers:])
     return conf
 
 
 def _refuse_other_use(kind: str | None, layers: list[tuple[str, DictConfig]], n_feature_layers: int) -> None:
-    """A localization config's own layers (its file and overrides, not the features config it
-    names) may not set two-view matcher keys; a two-view command's overrides may not set
-    ``localization_matcher``. Each refusal names the key and the section it belongs to."""
+    """A two-view command's overrides may not set ``localization_matcher``, nor any layer
+    ``localization_matcher.verification``; each refusal names the key and the section it belongs to
+    (a localization config's two-view keys: :func:`_refuse_two_view_values`)."""
     if kind == "features":
         for source, layer in layers:
             if source.startswith("override") and "localization_matcher" in layer:
@@ -646,18 +647,6 @@ def _refuse_other_use(kind: str | None, layers: list[tuple[str, DictConfig]], n_
                                   f"pipelines.inloc, pipelines.run); two-view matching reads matcher.*")
     if kind != "localization":
         return
-    for source, layer in layers[n_feature_layers:]:
-        matcher = layer.get("matcher")
-        if not isinstance(matcher, DictConfig):
-            continue
-        for key in matcher:
-            if key in TWO_VIEW_ONLY:
-                raise ConfigError(f"matcher.{key} ({source}) is a two-view setting (features configs: Matcher, "
-                                  f"match_pair, the hloc plug-in); localization never verifies pairs two-view, its "
-                                  f"hybrid RANSAC against the 3D map does")
-            if key in PER_USE:
-                raise ConfigError(f"matcher.{key} ({source}) is the two-view setting; localization has its own: "
-                                  f"localization_matcher.{key}")
     for source, layer in layers:
         own = layer.get("localization_matcher")
         if isinstance(own, DictConfig):
@@ -676,6 +665,47 @@ def for_localization(conf: DictConfig) -> DictConfig:
     whose matcher is that already). For stages run outside the pipelines, e.g. ``gluestick_loc.match
     --use localization`` before hloc's ``localize_sfm``."""
     return _localization_matcher(conf, [])
+
+
+def _refuse_two_view_values(conf: DictConfig, feature_layers: list[tuple[str, DictConfig]],
+                            own_layers: list[tuple[str, DictConfig]]) -> None:
+    """A localization config's own layers (its file and overrides, not the features config it names)
+    may set a two-view matcher key (PER_USE, TWO_VIEW_ONLY) only to the value localization uses
+    anyway: the features config's ``localization_matcher`` over its ``matcher``, unverified -- as a
+    run's saved ``config.yaml`` does. Any other value is refused, naming the key to use instead."""
+    base = OmegaConf.structured(_variant_schema("matcher", conf.matcher.name))
+    for _, layer in feature_layers:
+        base = OmegaConf.merge(base, layer.get("matcher") or {})
+    base = OmegaConf.merge(base, conf.get("localization_matcher") or {})
+    base.verification.model = None
+
+    def differing(node: DictConfig, ref, prefix: str):
+        for key in node:
+            value, want = node._get_node(key), ref.get(key) if isinstance(ref, DictConfig) else None
+            if isinstance(value, DictConfig) and isinstance(want, DictConfig):
+                yield from differing(value, want, f"{prefix}{key}.")
+                continue
+            a = OmegaConf.to_container(value) if isinstance(value, (DictConfig, ListConfig)) else value._value()
+            b = OmegaConf.to_container(want) if isinstance(want, (DictConfig, ListConfig)) else want
+            same = a == b or (isinstance(a, (int, float)) and isinstance(b, (int, float)) and float(a) == float(b))
+            if not same:
+                yield f"{prefix}{key}"
+
+    for source, layer in own_layers:
+        matcher = layer.get("matcher")
+        if not isinstance(matcher, DictConfig):
+            continue
+        keys = [k for k in matcher if k in TWO_VIEW_ONLY or k in PER_USE]
+        for key in keys:
+            bad = next(differing(OmegaConf.create({key: matcher._get_node(key)}), base, ""), None)
+            if bad is None:
+                continue
+            if key in TWO_VIEW_ONLY:
+                raise ConfigError(f"matcher.{bad} ({source}) is a two-view setting (features configs: Matcher, "
+                                  f"match_pair, the hloc plug-in); localization never verifies pairs two-view, its "
+                                  f"hybrid RANSAC against the 3D map does")
+            raise ConfigError(f"matcher.{bad} ({source}) is the two-view setting; localization has its own: "
+                              f"localization_matcher.{bad}")
 
 
 def _localization_matcher(conf: DictConfig, layers: list[tuple[str, DictConfig]]) -> DictConfig:

@@ -91,8 +91,18 @@ def test_localization_matches_with_its_own_matcher_settings_and_never_verifies()
     assert for_localization(load_config("sift_gluestick")).matcher == loc.matcher
 
 
+def test_a_saved_localization_config_loads_again(tmp_path):
+    for features in ("sift_gluestick", "weightfree"):
+        conf = load_config("localization/sevenscenes", [f"features={features}", "localization.num_db=5"],
+                           kind="localization")
+        saved = tmp_path / f"{features}.yaml"
+        saved.write_text(OmegaConf.to_yaml(conf))  # as run_scene writes config.yaml
+        assert load_config(saved, kind="localization") == conf
+
+
 @pytest.mark.parametrize("override, named", [
-    ("matcher.verification.model=null", "matcher.verification .*two-view setting"),
+    ("matcher.verification.model=fundamental", "matcher.verification.model .*two-view setting"),
+    ("matcher.line_filter_threshold=0.1", "localization_matcher.line_filter_threshold"),
     ("matcher.filter_threshold=0.2", "localization_matcher.filter_threshold"),
     ("matcher.support.min_support=3", "localization_matcher.support"),
     ("localization_matcher.verification.model=fundamental", "never verifies"),
