@@ -15,6 +15,9 @@ provenance changed (:mod:`gluestick_loc.provenance`). The dataset adapters (``pi
 5. ``localize`` per method variant -> ``<variant>/`` (:mod:`gluestick_loc.localization.localize`):
                 logs.jsonl, results.txt (hloc format), metrics.json, figures/.
 
+Before the stages, ``scene.json`` records the scene's queries, cameras, ground truth and database
+cameras for the report (:mod:`gluestick_loc.report`), which the pipelines write at their end.
+
 Variants (config ``variants``): ``method: hybrid`` (the point+line hybrid RANSAC with the
 ``localization`` options, ``use_points`` / ``use_lines`` select points+lines, points-only or
 lines-only) or ``method: pycolmap`` (the points-only COLMAP baseline on the same matches).
@@ -30,7 +33,7 @@ from typing import Mapping, Sequence
 
 from omegaconf import DictConfig, OmegaConf
 
-from . import executors, extract, match
+from . import executors, extract, match, report
 from .config import to_dict
 from .localization import lift_db, localize
 from .localization.localize import LocalizeConfig
@@ -71,6 +74,8 @@ def run_scene(task: Scene, conf: DictConfig, out: Path, pairs_path: Path | None 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "config.yaml", OmegaConf.to_yaml(conf))
+    if executors.from_conf(conf).shard is None:  # what the report needs of the scene (a shard leaves it to the merge)
+        report.write_scene_info(task, out)
     all_variants = to_dict(conf.variants)
     names = list(variants) if variants else list(all_variants)
     unknown = [v for v in names if v not in all_variants]

@@ -33,7 +33,9 @@ class Scene:
     result_name(name) -> the name written to results.txt. thresholds: recall thresholds
     ((metres, degrees), ...). gt_errors: messages about queries left out of the evaluation.
     geometry_id: what db_geometry and query_camera read (dataset settings), recorded in the
-    provenance of the lifted database and the localization.
+    provenance of the lifted database and the localization. db_center(name) -> (3,) world
+    camera centre of a database image, for display only (the report's 3D view), where a pose
+    would be costly; None: the report draws the poses of db_pose.
     """
 
     name: str
@@ -48,6 +50,7 @@ class Scene:
     result_name: Callable[[str], str] = lambda n: n
     gt_errors: list[str] = field(default_factory=list)
     geometry_id: Mapping | None = None
+    db_center: Callable[[str], np.ndarray] | None = None
 
 
 def check_pairs(pairs: list[tuple[str, str]], scene: Scene, source: str) -> list[tuple[str, str]]:
@@ -247,7 +250,11 @@ def inloc_scene(dataset: str | Path, pairs: str | Path | None = None, gt_path: s
         return {"xyz": inloc.read_xyz(mat), "T": inloc.read_alignment(inloc.alignment_path(root, name)),
                 "source": str(mat)}
 
+    def db_center(name: str) -> np.ndarray:
+        # A cutout is rendered from its scan's position: the scan frame's origin in the world.
+        return inloc.read_alignment(inloc.alignment_path(root, name))[:3, 3]
+
     return Scene(name="inloc", image_root=root, db_names=db_names, query_names=queries, query_camera=query_camera,
-                 db_pose=lambda n: cutout_pose(root, n), db_geometry=db_geometry, gt=gt,
+                 db_pose=lambda n: cutout_pose(root, n), db_geometry=db_geometry, gt=gt, db_center=db_center,
                  thresholds=[tuple(t) for t in thresholds or INLOC_THRESHOLDS], result_name=lambda n: Path(n).name,
                  geometry_id={"dataset": "inloc"})

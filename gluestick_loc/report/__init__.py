@@ -89,7 +89,10 @@ def page(scene_dir: str | Path, max_mb: float = MAX_MB, max_points: int = MAX_PO
     scene_dir = Path(scene_dir)
     scene = load_scene(scene_dir)
     plotly_js = _plotly_js()
-    m = load_map(scene_dir / "lifted.h5", max_points, max_lines)
+    # The map takes at most half of what plotly.js leaves (16 base64 bytes a point, 48 a segment).
+    avail = max_mb * 1e6 - len(plotly_js) - _MARGIN
+    share = min(1.0, max(0.0, 0.5 * avail / (16 * max_points + 48 * max_lines)))
+    m = load_map(scene_dir / "lifted.h5", int(share * max_points), int(share * max_lines))
     if m["note"]:
         scene["notes"].append(m["note"])
     scene["map"] = map_payload(m)

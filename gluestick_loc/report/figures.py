@@ -107,7 +107,13 @@ def reprojection(vdir: Path, row: Mapping, entry: Mapping | None, image_root: Pa
         img = cv2.imread(str(png), cv2.IMREAD_COLOR)
         if img is not None:
             return img, f"figures/{png.name} (drawn by the run)"
-    if "pose" not in row:
+    if "pose" not in row:  # the photo itself: what the query saw
+        if image_root is not None and (image_root / row["name"]).is_file():
+            try:
+                return cv2.cvtColor(_read(image_root / row["name"]), cv2.COLOR_RGB2BGR), \
+                    "no pose, nothing to reproject: the query image"
+            except (OSError, ValueError):
+                pass
         return None, "no pose: nothing to reproject"
     if not entry:
         return None, "no entry in results.txt_logs.pkl"

@@ -1,0 +1,267 @@
+"""The HTML report of a localization run: built from a real run of the synthetic stairs scene,
+read back from its embedded data, and opened in headless Chromium when it is installed."""
+
+import dataclasses
+import json
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+
+from gluestick_loc import report
+from gluestick_loc.config import load_config
+from gluestick_loc.datasets import synthetic
+from gluestick_loc.localization import lift_db
+from gluestick_loc.localization.localize import finish, retrieved_of
+from gluestick_loc.localization.scene import sevenscenes_scene
+from gluestick_loc.pipeline import run_scene
+from gluestick_loc.utils.fs import read_journal, write_jsonl
+
+pytestmark = pytest.mark.slow
+OVERRIDES = ["retrieval.num_pairs=4", "localization.num_db=4", "figures.num_queries=1"]
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    data = tmp_path_factory.mktemp("data")
+    synthetic.generate("7scenes", "stairs", data, seed=0, num_db=12, num_query=4, scale=0.5)
+    return sevenscenes_scene(data, "stairs")
+
+
+@pytest.fixture(scope="module")
+def run(scene, tmp_path_factory) -> Path:
+    """A finished run of both default variants (points+lines, points only)."""
+    out = tmp_path_factory.mktemp("out") / "stairs"
+    run_scene(scene, load_config("localization/sevenscenes", OVERRIDES, kind="localization"), out)
+    return out
+
+
+def copy_run(run: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "stairs"
+    shutil.copytree(run, dst, ignore=shutil.ignore_patterns("report.html"))
+    return dst
+
+
+def embedded(html_path: Path) -> dict:
+    """The data a report page draws (its JSON script)."""
+    text = html_path.read_text()
+    m = re.search(r'<script id="data" type="application/json">(.*?)</script>', text, re.S)
+    return json.loads(m.group(1).replace("<\\/", "</"))
+
+
+def test_report_shows_every_query_with_its_errors_inliers_and_figures(run, scene):
+    path = report.write_report(run)
+    d = embedded(path)
+    assert path.stat().st_size < 20e6
+    assert list(d["variants"]) == ["points_lines", "points_colmap"]
+    metrics = json.loads((run / "points_lines" / "metrics.json").read_text())
+    logs = {e["name"]: e for e in read_journal(run / "points_lines" / "logs.jsonl")}
+    rows = d["variants"]["points_lines"]["rows"]
+    assert [r["name"] for r in rows] == scene.query_names
+    assert d["variants"]["points_lines"]["summary"]["recall"] == metrics["recall"]
+    for r in rows:
+        e = logs[r["name"]]
+        assert (r["inliers_points"], r["inliers_lines"], r["iterations"]) == (
+            e["num_inliers_points"], e["num_inliers_lines"], e["iterations"])
+        t, rot = metrics["per_query"][r["name"]]
+        assert r["t_err"] == t and r["r_err"] == rot
+        assert r["status"] == ("localized" if e["success"] else e["reason"])
+        assert [x[0] for x in r["db"]] == list(e["db_counts"])
+        figs = d["figures"]["points_lines"][r["name"]]
+        if e["success"]:  # its reprojection: the run's PNG or drawn from its logs
+            assert figs["reproj"].startswith("data:image/jpeg;base64,")
+        if any(p + l for p, l in e["db_counts"].values()):
+            assert figs["match"].startswith("data:image/jpeg;base64,") and figs["match_note"].startswith("with ")
+    # the 3D view: the lifted map, the database cameras and every query's ground truth
+    with h5py.File(run / "lifted.h5") as h:
+        n_points = sum(int(h[n]["points_valid"][()].sum()) for n in scene.db_names)
+    assert d["map"]["num_points"] == d["map"]["shown_points"] == n_points > 0
+    assert len(np.frombuffer(__import__("base64").b64decode(d["map"]["px"]), np.float32)) == n_points
+    assert sorted(d["db_cameras"]) == sorted(scene.db_names)
+    assert set(d["gt"]) == set(scene.query_names)
+
+
+def test_reprojection_is_drawn_from_the_logs_where_the_run_drew_none(run, tmp_path):
+    out = copy_run(run, tmp_path)
+    drawn = {p.name for p in (out / "points_lines" / "figures").glob("*.png")}
+    shutil.rmtree(out / "points_lines" / "figures")
+    d = embedded(report.write_report(out))
+    localized = [r for r in d["variants"]["points_lines"]["rows"] if r["success"]]
+    assert localized and drawn
+    for r in localized:
+        f = d["figures"]["points_lines"][r["name"]]
+        assert f["reproj_note"] == "drawn from the run's logs" and f["reproj"]
+
+
+def test_interrupted_run_lists_the_missing_queries(run, scene, tmp_path):
+    out = copy_run(run, tmp_path)
+    v = out / "points_lines"
+    write_jsonl(v / "logs.jsonl", read_journal(v / "logs.jsonl")[:2])  # stopped after two queries
+    (v / "metrics.json").unlink()
+    (v / "results.txt").unlink()
+    d = embedded(report.write_report(out))
+    rows = d["variants"]["points_lines"]["rows"]
+    assert len(rows) == len(scene.query_names) == 4  # never fewer rows than the run has queries
+    assert [r["in_log"] for r in rows] == [True, True, False, False]
+    assert rows[3]["status"] == "not localized by this run (missing from logs.jsonl)"
+    notes = " ".join(d["notes"])
+    assert "2 of 4 queries are missing from logs.jsonl" in notes and "metrics.json is missing" in notes
+
+
+def test_scene_without_ground_truth_shows_estimates_only(run, scene, tmp_path):
+    out = copy_run(run, tmp_path)
+    blind = dataclasses.replace(scene, gt=None)
+    report.write_scene_info(blind, out)
+    for v in ("points_lines", "points_colmap"):  # what the localization stage writes without ground truth
+        logs = {e["name"]: e for e in read_journal(out / v / "logs.jsonl")}
+        finish(blind, out / v, logs, retrieved_of(out / "pairs.txt"))
+    d = embedded(report.write_report(out))
+    assert d["gt"] == {} and "the scene has no ground truth: estimates only, no errors or recalls" in d["notes"]
+    rows = d["variants"]["points_lines"]["rows"]
+    assert len(rows) == 4 and not any(r.get("evaluated") for r in rows)
+    assert any("pose" in r for r in rows)  # the estimates are still drawn
+
+
+def test_run_of_an_older_version_without_scene_json(run, scene, tmp_path):
+    out = copy_run(run, tmp_path)
+    (out / "scene.json").unlink()
+    d = embedded(report.write_report(out))
+    assert any(n.startswith("scene.json is missing (a run of an older version)") for n in d["notes"])
+    assert [r["name"] for r in d["variants"]["points_lines"]["rows"]] == scene.query_names
+    assert d["db_cameras"] == {} and d["gt"] == {}
+
+
+def test_folder_without_results_is_one_line(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "gluestick_loc.report", str(tmp_path)], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and f"No localization run in {tmp_path}" in proc.stderr
+
+
+def test_run_stopped_before_localizing_says_so(run, tmp_path):
+    out = tmp_path / "stairs"
+    out.mkdir()
+    shutil.copy(run / "scene.json", out)
+    shutil.copy(run / "config.yaml", out)
+    d = embedded(report.main(tmp_path)[0])
+    assert d["variants"] == {} and any(n.startswith("no variant folder with results") for n in d["notes"])
+    assert "lifted.h5 is missing: no 3D map" in d["notes"]
+
+
+def test_batch_folder_gets_an_index_linking_each_scene(run, tmp_path):
+    copy_run(run, tmp_path / "a")
+    copy_run(run, tmp_path / "b")
+    written = report.main(tmp_path)
+    assert [p.relative_to(tmp_path).as_posix() for p in written] == ["a/stairs/report.html", "b/stairs/report.html",
+                                                                     "index.html"]
+    index = (tmp_path / "index.html").read_text()
+    assert 'href="a/stairs/report.html"' in index and 'href="b/stairs/report.html"' in index
+
+
+def big_lifted_map(scene, path: Path, copies: int = 3) -> tuple[int, int]:
+    """A lifted.h5 of millions of points: every pixel of every database image lifted by the
+    real lifting code (and a grid of short segments), ``copies`` times under other names."""
+    points = lines = 0
+    with h5py.File(path, "w") as h:
+        for name in scene.db_names:
+            geo = scene.db_geometry(name)
+            H, W = geo["depth"].shape
+            v, u = np.mgrid[0:H, 0:W]
+            kp = np.stack([u.ravel(), v.ravel()], 1).astype(np.float32)
+            a = np.stack(np.meshgrid(np.arange(4, W - 24, 8), np.arange(4, H - 4, 4)), -1).reshape(-1, 2)
+            segs = np.stack([a, a + [16, 0]], 1).astype(np.float32)
+            entry = lift_db.lift_image({"image_size": np.array([W, H]), "keypoints": kp, "orig_lines": segs}, geo)
+            for c in range(copies):
+                g = h.create_group(f"copy{c}/{name}")
+                for k, val in entry.items():
+                    g.create_dataset(k, data=val)
+            points += copies * int(entry["points_valid"].sum())
+            lines += copies * int(entry["lines_valid"].sum())
+    return points, lines
+
+
+def test_huge_map_is_subsampled_with_a_note_and_the_page_stays_within_its_limit(run, scene, tmp_path):
+    out = copy_run(run, tmp_path)
+    points, lines = big_lifted_map(scene, out / "lifted.h5")
+    assert points > 2_000_000 and lines > report.MAX_LINES
+    d = embedded(report.write_report(out))
+    m = d["map"]
+    assert (m["num_points"], m["num_lines"]) == (points, lines)
+    assert (m["shown_points"], m["shown_lines"]) == (report.MAX_POINTS, report.MAX_LINES)
+    assert f"{report.MAX_POINTS:,} of {points:,} points" in " ".join(d["notes"])
+    assert (out / "report.html").stat().st_size <= 20e6
+    small = embedded(report.write_report(out, max_mb=7.0))  # a tighter limit: a smaller map
+    assert (out / "report.html").stat().st_size <= 7e6
+    assert small["map"]["shown_points"] < report.MAX_POINTS and small["map"]["shown_lines"] < report.MAX_LINES
+
+
+def test_figures_stop_at_their_budget_and_say_how_many_were_left_out(run, scene):
+    from gluestick_loc.report.figures import query_figures
+
+    variants = report.load_scene(run)["variants"]
+    cams = json.loads((run / "scene.json").read_text())["cameras"]
+    full, note = query_figures(run, variants, scene.image_root, cams, budget=10**8)
+    sizes = [len(f["reproj"] or "") + len(f["match"] or "") for v in full.values() for f in v.values()]
+    assert note == "" and len(sizes) == 8 and min(sizes) > 0
+    budget = sizes[0] + sizes[1] // 2  # room for one row and a half
+    part, note = query_figures(run, variants, scene.image_root, cams, budget=budget)
+    kept = sum(len(v) for v in part.values())
+    assert 1 <= kept < 8 and note == f"figures of {8 - kept} of 8 query rows left out to stay within the report's size"
+
+
+# ------------------------------------------------------------------------------ in a browser
+
+
+def chromium() -> str:
+    exe = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+    if exe is None:
+        pytest.skip("Chromium is not installed (Debian: apt-get install chromium): the report is not opened in a "
+                    "browser")
+    return exe
+
+
+def open_in_chromium(html: Path, out: Path, fragment: str = "") -> tuple[str, np.ndarray, float]:
+    """(DOM after the scripts ran, BGR screenshot 1400x1600, seconds) of a page opened from disk."""
+    exe = chromium()
+    url = html.resolve().as_uri() + fragment
+    flags = ["--headless=new", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
+             "--force-device-scale-factor=1", "--window-size=1400,1600", "--virtual-time-budget=15000",
+             "--no-first-run", "--disable-extensions"]
+    with tempfile.TemporaryDirectory() as profile:
+        t0 = time.perf_counter()
+        dom = subprocess.run([exe, *flags, f"--user-data-dir={profile}", "--dump-dom", url], capture_output=True,
+                             text=True, timeout=120).stdout
+        seconds = time.perf_counter() - t0
+    with tempfile.TemporaryDirectory() as profile:
+        shot = out / "screenshot.png"
+        subprocess.run([exe, *flags, f"--user-data-dir={profile}", f"--screenshot={shot}", url], capture_output=True,
+                       timeout=120)
+        image = cv2.imread(str(shot))
+    assert image is not None, f"Chromium wrote no screenshot of {html}"
+    return dom, image, seconds
+
+
+def test_demo_report_renders_in_chromium(run, scene, tmp_path):
+    path = report.write_report(run)
+    first = scene.query_names[0]
+    dom, shot, _ = open_in_chromium(path, tmp_path, "#q=" + first)
+    body = re.search(r"<body([^>]*)>", dom).group(1)
+    assert "data-ready-ms" in body, "the page's script did not run to its end"
+    errors = re.search(r'id="js-errors"[^>]*>(.*?)</div>', dom, re.S).group(1)
+    assert errors == "", errors
+    table = re.search(r'<table id="queries">.*?</table>', dom, re.S).group(0)
+    rows = re.findall(r'<tr data-q="([^"]*)"', table)
+    assert sorted(rows) == sorted(scene.query_names)  # one row per query
+    assert f"<b>{first}</b>" in dom and 'src="data:image/jpeg;base64,' in dom  # the selected query's figures
+    # the 3D view is drawn: the map's points (blue) in the part of the view without legend or buttons
+    x, y, w, h = (int(v) for v in re.search(r'data-view3d="([^"]*)"', body).group(1).split(","))
+    view = shot[y + h // 10: y + h, x + int(0.35 * w): x + w].astype(int)
+    blue = (view[..., 0] > view[..., 2] + 30).sum()
+    assert blue > 200, f"the 3D view looks blank ({blue} blue pixels)"
