@@ -76,10 +76,11 @@ def test_report_shows_every_query_with_its_errors_inliers_and_figures(run, scene
         assert r["status"] == ("localized" if e["success"] else e["reason"])
         assert [x[0] for x in r["db"]] == list(e["db_counts"])
         figs = d["figures"]["points_lines"][r["name"]]
-        if e["success"]:  # its reprojection: the run's PNG or drawn from its logs
-            assert figs["reproj"].startswith("data:image/jpeg;base64,")
+        # its reprojection (the run's PNG or drawn from its logs), else the photo
+        assert d["images"][figs["reproj"]].startswith("data:image/jpeg;base64,")
         if any(p + l for p, l in e["db_counts"].values()):
-            assert figs["match"].startswith("data:image/jpeg;base64,") and figs["match_note"].startswith("with ")
+            assert d["images"][figs["match"]].startswith("data:image/jpeg;base64,")
+            assert figs["match_note"].startswith("with ")
     # the 3D view: the lifted map, the database cameras and every query's ground truth
     with h5py.File(run / "lifted.h5") as h:
         n_points = sum(int(h[n]["points_valid"][()].sum()) for n in scene.db_names)
@@ -98,7 +99,7 @@ def test_reprojection_is_drawn_from_the_logs_where_the_run_drew_none(run, tmp_pa
     assert localized and drawn
     for r in localized:
         f = d["figures"]["points_lines"][r["name"]]
-        assert f["reproj_note"] == "drawn from the run's logs" and f["reproj"]
+        assert f["reproj_note"] == "drawn from the run's logs" and d["images"][f["reproj"]]
 
 
 def test_interrupted_run_lists_the_missing_queries(run, scene, tmp_path):
@@ -207,13 +208,17 @@ def test_figures_stop_at_their_budget_and_say_how_many_were_left_out(run, scene)
 
     variants = report.load_scene(run)["variants"]
     cams = json.loads((run / "scene.json").read_text())["cameras"]
-    full, note = query_figures(run, variants, scene.image_root, cams, budget=10**8)
-    sizes = [len(f["reproj"] or "") + len(f["match"] or "") for v in full.values() for f in v.values()]
-    assert note == "" and len(sizes) == 8 and min(sizes) > 0
-    budget = sizes[0] + sizes[1] // 2  # room for one row and a half
-    part, note = query_figures(run, variants, scene.image_root, cams, budget=budget)
+    full, images, note = query_figures(run, variants, scene.image_root, cams, budget=10**8)
+    assert note == "" and sum(len(v) for v in full.values()) == 8
+    assert len(images) < 16  # the two variants share the photos of the failed queries and most match figures
+    first = full["points_lines"][scene.query_names[0]]
+    budget = len(images[first["reproj"]]) + len(images[first["match"]]) // 2  # room for a row and a half
+    part, kept_images, note = query_figures(run, variants, scene.image_root, cams, budget=budget)
     kept = sum(len(v) for v in part.values())
     assert 1 <= kept < 8 and note == f"figures of {8 - kept} of 8 query rows left out to stay within the report's size"
+    # they shrank to fit more rows, and stopped once the budget was spent (by at most the last row)
+    assert max(map(len, kept_images)) < max(map(len, images))
+    assert sum(map(len, kept_images)) < budget + max(map(len, kept_images)) * 2
 
 
 # ------------------------------------------------------------------------------ in a browser

@@ -105,10 +105,10 @@ def page(scene_dir: str | Path, max_mb: float = MAX_MB, max_points: int = MAX_PO
     if root is not None and not root.is_dir():
         scene["notes"].append(f"the image folder {root} is gone: no figures drawn from images")
         root = None
-    figs, note = query_figures(scene_dir, scene["variants"], root, scene["cameras"], max(0, budget))
+    scene["figures"], scene["images"], note = query_figures(scene_dir, scene["variants"], root, scene["cameras"],
+                                                            max(0, budget))
     if note:
         scene["notes"].append(note)
-    scene["figures"] = figs
     data = json.dumps(_clean(scene), allow_nan=False, default=_json_default).replace("</", "<\\/")
     title = html.escape(f"Localization report: {scene['name']}")
     return (f'<!DOCTYPE html><html><head><meta charset="utf-8"><title>{title}</title><style>{CSS}</style>'

@@ -15,7 +15,7 @@ how many were left out); their width shrinks with the number of queries.
 from __future__ import annotations
 
 import base64
-import io
+import functools
 import logging
 import pickle
 from pathlib import Path
@@ -72,10 +72,12 @@ def jpeg_data_uri(bgr: np.ndarray, width: int, quality: int = 70) -> str:
     return "data:image/jpeg;base64," + base64.b64encode(buf.tobytes()).decode()
 
 
+@functools.lru_cache(maxsize=32)
 def _read(path: Path) -> np.ndarray:
+    """An image as RGB, read once for the figures of all variants (callers draw on copies)."""
     from ..utils.io import read_image
 
-    return read_image(path, grayscale=False)  # RGB
+    return read_image(path, grayscale=False)
 
 
 def best_db(entry: Mapping | None, row: Mapping) -> str | None:
@@ -167,9 +169,10 @@ def match_figure(scene_dir: Path, row: Mapping, db: str | None, image_root: Path
 
 
 def query_figures(scene_dir: Path, variants: Mapping[str, dict], image_root: Path | None,
-                  cameras: list, budget: int) -> tuple[dict, str]:
-    """``{variant: {query: {"reproj": uri|None, "reproj_note", "match": uri|None, "match_note"}}}``
-    within ``budget`` bytes, and a note when some were left out for size."""
+                  cameras: list, budget: int) -> tuple[dict, list[str], str]:
+    """``{variant: {query: {"reproj": i|None, "reproj_note", "match": i|None, "match_note"}}}``
+    with ``i`` an index into the list of JPEG data URIs (a figure two variants share, e.g. the
+    same matches, is stored once), within ``budget`` bytes, and a note when some were left out."""
     from ..utils.h5 import open_h5
 
     n = sum(len(v["rows"]) for v in variants.values())
@@ -178,6 +181,8 @@ def query_figures(scene_dir: Path, variants: Mapping[str, dict], image_root: Pat
     width = int(np.clip(np.sqrt(per_fig / 0.1 * 4 / 3), 160, 640))
     used, left_out = 0, 0
     out: dict[str, dict] = {}
+    images: list[str] = []
+    index: dict[str, int] = {}
     mh = fh = None
     try:
         if (scene_dir / "matches.h5").is_file() and (scene_dir / "features.h5").is_file():
@@ -198,14 +203,22 @@ def query_figures(scene_dir: Path, variants: Mapping[str, dict], image_root: Pat
                 cam = cameras[cam_i] if isinstance(cam_i, int) and cam_i < len(cameras) else None
                 fig, note = reprojection(scene_dir / v, row, entry, image_root, cam)
                 mfig, mnote = match_figure(scene_dir, row, best_db(entry, row), image_root, mh, fh)
-                rec = {"reproj": jpeg_data_uri(fig, width) if fig is not None else None, "reproj_note": note,
-                       "match": jpeg_data_uri(mfig, 2 * width) if mfig is not None else None, "match_note": mnote}
-                used += len(rec["reproj"] or "") + len(rec["match"] or "")
+                rec = {"reproj_note": note, "match_note": mnote}
+                for key, img, w in (("reproj", fig, width), ("match", mfig, 2 * width)):
+                    rec[key] = None
+                    if img is not None:
+                        uri = jpeg_data_uri(img, w)
+                        if uri not in index:
+                            index[uri] = len(images)
+                            images.append(uri)
+                            used += len(uri)
+                        rec[key] = index[uri]
                 out[v][row["name"]] = rec
     finally:
         for h in (mh, fh):
             if h is not None:
                 h.close()
+        _read.cache_clear()
     note = (f"figures of {left_out} of {n} query rows left out to stay within the report's size"
             if left_out else "")
-    return out, note
+    return out, images, note

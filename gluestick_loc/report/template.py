@@ -191,8 +191,8 @@ function select(q) {
     if (r.solver_counts) h += '<br><span class="small">samples per solver: ' + Object.entries(r.solver_counts).map(([k, n]) => esc(k) + ' ' + n).join(', ') + '</span>';
     h += '<br>retrieved (usable points / lines):<ul>' + (r.db || []).map(d => '<li' + (d[3] ? '' : ' class="small"') + '>' + esc(d[0]) + ': ' + d[1] + ' / ' + d[2]
       + (d[3] ? ' <b>used</b>' : '') + '</li>').join('') + '</ul>'; }
-  h += '<div class="small">reprojection: ' + esc(f.reproj_note || 'not in this report') + '</div>' + (f.reproj ? '<img src="' + f.reproj + '">' : '');
-  h += '<div class="small">matches ' + esc(f.match_note || 'not in this report') + '</div>' + (f.match ? '<img src="' + f.match + '">' : '');
+  h += '<div class="small">reprojection: ' + esc(f.reproj_note || 'not in this report') + '</div>' + (f.reproj != null ? '<img src="' + D.images[f.reproj] + '">' : '');
+  h += '<div class="small">matches ' + esc(f.match_note || 'not in this report') + '</div>' + (f.match != null ? '<img src="' + D.images[f.match] + '">' : '');
   $('detail').innerHTML = h; }
 for (const v of V) { const o = document.createElement('option'); o.value = v; o.textContent = D.variants[v].label; $('variant').appendChild(o); }
 $('variant').onchange = e => { cur = e.target.value; Plotly.deleteTraces('view3d', [3, 4, 5, 6]);
