@@ -64,6 +64,7 @@ def test_sevenscenes_writes_hloc_results_logs_metrics_and_figures(mini7, run7):
     assert "| 7scenes/room | points+lines" in (run7 / "summary.md").read_text()
     stats = json.loads((scene / "lift_stats.json").read_text())
     assert stats["points_lifted"] > 0 and stats["num_failed_images"] == 0
+    assert "7scenes/room" in (scene / "report.html").read_text()  # the run's report (tests/test_report.py)
 
 
 def test_rerun_skips_finished_work(mini7, run7):
@@ -138,6 +139,7 @@ datasets:
     lines_only = [json.loads(ln) for ln in (run7 / "room/lines/logs.jsonl").read_text().splitlines()]
     assert all(e["num_points"] == 0 for e in lines_only)
     assert "lines only" in (run7.parent / "summary.md").read_text()
+    assert f'href="{run7.name}/room/report.html"' in (run7.parent / "index.html").read_text()
 
 
 def test_inloc_pipeline_with_given_pairs(tmp_path, caplog):
@@ -158,6 +160,9 @@ def test_inloc_pipeline_with_given_pairs(tmp_path, caplog):
     metrics = json.loads((tmp_path / "out/points_lines/metrics.json").read_text())
     assert set(metrics["recall"]) == {"0.25m_10deg", "0.5m_10deg", "1m_10deg"}
     assert metrics["recall"]["1m_10deg"] >= 1 / 3
+    info = json.loads((tmp_path / "out/scene.json").read_text())  # the report's cameras: scan positions
+    assert info["db_cameras"] and all(set(c) == {"center"} for c in info["db_cameras"].values())
+    assert (tmp_path / "out/report.html").is_file()
 
 
 def test_inloc_fallback_pose_of_a_cutout_comes_from_its_xyzcut(tmp_path):

@@ -4,7 +4,8 @@
    ``outputs/demo/pair/matches.png``.
 2. Localization on the synthetic 'stairs' scene in 7-Scenes layout (generated once into
    ``outputs/data/7scenes``), points only vs points + lines; the comparison table is printed
-   and written to ``outputs/demo/stairs/summary.md``.
+   and written to ``outputs/demo/stairs/summary.md``; the path of the run's HTML report
+   (``outputs/demo/stairs/stairs/report.html``) is printed.
 
     python -m pipelines.demo [--outputs DIR] [--skip-pair]
 """
@@ -15,7 +16,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from gluestick_loc import match_pair
+from gluestick_loc import match_pair, report
 from gluestick_loc.config import PACKAGE_DIR
 from gluestick_loc.datasets import synthetic
 
@@ -47,6 +48,9 @@ def run(outputs: Path, skip_pair: bool = False) -> str:
     data = demo_data(outputs)
     # prints the points-only vs points+lines table and writes summary.md / summary.json
     sevenscenes.run(data, outputs / "demo" / "stairs", scenes=["stairs"])
+    page = outputs / "demo" / "stairs" / "stairs" / report.REPORT
+    if page.is_file():
+        print(f"Report (open it in a browser): {page.resolve()}")
     return (outputs / "demo" / "stairs" / "summary.md").read_text()
 
 

@@ -11,7 +11,8 @@
 cutouts are the database and the weight-free retrieval builds the pairs. ``--gt`` a file of
 query poses ``name qw qx qy qz tx ty tz`` (world-to-camera, names = query basenames); default
 ``{dataset}/query_poses_gt.txt`` when it exists (the synthetic generator writes it); without
-ground truth the results are written but not evaluated.
+ground truth the results are written but not evaluated. ``{outputs}/report.html`` shows the run
+(:mod:`gluestick_loc.report`).
 
 3D points and lines come from ``XYZcut`` mapped to the world by ``P_after_GICP``. Query cameras:
 SIMPLE_PINHOLE, f = 4032 * 28 / 36 px scaled to the image size, c = image centre. Thresholds
@@ -28,7 +29,7 @@ import logging
 from pathlib import Path
 from typing import Sequence
 
-from gluestick_loc import executors
+from gluestick_loc import executors, report
 from gluestick_loc.cli import add_common_flags, cli_errors
 from gluestick_loc.config import to_dict
 from gluestick_loc.localization.scene import inloc_scene
@@ -51,8 +52,9 @@ def run(dataset: Path, outputs: Path, pairs: Path | None = None, gt: Path | None
     task = inloc_scene(dataset, pairs, gt, conf.evaluation.thresholds)
     logger.info("InLoc: %d database cutouts, %d queries.", len(task.db_names), len(task.query_names))
     results = {task.name: run_scene(task, conf, Path(outputs), pairs, variants, until)}
-    if summary and until in (None, "localize"):
+    if summary and until in (None, "localize") and executors.from_conf(conf).shard is None:
         write_summary(Path(outputs), results, to_dict(conf.variants))
+        report.after_run([Path(outputs)])
     return results
 
 

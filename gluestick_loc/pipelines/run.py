@@ -11,7 +11,8 @@ baseline). A top-level ``executor`` section (``kind: dask``, ``workers``, ``sche
 come from :func:`gluestick_loc.datasets.synthetic.ensure_dataset`. Every step is resumable, so
 rerunning a batch only computes what is missing. The
 summary table (one row per dataset / scene / variant) is printed and written to
-``{outputs}/summary.md`` and ``{outputs}/summary.json``.
+``{outputs}/summary.md`` and ``{outputs}/summary.json``; ``{outputs}/index.html`` links every
+scene's ``report.html`` (:mod:`gluestick_loc.report`).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
+from gluestick_loc import report
 from gluestick_loc.cli import cli_errors
 from gluestick_loc.config import load_config, to_dict
 from gluestick_loc.datasets.synthetic import ensure_dataset
@@ -39,6 +41,7 @@ def run_batch(batch_conf, outputs: Path | None = None) -> dict:
     all_results: dict = {}
     variants = batch_conf.get("variants")
     t0 = time.time()
+    scene_dirs: list[Path] = []
     confs = []  # every entry's config is checked before any dataset is generated or run
     for entry in batch_conf.datasets:
         if entry.type not in ("sevenscenes", "inloc"):
@@ -57,13 +60,16 @@ def run_batch(batch_conf, outputs: Path | None = None) -> dict:
         out = outputs / name
         if entry.type == "sevenscenes":
             res = sevenscenes.run(root, out, entry.get("scenes"), entry.get("pairs"), summary=False, conf=conf)
+            scene_dirs += [out / k.split("/", 1)[1] for k in res]  # tasks '7scenes/<scene>'
         else:  # inloc (the types were checked above)
             pairs = Path(entry.pairs) if entry.get("pairs") else None
             gt = Path(entry.gt) if entry.get("gt") else None
             res = inloc.run(root, out, pairs, gt, summary=False, conf=conf)
+            scene_dirs.append(out)
         # Tasks are named '<entry>/<scene>' (7-Scenes) or '<entry>' (InLoc: one scene).
         all_results.update({f"{name}/{k.split('/', 1)[1]}" if "/" in k else name: v for k, v in res.items()})
     write_summary(outputs, all_results, to_dict(variants) if variants else None)
+    report.after_run(scene_dirs, outputs, always_index=True)  # one report per scene, index.html links them
     logger.info("Batch done in %.1f s; summary in %s", time.time() - t0, outputs / "summary.md")
     return all_results
 

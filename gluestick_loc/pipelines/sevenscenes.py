@@ -11,7 +11,9 @@ name, e.g. ``pairs/7scenes_{scene}/pairs-query-densevlad10.txt``); without it, p
 the weight-free retrieval. ``{outputs}/{scene}/`` gets features.h5, pairs.txt, matches.h5,
 lifted.h5 (each with its ``.provenance.json``) and one folder per method variant with
 results.txt (names ``seq-XX/frame-XXXXXX.color.png``, world-to-camera), logs.jsonl,
-metrics.json and figures/; ``{outputs}/summary.md`` and ``summary.json`` tabulate them.
+metrics.json and figures/; ``{outputs}/summary.md`` and ``summary.json`` tabulate them, and
+``{outputs}/{scene}/report.html`` shows each run (:mod:`gluestick_loc.report`; ``index.html``
+links them).
 
 Real 7-Scenes options (``configs/localization/sevenscenes.yaml``, ``dataset.*``): ``depth_dir``,
 ``sfm_model``, ``test_list`` and ``camera``; see
@@ -25,7 +27,7 @@ import logging
 from pathlib import Path
 from typing import Sequence
 
-from gluestick_loc import executors
+from gluestick_loc import executors, report
 from gluestick_loc.cli import add_common_flags, cli_errors
 from gluestick_loc.config import to_dict
 from gluestick_loc.localization.scene import list_sevenscenes, sevenscenes_scene
@@ -52,8 +54,9 @@ def run(dataset: Path, outputs: Path, scenes: Sequence[str] | None = None, pairs
         logger.info("%s: %d database images, %d queries.", task.name, len(task.db_names), len(task.query_names))
         given = Path(str(pairs).format(scene=scene)) if pairs else None
         results[task.name] = run_scene(task, conf, Path(outputs) / scene, given, variants, until)
-    if summary and until in (None, "localize"):
+    if summary and until in (None, "localize") and executors.from_conf(conf).shard is None:
         write_summary(Path(outputs), results, to_dict(conf.variants))
+        report.after_run([Path(outputs) / scene for scene in scenes], Path(outputs))
     return results
 
 

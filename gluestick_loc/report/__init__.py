@@ -176,6 +176,31 @@ def write_index(outdir: Path, reports: Sequence[Path]) -> Path:
     return atomic_write_text(outdir / INDEX_FILE, text)
 
 
+def write_reports(scene_dirs: Sequence[Path], index_dir: Path | None = None, max_mb: float = MAX_MB,
+                  always_index: bool = False) -> list[Path]:
+    """The report of each scene folder and, for more than one (or ``always_index``),
+    ``{index_dir}/index.html`` (last in the returned paths)."""
+    reports = [write_report(s, max_mb) for s in scene_dirs]
+    if index_dir is not None and (len(reports) > 1 or always_index):
+        reports.append(write_index(Path(index_dir), reports))
+    return reports
+
+
+def after_run(scene_dirs: Sequence[str | Path], index_dir: str | Path | None = None,
+              always_index: bool = False) -> list[Path]:
+    """What the pipelines call at their end: :func:`write_reports`, each path logged. A report
+    that cannot be written is a warning naming the reason: the run itself has finished."""
+    try:
+        paths = write_reports([Path(s) for s in scene_dirs], Path(index_dir) if index_dir else None,
+                              always_index=always_index)
+    except (OSError, ValueError, KeyError) as err:
+        logger.warning("No report written: %s", err)
+        return []
+    for p in paths:
+        logger.info("Report: %s", p)
+    return paths
+
+
 def main(outdir: str | Path, max_mb: float = MAX_MB) -> list[Path]:
     """Reports of every scene at or below ``outdir`` (and an index for several); returns the
     paths written (the index last). A folder without any run raises :class:`BadInput`."""
@@ -186,7 +211,4 @@ def main(outdir: str | Path, max_mb: float = MAX_MB) -> list[Path]:
     if not scenes:
         raise BadInput(f"No localization run in {outdir}: no {SCENE_INFO}, and no folder below it holds "
                        f"logs.jsonl, results.txt or metrics.json")
-    reports = [write_report(s, max_mb) for s in scenes]
-    if len(reports) > 1 or scenes[0] != outdir:
-        reports.append(write_index(outdir, reports))
-    return reports
+    return write_reports(scenes, outdir, max_mb)
