@@ -232,8 +232,10 @@ def chromium() -> str:
     return exe
 
 
-def open_in_chromium(html: Path, out: Path, fragment: str = "") -> tuple[str, np.ndarray, float]:
-    """(DOM after the scripts ran, BGR screenshot 1400x1600, seconds) of a page opened from disk."""
+def open_in_chromium(html: Path, out: Path, fragment: str = "", screenshot: bool = True
+                     ) -> tuple[str, np.ndarray | None, float]:
+    """(DOM after the scripts ran, BGR screenshot 1400x1600 or None, seconds to load and run the
+    page) of a page opened from disk."""
     exe = chromium()
     url = html.resolve().as_uri() + fragment
     flags = ["--headless=new", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
@@ -244,6 +246,8 @@ def open_in_chromium(html: Path, out: Path, fragment: str = "") -> tuple[str, np
         dom = subprocess.run([exe, *flags, f"--user-data-dir={profile}", "--dump-dom", url], capture_output=True,
                              text=True, timeout=120).stdout
         seconds = time.perf_counter() - t0
+    if not screenshot:
+        return dom, None, seconds
     with tempfile.TemporaryDirectory() as profile:
         shot = out / "screenshot.png"
         subprocess.run([exe, *flags, f"--user-data-dir={profile}", f"--screenshot={shot}", url], capture_output=True,
@@ -258,8 +262,7 @@ def test_demo_report_renders_in_chromium(run, scene, tmp_path):
     first = scene.query_names[0]
     dom, shot, _ = open_in_chromium(path, tmp_path, "#q=" + first)
     body = re.search(r"<body([^>]*)>", dom).group(1)
-    assert "data-ready-ms" in body, "the page's script did not run to its end"
-    errors = re.search(r'id="js-errors"[^>]*>(.*?)</div>', dom, re.S).group(1)
+    errors = js_errors(dom)
     assert errors == "", errors
     table = re.search(r'<table id="queries">.*?</table>', dom, re.S).group(0)
     rows = re.findall(r'<tr data-q="([^"]*)"', table)
@@ -270,3 +273,24 @@ def test_demo_report_renders_in_chromium(run, scene, tmp_path):
     view = shot[y + h // 10: y + h, x + int(0.35 * w): x + w].astype(int)
     blue = (view[..., 0] > view[..., 2] + 30).sum()
     assert blue > 200, f"the 3D view looks blank ({blue} blue pixels)"
+
+
+def js_errors(dom: str) -> str:
+    assert "data-ready-ms" in re.search(r"<body([^>]*)>", dom).group(1), "the page's script did not run to its end"
+    return re.search(r'id="js-errors"[^>]*>(.*?)</div>', dom, re.S).group(1)
+
+
+def test_reports_of_incomplete_runs_render_without_errors(run, tmp_path):
+    interrupted = copy_run(run, tmp_path / "interrupted")
+    v = interrupted / "points_lines"
+    write_jsonl(v / "logs.jsonl", read_journal(v / "logs.jsonl")[:1])
+    (v / "metrics.json").unlink()
+    older = copy_run(run, tmp_path / "older")
+    (older / "scene.json").unlink()
+    empty = tmp_path / "empty" / "stairs"
+    empty.mkdir(parents=True)
+    shutil.copy(run / "scene.json", empty)
+    for folder in (interrupted, older, empty):
+        dom, _, _ = open_in_chromium(report.write_report(folder), tmp_path, screenshot=False)
+        assert js_errors(dom) == "", folder
+        assert '<ul class="notes" id="notes"><li>' in dom  # what is missing is said at the top
