@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 logger = logging.getLogger(__name__)
+MIN_WIDTH = 96  # px: narrower figures say nothing
 
 _ALLOWED = {("numpy", "ndarray"), ("numpy", "dtype"), ("numpy._core.multiarray", "_reconstruct"),
             ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "scalar"),
@@ -171,18 +172,22 @@ def match_figure(scene_dir: Path, row: Mapping, db: str | None, image_root: Path
 def query_figures(scene_dir: Path, variants: Mapping[str, dict], image_root: Path | None,
                   cameras: list, budget: int) -> tuple[dict, list[str], str]:
     """``{variant: {query: {"reproj": i|None, "reproj_note", "match": i|None, "match_note"}}}``
-    with ``i`` an index into the list of JPEG data URIs (a figure two variants share, e.g. the
-    same matches, is stored once), within ``budget`` bytes, and a note when some were left out."""
+    with ``i`` an index into the returned list of JPEG data URIs (a figure variants share is
+    stored once), within ``budget`` bytes, and a note when some were left out."""
     from ..utils.h5 import open_h5
 
     n = sum(len(v["rows"]) for v in variants.values())
     per_fig = budget / max(1, 2 * n)
-    # A 70 %-quality JPEG of these figures is ~0.1 byte per pixel; width for about per_fig bytes.
-    width = int(np.clip(np.sqrt(per_fig / 0.1 * 4 / 3), 160, 640))
-    used, left_out = 0, 0
-    out: dict[str, dict] = {}
+    # A 70 %-quality JPEG of these figures is ~0.1 byte per pixel: the width for about per_fig
+    # bytes, narrowed further while the rows so far would overrun the budget.
+    width = int(np.clip(np.sqrt(per_fig / 0.1 * 4 / 3), MIN_WIDTH, 640))
+    used, left_out, done = 0, 0, 0
+    out: dict[str, dict] = {v: {} for v in variants}
     images: list[str] = []
-    index: dict[str, int] = {}
+    kept: dict[tuple, tuple] = {}  # figures shared by variants: (image index, note)
+    # Query by query, every variant's row in turn: a budget that runs out leaves out the last queries.
+    order = [(v, var["rows"][i]) for i in range(max((len(x["rows"]) for x in variants.values()), default=0))
+             for v, var in variants.items() if i < len(var["rows"])]
     mh = fh = None
     try:
         if (scene_dir / "matches.h5").is_file() and (scene_dir / "features.h5").is_file():
@@ -191,29 +196,38 @@ def query_figures(scene_dir: Path, variants: Mapping[str, dict], image_root: Pat
         logger.warning("No match figures: %s", err)
         mh = fh = None
     try:
-        for v, var in variants.items():
-            loc = read_loc_logs(scene_dir / v / "results.txt_logs.pkl")
-            out[v] = {}
-            for row in var["rows"]:
-                if used >= budget:
-                    left_out += 1
+        locs = {v: read_loc_logs(scene_dir / v / "results.txt_logs.pkl") for v in variants}
+        for v, row in order:
+            if used >= budget:
+                left_out += 1
+                continue
+            entry = locs[v].get(row["name"])
+            cam_i = row.get("camera")
+            cam = cameras[cam_i] if isinstance(cam_i, int) and cam_i < len(cameras) else None
+            db = best_db(entry, row)
+            rec: dict = {}
+            # the photo of a query without a pose and its matches with a database image are the
+            # same in every variant: drawn and stored once
+            for key, shared, draw, w in (
+                    ("reproj", None if "pose" in row else (row["name"], "photo"),
+                     lambda: reprojection(scene_dir / v, row, entry, image_root, cam), width),
+                    ("match", (row["name"], db), lambda: match_figure(scene_dir, row, db, image_root, mh, fh),
+                     2 * width)):
+                if shared is not None and shared in kept:
+                    rec[key], rec[key + "_note"] = kept[shared]
                     continue
-                entry = loc.get(row["name"])
-                cam_i = row.get("camera")
-                cam = cameras[cam_i] if isinstance(cam_i, int) and cam_i < len(cameras) else None
-                fig, note = reprojection(scene_dir / v, row, entry, image_root, cam)
-                mfig, mnote = match_figure(scene_dir, row, best_db(entry, row), image_root, mh, fh)
-                rec = {"reproj_note": note, "match_note": mnote}
-                for key, img, w in (("reproj", fig, width), ("match", mfig, 2 * width)):
-                    rec[key] = None
-                    if img is not None:
-                        uri = jpeg_data_uri(img, w)
-                        if uri not in index:
-                            index[uri] = len(images)
-                            images.append(uri)
-                            used += len(uri)
-                        rec[key] = index[uri]
-                out[v][row["name"]] = rec
+                img, note = draw()
+                rec[key], rec[key + "_note"] = None, note
+                if img is not None:
+                    rec[key] = len(images)
+                    images.append(jpeg_data_uri(img, w))
+                    used += len(images[-1])
+                if shared is not None:
+                    kept[shared] = (rec[key], note)
+            out[v][row["name"]] = rec
+            done += 1
+            if done >= 4 and used / done * len(order) > budget:
+                width = max(MIN_WIDTH, int(0.85 * width))
     finally:
         for h in (mh, fh):
             if h is not None:

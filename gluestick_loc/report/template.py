@@ -20,7 +20,7 @@ tr.fail td.st{color:#b00} tr.ok td.st{color:#070}
 #view3d{width:820px;height:620px;background:#fff;border:1px solid #ccc}
 #curves{width:820px;height:300px}
 #detail{flex:1;min-width:360px;font-size:13px;background:#fff;border:1px solid #ccc;padding:8px}
-#detail img{max-width:100%;display:block;margin:4px 0;border:1px solid #ccc}
+#detail img{width:100%;display:block;margin:4px 0;border:1px solid #ccc}
 .tablebox{max-height:480px;overflow:auto;border:1px solid #ccc}
 .ctl{font-size:13px;margin:4px 0} .small{font-size:11px;color:#555}
 """
@@ -54,7 +54,10 @@ BODY = """<div class="notes" id="js-errors" style="display:none"></div>
 
 SCRIPT = r"""
 showErrors();  // those raised before the body existed
+const T0 = performance.now(), marks = [];
+const mark = what => marks.push(what + ' ' + (performance.now() - T0).toFixed(0));
 const D = JSON.parse(document.getElementById('data').textContent);
+mark('data');
 const $ = id => document.getElementById(id);
 const fmt = (x, d) => (x === null || x === undefined) ? '' : (typeof x === 'number' ? x.toFixed(d) : String(x));
 const esc = s => String(s).replace(/[&<>"]/g, c => ({'&':'&amp;','<':'&lt;','>':'&gt;','"':'&quot;'}[c]));
@@ -108,6 +111,7 @@ const V = Object.keys(D.variants);
     {displaylogo: false});
 })();
 
+mark('curves');
 // ---------------------------------------------------------------- 3D view
 const S = D.frustum_scale;
 const gtOf = r => D.gt[r.result];
@@ -142,6 +146,7 @@ let cur = V[0];
 Plotly.newPlot('view3d', [...base, ...queryTraces(cur), highlight(null)],
   {margin: {t: 0, b: 0, l: 0, r: 0}, showlegend: true, legend: {x: 0, y: 1, font: {size: 11}},
    scene: {aspectmode: 'data', xaxis: {title: 'x'}, yaxis: {title: 'y'}, zaxis: {title: 'z'}}}, {displaylogo: false});
+mark('3d');
 const vis = (idx, on) => Plotly.restyle('view3d', {visible: on ? true : 'legendonly'}, idx);
 $('t_points').onchange = e => vis([0], e.target.checked);
 $('t_lines').onchange = e => vis([1], e.target.checked);
@@ -198,6 +203,7 @@ for (const v of V) { const o = document.createElement('option'); o.value = v; o.
 $('variant').onchange = e => { cur = e.target.value; Plotly.deleteTraces('view3d', [3, 4, 5, 6]);
   Plotly.addTraces('view3d', [...queryTraces(cur), highlight(null)], [3, 4, 5, 6]); renderTable(); if (selected) select(selected); };
 renderTable();
+mark('table');
 // '#q=<query name>' in the address selects that query (a link to it); the body's data records when
 // the page was drawn and where the 3D view is (the browser test reads them).
 const hq = decodeURIComponent((location.hash.match(/q=([^&]*)/) || [])[1] || '');
@@ -205,6 +211,7 @@ if (hq && D.variants[cur] && D.variants[cur].rows.some(r => r.name === hq)) sele
 const box = $('view3d').getBoundingClientRect();
 document.body.dataset.view3d = [box.left, box.top, box.width, box.height].map(Math.round).join(',');
 document.body.dataset.readyMs = performance.now().toFixed(0);
+document.body.dataset.marks = marks.join(', ');
 """
 
 INDEX = """<!DOCTYPE html><html><head><meta charset="utf-8"><title>Localization reports</title>
