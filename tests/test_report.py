@@ -268,7 +268,9 @@ def test_demo_report_renders_in_chromium(run, scene, tmp_path):
     rows = re.findall(r'<tr data-q="([^"]*)"', table)
     assert sorted(rows) == sorted(scene.query_names)  # one row per query
     assert f"<b>{first}</b>" in dom and 'src="data:image/jpeg;base64,' in dom  # the selected query's figures
-    # the 3D view is drawn: the map's points (blue) in the part of the view without legend or buttons
+    # the 3D view is drawn (WebGL, as software rendering gives it here): the map's points and the
+    # cameras (blue) in the part of the view without legend or buttons
+    assert 'data-webgl="1"' in body, "Chromium gave the page no WebGL context"
     x, y, w, h = (int(v) for v in re.search(r'data-view3d="([^"]*)"', body).group(1).split(","))
     view = shot[y + h // 10: y + h, x + int(0.35 * w): x + w].astype(int)
     blue = (view[..., 0] > view[..., 2] + 30).sum()

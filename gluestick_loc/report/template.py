@@ -77,6 +77,10 @@ function xyz(pts) { return {x: pts.map(p => p[0]), y: pts.map(p => p[1]), z: pts
 
 $('title').textContent = 'Localization report: ' + D.name;
 $('subtitle').textContent = D.dir + ' · ' + D.queries.length + ' queries' + (D.num_db ? ' · ' + D.num_db + ' database images' : '');
+const webgl = (() => { try { const c = document.createElement('canvas'); return !!(c.getContext('webgl2') || c.getContext('webgl')); }
+                        catch (e) { return false; } })();
+document.body.dataset.webgl = webgl ? '1' : '0';
+if (!webgl) D.notes.unshift('this browser gives no WebGL: the 3D view cannot be drawn (tables and figures work)');
 for (const n of D.notes) { const li = document.createElement('li'); li.textContent = n; $('notes').appendChild(li); }
 if (!D.notes.length) $('notes').style.display = 'none';
 
