@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test benchmark soak clean
+.PHONY: install demo test benchmark soak docs clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -35,6 +35,10 @@ benchmark: $(STAMP)
 # Crash-safety soak (minutes): 50 kills at chosen file operations, each rerun compared bit for bit.
 soak: $(STAMP)
 	$(BIN)/python -m tests.soak
+
+# The tables of README.md and docs/ again from their committed JSON (docs/data/); a test checks them.
+docs: $(STAMP)
+	$(BIN)/python -m gluestick_loc.evaluation.docs_tables README.md docs/*.md
 
 clean:
 	rm -rf outputs .pytest_cache

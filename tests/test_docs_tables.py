@@ -44,9 +44,9 @@ def test_docs_blocks_are_regenerated_from_their_json(tmp_path):
 
 
 def test_the_committed_docs_tables_are_what_their_json_gives():
-    docs = sorted((REPO / "docs").glob("*.md"))
+    docs = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
     blocks = [d for d in docs if "<!-- table:" in d.read_text()]
-    assert blocks, "no generated tables in docs/"
+    assert blocks, "no generated tables in README.md or docs/"
     for d in blocks:
         text = d.read_text()
         assert docs_tables.render(text, REPO) == text, f"{d.name}: run python -m gluestick_loc.evaluation.docs_tables"
