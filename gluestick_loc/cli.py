@@ -132,6 +132,14 @@ def add_common_flags(parser) -> None:
                         help="allow checkpoints that need full unpickling (runs their code: trusted files only)")
 
 
+def add_hash_flag(parser) -> None:
+    """``--hash-inputs``: digest input files (images, depth) by content instead of size and mtime
+    (see :mod:`gluestick_loc.provenance`)."""
+    parser.add_argument("--hash-inputs", action="store_true",
+                        help="notice changed input files by their content (reads every file; default: size and "
+                             "mtime, which a copy without preserved times reads as changed)")
+
+
 def report(err: BaseException, prog: str, debug: bool = False) -> int:
     """Print ``err`` as the run's last line on stderr; return the exit status it calls for."""
     if debug:

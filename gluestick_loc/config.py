@@ -41,7 +41,7 @@ import importlib
 import os
 from dataclasses import dataclass, field, make_dataclass
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Mapping, Optional
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence
 
 import yaml  # omegaconf's own YAML reader
 from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
@@ -140,15 +140,24 @@ def _read(source, what: str) -> DictConfig:
     return conf
 
 
+MAX_ECHO = 120  # characters of a value quoted back in a message
+
+
+def shorten(text: str, limit: int = MAX_ECHO) -> str:
+    """``text``, or its first characters and its length when longer than ``limit``."""
+    text = str(text)
+    return text if len(text) <= limit else f"{text[:limit - 40]}... ({len(text)} characters)"
+
+
 def _dotlist(overrides: Iterable[str]) -> list[tuple[str, DictConfig]]:
     layers = []
     for o in overrides:
         if "=" not in o or not o.split("=", 1)[0].strip():
-            raise ConfigError(f"Override {o!r} must look like key=value")
+            raise ConfigError(f"Override {shorten(repr(o))} must look like key=value")
         try:
-            layers.append((f"override '{o}'", OmegaConf.from_dotlist([o])))
+            layers.append((f"override '{shorten(o)}'", OmegaConf.from_dotlist([o])))
         except OmegaConfBaseException as err:
-            raise ConfigError(f"Override {o!r}: {' '.join(str(err).split())}") from None
+            raise ConfigError(f"Override {shorten(repr(o))}: {shorten(' '.join(str(err).split()), 400)}") from None
     return layers
 
 
@@ -344,7 +353,9 @@ def _schema_of(kind: str | None, layers: list[tuple[str, DictConfig]]) -> type |
         section = merged.get(part)
         names[part] = section.get("name") if isinstance(section, DictConfig) else None
         if names[part] is None:
-            raise ConfigError(f"{part}.name is missing; the config must name its {part}")
+            given = ", ".join(src for src, _ in layers) or "no config"
+            raise ConfigError(f"{part}.name is missing: {given} names no {part} (a {kind} config needs "
+                              f"`{part}: {{name: ...}}`{'; extract reads only the extractor section' if part == 'matcher' else ''})")
     fields = _features_fields(_variant_schema("extractor", names["extractor"]),
                               _variant_schema("matcher", names["matcher"]))
     if kind == "localization":
@@ -386,7 +397,7 @@ def _explain(err: OmegaConfBaseException, conf: DictConfig, source: str, prefix:
     msg = str(err).split("\n")[0]
     if "not in" in msg or "Key '" in msg and "not" in msg:
         return ConfigError(f"Unknown config key '{prefix}{key}' ({source}); valid keys of {where}: {valid}")
-    return ConfigError(f"Config key '{prefix}{key}' ({source}): {' '.join(msg.split())}")
+    return ConfigError(f"Config key '{prefix}{key}' ({source}): {shorten(' '.join(msg.split()), 400)}")
 
 
 def _origin(layers: list[tuple[str, DictConfig]], key: str) -> str:
@@ -524,9 +535,12 @@ def _check_matching_eval(conf: DictConfig, layers: list[tuple[str, DictConfig]])
 
 
 def _check_batch(conf: DictConfig, layers: list[tuple[str, DictConfig]]) -> None:
-    """Each dataset entry's ``generate`` section (``GenerateConf`` of datasets/synthetic.py)."""
+    """At least one dataset entry; each entry's ``generate`` section (``GenerateConf`` of datasets/synthetic.py)."""
     from .datasets.synthetic import LAYOUTS, SCENES, GenerateConf
 
+    if not conf.datasets:
+        raise ConfigError(f"The batch config ({', '.join(src for src, _ in layers) or 'defaults'}) lists no "
+                          "datasets: nothing to run. Add a `datasets:` list (see configs/batch.yaml).")
     for i, entry in enumerate(conf.datasets):
         if entry.generate is None:
             continue
@@ -589,12 +603,15 @@ def _open_dicts(node: DictConfig) -> None:
 
 
 def load_config(name_or_path: str | os.PathLike | DictConfig | dict | None = None,
-                overrides: Iterable[str] = (), kind: str | None = "features") -> DictConfig:
+                overrides: Iterable[str] = (), kind: str | None = "features",
+                sections: Sequence[str] | None = None) -> DictConfig:
     """The config ``name_or_path`` (a shipped name, a YAML path, a dict) with ``key=value`` overrides,
     checked against the schema of ``kind`` and returned in struct mode (see the module docstring).
 
     ``kind="localization"``: the file's ``features`` config (default ``sift_gluestick``) is merged
-    first. ``kind=None``: no schema, a plain merge. Raises :class:`ConfigError`.
+    first. ``kind=None``: no schema, a plain merge. ``sections`` (kind ``features``): the sections
+    the caller reads (e.g. ``("extractor",)`` for extract); a config that leaves out the others
+    gets them from the default config. Raises :class:`ConfigError`.
     """
     overrides = list(overrides)
     if isinstance(name_or_path, DictConfig) and OmegaConf.is_struct(name_or_path) and not overrides:
@@ -607,6 +624,14 @@ def load_config(name_or_path: str | os.PathLike | DictConfig | dict | None = Non
     for source, layer in layers:
         _refuse_forbidden(layer, source)
     n_feature_layers = 0
+    if kind == "features" and sections is not None:
+        plain = OmegaConf.merge(*[c for _, c in layers]) if layers else OmegaConf.create()
+        unused = [s for s in ("extractor", "matcher") if s not in sections and not (
+            isinstance(plain.get(s), DictConfig) and plain[s].get("name") is not None)]
+        if unused:
+            default = _read(DEFAULT_CONFIG, str(find_config(DEFAULT_CONFIG)))
+            layers.insert(0, (f"{find_config(DEFAULT_CONFIG)} ({', '.join(unused)})",
+                              OmegaConf.create({s: default.get(s) for s in unused})))
     if kind == "localization":
         plain = OmegaConf.merge(*[c for _, c in layers]) if layers else OmegaConf.create()
         features = plain.get("features") or DEFAULT_CONFIG

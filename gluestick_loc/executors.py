@@ -88,11 +88,39 @@ class ExecutorConfig:
             raise ValueError(f"executor workers, threads_per_worker and chunk_size must be >= 1, got "
                              f"{out.workers}, {out.threads_per_worker}, {out.chunk_size}")
         parse_shard(out.shard)  # refuse a bad shard before any work
+        if out.kind == "dask" and not out.scheduler:
+            cap = max_workers()
+            if int(out.workers) * int(out.threads_per_worker) > cap:
+                workers = max(1, cap // int(out.threads_per_worker))
+                logger.warning("executor.workers=%s x threads_per_worker=%s is more than the %d CPUs this process may "
+                               "use: starting %d workers (the cap, see gluestick_loc.executors).", out.workers,
+                               out.threads_per_worker, cap, workers)
+                out.workers = workers
         return out
 
     @property
     def shard_spec(self) -> tuple[int, int] | None:
         return parse_shard(self.shard)
+
+
+def max_workers() -> int:
+    """The most LocalCluster worker processes (times their threads) started: the CPUs this process
+    may run on (``os.sched_getaffinity``, e.g. a job's allocation), at least 1. More would only
+    contend for the same cores, each with its own model and memory."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def memory_per_worker(workers: int) -> int:
+    """Bytes of memory each of ``workers`` LocalCluster workers may use: the machine's memory
+    shared equally (Dask pauses a worker at 80 % and restarts it at 95 % of it)."""
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        total = 8 << 30
+    return int(total // max(1, int(workers)))
 
 
 def from_conf(conf, executor=None, **overrides) -> ExecutorConfig:
@@ -203,12 +231,22 @@ def get_client(conf: ExecutorConfig):
         except Exception as err:  # OSError, TimeoutError, ValueError for a malformed address
             raise SchedulerError(f"No Dask scheduler answers at {conf.scheduler!r} within {conf.connect_timeout:g} s "
                                  f"({type(err).__name__}: {err}). Nothing was written.") from None
+        workers = client.scheduler_info().get("workers", {})
+        if not workers:
+            logger.warning("The Dask scheduler at %s has no workers (none joined, or it refused them): the tasks "
+                           "wait until a worker joins.", conf.scheduler)
+        else:
+            limits = [w.get("memory_limit") or 0 for w in workers.values()]
+            logger.info("Dask scheduler %s: %d workers, %.1f GB of memory each (least).", conf.scheduler,
+                        len(workers), min(limits) / 1e9)
     else:
+        memory = memory_per_worker(conf.workers)
         cluster = distributed.LocalCluster(n_workers=int(conf.workers), threads_per_worker=1, processes=True,
                                            dashboard_address=None, scheduler_kwargs=FREE_HTTP_PORT,
-                                           silence_logs=logging.ERROR)
+                                           silence_logs=logging.ERROR, memory_limit=memory)
         client = distributed.Client(cluster, set_as_default=False)
-        logger.info("Started a Dask LocalCluster of %d worker processes.", conf.workers)
+        logger.info("Started a Dask LocalCluster of %d worker processes, %.1f GB of memory each.", conf.workers,
+                    memory / 1e9)
     _CLIENTS[key] = client
     return client
 
@@ -240,7 +278,7 @@ def _close(client) -> None:
 atexit.register(shutdown)
 
 
-def _run_chunk(work, units: list, parts_dir: str, threads: int) -> dict:
+def _run_chunk(work, units: list, digests: Mapping[str, str], parts_dir: str, threads: int) -> dict:
     """A Dask task: compute ``units`` and write them as one part file. Returns names, not arrays."""
     import torch
 
@@ -248,7 +286,7 @@ def _run_chunk(work, units: list, parts_dir: str, threads: int) -> dict:
         torch.set_num_threads(threads)
     t0 = time.perf_counter()
     entries = dict(work(units))
-    write_part(parts_dir, entries)
+    write_part(parts_dir, entries, digests)
     return {"names": list(entries), "seconds": time.perf_counter() - t0, "pid": os.getpid(),
             "peak_rss_mb": peak_rss_mb()}
 
@@ -263,8 +301,11 @@ def connect(conf: ExecutorConfig) -> None:
 
 
 def run(work: Callable[[list], Iterable[tuple[str, Mapping]]], units: Sequence, store: H5Store,
-        conf: ExecutorConfig | None = None, desc: str = "units", unit: str = "unit") -> RunStats:
-    """Compute ``units`` with ``work`` into ``store`` (see the module doc). The caller closes the store."""
+        conf: ExecutorConfig | None = None, desc: str = "units", unit: str = "unit",
+        digests: Mapping[str, str] | None = None, key: Callable[[Any], str] = unit_key) -> RunStats:
+    """Compute ``units`` with ``work`` into ``store`` (see the module doc), each entry with its
+    input digest from ``digests`` (by entry name, ``key(unit)``). The caller closes the store."""
+    digests = digests or {}
     conf = conf or ExecutorConfig()
     units = list(units)
     stats = RunStats()
@@ -274,14 +315,16 @@ def run(work: Callable[[list], Iterable[tuple[str, Mapping]]], units: Sequence, 
     if conf.kind == "local":
         with tqdm(total=len(units), desc=desc, unit=unit) as bar:
             for name, entry in work(units):
-                store.write(name, entry)
+                store.write(name, entry, digests.get(name))
                 bar.update()
                 stats.units += 1
         stats.peak_rss_mb[str(os.getpid())] = peak_rss_mb()
     else:
         distributed = _import_distributed()
         client = get_client(conf)
-        futures = _map_chunks(client, _run_chunk, work, units, conf, parts_dir=str(store.parts_dir))
+        futures = _map_chunks(client, _run_chunk, work, units, conf,
+                              lambda chunk: {key(u): digests[key(u)] for u in chunk if key(u) in digests},
+                              parts_dir=str(store.parts_dir))
         try:
             with tqdm(total=len(units), desc=f"{desc} (dask)", unit=unit) as bar:
                 for fut in distributed.as_completed(futures, loop=client.loop):
@@ -304,11 +347,14 @@ def run(work: Callable[[list], Iterable[tuple[str, Mapping]]], units: Sequence, 
     return stats
 
 
-def _map_chunks(client, task: Callable, work: Callable, units: list, conf: ExecutorConfig, **kwargs) -> list:
-    """Submit ``task(work, chunk, threads=..., **kwargs)`` for every ``conf.chunk_size`` units."""
+def _map_chunks(client, task: Callable, work: Callable, units: list, conf: ExecutorConfig,
+                chunk_digests: Callable[[list], Mapping[str, str]] | None = None, **kwargs) -> list:
+    """Submit ``task(work, chunk, threads=..., **kwargs)`` for every ``conf.chunk_size`` units
+    (with ``chunk_digests``: also each chunk's input digests, ``chunk_digests(chunk)``, third)."""
     size = int(conf.chunk_size)
     chunks = [units[i:i + size] for i in range(0, len(units), size)]
-    return client.map(task, [work] * len(chunks), chunks, threads=int(conf.threads_per_worker), pure=False,
+    extra = [[chunk_digests(c) for c in chunks]] if chunk_digests is not None else []
+    return client.map(task, [work] * len(chunks), chunks, *extra, threads=int(conf.threads_per_worker), pure=False,
                       **kwargs)
 
 
@@ -358,7 +404,23 @@ def imap(work: Callable[[list], Iterable[tuple[str, Any]]], units: Sequence, con
 
 
 def plan(units: Sequence, store: H5Store, conf: ExecutorConfig, key: Callable[[Any], str] = unit_key,
-         done: Callable[[Any], bool] | None = None) -> list:
-    """The units this run computes: not yet in ``store`` (or ``done``), within this run's shard."""
+         done: Callable[[Any], bool] | None = None, digests: Mapping[str, str] | None = None,
+         what: str = "entries") -> list:
+    """The units this run computes: not yet in ``store`` (or ``done``), within this run's shard.
+
+    ``digests``: ``{unit key: digest of its inputs}`` (:func:`gluestick_loc.provenance.unit_digest`);
+    a unit stored with another digest is computed again, and the log names it. A shard refuses
+    to join an output whose units were made from other inputs (it cannot redo the other shards')."""
+    from .provenance import stale_units
+
     done = done or (lambda u: key(u) in store)
-    return select_shard([u for u in units if not done(u)], conf.shard_spec, key)
+    stale: set[str] = set()
+    if digests is not None:
+        stored = store.stored_digests()
+        mine = {key(u): digests[key(u)] for u in select_shard(units, conf.shard_spec, key)}
+        stale = set(stale_units(mine, stored, store.path, what))
+        if stale and conf.shard_spec is not None:
+            raise ValueError(f"Shard {conf.shard} refused: {len(stale)} {what} of {store.path} were made from other "
+                             f"inputs than this run's (e.g. {sorted(stale)[:3]}): the inputs changed since the run "
+                             "it joins started. Run once without --shard, or delete the output and its parts.")
+    return select_shard([u for u in units if key(u) in stale or not done(u)], conf.shard_spec, key)

@@ -6,7 +6,10 @@
 
 One group per image, named by its path relative to the image root; see
 ``gluestick_loc.features`` for the datasets. Resumable (images already in the file are
-skipped) and crash-safe (see ``gluestick_loc.utils.h5``). The units (images) run in this
+skipped) and crash-safe (see ``gluestick_loc.utils.h5``). Each entry records its image's size and
+mtime (``--hash-inputs``: its content); an image changed since is extracted again, and the log
+names it (:mod:`gluestick_loc.provenance`). Names given in a list stay below the image root:
+absolute names and ``..`` are refused. The units (images) run in this
 process, on Dask or as one shard of a job array (``gluestick_loc.executors``).
 """
 
@@ -24,7 +27,7 @@ from .features import to_storage
 from .models import build_extractor
 from .utils.h5 import H5Store
 from .utils.io import read_image
-from .cli import add_common_flags, cli_errors
+from .cli import add_common_flags, add_hash_flag, cli_errors
 
 logger = logging.getLogger(__name__)
 # The code whose edits change this stage's outputs (provenance.code_digest).
@@ -32,22 +35,53 @@ CODE = ("models", "features", "extract", "utils.io", "weights")
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".ppm", ".bmp", ".tif", ".tiff", ".webp")
 
 
-def list_images(root: Path, names: Sequence[str] | None = None, glob: str | None = None) -> list[str]:
-    """Image names relative to ``root``: the given list, a glob, or every image below root."""
+def check_contained(name: str, root: str | Path, source: str = "image list") -> str:
+    """``name`` if it names a file below ``root``: relative, without ``..``, not leaving the root
+    through a symbolic link; else ValueError naming it and ``source``."""
+    if not name or Path(name).is_absolute() or name.startswith(("/", "\\")) or ".." in Path(name).parts \
+            or ".." in name.split("\\"):
+        raise ValueError(f"{source}: image name {name!r} is not a path below the image root {root} "
+                         "(absolute paths and '..' are refused)")
+    root = Path(root)
+    try:
+        (root / name).resolve().relative_to(root.resolve())
+    except ValueError:
+        raise ValueError(f"{source}: image name {name!r} leads outside the image root {root} "
+                         "(through a symbolic link)") from None
+    return name
+
+
+def list_images(root: Path, names: Sequence[str] | None = None, glob: str | None = None,
+                source: str = "image list") -> list[str]:
+    """Image names relative to ``root``: the given list (each kept below the root, see
+    :func:`check_contained`; ``source`` names where it came from), a glob, or every image below
+    root. Files a glob matches that are not images (by extension) are skipped with a warning."""
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"Image directory not found: {root}")
     if names is not None:
+        for n in names:
+            check_contained(n, root, source)
         missing = [n for n in names if not (root / n).is_file()]
         if missing:
             raise FileNotFoundError(f"{len(missing)} listed images are not in {root}, e.g. {missing[:3]}")
+        if not names:
+            raise ValueError(f"{source} names no image: nothing to extract")
         return list(dict.fromkeys(names))
-    paths = root.glob(glob) if glob else root.rglob("*")
-    found = sorted(p.relative_to(root).as_posix() for p in paths
-                   if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+    paths = [p for p in (root.glob(glob) if glob else root.rglob("*")) if p.is_file()]
+    found = sorted(p.relative_to(root).as_posix() for p in paths if p.suffix.lower() in IMAGE_EXTENSIONS)
+    others = sorted(p.relative_to(root).as_posix() for p in paths if p.suffix.lower() not in IMAGE_EXTENSIONS)
+    if others and glob:  # a whole-tree listing skips the dataset's other files (depth, poses) quietly
+        logger.warning("%d files matching '%s' in %s are skipped: not an image extension (%s), e.g. %s",
+                       len(others), glob, root, " ".join(IMAGE_EXTENSIONS), others[:3])
     if not found:
         raise FileNotFoundError(f"No images found in {root}" + (f" matching '{glob}'" if glob else ""))
     return found
+
+
+def image_digests(root: str | Path, names: Sequence[str]) -> dict[str, str]:
+    """``{name: file_stamp}`` of the images: what each feature entry records of its image."""
+    return {n: provenance.file_stamp(Path(root) / n) for n in names}
 
 
 @dataclass
@@ -91,12 +125,13 @@ def main(conf, image_dir: str | Path, export_path: str | Path, image_list: Seque
     executors.connect(ex)
     prov = provenance_of(conf)
     overwrite = provenance.overwrite_flag(export_path, prov, overwrite, ex.shard)
+    digests = image_digests(image_dir, names)
     with H5Store(export_path, overwrite=overwrite, shard=ex.shard) as store:
-        todo = executors.plan(names, store, ex)
+        todo = executors.plan(names, store, ex, digests=digests, what="images")
         if todo:
             provenance.begin(export_path, prov)
             work = ExtractWork(to_dict(conf.extractor), str(image_dir), extractor)
-            executors.run(work, todo, store, ex, desc="extract", unit="img")
+            executors.run(work, todo, store, ex, desc="extract", unit="img", digests=digests)
     if ex.shard is None:  # a shard leaves its parts to the merging run
         provenance.record(export_path, prov)
     if todo:
@@ -120,6 +155,7 @@ def parse_args(argv=None):
     p.add_argument("--list", type=Path, help="text file of image names relative to the root")
     p.add_argument("--glob", help="glob below the root, e.g. '**/*.jpg'")
     p.add_argument("--overwrite", action="store_true")
+    add_hash_flag(p)
     add_common_flags(p)
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
     executors.add_cli_options(p)
@@ -130,8 +166,11 @@ def parse_args(argv=None):
 def cli(argv=None) -> None:
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s] %(message)s")
     args = parse_args(argv)
-    conf = load_config(args.config, args.overrides)  # checked before any work
+    provenance.hash_inputs(args.hash_inputs or None)
+    conf = load_config(args.config, args.overrides, sections=("extractor",))  # checked before any work
     names = read_list(args.list) if args.list else None
+    if names is not None:
+        names = list_images(args.images, names, source=f"image list {args.list}")
     main(conf, args.images, args.export, names, args.glob, args.overwrite,
          executor=executors.from_conf(conf, None, **executors.cli_overrides(args)))
 

@@ -53,6 +53,14 @@ def validate(feats: dict, name: str = "features") -> None:
     for ok, msg in checks:
         if not ok:
             raise ValueError(f"Invalid {name}: {msg}")
+    for key in ("keypoints", "scores", "lines", "orig_lines", "line_scores", "descriptors"):
+        value = np.asarray(feats[key])
+        if value.dtype.kind == "f" and value.size:
+            finite = np.isfinite(value)
+            if not finite.all():
+                first = np.unravel_index(int(np.flatnonzero(~finite.ravel())[0]), value.shape)
+                raise ValueError(f"Invalid {name}: {key} holds {int((~finite).sum())} NaN or infinite values "
+                                 f"(first at index {tuple(int(i) for i in first)})")
     if L and (feats["lines_junc_idx"].max() >= int(feats["num_junctions"]) or feats["lines_junc_idx"].min() < 0):
         raise ValueError(f"Invalid {name}: lines_junc_idx must index the junction nodes")
 

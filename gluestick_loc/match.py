@@ -7,7 +7,8 @@
 One group per pair, named ``names_to_pair(query, db)``, with ``matches0`` (index into the
 db image's keypoints or -1), ``matching_scores0``, ``line_matches0`` (index into the db
 image's lines or -1) and ``line_matching_scores0``, and the same four with ``1`` for the other
-direction. Pairs are deduplicated over order; pairs already in the file are skipped, except
+direction. Pairs are deduplicated over order; pairs already in the file are skipped (unless a feature entry
+they were matched from changed since: see :mod:`gluestick_loc.provenance`), except
 those that hold point matches only (as hloc's ``match_features`` writes them): they are matched
 again, with a warning. Writing is crash-safe. The units (pairs) run in this process, on Dask or
 as one shard of a job array (``gluestick_loc.executors``).
@@ -42,7 +43,8 @@ from .datasets.pairs import parse_pairs, unique_pairs
 from .features import FEATURE_KEYS, from_storage
 from .api import match_rotations
 from .models import build_extractor, build_matcher
-from .utils.h5 import H5Store, find_pair, list_entries, names_to_pair, names_to_pair_old, open_h5, read_group
+from .utils.h5 import (H5Store, find_pair, list_entries, names_to_pair, names_to_pair_old, open_h5, read_digests,
+                       read_group)
 from .utils.io import read_image
 from .cli import add_common_flags, cli_errors
 
@@ -221,7 +223,7 @@ class MatchWork:
 
     def __call__(self, pairs: Sequence[tuple[str, str]]):
         rotations = int(self.conf.get("rotations", 1) or 1)
-        matcher = self.matcher or executors.cached("matcher", self.conf["matcher"], build_matcher)
+        matcher = self.matcher or executors.cached("matcher", self.conf["matcher"], build_checked_matcher)
         extractor = executors.cached("extractor", self.conf["extractor"], build_extractor) if rotations > 1 else None
         cache: dict[str, dict] = {}
         with open_h5(self.features_path) as fh:
@@ -279,6 +281,8 @@ def main(conf, pairs_path: str | Path, features_path: str | Path, export_path: s
     if rotations > 1 and image_dir is None:
         raise ValueError("Rotation-robust matching (rotations=4) re-extracts rotated images: pass image_dir")
     pairs = unique_pairs(parse_pairs(pairs_path))
+    if not pairs:
+        raise ValueError(f"Pairs file {pairs_path} holds no pair: nothing to match")
     export_path = Path(export_path)
     with open_h5(features_path) as fh:
         available = set(list_entries(fh))
@@ -288,19 +292,21 @@ def main(conf, pairs_path: str | Path, features_path: str | Path, export_path: s
             raise KeyError(f"{len(unknown)} images of pairs file {pairs_path} are not in features file "
                            f"{features_path}, e.g. {unknown[:3]}. Run gluestick_loc.extract on them first.")
         check_features(fh, sorted(needed), features_path)
+        feature_digests = read_digests(fh, sorted(needed))
     executors.connect(ex)
     prov = provenance_of(conf, features_path)
     overwrite = provenance.overwrite_flag(export_path, prov, overwrite, ex.shard)
     with H5Store(export_path, overwrite=overwrite, shard=ex.shard) as store:
         pairs, done = stored_pairs(pairs, store, export_path)
-        todo = executors.plan(pairs, store, ex, key=pair_key, done=lambda p: p in done)
+        digests = {pair_key(p): pair_digest(feature_digests, *p) for p in pairs}
+        todo = executors.plan(pairs, store, ex, key=pair_key, done=lambda p: p in done, digests=digests, what="pairs")
         if todo:
             provenance.begin(export_path, prov)
             work = MatchWork({"matcher": to_dict(conf.matcher), "extractor": to_dict(conf.extractor),
                               "rotations": rotations, "pair_threads": pair_threads},
                              str(features_path),
                              None if image_dir is None else str(image_dir), matcher)
-            executors.run(work, todo, store, ex, desc="match", unit="pair")
+            executors.run(work, todo, store, ex, desc="match", unit="pair", digests=digests, key=pair_key)
     if ex.shard is None:  # a shard leaves its parts to the merging run
         provenance.record(export_path, prov)
     if todo:
@@ -308,6 +314,22 @@ def main(conf, pairs_path: str | Path, features_path: str | Path, export_path: s
     else:
         logger.info("All %d pairs%s already in %s.", len(pairs), " of this shard" if ex.shard else "", export_path)
     return export_path
+
+
+def pair_digest(feature_digests: Mapping[str, str | None], a: str, b: str) -> str:
+    """A pair's input digest: those of its two feature entries, in the stored order."""
+    return provenance.unit_digest("pair", str(feature_digests.get(a)), str(feature_digests.get(b)))
+
+
+def build_checked_matcher(conf: Mapping):
+    """``build_matcher(conf)``, refusing weights with a NaN or infinite value (the first such
+    tensor and the weights file are named)."""
+    from .weights import check_finite
+
+    matcher = build_matcher(conf)
+    if isinstance(matcher, torch.nn.Module):
+        check_finite(matcher.state_dict(), (conf or {}).get("weights") or f"the {conf.get('name')} matcher's weights")
+    return matcher
 
 
 def provenance_of(conf, features_path: str | Path) -> provenance.Provenance:

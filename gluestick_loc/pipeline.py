@@ -67,6 +67,9 @@ def run_scene(task: Scene, conf: DictConfig, out: Path, pairs_path: Path | None 
     if until is not None and until not in STAGES:
         raise ValueError(f"Unknown stage {until!r}; one of {', '.join(STAGES)}")
     last = STAGES.index(until or STAGES[-1])
+    if pairs_path is None and int(conf.retrieval.num_pairs) < 1:  # before any work, not after matching
+        raise ValueError(f"retrieval.num_pairs must be at least 1 (got {conf.retrieval.num_pairs}): no pair, "
+                         "nothing to match")
     executors.connect(executors.from_conf(conf))  # a scheduler that does not answer: nothing written
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -112,7 +115,7 @@ def run_scene(task: Scene, conf: DictConfig, out: Path, pairs_path: Path | None 
     lift_conf = conf.get("lift_db") or {}
     stats = timed("lift", lift_db.main, features, out / "lifted.h5", task.db_names, task.db_geometry,
                   to_dict(conf.get("lifting")) or None, line_fill_px=int(lift_conf.get("line_fill_px", 0) or 0),
-                  geometry_id=task.geometry_id, executor=executor)
+                  geometry_id=task.geometry_id, executor=executor, geometry_files=task.geometry_files)
     if stats is not None:  # None: a shard of the lift step
         atomic_write_json(out / "lift_stats.json", stats)
     if last < 4:

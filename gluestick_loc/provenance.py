@@ -13,8 +13,19 @@ anywhere upstream changes every digest downstream: new extractor settings give n
 hence new digests of the matches, the lifted database and every localization. An input from
 elsewhere (a given pairs file, hloc's features) contributes the SHA-256 of its content.
 
-Units (images, pairs, queries) are still skipped by name inside an output; the digest says how
-every unit of the output was made, not which units it holds.
+Units (images, pairs, queries) are skipped by name inside an output, and each carries a digest
+of its own inputs (:func:`unit_digest`: an HDF5 group's ``input_digest`` attribute, a log
+entry's ``inputs``): the image file for a feature entry (:func:`file_stamp`: size and mtime by
+default, its content with ``GLUESTICK_LOC_HASH_INPUTS=1`` or ``--hash-inputs``), the two feature
+entries for a pair, the feature entry and the depth / XYZcut / pose files for a lifted image, the
+query's entries for a localization. A rerun recomputes exactly the units whose digest changed
+and names them (:func:`stale_units`); a shard refuses to join an output whose units disagree.
+
+A complete record also holds the output's own fingerprint (size, mtime, SHA-256). An output
+changed after it was written (emptied, edited, replaced) no longer matches it: ``prepare`` names
+it and the stage redoes it, and :func:`input_digest` gives its content digest instead of the
+record's, so nothing downstream vouches for it either. A copy (same content, new mtime) is
+recognised by its content.
 
 A stage follows three steps (``executors`` call the same functions)::
 
@@ -163,9 +174,99 @@ def file_digest(path: str | os.PathLike) -> str:
     return "sha256:" + h.hexdigest()
 
 
+HASH_ENV = "GLUESTICK_LOC_HASH_INPUTS"  # 1: input files (images, depth) are digested by content
+_hash_inputs: bool | None = None
+_content_cache: dict[tuple[str, int, int], str] = {}
+
+
+def hash_inputs(enabled: bool | None = None) -> bool:
+    """Whether :func:`file_stamp` reads whole files (the ``--hash-inputs`` flag sets it for the
+    process; default: the ``GLUESTICK_LOC_HASH_INPUTS`` environment variable, else off)."""
+    global _hash_inputs
+    if enabled is not None:
+        _hash_inputs = bool(enabled)
+    if _hash_inputs is not None:
+        return _hash_inputs
+    return os.environ.get(HASH_ENV, "") not in ("", "0")
+
+
+def file_stamp(path: str | os.PathLike, content: bool | None = None) -> str:
+    """What a unit records of an input file (an image, a depth map, a pose file).
+
+    By default its size and modification time (``size:<bytes>:mtime:<ns>``, one ``stat``: cheap for
+    any number of images, but a copy without preserved times reads as changed); with ``content``
+    (default :func:`hash_inputs`) the SHA-256 of its bytes, read once per process and file version.
+    A missing file is ``absent``."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return "absent"
+    if not (hash_inputs() if content is None else content):
+        return f"size:{st.st_size}:mtime:{st.st_mtime_ns}"
+    key = (os.fspath(path), st.st_size, st.st_mtime_ns)
+    if key not in _content_cache:
+        _content_cache[key] = file_digest(path)
+    return _content_cache[key]
+
+
+def files_stamp(paths: Iterable[str | os.PathLike]) -> str:
+    """:func:`file_stamp` of several files (a folder: each file in it), as one string."""
+    stamps = []
+    for p in paths:
+        p = Path(p)
+        files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
+        stamps += [f"{f.name}={file_stamp(f)}" for f in files]
+    return ";".join(stamps)
+
+
+def unit_digest(*parts: str) -> str:
+    """The digest of one unit's inputs (strings: stamps, other units' digests, names)."""
+    return hashlib.sha256("\0".join(map(str, parts)).encode()).hexdigest()[:32]
+
+
+def stale_units(current: Mapping[str, str], stored: Mapping[str, str | None], output: str | os.PathLike,
+                what: str = "entries") -> list[str]:
+    """Names of ``current`` (name -> unit digest) stored with another digest (or none) in
+    ``output``; logged with the first names, as the units a rerun recomputes."""
+    stale = [n for n, d in current.items() if n in stored and stored[n] != d]
+    if stale:
+        logger.warning("%d %s of %s were made from inputs that changed since (or carry no input digest), "
+                       "recomputing them: %s%s", len(stale), what, output, ", ".join(stale[:10]),
+                       " ..." if len(stale) > 10 else "")
+    return stale
+
+
+def output_stamp(path: str | os.PathLike, known: Mapping | None = None) -> dict | None:
+    """The fingerprint of an output file: size, mtime and SHA-256 (the hash of ``known`` is reused
+    when size and mtime are those of ``known``). None for a missing file or a folder."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    st = path.stat()
+    if known and known.get("size") == st.st_size and known.get("mtime_ns") == st.st_mtime_ns:
+        return dict(known)
+    return {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": file_digest(path)}
+
+
+def changed_after_record(output: str | os.PathLike, rec: Mapping | None) -> str | None:
+    """Why ``output`` is not the file its complete record ``rec`` describes (None: it is)."""
+    known = (rec or {}).get("output")
+    if not rec or not rec.get("complete") or not known or not Path(output).is_file():
+        return None
+    st = Path(output).stat()
+    if st.st_size != known.get("size"):
+        return f"its size is {st.st_size} bytes, {known.get('size')} when it was written"
+    if st.st_mtime_ns == known.get("mtime_ns"):
+        return None
+    if file_digest(output) != known.get("sha256"):
+        return "its content changed since it was written"
+    return None
+
+
 def input_digest(path: str | os.PathLike, content: bool = False) -> str:
     """What a stage records of one of its input files: the digest of the file's provenance
-    record when it has a readable one (and not ``content``), else the SHA-256 of its content."""
+    record when it has a readable one that still describes the file (and not ``content``),
+    else the SHA-256 of its content."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"Input file not found: {path}")
@@ -175,7 +276,11 @@ def input_digest(path: str | os.PathLike, content: bool = False) -> str:
         except CorruptFileError as err:
             logger.warning("%s; using the content of %s instead.", err, path)
             rec = None
-        if rec is not None:
+        why = changed_after_record(path, rec)
+        if why:
+            logger.warning("%s was changed after it was written (%s): its record %s does not vouch for it.",
+                           path, why, record_path(path).name)
+        elif rec is not None:
             return rec["digest"]
     return file_digest(path)
 
@@ -216,7 +321,13 @@ def prepare(output: str | os.PathLike, prov: Provenance) -> bool:
                            output, record_path(output).name)
         return False
     if rec["digest"] == prov.digest:
-        return True
+        why = changed_after_record(output, rec)
+        if why is None:
+            return True
+        logger.warning("%s was changed after it was written (%s); it is not used: redoing the %s step.",
+                       output, why, prov.stage)
+        discard(output)
+        return False
     body = prov.body()
     changed = _changes({k: rec.get(k, {}) for k in ("settings", "inputs", "versions")},
                        {k: body[k] for k in ("settings", "inputs", "versions")})
@@ -259,10 +370,15 @@ def record(output: str | os.PathLike, prov: Provenance) -> None:
 def _write(output: str | os.PathLike, prov: Provenance, complete: bool) -> None:
     rec = {"digest": prov.digest, "complete": bool(complete), **prov.body()}
     try:
-        if read_record(output) == rec:
-            return  # already recorded: a rerun that had nothing to do writes nothing
+        old = read_record(output)
     except CorruptFileError:
-        pass
+        old = None
+    if complete:  # the fingerprint a later run checks the output against
+        stamp = output_stamp(output, (old or {}).get("output"))
+        if stamp is not None:
+            rec["output"] = stamp
+    if old == rec:
+        return  # already recorded: a rerun that had nothing to do writes nothing
     atomic_write_json(record_path(output), rec)
 
 
@@ -272,4 +388,5 @@ def is_complete(output: str | os.PathLike, prov: Provenance) -> bool:
         rec = read_record(output)
     except CorruptFileError:
         return False
-    return Path(output).exists() and rec is not None and rec["digest"] == prov.digest and bool(rec.get("complete"))
+    return (Path(output).exists() and rec is not None and rec["digest"] == prov.digest and bool(rec.get("complete"))
+            and changed_after_record(output, rec) is None)

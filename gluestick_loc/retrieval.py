@@ -99,7 +99,8 @@ def compute_descriptors(image_dir: str | Path, names: Sequence[str], conf=None,
     """(N, D) descriptors of the images ``names`` below ``image_dir``.
 
     With ``cache_path`` the descriptors are kept in an HDF5 file (one group per image, dataset
-    ``global_descriptor``) and reused on reruns.
+    ``global_descriptor``, with the image's :func:`~gluestick_loc.provenance.file_stamp`) and
+    reused on reruns, except those of images changed since.
     """
     conf = RetrievalConfig.make(conf)
     image_dir = Path(image_dir)
@@ -107,12 +108,14 @@ def compute_descriptors(image_dir: str | Path, names: Sequence[str], conf=None,
                                  versions=provenance.code_versions(("numpy", "opencv"), CODE))
     if cache_path is not None:
         keep = provenance.prepare(cache_path, prov)
+        stamps = {n: provenance.file_stamp(image_dir / n) for n in names}
         with H5Store(cache_path, overwrite=not keep) as store:
-            todo = [n for n in names if n not in store]
+            stale = set(provenance.stale_units(stamps, store.stored_digests(), cache_path, "images"))
+            todo = [n for n in names if n not in store or n in stale]
             if todo:
                 provenance.begin(cache_path, prov)
             for n in tqdm(todo, desc="retrieval", unit="img"):
-                store.write(n, {"global_descriptor": global_descriptor(read_image(image_dir / n), conf)})
+                store.write(n, {"global_descriptor": global_descriptor(read_image(image_dir / n), conf)}, stamps[n])
         provenance.record(cache_path, prov)
     if cache_path is None:
         return np.stack([global_descriptor(read_image(image_dir / n), conf)
@@ -137,13 +140,17 @@ def main(image_dir: str | Path, query_names: Sequence[str], db_names: Sequence[s
     Skipped when the file exists with a provenance record of the same settings and image lists
     (unless ``overwrite``); written atomically, recorded after."""
     export_path = Path(export_path)
-    prov = provenance_of(query_names, db_names, k, conf)
+    if int(k) < 1:
+        raise ValueError(f"Retrieval of {export_path}: k (retrieval.num_pairs) must be at least 1, got {k}")
+    if not db_names:
+        raise ValueError(f"Retrieval of {export_path} needs at least one database image, got none")
+    if not query_names:
+        raise ValueError(f"Retrieval of {export_path} needs at least one query image, got none")
+    prov = provenance_of(query_names, db_names, k, conf, image_dir)
     if provenance.prepare(export_path, prov) and export_path.exists() and not overwrite:
         provenance.record(export_path, prov)
         logger.info("Retrieval pairs %s exist; skipping.", export_path)
         return export_path
-    if not db_names:
-        raise ValueError("Retrieval needs at least one database image")
     q = compute_descriptors(image_dir, list(query_names), conf, cache_path)
     d = compute_descriptors(image_dir, list(db_names), conf, cache_path)
     idx = top_k(q, d, k)
@@ -159,11 +166,18 @@ def names_digest(names: Sequence[str]) -> str:
     return hashlib.sha256("\n".join(names).encode()).hexdigest()
 
 
-def provenance_of(query_names: Sequence[str], db_names: Sequence[str], k: int, conf=None) -> provenance.Provenance:
-    """What makes a retrieval pairs file: the settings, ``k`` and both image lists."""
+def provenance_of(query_names: Sequence[str], db_names: Sequence[str], k: int, conf=None,
+                  image_dir: str | Path | None = None) -> provenance.Provenance:
+    """What makes a retrieval pairs file: the settings, ``k``, both image lists and (with
+    ``image_dir``) the images' stamps (:func:`~gluestick_loc.provenance.file_stamp`): a changed
+    image changes every image's ranking, so the pairs are retrieved again."""
     settings = {"retrieval": asdict(RetrievalConfig.make(conf)), "k": int(k),
                 "queries": names_digest(list(query_names)), "db": names_digest(list(db_names))}
-    return provenance.Provenance("retrieval", settings, versions=provenance.code_versions(("numpy", "opencv"), CODE))
+    inputs = {}
+    if image_dir is not None:
+        names = list(dict.fromkeys([*query_names, *db_names]))
+        inputs["images"] = names_digest([f"{n}={provenance.file_stamp(Path(image_dir) / n)}" for n in names])
+    return provenance.Provenance("retrieval", settings, inputs, versions=provenance.code_versions(("numpy", "opencv"), CODE))
 
 
 @cli_errors
@@ -176,7 +190,12 @@ def cli(argv=None) -> None:
     p.add_argument("--k", type=int, default=10)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s] %(message)s")
-    read = lambda f: [s.strip() for s in f.read_text().splitlines() if s.strip()]  # noqa: E731
+    from .extract import check_contained
+
+    def read(f: Path) -> list[str]:
+        names = [s.strip() for s in f.read_text(encoding="utf-8").splitlines() if s.strip()]
+        return [check_contained(n, args.images, f"image list {f}") for n in names]
+
     main(args.images, read(args.queries), read(args.db), args.export, args.k)
 
 

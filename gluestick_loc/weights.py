@@ -37,6 +37,7 @@ import sys
 import urllib.error
 import urllib.request
 from dataclasses import dataclass
+from typing import Any, Mapping
 from pathlib import Path
 
 from .utils.fs import replace_durably
@@ -122,7 +123,26 @@ def locate(key: str, path: str | os.PathLike | None = None) -> tuple[Path | None
     for p in candidates:
         if p.is_file():
             return p, candidates[: candidates.index(p) + 1]
+        if path is not None and p.exists():
+            kind = "a folder" if p.is_dir() else "not a regular file (a device, a pipe or a socket)"
+            raise ValueError(f"Weights {info.filename}: the configured path {p} is {kind}; give the path of the "
+                             "checkpoint file")
     return None, candidates
+
+
+def check_finite(state: Mapping[str, Any], source: str | os.PathLike) -> None:
+    """Refuse a state dict with a NaN or infinite value: ValueError naming ``source`` (the weights
+    file), the first such tensor's key and how many of its values are not finite."""
+    import torch
+
+    for key, value in state.items():
+        if isinstance(value, torch.Tensor) and value.is_floating_point() and value.numel():
+            finite = torch.isfinite(value)
+            if not bool(finite.all()):
+                bad = int((~finite).sum())
+                raise ValueError(f"Weights {source}: tensor '{key}' holds {bad} NaN or infinite values of "
+                                 f"{value.numel()}; the file is corrupt or was saved from a diverged training. "
+                                 "Use other weights (or the shipped ones: leave matcher.weights unset).")
 
 
 def resolve_weights(key: str, path: str | os.PathLike | None = None) -> Path:

@@ -49,7 +49,7 @@ import numpy as np
 from .. import executors, provenance
 from ..features import from_storage
 from ..lifting import LineLiftConfig, lift_lines, lift_lines_xyz, lift_points, lift_points_xyz
-from ..utils.h5 import H5Store, open_h5, read_group
+from ..utils.h5 import H5Store, open_h5, read_digests, read_group
 
 logger = logging.getLogger(__name__)
 # The code whose edits change this stage's outputs (provenance.code_digest).
@@ -75,6 +75,23 @@ def check_rigid(T: np.ndarray, source: str = "pose", tol: float = 1e-3) -> np.nd
         raise GeometryError(f"{source}: pose is not a rigid transform (rotation not orthonormal or last row "
                             f"not 0 0 0 1)")
     return T
+
+
+DEPTH_RANGE_M = (0.05, 500.0)  # the median valid depth of a real scene, metres
+
+
+def check_depth_unit(depth: np.ndarray, source: str = "depth") -> None:
+    """Refuse a depth map (metres, NaN / <= 0 invalid) whose median valid depth lies outside
+    ``DEPTH_RANGE_M``: a map in another unit (metres read as millimetres gives ~0.002, raw
+    millimetres ~2000), GeometryError naming ``source``."""
+    valid = depth[np.isfinite(depth) & (depth > 0)]
+    if valid.size == 0:
+        raise GeometryError(f"{source}: depth map has no valid pixel")
+    med = float(np.median(valid))
+    lo, hi = DEPTH_RANGE_M
+    if not lo <= med <= hi:
+        raise GeometryError(f"{source}: median depth {med:.4g} m is outside {lo:g}-{hi:g} m: the depth is in "
+                            "another unit (7-Scenes depth files hold millimetres) or not a depth map")
 
 
 def fill_depth_holes(depth: np.ndarray, radius: int) -> np.ndarray:
@@ -107,6 +124,7 @@ def lift_image(feats: Mapping[str, np.ndarray], geometry: Mapping, line_conf=Non
         depth = np.asarray(geometry["depth"], dtype=np.float64)
         if depth.ndim != 2 or depth.shape != (H, W):
             raise GeometryError(f"{src}: depth map has shape {depth.shape}, the image is {H}x{W} (H x W)")
+        check_depth_unit(depth, src)
         T = check_rigid(geometry["world_from_cam"], src)
         conf = LineLiftConfig.make(line_conf)
         if not geometry.get("rendered", False):  # sensor depth: its holes mark the depth edges
@@ -168,12 +186,16 @@ class LiftWork:
 def main(features_path: str | Path, export_path: str | Path, names: Sequence[str],
          load_geometry: Callable[[str], Mapping], line_conf=None, overwrite: bool = False,
          line_fill_px: int = 0, geometry_id: Mapping | None = None,
-         executor: executors.ExecutorConfig | Mapping | None = None) -> dict | None:
+         executor: executors.ExecutorConfig | Mapping | None = None,
+         geometry_files: Callable[[str], Sequence[str | Path]] | None = None) -> dict | None:
     """Lift the database images ``names`` (all in ``features_path``) into ``export_path``.
 
     ``geometry_id``: what ``load_geometry`` reads (e.g. the dataset settings), recorded in the
     provenance with the lifting settings and the features' digest: an existing file made from
     other features or settings is recomputed (:mod:`gluestick_loc.provenance`).
+    ``geometry_files(name)``: the files ``load_geometry(name)`` reads (depth, pose, XYZcut); each
+    entry records their stamps and its feature entry's digest, and an entry whose image, depth
+    or pose changed since is lifted again (the log names it).
     ``load_geometry`` must be picklable for the Dask executor (a module-level function or a
     closure over paths).
 
@@ -184,19 +206,25 @@ def main(features_path: str | Path, export_path: str | Path, names: Sequence[str
     """
     export_path = Path(export_path)
     ex = executors.ExecutorConfig.make(executor)
+    if not names:
+        raise ValueError(f"No database image to lift into {export_path}: the scene has none")
     with open_h5(features_path) as fh:
         missing = [n for n in names if n not in fh]
+        feature_digests = read_digests(fh, names) if not missing else {}
     if missing:
         raise KeyError(f"{len(missing)} database images are not in {features_path}, e.g. {missing[:3]}")
     executors.connect(ex)
     prov = provenance_of(features_path, line_conf, line_fill_px, geometry_id)
     overwrite = provenance.overwrite_flag(export_path, prov, overwrite, ex.shard)
+    digests = {n: provenance.unit_digest("lift", str(feature_digests.get(n)),
+                                         provenance.files_stamp(geometry_files(n)) if geometry_files else "")
+               for n in names}
     with H5Store(export_path, overwrite=overwrite, shard=ex.shard) as store:
-        todo = executors.plan(names, store, ex)
+        todo = executors.plan(names, store, ex, digests=digests, what="database images")
         if todo:
             provenance.begin(export_path, prov)
             work = LiftWork(str(features_path), load_geometry, line_conf, int(line_fill_px))
-            executors.run(work, todo, store, ex, desc="lift db", unit="img")
+            executors.run(work, todo, store, ex, desc="lift db", unit="img", digests=digests)
     if ex.shard:
         return None
     provenance.record(export_path, prov)

@@ -30,7 +30,9 @@ from files (features.h5, pairs, matches.h5, lifted.h5) into an output folder::
     results.txt_logs.pkl  hloc's logs (what its ``visualize_loc`` reads), from ``hloc_loc/``:
                    one entry per query, kept before the query is journaled
     metrics.json   failures, timings, and with ground truth the errors and recalls
-    figures/       reprojection figures of a few localized queries
+    figures/       reprojection figures of the named queries and of the first N of the scene,
+                   when localized (drawn before the query is journaled: a resumed run has
+                   every figure an uninterrupted run has)
 
 The queries run through :mod:`gluestick_loc.executors` (``executor``: in this process, on
 Dask, or one shard ``I/N`` of a job array whose entries go to ``logs.jsonl.parts/`` until a run
@@ -38,7 +40,10 @@ without a shard merges them). One run writes an output folder at a time (``logs.
 
 It resumes an interrupted run (queries already in ``logs.jsonl`` are kept) and recomputes
 everything when the provenance of its inputs or settings changed
-(:mod:`gluestick_loc.provenance`).
+(:mod:`gluestick_loc.provenance`). Each log entry keeps the digest of its query's inputs
+(``inputs``: its features, its retrieved images with their matches and lifted entries); a query
+whose inputs changed is localized again alone, and the log names it. Matches whose indices do
+not fit the features are refused (:class:`CorruptInputError`, naming the file and the pair).
 
 A resumed run gives the same bits as an uninterrupted one: each query's RANSAC is seeded by
 ``ransac.seed`` alone, and so is the C library's ``rand()``, which PoseLib's line solvers
@@ -64,6 +69,7 @@ import numpy as np
 from .. import executors, provenance
 from ..config import dataclass_from_conf
 from ..utils.fs import Journal, read_journal, write_jsonl
+from ..utils.h5 import DIGEST_ATTR
 from ..utils.geometry import Pose
 from .hybrid_ransac import estimate_pose
 from .results import collect_hloc_logs, hloc_loc_entry_from_files, save_loc_entry
@@ -345,6 +351,37 @@ class _LRU(dict):
         return value
 
 
+class CorruptInputError(ValueError):
+    """An input file holds values that cannot be right (indices out of range); the message names
+    the file and the entry."""
+
+
+def check_match_indices(m: Mapping[str, np.ndarray], query_feats: Mapping[str, np.ndarray],
+                        lifted: Mapping[str, np.ndarray], where: str) -> None:
+    """Refuse matches of a query with a database image whose indices do not fit the features:
+    one entry per query keypoint / line, each -1 or an index into the database image's
+    keypoints / lines (its lifted entry's counts). CorruptInputError naming ``where``. A pair
+    matched with a rotated image indexes its own node set (stored with it): not checked here."""
+    if "keypoints0" in m or "keypoints1" in m:
+        return
+    checks = (("matches0", "keypoints", "points_valid", "keypoints"),
+              ("line_matches0", "orig_lines", "lines_valid", "lines"))
+    for key, qkey, dbkey, what in checks:
+        if key not in m or qkey not in query_feats:
+            continue
+        idx = np.asarray(m[key])
+        nq, ndb = len(query_feats[qkey]), len(lifted[dbkey])
+        if key == "line_matches0" and len(idx) == 0:
+            continue
+        if idx.ndim != 1 or len(idx) != nq:
+            raise CorruptInputError(f"{where}: {key} has {idx.shape} entries, the query has {nq} {what}")
+        bad = np.flatnonzero((idx < -1) | (idx >= ndb))
+        if len(bad):
+            raise CorruptInputError(f"{where}: {key}[{bad[0]}] = {idx[bad[0]]} is not -1 or an index of the database "
+                                    f"image's {ndb} {what} ({len(bad)} such entries): the matches file was not "
+                                    "made from these features")
+
+
 def localize_query(name: str, dbs: Sequence[str], camera_of: Callable[[str], Mapping], fh, mh, lh,
                    lifted_cache: Mapping, conf: LocalizeConfig, method: str = "hybrid"):
     """Localize query ``name`` against its retrieved ``dbs`` (best first) from open features /
@@ -371,9 +408,12 @@ def localize_query(name: str, dbs: Sequence[str], camera_of: Callable[[str], Map
         if db not in lh:
             continue  # database image without lifted geometry (reported by the lift step)
         try:
-            items.append((db, read_matches(mh, name, db), lifted_cache[db]))
+            m = read_matches(mh, name, db)
         except KeyError as err:
             logger.warning("Query %s: no matches with %s (%s); skipped.", name, db, err)
+            continue
+        check_match_indices(m, q_feats, lifted_cache[db], f"{mh.filename}: pair ({name}, {db})")
+        items.append((db, m, lifted_cache[db]))
     if method == "hybrid":
         pose, entry, corr, info = localize(name, q_feats, camera, items, conf)
     else:
@@ -398,11 +438,36 @@ def localize_query(name: str, dbs: Sequence[str], camera_of: Callable[[str], Map
 def provenance_of(conf: LocalizeConfig, method: str, features: Path, matches: Path, lifted: Path, pairs: Path,
                   scene_id: Mapping | None = None) -> provenance.Provenance:
     """What makes a localization: its options and method, the digests of the features, matches
-    and lifted database, the pairs by content, and what the cameras come from (``scene_id``)."""
+    and lifted database, and what the cameras come from (``scene_id``). The pairs are a query's
+    own input (:func:`query_digests`): a query whose retrieved images changed is redone alone."""
     inputs = {"features": provenance.input_digest(features), "matches": provenance.input_digest(matches),
-              "lifted": provenance.input_digest(lifted), "pairs": provenance.input_digest(pairs, content=True)}
+              "lifted": provenance.input_digest(lifted)}
     return provenance.Provenance("localize", {"localization": asdict(conf), "method": method, "scene": scene_id},
                                  inputs, provenance.code_versions(("numpy", "scipy", "pycolmap", "poselib"), CODE))
+
+
+def query_digests(queries: Sequence[str], retrieved: Mapping[str, Sequence[str]], features: Path, matches: Path,
+                  lifted: Path, num_db: int) -> dict[str, str]:
+    """``{query: digest of its inputs}``: its feature entry, and for each of its top ``num_db``
+    retrieved database images the name, the pair's matches entry and the lifted entry (their
+    input digests, :mod:`gluestick_loc.provenance`). Kept in the query's log entry (``inputs``)."""
+    from ..utils.h5 import find_pair, open_h5, read_digests
+
+    out = {}
+    with open_h5(features) as fh, open_h5(matches) as mh, open_h5(lifted) as lh:
+        fd = read_digests(fh, [q for q in queries if q in fh])
+        ld = read_digests(lh, list(dict.fromkeys(d for q in queries for d in retrieved.get(q, [])[:num_db] if d in lh)))
+        for q in queries:
+            parts = ["query", q, str(fd.get(q))]
+            for db in retrieved.get(q, [])[:num_db]:
+                try:
+                    key, _ = find_pair(mh, q, db)
+                    md = mh[key].attrs.get(DIGEST_ATTR)
+                except KeyError:
+                    md = "no-pair"
+                parts += [db, str(md), str(ld.get(db))]
+            out[q] = provenance.unit_digest(*parts)
+    return out
 
 
 @lru_cache(maxsize=4)
@@ -451,10 +516,28 @@ class LocalizeWork:
                                                          lifted_cache, self.conf, self.method)
                 if corr is not None:  # hloc's log entry, kept before the query is journaled
                     save_loc_entry(self.hloc_dir, q, hloc_loc_entry_from_files(q, corr, info, pose, fh, mh))
-                if pose is not None and q in self.figure_queries:
-                    _figure(Path(self.image_root) / q, pose, self.camera_of(q), corr, info,
-                            Path(self.fig_dir) / (Path(q).with_suffix("").as_posix().replace("/", "_") + ".png"))
+                if q in self.figure_queries:  # drawn before the query is journaled: a rerun redraws it
+                    fig = figure_path(Path(self.fig_dir), q)
+                    if pose is not None:
+                        _figure(Path(self.image_root) / q, pose, self.camera_of(q), corr, info, fig)
+                    else:  # redone with other inputs and failed: no figure of the old pose
+                        fig.unlink(missing_ok=True)
                 yield q, entry
+
+
+def figure_path(fig_dir: Path, query: str) -> Path:
+    """The reprojection figure of ``query`` in ``fig_dir``."""
+    return fig_dir / (Path(query).with_suffix("").as_posix().replace("/", "_") + ".png")
+
+
+def figure_queries(query_names: Sequence[str], figures: Mapping | None) -> frozenset:
+    """The queries whose figures are drawn (when localized): the named ones and the first
+    ``num_queries`` of the scene. Fixed by the scene and settings alone, so a resumed run draws
+    the figures an uninterrupted run draws."""
+    figures = dict(figures or {})
+    wanted = set(figures.get("queries") or [])
+    wanted.update(query_names[: max(0, int(figures.get("num_queries", 0) or 0))])
+    return frozenset(wanted)
 
 
 def main(conf: LocalizeConfig | Mapping | None, scene, pairs: str | Path, features: str | Path,
@@ -467,7 +550,7 @@ def main(conf: LocalizeConfig | Mapping | None, scene, pairs: str | Path, featur
 
     ``conf``: :class:`LocalizeConfig` options; ``method``: ``hybrid`` or ``pycolmap``;
     ``figures``: ``{"num_queries": N, "queries": [names]}`` of the figures to draw (the named
-    ones, and up to N among the first queries this run localizes).
+    ones and the first N queries of the scene, when localized: :func:`figure_queries`).
     ``executor``: where the queries run (:mod:`gluestick_loc.executors`). With Dask the scene's
     ``query_camera`` travels to the workers (cloudpickle), so it must only close over paths and
     small settings, as the dataset adapters' do. A shard ``I/N`` localizes its slice of the
@@ -489,6 +572,8 @@ def main(conf: LocalizeConfig | Mapping | None, scene, pairs: str | Path, featur
     log_path, fig_dir = outdir / "logs.jsonl", outdir / "figures"
     parts = parts_dir_of(log_path)
     prov = provenance_of(conf, method, Path(features), Path(matches), Path(lifted), Path(pairs), scene.geometry_id)
+    digests = query_digests(scene.query_names, retrieved_of(pairs), Path(features), Path(matches), Path(lifted),
+                            conf.num_db)
     with take_output_lock(log_path, ex.shard_spec):
         if not provenance.prepare(log_path, prov) or overwrite:
             if ex.shard_spec is not None and (log_path.exists() or list(parts.glob("shard-*.jsonl"))):
@@ -502,11 +587,13 @@ def main(conf: LocalizeConfig | Mapping | None, scene, pairs: str | Path, featur
         if ex.shard_spec is not None:
             check_num_shards(log_path, ex.shard_spec)
             i, n = ex.shard_spec
-            _localize_into(parts / f"shard-{i}-of-{n}.jsonl", _done_elsewhere(log_path, parts), conf, method,
-                           scene, pairs, features, matches, lifted, outdir, prov, figures, ex, stats=stats)
+            _localize_into(parts / f"shard-{i}-of-{n}.jsonl", _done_elsewhere(log_path, parts, digests, ex.shard), conf,
+                           method, scene, pairs, features, matches, lifted, outdir, prov, figures, ex, digests,
+                           stats=stats)
             return None
         logs, added = _localize_into(log_path, {}, conf, method, scene, pairs, features, matches, lifted, outdir,
-                                     prov, figures, ex, merge_from=sorted(parts.glob("shard-*.jsonl")), stats=stats)
+                                     prov, figures, ex, digests, merge_from=sorted(parts.glob("shard-*.jsonl")),
+                                     stats=stats)
         ordered = [logs[q] for q in scene.query_names if q in logs]
         if added or read_journal(log_path) != ordered:  # the journal of a resumed or merged run, in query order
             write_jsonl(log_path, ordered)
@@ -516,22 +603,31 @@ def main(conf: LocalizeConfig | Mapping | None, scene, pairs: str | Path, featur
     return finish(scene, outdir, logs, retrieved_of(pairs))
 
 
-def _done_elsewhere(log_path: Path, parts: Path) -> dict[str, dict]:
-    """Queries a shard need not localize: in the merged journal or in any shard's journal."""
+def _done_elsewhere(log_path: Path, parts: Path, digests: Mapping[str, str], shard: str | None = None
+                    ) -> dict[str, dict]:
+    """Queries a shard need not localize: in the merged journal or in any shard's journal. A
+    shard refuses to join journals whose queries were localized from other inputs."""
     done: dict[str, dict] = {}
     for path in [log_path, *sorted(parts.glob("shard-*.jsonl"))]:
         if path.exists():
             done.update({e["name"]: e for e in read_journal(path) if "name" in e})
+    stale = [q for q, e in done.items() if q in digests and e.get("inputs") != digests[q]]
+    if stale:
+        raise ValueError(f"Shard {shard} refused: {len(stale)} queries of {log_path} (or its parts in {parts}) were "
+                         f"localized from other inputs than this run's (e.g. {stale[:3]}). Run once without --shard, "
+                         "or delete the output folder.")
     return done
 
 
 def _localize_into(journal_path: Path, done: Mapping[str, dict], conf: LocalizeConfig, method: str, scene,
                    pairs, features, matches, lifted, outdir: Path, prov, figures: Mapping | None,
-                   ex: executors.ExecutorConfig, merge_from: Sequence[Path] = (),
+                   ex: executors.ExecutorConfig, digests: Mapping[str, str], merge_from: Sequence[Path] = (),
                    stats: "executors.RunStats | None" = None) -> tuple[dict[str, dict], bool]:
     """Journal into ``journal_path`` the queries of ``scene`` (within the executor's shard) that
-    neither it, ``done`` nor the journals ``merge_from`` hold. Returns {query: entry} of all that
-    the journal holds, and whether this call added any."""
+    neither it, ``done`` nor the journals ``merge_from`` hold from the inputs ``digests`` (a
+    query journaled from other inputs is localized again, and the log names it). Returns
+    {query: entry} of all that the journal holds (the last entry of a query wins), and whether
+    this call added any."""
     fig_dir = outdir / "figures"
     with Journal(journal_path) as journal:
         logs = {e["name"]: e for e in journal.entries if "name" in e}
@@ -540,18 +636,21 @@ def _localize_into(journal_path: Path, done: Mapping[str, dict], conf: LocalizeC
                 if entry.get("name") and entry["name"] not in logs:
                     journal.append(entry)
                     logs[entry["name"]] = entry
-        todo = executors.select_shard([q for q in scene.query_names if q not in logs and q not in done],
+        current = {q: digests[q] for q in scene.query_names if q in logs}
+        stale = set(provenance.stale_units(current, {q: logs[q].get("inputs") for q in current}, journal_path,
+                                           "queries"))
+        todo = executors.select_shard([q for q in scene.query_names if (q not in logs or q in stale) and q not in done],
                                       ex.shard_spec)
         if todo:
             provenance.begin(outdir / "logs.jsonl", prov)
-            figures = dict(figures or {})
-            figs_done = len(list(fig_dir.glob("*.png"))) if fig_dir.is_dir() else 0
-            wanted = set(figures.get("queries") or [])
-            wanted.update(todo[: max(0, int(figures.get("num_queries", 0) or 0) - figs_done)])
+            for tmp in fig_dir.glob("*.tmp.png") if fig_dir.is_dir() else []:
+                tmp.unlink()  # a figure a kill cut short (its query is redone)
             work = LocalizeWork(conf, method, str(pairs), str(features), str(matches), str(lifted), scene.query_camera,
-                                str(outdir / HLOC_LOC_DIR), frozenset(wanted), str(scene.image_root), str(fig_dir))
+                                str(outdir / HLOC_LOC_DIR), figure_queries(scene.query_names, figures),
+                                str(scene.image_root), str(fig_dir))
             for q, entry in executors.imap(work, todo, ex, desc=f"localize {outdir.name}", unit="query",
                                            stats=stats):
+                entry = {**entry, "inputs": digests[q]}
                 journal.append(entry)
                 logs[q] = entry
     return logs, bool(todo or merge_from)
@@ -561,9 +660,12 @@ def _figure(image_path: Path, pose, camera: Mapping, corr, info, out: Path) -> N
     from ..utils.io import read_image
     from ..viz.reprojection import save_reprojection
 
+    tmp = out.with_name(out.stem + ".tmp.png")  # written whole, then renamed: never a torn figure
     try:
-        save_reprojection(out, read_image(image_path, grayscale=False), pose, camera, corr, info)  # RGB
+        save_reprojection(tmp, read_image(image_path, grayscale=False), pose, camera, corr, info)  # RGB
+        os.replace(tmp, out)
     except (OSError, ValueError) as err:
+        tmp.unlink(missing_ok=True)
         logger.warning("No figure for %s: %s", image_path, err)
 
 

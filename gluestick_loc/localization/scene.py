@@ -33,7 +33,9 @@ class Scene:
     result_name(name) -> the name written to results.txt. thresholds: recall thresholds
     ((metres, degrees), ...). gt_errors: messages about queries left out of the evaluation.
     geometry_id: what db_geometry and query_camera read (dataset settings), recorded in the
-    provenance of the lifted database and the localization.
+    provenance of the lifted database and the localization. geometry_files(name) -> the files
+    db_geometry(name) reads (depth, pose, XYZcut): their stamps go into each lifted entry's input
+    digest, so a changed depth map or pose is lifted again.
     """
 
     name: str
@@ -48,15 +50,27 @@ class Scene:
     result_name: Callable[[str], str] = lambda n: n
     gt_errors: list[str] = field(default_factory=list)
     geometry_id: Mapping | None = None
+    geometry_files: Callable[[str], Sequence[Path]] | None = None
+
+    def __post_init__(self) -> None:
+        if not self.db_names:
+            raise ValueError(f"Scene {self.name} ({self.image_root}) has no database image: nothing to localize against")
+        if not self.query_names:
+            raise ValueError(f"Scene {self.name} ({self.image_root}) has no query: nothing to localize")
 
 
 def check_pairs(pairs: list[tuple[str, str]], scene: Scene, source: str) -> list[tuple[str, str]]:
-    """Drop pairs whose query is not a scene query or whose image file does not exist, saying so."""
+    """Drop pairs whose query is not a scene query or whose image file does not exist, saying so.
+    An image name leading outside the scene's image root (absolute, ``..``) is refused
+    (ValueError naming it and ``source``). No pair left is an error."""
+    from ..extract import check_contained
+
     queries = set(scene.query_names)
     exists: dict[str, bool] = {}
 
     def ok(n: str) -> bool:
         if n not in exists:
+            check_contained(n, scene.image_root, f"Pairs file {source}")
             exists[n] = (scene.image_root / n).is_file()
         return exists[n]
 
@@ -72,6 +86,9 @@ def check_pairs(pairs: list[tuple[str, str]], scene: Scene, source: str) -> list
         logger.warning("Pairs file %s: image %s is skipped: %s (%s)", source, n, why, scene.image_root / n)
     if bad:
         logger.warning("Pairs file %s: %d images skipped, %d of %d pairs kept.", source, len(bad), len(kept), len(pairs))
+    if not kept:
+        raise ValueError(f"Pairs file {source} holds no usable pair ({len(pairs)} lines read, none of a query of "
+                         f"{scene.name} with an existing database image): nothing to match")
     return kept
 
 
@@ -82,6 +99,8 @@ def scene_pairs(scene: Scene, export_path: str | Path, given: str | Path | None 
     given pairs rewritten only when their content changes (downstream stages digest the pairs
     by content)."""
     export_path = Path(export_path)
+    if int(num_pairs) < 1 and given is None:
+        raise ValueError(f"retrieval.num_pairs must be at least 1 (got {num_pairs}): no pair, nothing to match")
     if given is None:
         return retrieval.main(scene.image_root, scene.query_names, scene.db_names, export_path, k=num_pairs,
                               conf=retrieval_conf, cache_path=cache_path)
@@ -150,6 +169,10 @@ def sevenscenes_scene(dataset: str | Path, scene: str, dataset_conf: Mapping | N
             return ss.invert_pose(sfm_poses[name])
         return ss.read_pose(ss.pose_path(root, name))
 
+    def geometry_files(name: str) -> list[Path]:
+        depth = ss.rendered_depth_path(depth_dir, name) if depth_dir else ss.depth_path(root, name)
+        return [depth, sfm if sfm else ss.pose_path(root, name)]
+
     def db_geometry(name: str) -> dict:
         src = ss.rendered_depth_path(depth_dir, name) if depth_dir else ss.depth_path(root, name)
         return {"depth": ss.read_depth(src, expected_size=size), "K": K, "world_from_cam": world_from_cam(name),
@@ -166,7 +189,7 @@ def sevenscenes_scene(dataset: str | Path, scene: str, dataset_conf: Mapping | N
         name=f"7scenes/{scene}", image_root=root, db_names=ss.split_frames(root, "train"), query_names=queries,
         query_camera=lambda _n: dict(cam), db_pose=lambda n: Pose.from_world_from_cam(world_from_cam(n)),
         db_geometry=db_geometry, gt=gt, thresholds=[tuple(t) for t in thresholds or SEVENSCENES_THRESHOLDS],
-        gt_errors=gt_errors,
+        gt_errors=gt_errors, geometry_files=geometry_files,
         geometry_id={**{k: v for k, v in dconf.items() if k != "scenes"}, "scene": scene, "camera": cam})
 
 
@@ -247,7 +270,13 @@ def inloc_scene(dataset: str | Path, pairs: str | Path | None = None, gt_path: s
         return {"xyz": inloc.read_xyz(mat), "T": inloc.read_alignment(inloc.alignment_path(root, name)),
                 "source": str(mat)}
 
+    def geometry_files(name: str) -> list[Path]:
+        try:
+            return [inloc.xyz_path(root, name), inloc.alignment_path(root, name)]
+        except ValueError:  # not a cutout name with a scan: db_geometry reports it
+            return [inloc.xyz_path(root, name)]
+
     return Scene(name="inloc", image_root=root, db_names=db_names, query_names=queries, query_camera=query_camera,
-                 db_pose=lambda n: cutout_pose(root, n), db_geometry=db_geometry, gt=gt,
+                 db_pose=lambda n: cutout_pose(root, n), db_geometry=db_geometry, gt=gt, geometry_files=geometry_files,
                  thresholds=[tuple(t) for t in thresholds or INLOC_THRESHOLDS], result_name=lambda n: Path(n).name,
                  geometry_id={"dataset": "inloc"})

@@ -25,6 +25,10 @@ this project list the names in a features file, and the result would not be one 
 be moved or copied on its own. The journal keeps the output one ordinary HDF5 file that any
 reader opens unchanged, and adding 10 images to 1 000 touches about 10 images' worth of bytes.
 
+An entry may carry the digest of the inputs it was made from (:data:`DIGEST_ATTR`, a group
+attribute that hloc's readers ignore; see :mod:`gluestick_loc.provenance`): it is written with
+the entry, in the same part file, so an entry and its digest are never apart.
+
 A rerun after a crash sees the output plus the complete parts, skips what they hold and
 recomputes only the rest. Leftover ``*.tmp`` files are never trusted.
 
@@ -110,12 +114,28 @@ def list_entries(h5: h5py.Group) -> list[str]:
     return list(dict.fromkeys(names))
 
 
-def _write_entry(h5: h5py.File, name: str, data: Mapping[str, np.ndarray | int | float]) -> None:
+DIGEST_ATTR = "input_digest"  # group attribute: the digest of the inputs an entry was made from
+
+
+def _write_entry(h5: h5py.File, name: str, data: Mapping[str, np.ndarray | int | float],
+                 digest: str | None = None) -> None:
     if name in h5:
         del h5[name]
     grp = h5.create_group(name)
     for key, value in data.items():
         grp.create_dataset(key, data=np.asarray(value))
+    if digest is not None:
+        grp.attrs[DIGEST_ATTR] = digest
+
+
+def read_digests(h5: h5py.Group, names: Iterable[str] | None = None) -> dict[str, str | None]:
+    """``{entry: input digest or None}`` of the entries ``names`` (default: all) of an open file."""
+    out: dict[str, str | None] = {}
+    for name in list_entries(h5) if names is None else names:
+        if name in h5:
+            value = h5[name].attrs.get(DIGEST_ATTR)
+            out[name] = value.decode() if isinstance(value, bytes) else (None if value is None else str(value))
+    return out
 
 
 def _copy_entries(src: h5py.File, dst: h5py.File) -> None:
@@ -138,8 +158,10 @@ def parts_dir_of(path: str | os.PathLike) -> Path:
     return path.with_name(path.name + ".parts")
 
 
-def write_part(parts_dir: str | os.PathLike, entries: Mapping[str, Mapping[str, np.ndarray]]) -> Path | None:
-    """Write ``{name: {key: array}}`` as one new part file (atomic; a unique name). Returns it."""
+def write_part(parts_dir: str | os.PathLike, entries: Mapping[str, Mapping[str, np.ndarray]],
+               digests: Mapping[str, str] | None = None) -> Path | None:
+    """Write ``{name: {key: array}}`` as one new part file (atomic; a unique name), each entry
+    with its input digest from ``digests`` when given. Returns it."""
     if not entries:
         return None
     parts_dir = Path(parts_dir)
@@ -150,7 +172,7 @@ def write_part(parts_dir: str | os.PathLike, entries: Mapping[str, Mapping[str, 
     ensure_free_space(tmp, sum(np.asarray(v).nbytes + 4096 for data in entries.values() for v in data.values()))
     with h5py.File(str(tmp), "w") as h5:
         for name, data in entries.items():
-            _write_entry(h5, name, data)
+            _write_entry(h5, name, data, (digests or {}).get(name))
     replace_durably(tmp, final)
     return final
 
@@ -247,6 +269,7 @@ class H5Store:
         self.flush_every = flush_every
         self.shard = parse_shard(shard)
         self._buffer: dict[str, dict] = {}
+        self._digests: dict[str, str] = {}
         self._done: set[str] = set()
         self._seen_parts: set[Path] = set()
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -311,8 +334,11 @@ class H5Store:
     def names(self) -> set[str]:
         return self._done | set(self._buffer)
 
-    def write(self, name: str, data: Mapping[str, np.ndarray | int | float]) -> None:
+    def write(self, name: str, data: Mapping[str, np.ndarray | int | float], digest: str | None = None) -> None:
+        """Buffer entry ``name`` (with the digest of its inputs, see the module doc)."""
         self._buffer[name] = dict(data)
+        if digest is not None:
+            self._digests[name] = digest
         if len(self._buffer) >= self.flush_every:
             self.flush()
 
@@ -320,9 +346,22 @@ class H5Store:
         """Write buffered entries to a new part file (atomic)."""
         if not self._buffer:
             return
-        write_part(self.parts_dir, self._buffer)
+        write_part(self.parts_dir, self._buffer, self._digests)
         self._done.update(self._buffer)
         self._buffer.clear()
+        self._digests.clear()
+
+    def stored_digests(self) -> dict[str, str | None]:
+        """``{entry: input digest or None}`` of what the output and its complete parts hold (a
+        later part wins)."""
+        out: dict[str, str | None] = {}
+        for path in ([self.path] if self.path.exists() else []) + list_parts(self.parts_dir):
+            try:
+                with open_h5(path) as h5:
+                    out.update(read_digests(h5))
+            except CorruptH5Error:
+                continue  # removed and recomputed by the store (see _existing_entries, refresh)
+        return out
 
     def close(self) -> None:
         """Flush; merge all parts into the output file (crash-safe), unless this is a shard."""
