@@ -176,7 +176,7 @@ def file_digest(path: str | os.PathLike) -> str:
 
 HASH_ENV = "GLUESTICK_LOC_HASH_INPUTS"  # 1: input files (images, depth) are digested by content
 _hash_inputs: bool | None = None
-_content_cache: dict[tuple[str, int, int], str] = {}
+_content_cache: dict[tuple, str] = {}
 
 
 def hash_inputs(enabled: bool | None = None) -> bool:
@@ -195,7 +195,8 @@ def file_stamp(path: str | os.PathLike, content: bool | None = None) -> str:
 
     By default its size and modification time (``size:<bytes>:mtime:<ns>``, one ``stat``: cheap for
     any number of images, but a copy without preserved times reads as changed); with ``content``
-    (default :func:`hash_inputs`) the SHA-256 of its bytes, read once per process and file version.
+    (default :func:`hash_inputs`) the SHA-256 of its bytes, read once per process and file version
+    (inode, size, mtime and ctime: a write that restores the mtime still changes the ctime).
     A missing file is ``absent``."""
     try:
         st = os.stat(path)
@@ -203,7 +204,7 @@ def file_stamp(path: str | os.PathLike, content: bool | None = None) -> str:
         return "absent"
     if not (hash_inputs() if content is None else content):
         return f"size:{st.st_size}:mtime:{st.st_mtime_ns}"
-    key = (os.fspath(path), st.st_size, st.st_mtime_ns)
+    key = (os.fspath(path), st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)  # ctime: any write
     if key not in _content_cache:
         _content_cache[key] = file_digest(path)
     return _content_cache[key]

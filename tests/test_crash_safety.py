@@ -239,3 +239,104 @@ def test_localize_main_runs_a_scene_from_files_like_the_pipeline(data, ref, tmp_
                                 room / "matches.h5", room / "lifted.h5", tmp_path / v, variant.method)
         assert (tmp_path / v / "results.txt").read_bytes() == (room / v / "results.txt").read_bytes()
         assert metrics["num_queries"] == 3
+
+
+# ------------------------------------------------------------------ inputs and outputs changed between runs
+
+
+@pytest.fixture(scope="module")
+def data2(tmp_path_factory) -> Path:
+    """Another dataset of the same layout and names: other images, depth and poses (seed 2)."""
+    root = tmp_path_factory.mktemp("crash_data2")
+    synthetic.generate("7scenes", "room", root, seed=2, num_db=8, num_query=3, scale=0.5)
+    return root
+
+
+@pytest.fixture(scope="module")
+def ref2(data2, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("crash_ref2") / "out"
+    check_ok(run_pipeline(data2, out))
+    return out
+
+
+def test_a_replaced_dataset_is_noticed_and_every_stage_redone(data2, ref, ref2, tmp_path):
+    """Issue 28 item 1: the old images' features, pairs, matches, lifting and poses were kept."""
+    out = tmp_path / "out"
+    shutil.copytree(ref, out)
+    rerun = run_pipeline(data2, out)
+    check_ok(rerun)
+    assert_same(out, ref2)
+    for what in ("images of", "database images of", "queries of"):
+        assert f"8 {what}" in rerun.stderr or f"11 {what}" in rerun.stderr or f"3 {what}" in rerun.stderr, what
+    assert "seq-" in rerun.stderr.split("recomputing them:")[1][:200]  # the changed images are named
+
+
+def test_an_emptied_pairs_file_is_redone_not_trusted(data, ref, tmp_path):
+    """Issue 28 item 2: an emptied pairs.txt gave 'All 0 pairs already in matches.h5' and recall 0."""
+    out = tmp_path / "out"
+    shutil.copytree(ref, out)
+    (out / "room" / "pairs.txt").write_bytes(b"")
+    rerun = run_pipeline(data, out)
+    check_ok(rerun)
+    assert "pairs.txt was changed after it was written" in rerun.stderr
+    assert_same(out, ref)
+
+
+def test_matches_edited_after_they_were_written_are_redone(data, ref, tmp_path):
+    """Issue 28 item 3 through the pipeline: indices out of range in matches.h5 gave recall 0."""
+    import h5py
+
+    out = tmp_path / "out"
+    shutil.copytree(ref, out)
+    with h5py.File(out / "room" / "matches.h5", "r+") as h5:
+        group = next(iter(h5.values()))
+        group = group[next(iter(group))] if "matches0" not in group else group
+        group["matches0"][...] = 10**6
+    rerun = run_pipeline(data, out)
+    check_ok(rerun)
+    assert "matches.h5 was changed after it was written" in rerun.stderr
+    assert_same(out, ref)
+
+
+def test_localize_refuses_match_indices_out_of_range_naming_file_and_pair(data, ref, tmp_path):
+    """Issue 28 item 3 from files: a matches file without a record whose indices exceed the
+    database image's keypoints is refused, not read as 'no match'."""
+    import h5py
+
+    from gluestick_loc.config import load_config, to_dict
+    from gluestick_loc.localization import localize
+    from gluestick_loc.localization.scene import sevenscenes_scene
+    from gluestick_loc.pipeline import variant_localize_conf
+
+    room = ref / "room"
+    matches = tmp_path / "matches.h5"
+    shutil.copyfile(room / "matches.h5", matches)
+    with h5py.File(matches, "r+") as h5:
+        for q in h5:
+            for db in h5[q]:
+                h5[q][db]["matches0"][...] = 10**6
+    conf = load_config(room / "config.yaml", kind="localization")
+    scene = sevenscenes_scene(data, "room", to_dict(conf.dataset), conf.evaluation.thresholds)
+    with pytest.raises(localize.CorruptInputError, match=r"matches\.h5: pair \(seq-.*matches0\[0\] = 1000000"):
+        localize.main(variant_localize_conf(conf, conf.variants.points_lines), scene, room / "pairs.txt",
+                      room / "features.h5", matches, room / "lifted.h5", tmp_path / "loc")
+
+
+FIGURES = ["figures.num_queries=2"]
+
+
+def figures_of(out: Path) -> dict[str, bytes]:
+    return {p.relative_to(out).as_posix(): p.read_bytes() for p in sorted((out / "room").glob("*/figures/*"))}
+
+
+def test_kill_before_the_first_log_append_keeps_every_figure(data, ref, tmp_path):
+    """Issue 28 item 5: figures were counted on disk, but the first was drawn before its query
+    was journaled: the rerun after that kill drew one figure of two."""
+    want_dir = start_from(ref, tmp_path / "want", "localize")
+    check_ok(run_pipeline(data, want_dir, *FIGURES))
+    want = figures_of(want_dir)
+    assert len([k for k in want if k.startswith("room/points_lines/")]) == 2, sorted(want)
+    out = start_from(ref, tmp_path / "out", "localize")
+    killed_then_rerun(data, out, ["--kind", "*/points_lines/logs.jsonl", "--at", "1", "--mode", "kill"], *FIGURES)
+    assert figures_of(out) == want
+    assert_same(out, want_dir)

@@ -82,15 +82,14 @@ def test_match_stage_matches_points_only_pairs_again_with_lines(features, tmp_pa
     conf = load_config("weightfree")
     out = tmp_path / "matches.h5"
     match.main(conf, pairs_file(tmp_path, [(NAMES[0], NAMES[2])]), features, out)
-    # then hloc's match_features added (1, 0) to the same file, in that order and points only
+    # then hloc's match_features added (1, 0) to the same file, in that order and points only:
+    # the file no longer is the one its record describes, so it is redone whole, with a warning
     write_like_hloc(out, NAMES[1], NAMES[0], np.full(40, -1), np.zeros(40))
-    with caplog.at_level(logging.WARNING, logger="gluestick_loc.match"):
+    with caplog.at_level(logging.WARNING):
         match.main(conf, pairs_file(tmp_path, [(NAMES[0], NAMES[1]), (NAMES[0], NAMES[2])]), features, out)
-    assert "1 of the 2 pairs" in caplog.text and "point matches only" in caplog.text
+    assert f"{out} was changed after it was written" in caplog.text
     with h5py.File(out, "r") as h5:
-        # rewritten under the name hloc gave it, so no stale points-only copy is left to be found
-        assert names_to_pair(NAMES[0], NAMES[1]) not in h5
-        assert "line_matches0" in h5[names_to_pair(NAMES[1], NAMES[0])]
+        assert names_to_pair(NAMES[1], NAMES[0]) not in h5  # no stale points-only copy is left to be found
         m = match.read_matches(h5, NAMES[0], NAMES[1])
     assert (m["matches0"] >= 0).mean() > 0.9 and (m["line_matches0"] >= 0).all()
     # a second run has nothing left to do
@@ -98,6 +97,25 @@ def test_match_stage_matches_points_only_pairs_again_with_lines(features, tmp_pa
     with caplog.at_level(logging.INFO, logger="gluestick_loc.match"):
         match.main(conf, pairs_file(tmp_path, [(NAMES[0], NAMES[1]), (NAMES[0], NAMES[2])]), features, out)
     assert "already in" in caplog.text and "point matches only" not in caplog.text
+
+
+def test_points_only_pairs_of_a_part_file_are_matched_again_with_lines(features, tmp_path, caplog):
+    """A points-only group inside an output the record still vouches for (hloc's writer into a
+    run's parts) is matched again, in its stored order."""
+    from gluestick_loc import provenance
+
+    conf = load_config("weightfree")
+    out = tmp_path / "matches.h5"
+    match.main(conf, pairs_file(tmp_path, [(NAMES[0], NAMES[2])]), features, out)
+    write_like_hloc(out, NAMES[1], NAMES[0], np.full(40, -1), np.zeros(40))
+    provenance.record(out, match.provenance_of(conf, features))  # as if this run had written it
+    with caplog.at_level(logging.WARNING, logger="gluestick_loc.match"):
+        match.main(conf, pairs_file(tmp_path, [(NAMES[0], NAMES[1]), (NAMES[0], NAMES[2])]), features, out)
+    assert "1 of the 2 pairs" in caplog.text and "point matches only" in caplog.text
+    with h5py.File(out, "r") as h5:
+        # rewritten under the name hloc gave it, so no stale points-only copy is left to be found
+        assert names_to_pair(NAMES[0], NAMES[1]) not in h5
+        assert "line_matches0" in h5[names_to_pair(NAMES[1], NAMES[0])]
 
 
 def test_match_stage_refuses_hloc_features_without_lines_before_any_work(tmp_path):

@@ -1,6 +1,7 @@
 """Provenance records: digests that cascade, outputs that cannot be vouched for are redone."""
 
 import json
+import os
 import logging
 import shutil
 
@@ -196,3 +197,107 @@ def test_each_stage_records_the_digest_of_its_own_code():
     assert rec["gluestick_loc_code"] == provenance.code_digest(extract.CODE)
     digests = {provenance.code_digest(m.CODE) for m in (extract, match, retrieval, lift_db, localize)}
     assert len(digests) == 5  # a change in localization does not redo extraction
+
+
+# ---------------------------------------------------------------------- inputs and outputs checked
+
+
+def test_an_output_changed_after_it_was_written_is_redone_and_not_vouched_for(tmp_path, caplog):
+    out = tmp_path / "pairs.txt"
+    out.write_text("a b\nc d\n")
+    p = provenance.Provenance("retrieval", {"k": 1}, versions={})
+    provenance.record(out, p)
+    assert provenance.prepare(out, p) and provenance.input_digest(out) == p.digest
+    out.write_text("")  # emptied after the run
+    with caplog.at_level(logging.WARNING):
+        assert provenance.input_digest(out) == provenance.file_digest(out)  # no longer the record's digest
+        assert not provenance.prepare(out, p)
+    assert f"{out} was changed after it was written" in caplog.text and "size is 0 bytes" in caplog.text
+    assert not provenance.record_path(out).exists()
+    # same size, other content, other mtime: told apart by the content
+    out.write_text("a b\nc d\n")
+    provenance.record(out, p)
+    out.write_text("a b\nc e\n")
+    assert not provenance.prepare(out, p)
+
+
+def test_a_copy_with_new_times_is_still_vouched_for(tmp_path):
+    """cp without -p gives new mtimes: the content (SHA-256 in the record) decides."""
+    out = tmp_path / "a" / "features.h5"
+    out.parent.mkdir()
+    out.write_bytes(b"\x89HDF" + bytes(100))
+    p = provenance.Provenance("extract", {"k": 1}, versions={})
+    provenance.record(out, p)
+    copy = tmp_path / "b"
+    shutil.copytree(out.parent, copy, copy_function=shutil.copyfile)  # times not kept
+    os.utime(copy / "features.h5", ns=(1, 1))
+    assert provenance.prepare(copy / "features.h5", p)
+
+
+def test_file_stamps_follow_size_and_mtime_or_the_content_when_asked(tmp_path):
+    f = tmp_path / "img.png"
+    f.write_bytes(b"abcd")
+    os.utime(f, ns=(10**18, 10**18))
+    cheap, full = provenance.file_stamp(f, content=False), provenance.file_stamp(f, content=True)
+    assert cheap == f"size:4:mtime:{10**18}" and full == provenance.file_digest(f)
+    f.write_bytes(b"abce")  # same size, restored mtime: only the content hash sees it
+    os.utime(f, ns=(10**18, 10**18))
+    assert provenance.file_stamp(f, content=False) == cheap and provenance.file_stamp(f, content=True) != full
+    assert provenance.file_stamp(tmp_path / "missing.png") == "absent"
+    try:
+        provenance.hash_inputs(True)  # --hash-inputs
+        assert provenance.file_stamp(f) == provenance.file_digest(f)
+    finally:
+        provenance.hash_inputs(False)
+    assert provenance.file_stamp(f) == cheap
+
+
+def replace_image(dst, src) -> None:
+    """Another image under the same name (new bytes, new mtime)."""
+    shutil.copyfile(src, dst)
+    st = os.stat(dst)
+    os.utime(dst, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+
+
+def test_changed_images_are_extracted_and_matched_again_exactly_and_named(images, tmp_path, caplog, data_dir):
+    """Issue 28 item 1: a replaced image kept its old features, matches and everything after."""
+    root = tmp_path / "images"
+    shutil.copytree(images, root)
+    names = sorted(p.name for p in root.iterdir())
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text(f"{names[0]} {names[1]}\n{names[1]} {names[2]}\n")
+    conf = load_config("weightfree", CONF)
+    feats, matches = tmp_path / "features.h5", tmp_path / "matches.h5"
+    extract.main(conf, root, feats)
+    match.main(conf, pairs, feats, matches)
+    before = read_matches0(matches)
+    other = sorted((data_dir / "sacre_coeur").glob("*.jpg"))[5]
+    replace_image(root / names[2], other)
+    caplog.clear()
+    with caplog.at_level(logging.INFO):
+        extract.main(conf, root, feats)
+        match.main(conf, pairs, feats, matches)
+    assert f"1 images of {feats}" in caplog.text and names[2] in caplog.text
+    assert "Wrote features of 1 images" in caplog.text
+    assert f"1 pairs of {matches}" in caplog.text and "Wrote matches of 1 pairs" in caplog.text
+    # the result is that of a fresh run on the new images
+    extract.main(conf, root, tmp_path / "fresh_f.h5")
+    match.main(conf, pairs, tmp_path / "fresh_f.h5", tmp_path / "fresh_m.h5")
+    got, want = read_matches0(matches), read_matches0(tmp_path / "fresh_m.h5")
+    assert all(np.array_equal(got[k], want[k]) for k in want)
+    key = names_to_pair(names[0], names[1])
+    assert np.array_equal(got[key], before[key])  # the unchanged pair
+
+
+def test_a_shard_refuses_to_join_an_output_of_other_inputs(images, tmp_path):
+    root = tmp_path / "images"
+    shutil.copytree(images, root)
+    names = sorted(p.name for p in root.iterdir())
+    conf = load_config("weightfree", CONF)
+    feats = tmp_path / "features.h5"
+    extract.main(conf, root, feats)
+    replace_image(root / names[0], root / names[1])
+    shards = [s for s in ("0/2", "1/2")
+              if extract.executors.select_shard([names[0]], s) == [names[0]]]
+    with pytest.raises(ValueError, match=f"Shard {shards[0]} refused.*{names[0]}"):
+        extract.main(conf, root, feats, executor={"shard": shards[0]})

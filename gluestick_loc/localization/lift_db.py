@@ -86,7 +86,7 @@ def check_depth_unit(depth: np.ndarray, source: str = "depth") -> None:
     millimetres ~2000), GeometryError naming ``source``."""
     valid = depth[np.isfinite(depth) & (depth > 0)]
     if valid.size == 0:
-        raise GeometryError(f"{source}: depth map has no valid pixel")
+        return  # nothing to lift: reported as such by the stage
     med = float(np.median(valid))
     lo, hi = DEPTH_RANGE_M
     if not lo <= med <= hi:

@@ -40,10 +40,20 @@ def ensure_free_space(path: str | os.PathLike, nbytes: int, margin: int = 8 << 2
                       f"{(nbytes + margin) / 2**20:.1f} MB and {free / 2**20:.1f} MB are free", str(path))
 
 
+def named(err: OSError, path: str | os.PathLike) -> OSError:
+    """``err`` with ``path`` as its file name when it has none (``os.write`` / ``os.fsync`` on a
+    descriptor name no file: a full disk must still be reported with the file)."""
+    if err.filename is None:
+        return type(err)(err.errno, err.strerror, os.fspath(path))
+    return err
+
+
 def fsync_path(path: str | os.PathLike) -> None:
     fd = os.open(str(path), os.O_RDONLY)
     try:
         os.fsync(fd)
+    except OSError as err:
+        raise named(err, path) from None
     finally:
         os.close(fd)
 

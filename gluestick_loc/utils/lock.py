@@ -18,6 +18,8 @@ import os
 import socket
 from pathlib import Path
 
+from .fs import named
+
 
 class LockedError(BlockingIOError):
     """Another run holds the lock of an output (an OSError: the CLIs report it in one line)."""
@@ -53,8 +55,12 @@ class FileLock:
             except FileNotFoundError:
                 same = False
             if same:
-                os.ftruncate(fd, 0)
-                os.write(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode())
+                try:
+                    os.ftruncate(fd, 0)
+                    os.write(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode())
+                except OSError as err:  # e.g. a full disk: name the lock file
+                    os.close(fd)
+                    raise named(err, self.path) from None
                 self._fd = fd
                 return self
             os.close(fd)  # the holder removed the file between our open and our lock: retry
