@@ -327,9 +327,21 @@ def build_checked_matcher(conf: Mapping):
     from .weights import check_finite
 
     matcher = build_matcher(conf)
-    if isinstance(matcher, torch.nn.Module):
-        check_finite(matcher.state_dict(), (conf or {}).get("weights") or f"the {conf.get('name')} matcher's weights")
+    source = (conf or {}).get("weights") or f"of the {conf.get('name')} matcher"
+    for module in torch_modules(matcher):
+        check_finite(module.state_dict(), source)
     return matcher
+
+
+def torch_modules(obj: Any, depth: int = 3) -> list:
+    """The torch modules ``obj`` is or holds (in its attributes, ``depth`` levels down): what
+    decides its numbers, e.g. a wrapper's model and its verification network."""
+    if isinstance(obj, torch.nn.Module):
+        return [obj]
+    if depth == 0 or not hasattr(obj, "__dict__"):
+        return []
+    return [m for value in vars(obj).values() if not isinstance(value, (str, bytes, int, float, dict, list, tuple))
+            for m in torch_modules(value, depth - 1)]
 
 
 def provenance_of(conf, features_path: str | Path) -> provenance.Provenance:

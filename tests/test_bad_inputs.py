@@ -9,6 +9,7 @@ subprocesses.
 from __future__ import annotations
 
 import errno
+import os
 import shutil
 import struct
 import subprocess
@@ -72,7 +73,33 @@ def scratch(tmp_path_factory) -> Path:
         f"outputs: {d / 'out' / 'batch'}\ndatasets:\n"
         f"  - {{name: a, type: sevenscenes, path: {d / 'no_dataset'}}}\n"
         f"  - {{name: b, type: sevenscenes, path: {d / 'no_dataset'}, overrides: [lifting.sample_spacingg=2]}}\n")
+    # issue 28: nothing to do, names leaving their root, NaN values, a device as weights
+    (d / "pairs_empty.txt").write_bytes(b"")
+    (d / "pairs_escape.txt").write_text("seq-02/frame-000000.color.png ../../etc/passwd\n")
+    (d / "list_dotdot.txt").write_text(f"../images/{a}\n")
+    (d / "list_absolute.txt").write_text(f"{images / a}\n")
+    (d / "batch_empty.yaml").write_text(f"outputs: {d / 'out' / 'batch_empty'}\ndatasets: []\n")
+    import h5py
+    import torch
+
+    shutil.copy(feats, d / "features_nan.h5")
+    with h5py.File(d / "features_nan.h5", "r+") as h5:
+        h5[b]["keypoints"][3, 1] = np.nan
+    ckpt = torch.load(PACKAGE_DIR / "assets" / "gluestick_sift_small.pt", map_location="cpu", weights_only=True)
+    state = ckpt.get("model", ckpt)
+    key = [k for k, v in state.items() if torch.is_tensor(v) and v.is_floating_point()][2]
+    state[key] = torch.full_like(state[key], float("nan"))
+    torch.save(ckpt, d / "ckpt_nan.pt")
+    (d / "ckpt_nan.key").write_text(key.replace("matcher.", "").replace("module.", ""))
+    from gluestick_loc.datasets import synthetic
+
+    synthetic.generate("7scenes", "stairs", d / "seven", seed=0, num_db=3, num_query=1, scale=0.25)
     return d
+
+
+def _seven(d, *extra):
+    return sevenscenes.main, ["--dataset", str(d / "seven"), "--outputs", str(d / "out" / "seven"),
+                              "features=weightfree", *extra]
 
 
 def _extract(d, images, *extra):
@@ -143,6 +170,27 @@ CASES = [
     ("batch-typo-in-second-entry", lambda d: (batch.main, ["--config", str(d / "batch_typo.yaml")]),
      "lifting.sample_spacingg"),
     ("weights-unknown-key", lambda d: (weights.main, ["download", "superpoint_v2"]), "superpoint_v2"),
+    # issue 28: nothing to do is an error, not a success
+    ("match-empty-pairs-file", lambda d: _match(d, "pairs_empty.txt"), "pairs_empty.txt"),
+    ("sevenscenes-empty-given-pairs", lambda d: _seven(d, "--pairs", str(d / "pairs_empty.txt")), "pairs_empty.txt"),
+    ("sevenscenes-num-pairs-0", lambda d: _seven(d, "retrieval.num_pairs=0"), "retrieval.num_pairs"),
+    ("batch-without-datasets", lambda d: (batch.main, ["--config", str(d / "batch_empty.yaml")]), "no datasets"),
+    # issue 28: names stay inside their root
+    ("extract-list-name-with-dotdot", lambda d: _extract(d, d / "images", "--list", str(d / "list_dotdot.txt")),
+     "'../images/gluestick_pair_img1.jpg'"),
+    ("extract-list-absolute-name", lambda d: _extract(d, d / "images", "--list", str(d / "list_absolute.txt")),
+     "list_absolute.txt"),
+    ("sevenscenes-pairs-name-leaving-the-dataset", lambda d: _seven(d, "--pairs", str(d / "pairs_escape.txt")),
+     "'../../etc/passwd'"),
+    # issue 28: read values validated, messages naming the cause
+    ("match-nan-keypoints", lambda d: _match(d, features="features_nan.h5"), "features_nan.h5:gluestick_pair_img2"),
+    ("match-nan-checkpoint", lambda d: _match(d, "pairs_good.txt", "features.h5", "--config", "sift_gluestick",
+                                              f"matcher.weights={d / 'ckpt_nan.pt'}"), "ckpt_nan.pt"),
+    ("match-weights-dev-zero", lambda d: _match(d, "pairs_good.txt", "features.h5", "--config", "sift_gluestick",
+                                                "matcher.weights=/dev/zero"), "/dev/zero is not a regular file"),
+    ("match-100-kb-override", lambda d: _match(d, "pairs_good.txt", "features.h5",
+                                               "matcher.min_point_matches=" + "9" * 100_000 + "x"),
+     "matcher.min_point_matches"),
 ]
 
 
@@ -156,6 +204,64 @@ def test_bad_input_ends_in_one_line_naming_it_and_exit_2(scratch, builder, named
     assert "Traceback" not in err
     last = err.strip().splitlines()[-1]
     assert named in last, last
+    assert len(last) < 1500, f"{len(last)} characters: {last[:300]}"
+
+
+def test_a_nan_checkpoint_names_its_first_bad_tensor(scratch, capsys):
+    fn, argv = _match(scratch, "pairs_good.txt", "features.h5", "--config", "sift_gluestick",
+                      f"matcher.weights={scratch / 'ckpt_nan.pt'}")
+    with pytest.raises(SystemExit):
+        fn(argv)
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert f"'{(scratch / 'ckpt_nan.key').read_text()}'" in last and "NaN" in last, last
+
+
+def test_extract_reads_a_config_that_names_only_its_extractor(scratch, tmp_path):
+    """Issue 28 item 8: such a YAML made extract say 'matcher.name is missing'."""
+    conf = tmp_path / "only_extractor.yaml"
+    conf.write_text("extractor: {name: sift_wireframe, max_num_keypoints: 64, max_n_lines: 20}\n")
+    extract.cli(["--images", str(scratch / "images"), "--export", str(tmp_path / "f.h5"), "--config", str(conf)])
+    assert (tmp_path / "f.h5").is_file()
+
+
+def test_extract_glob_names_the_files_it_skips(scratch, tmp_path, caplog):
+    """Issue 28 item 8: ``--glob '*'`` skipped a GIF silently."""
+    import logging
+
+    images = tmp_path / "images"
+    shutil.copytree(scratch / "images", images)
+    (images / "animation.gif").write_bytes(b"GIF89a" + bytes(20))
+    with caplog.at_level(logging.WARNING):
+        extract.cli(["--images", str(images), "--export", str(tmp_path / "f.h5"), "--config", "weightfree", *SMALL,
+                     "--glob", "*"])
+    assert "animation.gif" in caplog.text and "skipped" in caplog.text
+
+
+def test_disk_full_before_anything_is_written_names_the_lock_file(scratch, tmp_path, capsys):
+    """Issue 28 item 8: a disk full at the start said '(the file is not known)' (the lock file is
+    written through a descriptor)."""
+    mnt = tmp_path / "full"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8k", "tmpfs", str(mnt)], capture_output=True).returncode:
+        pytest.skip("mounting a small tmpfs needs root")
+    try:
+        (mnt / "out").mkdir()
+        fd = os.open(mnt / "fill", os.O_WRONLY | os.O_CREAT)  # fill it
+        try:
+            while os.write(fd, bytes(1024)):
+                pass
+        except OSError:
+            pass
+        finally:
+            os.close(fd)
+        fn, argv = _extract(scratch, scratch / "images")
+        argv[argv.index("--export") + 1] = str(mnt / "out" / "f.h5")
+        with pytest.raises(SystemExit) as exc:
+            fn(argv)
+        last = capsys.readouterr().err.strip().splitlines()[-1]
+        assert exc.value.code == 2 and f"No space left on device while writing {mnt / 'out'}" in last, last
+    finally:
+        subprocess.run(["umount", str(mnt)], check=False)
 
 
 def test_config_mistake_stops_a_pipeline_before_any_work(scratch, tmp_path, capsys):

@@ -322,7 +322,7 @@ def test_localize_refuses_match_indices_out_of_range_naming_file_and_pair(data, 
                       room / "features.h5", matches, room / "lifted.h5", tmp_path / "loc")
 
 
-FIGURES = ["figures.num_queries=2"]
+FIGURES = ["figures.num_queries=3"]  # the second query fails: two figures
 
 
 def figures_of(out: Path) -> dict[str, bytes]:

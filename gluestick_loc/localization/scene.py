@@ -76,6 +76,7 @@ def check_pairs(pairs: list[tuple[str, str]], scene: Scene, source: str) -> list
 
     kept, bad = [], {}
     for q, r in pairs:
+        ok(q), ok(r)  # both names are checked to stay below the root first
         if q not in queries:
             bad.setdefault(q, "not a query of this dataset" if ok(q) else "image file does not exist")
         elif not ok(r):
