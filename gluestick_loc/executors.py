@@ -411,11 +411,13 @@ def plan(units: Sequence, store: H5Store, conf: ExecutorConfig, key: Callable[[A
     ``digests``: ``{unit key: digest of its inputs}`` (:func:`gluestick_loc.provenance.unit_digest`);
     a unit stored with another digest is computed again, and the log names it. A shard refuses
     to join an output whose units were made from other inputs (it cannot redo the other shards')."""
-    from .provenance import stale_units
+    from .provenance import stale_units, units_recorded
+    from .utils.h5 import list_parts
 
     done = done or (lambda u: key(u) in store)
     stale: set[str] = set()
-    if digests is not None:
+    full = {key(u): digests[key(u)] for u in units} if digests is not None else {}
+    if digests is not None and not (units_recorded(store.path, full) and not list_parts(store.parts_dir)):
         stored = store.stored_digests()
         mine = {key(u): digests[key(u)] for u in select_shard(units, conf.shard_spec, key)}
         stale = set(stale_units(mine, stored, store.path, what))

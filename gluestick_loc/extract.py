@@ -133,7 +133,7 @@ def main(conf, image_dir: str | Path, export_path: str | Path, image_list: Seque
             work = ExtractWork(to_dict(conf.extractor), str(image_dir), extractor)
             executors.run(work, todo, store, ex, desc="extract", unit="img", digests=digests)
     if ex.shard is None:  # a shard leaves its parts to the merging run
-        provenance.record(export_path, prov)
+        provenance.record(export_path, prov, units=digests)
     if todo:
         logger.info("Wrote features of %d images to %s.", len(todo), export_path)
     else:

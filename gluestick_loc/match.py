@@ -308,7 +308,7 @@ def main(conf, pairs_path: str | Path, features_path: str | Path, export_path: s
                              None if image_dir is None else str(image_dir), matcher)
             executors.run(work, todo, store, ex, desc="match", unit="pair", digests=digests, key=pair_key)
     if ex.shard is None:  # a shard leaves its parts to the merging run
-        provenance.record(export_path, prov)
+        provenance.record(export_path, prov, units=digests)
     if todo:
         logger.info("Wrote matches of %d pairs to %s.", len(todo), export_path)
     else:

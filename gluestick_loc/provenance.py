@@ -237,6 +237,26 @@ def stale_units(current: Mapping[str, str], stored: Mapping[str, str | None], ou
     return stale
 
 
+def units_summary(digests: Mapping[str, str]) -> str:
+    """One digest of ``{unit: input digest}`` (order-free): what a complete record keeps, so that
+    a rerun whose units all have their recorded digests skips reading them one by one."""
+    h = hashlib.sha256()
+    for name in sorted(digests):
+        h.update(f"{name}\0{digests[name]}\n".encode())
+    return h.hexdigest()
+
+
+def units_recorded(output: str | os.PathLike, digests: Mapping[str, str]) -> bool:
+    """True when ``output``'s complete record says its entries ``digests`` (all of them) were made
+    from exactly these inputs (see :func:`record`)."""
+    try:
+        rec = read_record(output)
+    except CorruptFileError:
+        return False
+    return bool(rec and rec.get("complete") and rec.get("units") == units_summary(digests)
+                and changed_after_record(output, rec) is None)
+
+
 def output_stamp(path: str | os.PathLike, known: Mapping | None = None) -> dict | None:
     """The fingerprint of an output file: size, mtime and SHA-256 (the hash of ``known`` is reused
     when size and mtime are those of ``known``). None for a missing file or a folder."""
@@ -363,13 +383,17 @@ def begin(output: str | os.PathLike, prov: Provenance) -> None:
     _write(output, prov, complete=False)
 
 
-def record(output: str | os.PathLike, prov: Provenance) -> None:
-    """Record that ``output`` is complete and made by ``prov`` (call after the final merge)."""
-    _write(output, prov, complete=True)
+def record(output: str | os.PathLike, prov: Provenance, units: Mapping[str, str] | None = None) -> None:
+    """Record that ``output`` is complete and made by ``prov`` (call after the final merge);
+    ``units``: ``{entry: input digest}`` of the entries it now holds from exactly these inputs
+    (kept as one :func:`units_summary`)."""
+    _write(output, prov, complete=True, units=units)
 
 
-def _write(output: str | os.PathLike, prov: Provenance, complete: bool) -> None:
+def _write(output: str | os.PathLike, prov: Provenance, complete: bool, units: Mapping[str, str] | None = None) -> None:
     rec = {"digest": prov.digest, "complete": bool(complete), **prov.body()}
+    if units is not None:
+        rec["units"] = units_summary(units)
     try:
         old = read_record(output)
     except CorruptFileError:

@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from . import provenance
 from .datasets.pairs import write_pairs
-from .utils.h5 import H5Store, open_h5
+from .utils.h5 import H5Store, list_parts, open_h5
 from .utils.io import read_image
 from .cli import cli_errors
 
@@ -110,13 +110,15 @@ def compute_descriptors(image_dir: str | Path, names: Sequence[str], conf=None,
         keep = provenance.prepare(cache_path, prov)
         stamps = {n: provenance.file_stamp(image_dir / n) for n in names}
         with H5Store(cache_path, overwrite=not keep) as store:
-            stale = set(provenance.stale_units(stamps, store.stored_digests(), cache_path, "images"))
+            recorded = provenance.units_recorded(cache_path, stamps) and not list_parts(store.parts_dir)
+            stale = set() if recorded else set(provenance.stale_units(stamps, store.stored_digests(), cache_path,
+                                                                      "images"))
             todo = [n for n in names if n not in store or n in stale]
             if todo:
                 provenance.begin(cache_path, prov)
             for n in tqdm(todo, desc="retrieval", unit="img"):
                 store.write(n, {"global_descriptor": global_descriptor(read_image(image_dir / n), conf)}, stamps[n])
-        provenance.record(cache_path, prov)
+        provenance.record(cache_path, prov, units=stamps)
     if cache_path is None:
         return np.stack([global_descriptor(read_image(image_dir / n), conf)
                          for n in tqdm(names, desc="retrieval", unit="img")]) if names else np.zeros((0, 0), np.float32)
@@ -151,8 +153,10 @@ def main(image_dir: str | Path, query_names: Sequence[str], db_names: Sequence[s
         provenance.record(export_path, prov)
         logger.info("Retrieval pairs %s exist; skipping.", export_path)
         return export_path
-    q = compute_descriptors(image_dir, list(query_names), conf, cache_path)
-    d = compute_descriptors(image_dir, list(db_names), conf, cache_path)
+    names = list(dict.fromkeys([*query_names, *db_names]))  # one pass: the cache records them all
+    index = {n: i for i, n in enumerate(names)}
+    desc = compute_descriptors(image_dir, names, conf, cache_path)
+    q, d = desc[[index[n] for n in query_names]], desc[[index[n] for n in db_names]]
     idx = top_k(q, d, k)
     pairs = [(qn, db_names[j]) for qn, row in zip(query_names, idx) for j in row]
     write_pairs(export_path, pairs)

@@ -396,3 +396,18 @@ def test_inloc_localization_on_dask_equals_the_local_run(cluster, tmp_path):
                          tmp_path / "dask", executor={"scheduler": cluster[0].scheduler_address, "chunk_size": 1})
     assert dask["num_queries"] == local["num_queries"] == 3 and local["num_failed"] < 3  # some poses to compare
     assert (tmp_path / "dask" / "results.txt").read_bytes() == (out / "points_lines" / "results.txt").read_bytes()
+
+
+def test_workers_beyond_the_cpus_are_capped_with_a_warning(caplog):
+    """Issue 28 item 6: --workers 100000 started to spawn 100 000 processes."""
+    import logging
+
+    with caplog.at_level(logging.WARNING, logger="gluestick_loc.executors"):
+        conf = executors.ExecutorConfig.make({"kind": "dask", "workers": 100_000})
+    assert conf.workers == executors.max_workers() >= 1
+    assert "100000" in caplog.text and "cap" in caplog.text
+    caplog.clear()
+    assert executors.ExecutorConfig.make({"kind": "dask", "workers": 1}).workers == 1 and not caplog.text
+    # an existing cluster has its own machines: not capped here
+    assert executors.ExecutorConfig.make({"scheduler": "tcp://10.0.0.5:8786", "workers": 64}).workers == 64
+    assert executors.memory_per_worker(2) * 2 <= executors.memory_per_worker(1) + 1

@@ -253,6 +253,45 @@ def test_lift_stage_continues_past_bad_geometry_and_resumes(tmp_path, caplog):
     assert calls == [] and again["points_lifted"] == 3  # resumed: nothing recomputed
 
 
+def test_depth_in_another_unit_is_refused_naming_the_file():
+    """Issue 28: depth in metres read as millimetres (0.002 m) or raw millimetres (2000 m)."""
+    Kd = np.array([[50.0, 0, 32], [0, 50, 24], [0, 0, 1]])
+    for factor in (1e-3, 1e3):
+        with pytest.raises(lift_db.GeometryError, match=r"frame\.depth\.png: median depth .* another unit"):
+            lift_db.lift_image(db_feats(), {"depth": plane_depth() * factor, "K": Kd, "world_from_cam": np.eye(4),
+                                            "source": "frame.depth.png"})
+
+
+def test_lift_stage_lifts_again_exactly_the_images_whose_depth_changed(tmp_path, caplog):
+    """Issue 28 item 1: a replaced depth map or pose kept its old lifted points."""
+    features = tmp_path / "features.h5"
+    with H5Store(features) as store:
+        for n in ("a.png", "b.png"):
+            store.write(n, db_feats())
+    Kd = np.array([[50.0, 0, 32], [0, 50, 24], [0, 0, 1]])
+    depth_files = {n: tmp_path / f"{n}.depth.npy" for n in ("a.png", "b.png")}
+    for f in depth_files.values():
+        np.save(f, plane_depth())
+    calls = []
+
+    def geometry(name):
+        calls.append(name)
+        return {"depth": np.load(depth_files[name]), "K": Kd, "world_from_cam": np.eye(4)}
+
+    def run():
+        return lift_db.main(features, tmp_path / "lifted.h5", ["a.png", "b.png"], geometry,
+                            geometry_files=lambda n: [depth_files[n]])
+
+    run()
+    calls.clear()
+    np.save(depth_files["b.png"], plane_depth() * 2)
+    with caplog.at_level(logging.WARNING):
+        run()
+    assert calls == ["b.png"] and "1 database images of" in caplog.text and "b.png" in caplog.text
+    with open_h5(tmp_path / "lifted.h5") as h5:
+        assert np.nanmax(h5["b.png"]["points3D"][()][:, 2]) > np.nanmax(h5["a.png"]["points3D"][()][:, 2]) * 1.5
+
+
 def test_depth_holes_are_filled_with_the_foreground_depth_for_lines():
     depth = np.full((20, 20), 3.0)
     depth[:, 10:] = 1.0  # an occluder on the right

@@ -336,3 +336,20 @@ def test_relative_explicit_path_also_found_from_the_project_root(tmp_path, monke
     assert found == PROJECT_ROOT / "tests/data/gluestick_small.pt"
     with pytest.raises(MissingWeightsError, match="nope.pt"):
         resolve_weights("gluestick_md", "nope.pt")
+
+
+def test_weights_with_a_nan_or_inf_are_refused_naming_the_first_bad_tensor():
+    import torch
+
+    state = {"a.weight": torch.ones(3), "b.weight": torch.tensor([1.0, float("inf")]),
+             "c.bias": torch.tensor([float("nan")]), "steps": torch.tensor([3])}
+    with pytest.raises(ValueError, match=r"model\.pt: tensor 'b\.weight' holds 1 NaN or infinite values of 2"):
+        weights.check_finite(state, "model.pt")
+    weights.check_finite({"a.weight": torch.ones(3), "steps": torch.tensor([3])}, "model.pt")
+
+
+def test_a_configured_weights_path_that_is_not_a_file_is_named(tmp_path):
+    with pytest.raises(ValueError, match="/dev/zero is not a regular file"):
+        weights.resolve_weights("gluestick_md", "/dev/zero")
+    with pytest.raises(ValueError, match="is a folder"):
+        weights.resolve_weights("gluestick_md", tmp_path)

@@ -227,7 +227,7 @@ def main(features_path: str | Path, export_path: str | Path, names: Sequence[str
             executors.run(work, todo, store, ex, desc="lift db", unit="img", digests=digests)
     if ex.shard:
         return None
-    provenance.record(export_path, prov)
+    provenance.record(export_path, prov, units=digests)
     stats = summarize(export_path, names)
     logger.info("Lifted %d/%d points and %d/%d lines of %d database images (%d unusable) into %s.",
                 stats["points_lifted"], stats["points"], stats["num_lifted"], stats["num_lines"],
