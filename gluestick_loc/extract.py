@@ -116,7 +116,7 @@ def main(conf, image_dir: str | Path, export_path: str | Path, image_list: Seque
     An existing file made with other extractor settings (see :mod:`gluestick_loc.provenance`)
     is recomputed.
     """
-    conf = load_config(conf)
+    conf = load_config(conf, sections=("extractor",))
     ex = executors.from_conf(conf, executor)
     if extractor is not None and ex.kind != "local":
         raise ValueError("A ready extractor object runs only with the local executor; pass settings instead")
@@ -143,7 +143,7 @@ def main(conf, image_dir: str | Path, export_path: str | Path, image_list: Seque
 
 def provenance_of(conf) -> provenance.Provenance:
     """What makes a features file: the extractor settings (images are units, by name)."""
-    return provenance.Provenance("extract", {"extractor": to_dict(load_config(conf).extractor)},
+    return provenance.Provenance("extract", {"extractor": to_dict(load_config(conf, sections=("extractor",)).extractor)},
                                  versions=provenance.code_versions(("numpy", "torch", "opencv", "pytlsd"), CODE))
 
 

@@ -7,7 +7,9 @@ Each case picks a file kind, a mode (torn write, kill before / after a rename, k
 removal, disk full on that file) and an occurrence, restarts from a copy of the reference run
 without the outputs of a random stage, runs the 7-Scenes pipeline on a small synthetic scene
 until the fault, reruns it, and compares. A tenth of the cases also change the extractor
-settings between the runs (the reference then is a fresh run with those settings). Prints one
+settings between the runs (the reference then is a fresh run with those settings), and a tenth
+replace the dataset between the runs (same layout and names, other images, depth and poses; the
+reference then is a fresh run on the new dataset). Prints one
 line per case and a summary; exits 1 when any rerun failed or differed. Minutes, not seconds:
 not part of ``make test``.
 """
@@ -44,7 +46,8 @@ def cases(rng: random.Random, n: int):
                           + ["kill-before-unlink", "enospc"])
         kind = rng.choice({"kill": TORN, "enospc": TORN, "kill-before-unlink": REMOVED}.get(mode, RENAMED))
         last = stages.index(LAST_STAGE.get(kind, stages[-1]))
-        yield kind, mode, rng.randint(1, 2), rng.choice(stages[: last + 1]), rng.random() < 0.1
+        draw = rng.random()
+        yield kind, mode, rng.randint(1, 2), rng.choice(stages[: last + 1]), draw < 0.1, 0.1 <= draw < 0.2
 
 
 def main(argv=None) -> int:
@@ -54,37 +57,39 @@ def main(argv=None) -> int:
     p.add_argument("--work", type=Path, help="folder for the runs (default: a temporary one, removed after)")
     a = p.parse_args(argv)
     work = Path(a.work or tempfile.mkdtemp(prefix="soak-"))
-    data = work / "data"
-    if not data.exists():
-        synthetic.generate("7scenes", "room", data, seed=0, num_db=8, num_query=3, scale=0.5)
+    data, data2 = work / "data", work / "data2"  # data2: the replacement dataset (seed 2)
+    for seed, root in ((0, data), (2, data2)):
+        if not root.exists():
+            synthetic.generate("7scenes", "room", root, seed=seed, num_db=8, num_query=3, scale=0.5)
     refs = {}
-    for changed in (False, True):
-        refs[changed] = work / ("ref_changed" if changed else "ref")
-        if not refs[changed].exists():
-            proc = run_pipeline(data, refs[changed], *(CHANGED if changed else ()))
+    for name, root, extra in (("ref", data, ()), ("ref_changed", data, CHANGED), ("ref_replaced", data2, ())):
+        refs[name] = work / name
+        if not refs[name].exists():
+            proc = run_pipeline(root, refs[name], *extra)
             if proc.returncode:
                 print(proc.stderr[-3000:])
                 return 1
     fired = failed = 0
     t0 = time.time()
-    for i, (kind, mode, at, stage, changed) in enumerate(cases(random.Random(a.seed), a.kills)):
+    for i, (kind, mode, at, stage, changed, replaced) in enumerate(cases(random.Random(a.seed), a.kills)):
         out = work / f"case{i:03d}"
         shutil.rmtree(out, ignore_errors=True)
-        start_from(refs[False], out, stage)
+        start_from(refs["ref"], out, stage)
         extra = CHANGED if changed else ()
         first = run_pipeline(data, out, *extra, fault=["--kind", kind, "--at", str(at), "--mode", mode])
         fired += first.returncode != 0
-        rerun = run_pipeline(data, out, *extra)
+        rerun = run_pipeline(data2 if replaced else data, out, *extra)
+        want = refs["ref_replaced" if replaced else "ref_changed" if changed else "ref"]
         try:
             assert rerun.returncode == 0, rerun.stderr[-2000:]
-            assert_same(out, refs[changed])
+            assert_same(out, want)
             verdict = "ok"
             shutil.rmtree(out)
         except AssertionError as err:
             failed += 1
             verdict = f"FAILED: {str(err).splitlines()[0]} (kept in {out})"
         print(f"{i:3d} {mode:19s} {kind:26s} at={at} from={stage:8s} changed={int(changed)} "
-              f"first_exit={first.returncode:3d} {verdict}", flush=True)
+              f"replaced={int(replaced)} first_exit={first.returncode:3d} {verdict}", flush=True)
     print(f"{a.kills} cases, {fired} faults fired, {failed} failed, {time.time() - t0:.0f} s")
     if not a.work and not failed:
         shutil.rmtree(work, ignore_errors=True)

@@ -1,5 +1,5 @@
 """Kills at chosen writes, a full disk and changed settings: the rerun ends where an undisturbed
-run ends (byte-identical pairs and results).
+run ends (byte-identical pairs, results, logs and figures).
 
 Every case runs ``python -m pipelines.sevenscenes`` in a child process that dies at one chosen
 file operation (:mod:`tests.faults`), then reruns it undisturbed and compares with a reference
@@ -16,6 +16,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from gluestick_loc.datasets import synthetic
@@ -23,7 +24,8 @@ from gluestick_loc.datasets import synthetic
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.slow
 # Weight-free features, small caps: a few seconds per run.
-ARGS = ["features=weightfree", "extractor.max_num_keypoints=512", "retrieval.num_pairs=3", "figures.num_queries=0"]
+# Figures of the first three queries (the second fails: two figures a variant).
+ARGS = ["features=weightfree", "extractor.max_num_keypoints=512", "retrieval.num_pairs=3", "figures.num_queries=3"]
 CHANGED = ["extractor.max_num_keypoints=300", "extractor.max_n_lines=50"]  # finding 1's overrides
 VARIANTS = ("points_lines", "points_colmap")
 # What each stage writes (and the stages after it): removed from a reference copy to restart there.
@@ -48,11 +50,13 @@ def check_ok(proc: subprocess.CompletedProcess) -> None:
 
 
 def final_outputs(out: Path) -> dict[str, bytes]:
-    """The files a user reads: pairs and each variant's results, and the logs without timings."""
+    """The files a user reads: pairs and each variant's results and figures, and the logs
+    without timings."""
     scene = out / "room"
     files = {"pairs.txt": (scene / "pairs.txt").read_bytes()}
     for v in VARIANTS:
         files[f"{v}/results.txt"] = (scene / v / "results.txt").read_bytes()
+        files[f"{v}/figures"] = repr(sorted((p.name, p.read_bytes()) for p in (scene / v / "figures").glob("*"))).encode()
         logs = [json.loads(line) for line in (scene / v / "logs.jsonl").read_text().splitlines()]
         files[f"{v}/logs"] = json.dumps([{k: x for k, x in e.items() if not k.startswith("time_")} for e in logs]).encode()
     return files
@@ -271,30 +275,36 @@ def test_a_replaced_dataset_is_noticed_and_every_stage_redone(data2, ref, ref2, 
     assert "seq-" in rerun.stderr.split("recomputing them:")[1][:200]  # the changed images are named
 
 
-def test_an_emptied_pairs_file_is_redone_not_trusted(data, ref, tmp_path):
-    """Issue 28 item 2: an emptied pairs.txt gave 'All 0 pairs already in matches.h5' and recall 0."""
-    out = tmp_path / "out"
-    shutil.copytree(ref, out)
-    (out / "room" / "pairs.txt").write_bytes(b"")
-    rerun = run_pipeline(data, out)
-    check_ok(rerun)
-    assert "pairs.txt was changed after it was written" in rerun.stderr
-    assert_same(out, ref)
-
-
-def test_matches_edited_after_they_were_written_are_redone(data, ref, tmp_path):
-    """Issue 28 item 3 through the pipeline: indices out of range in matches.h5 gave recall 0."""
+def _edit_h5(path: Path) -> None:
+    """Overwrite the first dataset of the first entry in place (indices far out of range)."""
     import h5py
 
+    with h5py.File(path, "r+") as h5:
+        names = []
+        h5.visititems(lambda n, obj: names.append(n) if isinstance(obj, h5py.Dataset) else None)
+        ds = h5[names[0]]
+        ds[...] = 10**6 if ds.dtype.kind in "iu" else np.nan if ds.dtype.kind == "f" else ds[()]
+
+
+def _edit_log(path: Path) -> None:
+    text = path.read_text()
+    path.write_text(text.replace('"success": true', '"success": false', 1))
+
+
+@pytest.mark.parametrize("name,edit", [
+    ("pairs.txt", lambda p: p.write_bytes(b"")),  # issue 28 item 2: 'All 0 pairs already in matches.h5'
+    ("matches.h5", _edit_h5),  # item 3: indices out of range gave recall 0
+    ("lifted.h5", _edit_h5),
+    ("features.h5", _edit_h5),
+    ("points_lines/logs.jsonl", _edit_log),
+], ids=["pairs-emptied", "matches", "lifted", "features", "logs"])
+def test_a_derived_file_changed_after_it_was_written_is_named_and_redone(data, ref, tmp_path, name, edit):
     out = tmp_path / "out"
     shutil.copytree(ref, out)
-    with h5py.File(out / "room" / "matches.h5", "r+") as h5:
-        group = next(iter(h5.values()))
-        group = group[next(iter(group))] if "matches0" not in group else group
-        group["matches0"][...] = 10**6
+    edit(out / "room" / name)
     rerun = run_pipeline(data, out)
     check_ok(rerun)
-    assert "matches.h5 was changed after it was written" in rerun.stderr
+    assert f"{name} was changed after it was written" in rerun.stderr
     assert_same(out, ref)
 
 
@@ -322,21 +332,10 @@ def test_localize_refuses_match_indices_out_of_range_naming_file_and_pair(data, 
                       room / "features.h5", matches, room / "lifted.h5", tmp_path / "loc")
 
 
-FIGURES = ["figures.num_queries=3"]  # the second query fails: two figures
-
-
-def figures_of(out: Path) -> dict[str, bytes]:
-    return {p.relative_to(out).as_posix(): p.read_bytes() for p in sorted((out / "room").glob("*/figures/*"))}
-
-
 def test_kill_before_the_first_log_append_keeps_every_figure(data, ref, tmp_path):
     """Issue 28 item 5: figures were counted on disk, but the first was drawn before its query
     was journaled: the rerun after that kill drew one figure of two."""
-    want_dir = start_from(ref, tmp_path / "want", "localize")
-    check_ok(run_pipeline(data, want_dir, *FIGURES))
-    want = figures_of(want_dir)
-    assert len([k for k in want if k.startswith("room/points_lines/")]) == 2, sorted(want)
+    assert len(list((ref / "room" / "points_lines" / "figures").glob("*.png"))) == 2
     out = start_from(ref, tmp_path / "out", "localize")
-    killed_then_rerun(data, out, ["--kind", "*/points_lines/logs.jsonl", "--at", "1", "--mode", "kill"], *FIGURES)
-    assert figures_of(out) == want
-    assert_same(out, want_dir)
+    killed_then_rerun(data, out, ["--kind", "*/points_lines/logs.jsonl", "--at", "1", "--mode", "kill"])
+    assert_same(out, ref)

@@ -67,3 +67,26 @@ def test_bad_input_is_reported(tmp_path):
         retrieval.compute_descriptors(tmp_path, ["missing.png"])
     with pytest.raises(ValueError, match="at least one database image"):
         retrieval.main(tmp_path, ["q.png"], [], tmp_path / "p.txt")
+
+
+def test_a_changed_image_is_described_again_and_the_pairs_retrieved_again(tmp_path, caplog):
+    """Issue 28 item 1: the pairs and cached descriptors of replaced images were kept."""
+    import logging
+    import os
+
+    for i, p in enumerate(PHOTOS[:4]):
+        cv2.imwrite(str(tmp_path / f"db{i}.png"), read_image(p))
+    cv2.imwrite(str(tmp_path / "q.png"), read_image(PHOTOS[0]))
+    db = [f"db{i}.png" for i in range(4)]
+    out, cache = tmp_path / "pairs.txt", tmp_path / "global.h5"
+    retrieval.main(tmp_path, ["q.png"], db, out, k=1, cache_path=cache)
+    assert parse_pairs(out) == [("q.png", "db0.png")]
+    cv2.imwrite(str(tmp_path / "q.png"), read_image(PHOTOS[2]))  # the query is now another photo
+    st = os.stat(tmp_path / "q.png")
+    os.utime(tmp_path / "q.png", ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    with caplog.at_level(logging.INFO):
+        retrieval.main(tmp_path, ["q.png"], db, out, k=1, cache_path=cache)
+    assert "1 images of" in caplog.text and "q.png" in caplog.text and "skipping" not in caplog.text
+    assert parse_pairs(out) == [("q.png", "db2.png")]
+    cached = retrieval.compute_descriptors(tmp_path, ["q.png"], cache_path=cache)
+    np.testing.assert_allclose(cached, retrieval.compute_descriptors(tmp_path, ["q.png"]), atol=1e-6)

@@ -69,7 +69,6 @@ import numpy as np
 from .. import executors, provenance
 from ..config import dataclass_from_conf
 from ..utils.fs import Journal, read_journal, write_jsonl
-from ..utils.h5 import DIGEST_ATTR
 from ..utils.geometry import Pose
 from .hybrid_ransac import estimate_pose
 from .results import collect_hloc_logs, hloc_loc_entry_from_files, save_loc_entry
@@ -451,21 +450,24 @@ def query_digests(queries: Sequence[str], retrieved: Mapping[str, Sequence[str]]
     """``{query: digest of its inputs}``: its feature entry, and for each of its top ``num_db``
     retrieved database images the name, the pair's matches entry and the lifted entry (their
     input digests, :mod:`gluestick_loc.provenance`). Kept in the query's log entry (``inputs``)."""
-    from ..utils.h5 import find_pair, open_h5, read_digests
+    from ..utils.h5 import names_to_pair, names_to_pair_old, open_h5, read_digests
+
+    def pair_digest(mh, q: str, db: str) -> str:
+        for a, b in ((q, db), (db, q)):
+            for fn in (names_to_pair, names_to_pair_old):
+                got = read_digests(mh, [fn(a, b)])
+                if got:
+                    return str(next(iter(got.values())))
+        return "no-pair"
 
     out = {}
     with open_h5(features) as fh, open_h5(matches) as mh, open_h5(lifted) as lh:
-        fd = read_digests(fh, [q for q in queries if q in fh])
-        ld = read_digests(lh, list(dict.fromkeys(d for q in queries for d in retrieved.get(q, [])[:num_db] if d in lh)))
+        fd = read_digests(fh, queries)
+        ld = read_digests(lh, list(dict.fromkeys(d for q in queries for d in retrieved.get(q, [])[:num_db])))
         for q in queries:
             parts = ["query", q, str(fd.get(q))]
             for db in retrieved.get(q, [])[:num_db]:
-                try:
-                    key, _ = find_pair(mh, q, db)
-                    md = mh[key].attrs.get(DIGEST_ATTR)
-                except KeyError:
-                    md = "no-pair"
-                parts += [db, str(md), str(ld.get(db))]
+                parts += [db, pair_digest(mh, q, db), str(ld.get(db))]
             out[q] = provenance.unit_digest(*parts)
     return out
 

@@ -241,7 +241,11 @@ def inloc_scene(dataset: str | Path, pairs: str | Path | None = None, gt_path: s
     if not root.is_dir():
         raise FileNotFoundError(f"InLoc dataset folder not found: {root}")
     if pairs is not None:
+        from ..extract import check_contained
+
         given = parse_pairs(pairs)
+        for q, r in given:
+            check_contained(q, root, f"Pairs file {pairs}"), check_contained(r, root, f"Pairs file {pairs}")
         queries = list(dict.fromkeys(q for q, _ in given))
         db_names = sorted({r for _, r in given if (root / r).is_file()})
         if not db_names:
