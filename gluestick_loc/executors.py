@@ -34,7 +34,8 @@ and merges. This is what a SLURM job array or a ``for`` loop over machines uses.
 Config: the ``executor`` section of a stage or pipeline config holds the same keys
 (``kind``, ``workers``, ``threads_per_worker``, ``scheduler``, ``shard``, ``chunk_size``,
 ``connect_timeout``); the CLIs' ``--executor``, ``--workers``, ``--scheduler``, ``--shard``
-override it.
+override it. A LocalCluster starts at most :func:`max_workers` workers (2 per CPU, a warning
+above), each with the machine's memory divided among them (:func:`memory_per_worker`, logged).
 """
 
 from __future__ import annotations
@@ -92,9 +93,11 @@ class ExecutorConfig:
             cap = max_workers()
             if int(out.workers) * int(out.threads_per_worker) > cap:
                 workers = max(1, cap // int(out.threads_per_worker))
-                logger.warning("executor.workers=%s x threads_per_worker=%s is more than the %d CPUs this process may "
-                               "use: starting %d workers (the cap, see gluestick_loc.executors).", out.workers,
-                               out.threads_per_worker, cap, workers)
+                if (out.workers, out.threads_per_worker) not in _WARNED:
+                    _WARNED.add((out.workers, out.threads_per_worker))
+                    logger.warning("executor.workers=%s x threads_per_worker=%s is more than %d (%d per CPU this "
+                                   "process may use): starting %d workers (the cap, see gluestick_loc.executors).",
+                                   out.workers, out.threads_per_worker, cap, WORKERS_PER_CPU, workers)
                 out.workers = workers
         return out
 
@@ -103,14 +106,19 @@ class ExecutorConfig:
         return parse_shard(self.shard)
 
 
+WORKERS_PER_CPU = 2  # the cap of LocalCluster workers x threads, per CPU
+_WARNED: set = set()
+
+
 def max_workers() -> int:
-    """The most LocalCluster worker processes (times their threads) started: the CPUs this process
-    may run on (``os.sched_getaffinity``, e.g. a job's allocation), at least 1. More would only
-    contend for the same cores, each with its own model and memory."""
+    """The most LocalCluster worker processes (times their threads) started: ``WORKERS_PER_CPU``
+    per CPU this process may run on (``os.sched_getaffinity``, e.g. a job's allocation). More
+    would only contend for the same cores, each with its own model and memory."""
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        cpus = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
+        cpus = os.cpu_count() or 1
+    return WORKERS_PER_CPU * max(1, cpus)
 
 
 def memory_per_worker(workers: int) -> int:

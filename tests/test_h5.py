@@ -122,3 +122,19 @@ def test_a_write_that_cannot_fit_is_refused_before_hdf5_starts(tmp_path, monkeyp
         store.write("big", {"descriptors": np.zeros((1000, 256), np.float32)})  # 1 MB of arrays
     assert err.value.errno == errno.ENOSPC and "MB are free" in str(err.value)
     assert not list((tmp_path / "f.h5.parts").glob("part-*")) and path.read_bytes() == before
+
+
+def test_entries_keep_their_input_digest_through_parts_and_merges(tmp_path):
+    from gluestick_loc.utils.h5 import read_digests
+
+    out = tmp_path / "features.h5"
+    with H5Store(out, flush_every=1) as store:
+        store.write("seq-01/a.png", {"x": np.zeros(2)}, "size:1:mtime:2")
+        store.write("b.png", {"x": np.zeros(2)})  # no digest (an older writer, hloc)
+        assert store.stored_digests() == {"seq-01/a.png": "size:1:mtime:2", "b.png": None}  # from the parts
+    with H5Store(out) as store:  # appended in place, behind the journal
+        store.write("b.png", {"x": np.ones(2)}, "size:3:mtime:4")
+    with open_h5(out) as h5:
+        assert read_digests(h5) == {"seq-01/a.png": "size:1:mtime:2", "b.png": "size:3:mtime:4"}
+        assert read_digests(h5, ["b.png", "missing.png"]) == {"b.png": "size:3:mtime:4"}
+        assert sorted(h5["b.png"].keys()) == ["x"]  # hloc's readers see datasets only

@@ -518,6 +518,8 @@ class LocalizeWork:
                                                          lifted_cache, self.conf, self.method)
                 if corr is not None:  # hloc's log entry, kept before the query is journaled
                     save_loc_entry(self.hloc_dir, q, hloc_loc_entry_from_files(q, corr, info, pose, fh, mh))
+                else:  # a query redone from other inputs leaves no entry of the old ones
+                    (Path(self.hloc_dir) / f"{q}.pkl").unlink(missing_ok=True)
                 if q in self.figure_queries:  # drawn before the query is journaled: a rerun redraws it
                     fig = figure_path(Path(self.fig_dir), q)
                     if pose is not None:
