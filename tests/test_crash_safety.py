@@ -276,14 +276,16 @@ def test_a_replaced_dataset_is_noticed_and_every_stage_redone(data2, ref, ref2, 
 
 
 def _edit_h5(path: Path) -> None:
-    """Overwrite the first dataset of the first entry in place (indices far out of range)."""
+    """Overwrite the first numeric dataset of the first entry in place (integers far out of range,
+    floats NaN, booleans flipped)."""
     import h5py
 
     with h5py.File(path, "r+") as h5:
         names = []
-        h5.visititems(lambda n, obj: names.append(n) if isinstance(obj, h5py.Dataset) else None)
+        h5.visititems(lambda n, obj: names.append(n) if isinstance(obj, h5py.Dataset) and obj.dtype.kind in "iufb"
+                      and obj.size else None)
         ds = h5[names[0]]
-        ds[...] = 10**6 if ds.dtype.kind in "iu" else np.nan if ds.dtype.kind == "f" else ds[()]
+        ds[...] = ~ds[()] if ds.dtype.kind == "b" else 10**6 if ds.dtype.kind in "iu" else np.nan
 
 
 def _edit_log(path: Path) -> None:
@@ -325,7 +327,7 @@ def test_localize_refuses_match_indices_out_of_range_naming_file_and_pair(data, 
         for q in h5:
             for db in h5[q]:
                 h5[q][db]["matches0"][...] = 10**6
-    conf = load_config(room / "config.yaml", kind="localization")
+    conf = load_config("localization/sevenscenes", ARGS, kind="localization")
     scene = sevenscenes_scene(data, "room", to_dict(conf.dataset), conf.evaluation.thresholds)
     with pytest.raises(localize.CorruptInputError, match=r"matches\.h5: pair \(seq-.*matches0\[0\] = 1000000"):
         localize.main(variant_localize_conf(conf, conf.variants.points_lines), scene, room / "pairs.txt",
