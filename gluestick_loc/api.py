@@ -15,9 +15,10 @@ from typing import Sequence
 
 import numpy as np
 
-from .config import DEFAULT_CONFIG, load_config
+from .config import DEFAULT_CONFIG, load_config, to_dict
 from .models import build_extractor, build_matcher
 from .utils.io import read_image
+from .weights import check_model_finite
 
 ImageLike = "str | os.PathLike | np.ndarray"
 
@@ -172,7 +173,7 @@ class Matcher:
         self.color_order = color_order
         self.conf = load_config(config, overrides)
         self.extractor = build_extractor(self.conf.extractor)
-        self.matcher = build_matcher(self.conf.matcher)
+        self.matcher = check_model_finite(build_matcher(self.conf.matcher), to_dict(self.conf.matcher))
         self.rotations = int(rotations if rotations is not None else self.conf.get("rotations", 1))
         if self.rotations not in (1, 4):
             raise ValueError(f"rotations must be 1 or 4, got {self.rotations}")

@@ -323,25 +323,10 @@ def pair_digest(feature_digests: Mapping[str, str | None], a: str, b: str) -> st
 
 def build_checked_matcher(conf: Mapping):
     """``build_matcher(conf)``, refusing weights with a NaN or infinite value (the first such
-    tensor and the weights file are named)."""
-    from .weights import check_finite
+    tensor and the weights file are named: :func:`gluestick_loc.weights.check_model_finite`)."""
+    from .weights import check_model_finite
 
-    matcher = build_matcher(conf)
-    source = (conf or {}).get("weights") or f"of the {conf.get('name')} matcher"
-    for module in torch_modules(matcher):
-        check_finite(module.state_dict(), source)
-    return matcher
-
-
-def torch_modules(obj: Any, depth: int = 3) -> list:
-    """The torch modules ``obj`` is or holds (in its attributes, ``depth`` levels down): what
-    decides its numbers, e.g. a wrapper's model and its verification network."""
-    if isinstance(obj, torch.nn.Module):
-        return [obj]
-    if depth == 0 or not hasattr(obj, "__dict__"):
-        return []
-    return [m for value in vars(obj).values() if not isinstance(value, (str, bytes, int, float, dict, list, tuple))
-            for m in torch_modules(value, depth - 1)]
+    return check_model_finite(build_matcher(conf), conf)
 
 
 def provenance_of(conf, features_path: str | Path) -> provenance.Provenance:

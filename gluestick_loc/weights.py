@@ -145,6 +145,29 @@ def check_finite(state: Mapping[str, Any], source: str | os.PathLike) -> None:
                                  "Use other weights (or the shipped ones: leave matcher.weights unset).")
 
 
+def torch_modules(obj: Any, depth: int = 3) -> list:
+    """The torch modules ``obj`` is or holds (in its attributes, ``depth`` levels down): what
+    decides its numbers, e.g. a wrapper's model and its verification network."""
+    import torch
+
+    if isinstance(obj, torch.nn.Module):
+        return [obj]
+    if depth == 0 or not hasattr(obj, "__dict__"):
+        return []
+    return [m for value in vars(obj).values() if not isinstance(value, (str, bytes, int, float, dict, list, tuple))
+            for m in torch_modules(value, depth - 1)]
+
+
+def check_model_finite(model: Any, conf: Mapping | None = None) -> Any:
+    """``model`` (a matcher or extractor built from ``conf``), after :func:`check_finite` of every
+    torch module it holds; the message names ``conf['weights']`` when set."""
+    conf = dict(conf or {})
+    source = conf.get("weights") or f"of the {conf.get('name', 'model')}"
+    for module in torch_modules(model):
+        check_finite(module.state_dict(), source)
+    return model
+
+
 def resolve_weights(key: str, path: str | os.PathLike | None = None) -> Path:
     """Return the path of weight file ``key`` ("gluestick_md", "superpoint_v1").
 

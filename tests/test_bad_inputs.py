@@ -186,6 +186,8 @@ CASES = [
     ("match-nan-keypoints", lambda d: _match(d, features="features_nan.h5"), "features_nan.h5:gluestick_pair_img2"),
     ("match-nan-checkpoint", lambda d: _match(d, "pairs_good.txt", "features.h5", "--config", "sift_gluestick",
                                               f"matcher.weights={d / 'ckpt_nan.pt'}"), "ckpt_nan.pt"),
+    ("match_pair-nan-checkpoint", lambda d: _pair(d, d / "images" / "gluestick_pair_img1.jpg", None,
+                                                  f"matcher.weights={d / 'ckpt_nan.pt'}"), "ckpt_nan.pt"),
     ("match-weights-dev-zero", lambda d: _match(d, "pairs_good.txt", "features.h5", "--config", "sift_gluestick",
                                                 "matcher.weights=/dev/zero"), "/dev/zero is not a regular file"),
     ("match-100-kb-override", lambda d: _match(d, "pairs_good.txt", "features.h5",
