@@ -34,7 +34,8 @@ and merges. This is what a SLURM job array or a ``for`` loop over machines uses.
 Config: the ``executor`` section of a stage or pipeline config holds the same keys
 (``kind``, ``workers``, ``threads_per_worker``, ``scheduler``, ``shard``, ``chunk_size``,
 ``connect_timeout``); the CLIs' ``--executor``, ``--workers``, ``--scheduler``, ``--shard``
-override it.
+override it. A LocalCluster starts at most :func:`max_workers` workers (2 per CPU, a warning
+above), each with the machine's memory divided among them (:func:`memory_per_worker`, logged).
 """
 
 from __future__ import annotations
@@ -88,11 +89,46 @@ class ExecutorConfig:
             raise ValueError(f"executor workers, threads_per_worker and chunk_size must be >= 1, got "
                              f"{out.workers}, {out.threads_per_worker}, {out.chunk_size}")
         parse_shard(out.shard)  # refuse a bad shard before any work
+        if out.kind == "dask" and not out.scheduler:
+            cap = max_workers()
+            if int(out.workers) * int(out.threads_per_worker) > cap:
+                workers = max(1, cap // int(out.threads_per_worker))
+                if (out.workers, out.threads_per_worker) not in _WARNED:
+                    _WARNED.add((out.workers, out.threads_per_worker))
+                    logger.warning("executor.workers=%s x threads_per_worker=%s is more than %d (%d per CPU this "
+                                   "process may use): starting %d workers (the cap, see gluestick_loc.executors).",
+                                   out.workers, out.threads_per_worker, cap, WORKERS_PER_CPU, workers)
+                out.workers = workers
         return out
 
     @property
     def shard_spec(self) -> tuple[int, int] | None:
         return parse_shard(self.shard)
+
+
+WORKERS_PER_CPU = 2  # the cap of LocalCluster workers x threads, per CPU
+_WARNED: set = set()
+
+
+def max_workers() -> int:
+    """The most LocalCluster worker processes (times their threads) started: ``WORKERS_PER_CPU``
+    per CPU this process may run on (``os.sched_getaffinity``, e.g. a job's allocation). More
+    would only contend for the same cores, each with its own model and memory."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cpus = os.cpu_count() or 1
+    return WORKERS_PER_CPU * max(1, cpus)
+
+
+def memory_per_worker(workers: int) -> int:
+    """Bytes of memory each of ``workers`` LocalCluster workers may use: the machine's memory
+    shared equally (Dask pauses a worker at 80 % and restarts it at 95 % of it)."""
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        total = 8 << 30
+    return int(total // max(1, int(workers)))
 
 
 def from_conf(conf, executor=None, **overrides) -> ExecutorConfig:
@@ -203,12 +239,22 @@ def get_client(conf: ExecutorConfig):
         except Exception as err:  # OSError, TimeoutError, ValueError for a malformed address
             raise SchedulerError(f"No Dask scheduler answers at {conf.scheduler!r} within {conf.connect_timeout:g} s "
                                  f"({type(err).__name__}: {err}). Nothing was written.") from None
+        workers = client.scheduler_info().get("workers", {})
+        if not workers:
+            logger.warning("The Dask scheduler at %s has no workers (none joined, or it refused them): the tasks "
+                           "wait until a worker joins.", conf.scheduler)
+        else:
+            limits = [w.get("memory_limit") or 0 for w in workers.values()]
+            logger.info("Dask scheduler %s: %d workers, %.1f GB of memory each (least).", conf.scheduler,
+                        len(workers), min(limits) / 1e9)
     else:
+        memory = memory_per_worker(conf.workers)
         cluster = distributed.LocalCluster(n_workers=int(conf.workers), threads_per_worker=1, processes=True,
                                            dashboard_address=None, scheduler_kwargs=FREE_HTTP_PORT,
-                                           silence_logs=logging.ERROR)
+                                           silence_logs=logging.ERROR, memory_limit=memory)
         client = distributed.Client(cluster, set_as_default=False)
-        logger.info("Started a Dask LocalCluster of %d worker processes.", conf.workers)
+        logger.info("Started a Dask LocalCluster of %d worker processes, %.1f GB of memory each.", conf.workers,
+                    memory / 1e9)
     _CLIENTS[key] = client
     return client
 
@@ -240,7 +286,7 @@ def _close(client) -> None:
 atexit.register(shutdown)
 
 
-def _run_chunk(work, units: list, parts_dir: str, threads: int) -> dict:
+def _run_chunk(work, units: list, digests: Mapping[str, str], parts_dir: str, threads: int) -> dict:
     """A Dask task: compute ``units`` and write them as one part file. Returns names, not arrays."""
     import torch
 
@@ -248,7 +294,7 @@ def _run_chunk(work, units: list, parts_dir: str, threads: int) -> dict:
         torch.set_num_threads(threads)
     t0 = time.perf_counter()
     entries = dict(work(units))
-    write_part(parts_dir, entries)
+    write_part(parts_dir, entries, digests)
     return {"names": list(entries), "seconds": time.perf_counter() - t0, "pid": os.getpid(),
             "peak_rss_mb": peak_rss_mb()}
 
@@ -263,8 +309,11 @@ def connect(conf: ExecutorConfig) -> None:
 
 
 def run(work: Callable[[list], Iterable[tuple[str, Mapping]]], units: Sequence, store: H5Store,
-        conf: ExecutorConfig | None = None, desc: str = "units", unit: str = "unit") -> RunStats:
-    """Compute ``units`` with ``work`` into ``store`` (see the module doc). The caller closes the store."""
+        conf: ExecutorConfig | None = None, desc: str = "units", unit: str = "unit",
+        digests: Mapping[str, str] | None = None, key: Callable[[Any], str] = unit_key) -> RunStats:
+    """Compute ``units`` with ``work`` into ``store`` (see the module doc), each entry with its
+    input digest from ``digests`` (by entry name, ``key(unit)``). The caller closes the store."""
+    digests = digests or {}
     conf = conf or ExecutorConfig()
     units = list(units)
     stats = RunStats()
@@ -274,14 +323,16 @@ def run(work: Callable[[list], Iterable[tuple[str, Mapping]]], units: Sequence, 
     if conf.kind == "local":
         with tqdm(total=len(units), desc=desc, unit=unit) as bar:
             for name, entry in work(units):
-                store.write(name, entry)
+                store.write(name, entry, digests.get(name))
                 bar.update()
                 stats.units += 1
         stats.peak_rss_mb[str(os.getpid())] = peak_rss_mb()
     else:
         distributed = _import_distributed()
         client = get_client(conf)
-        futures = _map_chunks(client, _run_chunk, work, units, conf, parts_dir=str(store.parts_dir))
+        futures = _map_chunks(client, _run_chunk, work, units, conf,
+                              lambda chunk: {key(u): digests[key(u)] for u in chunk if key(u) in digests},
+                              parts_dir=str(store.parts_dir))
         try:
             with tqdm(total=len(units), desc=f"{desc} (dask)", unit=unit) as bar:
                 for fut in distributed.as_completed(futures, loop=client.loop):
@@ -304,11 +355,14 @@ def run(work: Callable[[list], Iterable[tuple[str, Mapping]]], units: Sequence, 
     return stats
 
 
-def _map_chunks(client, task: Callable, work: Callable, units: list, conf: ExecutorConfig, **kwargs) -> list:
-    """Submit ``task(work, chunk, threads=..., **kwargs)`` for every ``conf.chunk_size`` units."""
+def _map_chunks(client, task: Callable, work: Callable, units: list, conf: ExecutorConfig,
+                chunk_digests: Callable[[list], Mapping[str, str]] | None = None, **kwargs) -> list:
+    """Submit ``task(work, chunk, threads=..., **kwargs)`` for every ``conf.chunk_size`` units
+    (with ``chunk_digests``: also each chunk's input digests, ``chunk_digests(chunk)``, third)."""
     size = int(conf.chunk_size)
     chunks = [units[i:i + size] for i in range(0, len(units), size)]
-    return client.map(task, [work] * len(chunks), chunks, threads=int(conf.threads_per_worker), pure=False,
+    extra = [[chunk_digests(c) for c in chunks]] if chunk_digests is not None else []
+    return client.map(task, [work] * len(chunks), chunks, *extra, threads=int(conf.threads_per_worker), pure=False,
                       **kwargs)
 
 
@@ -358,7 +412,25 @@ def imap(work: Callable[[list], Iterable[tuple[str, Any]]], units: Sequence, con
 
 
 def plan(units: Sequence, store: H5Store, conf: ExecutorConfig, key: Callable[[Any], str] = unit_key,
-         done: Callable[[Any], bool] | None = None) -> list:
-    """The units this run computes: not yet in ``store`` (or ``done``), within this run's shard."""
+         done: Callable[[Any], bool] | None = None, digests: Mapping[str, str] | None = None,
+         what: str = "entries") -> list:
+    """The units this run computes: not yet in ``store`` (or ``done``), within this run's shard.
+
+    ``digests``: ``{unit key: digest of its inputs}`` (:func:`gluestick_loc.provenance.unit_digest`);
+    a unit stored with another digest is computed again, and the log names it. A shard refuses
+    to join an output whose units were made from other inputs (it cannot redo the other shards')."""
+    from .provenance import stale_units, units_recorded
+    from .utils.h5 import list_parts
+
     done = done or (lambda u: key(u) in store)
-    return select_shard([u for u in units if not done(u)], conf.shard_spec, key)
+    stale: set[str] = set()
+    full = {key(u): digests[key(u)] for u in units} if digests is not None else {}
+    if digests is not None and not (units_recorded(store.path, full) and not list_parts(store.parts_dir)):
+        stored = store.stored_digests()
+        mine = {key(u): digests[key(u)] for u in select_shard(units, conf.shard_spec, key)}
+        stale = set(stale_units(mine, stored, store.path, what))
+        if stale and conf.shard_spec is not None:
+            raise ValueError(f"Shard {conf.shard} refused: {len(stale)} {what} of {store.path} were made from other "
+                             f"inputs than this run's (e.g. {sorted(stale)[:3]}): the inputs changed since the run "
+                             "it joins started. Run once without --shard, or delete the output and its parts.")
+    return select_shard([u for u in units if key(u) in stale or not done(u)], conf.shard_spec, key)

@@ -37,6 +37,7 @@ import sys
 import urllib.error
 import urllib.request
 from dataclasses import dataclass
+from typing import Any, Mapping
 from pathlib import Path
 
 from .utils.fs import replace_durably
@@ -122,7 +123,49 @@ def locate(key: str, path: str | os.PathLike | None = None) -> tuple[Path | None
     for p in candidates:
         if p.is_file():
             return p, candidates[: candidates.index(p) + 1]
+        if path is not None and p.exists():
+            kind = "a folder" if p.is_dir() else "not a regular file (a device, a pipe or a socket)"
+            raise ValueError(f"Weights {info.filename}: the configured path {p} is {kind}; give the path of the "
+                             "checkpoint file")
     return None, candidates
+
+
+def check_finite(state: Mapping[str, Any], source: str | os.PathLike) -> None:
+    """Refuse a state dict with a NaN or infinite value: ValueError naming ``source`` (the weights
+    file), the first such tensor's key and how many of its values are not finite."""
+    import torch
+
+    for key, value in state.items():
+        if isinstance(value, torch.Tensor) and value.is_floating_point() and value.numel():
+            finite = torch.isfinite(value)
+            if not bool(finite.all()):
+                bad = int((~finite).sum())
+                raise ValueError(f"Weights {source}: tensor '{key}' holds {bad} NaN or infinite values of "
+                                 f"{value.numel()}; the file is corrupt or was saved from a diverged training. "
+                                 "Use other weights (or the shipped ones: leave matcher.weights unset).")
+
+
+def torch_modules(obj: Any, depth: int = 3) -> list:
+    """The torch modules ``obj`` is or holds (in its attributes, ``depth`` levels down): what
+    decides its numbers, e.g. a wrapper's model and its verification network."""
+    import torch
+
+    if isinstance(obj, torch.nn.Module):
+        return [obj]
+    if depth == 0 or not hasattr(obj, "__dict__"):
+        return []
+    return [m for value in vars(obj).values() if not isinstance(value, (str, bytes, int, float, dict, list, tuple))
+            for m in torch_modules(value, depth - 1)]
+
+
+def check_model_finite(model: Any, conf: Mapping | None = None) -> Any:
+    """``model`` (a matcher or extractor built from ``conf``), after :func:`check_finite` of every
+    torch module it holds; the message names ``conf['weights']`` when set."""
+    conf = dict(conf or {})
+    source = conf.get("weights") or f"of the {conf.get('name', 'model')}"
+    for module in torch_modules(model):
+        check_finite(module.state_dict(), source)
+    return model
 
 
 def resolve_weights(key: str, path: str | os.PathLike | None = None) -> Path:

@@ -1,5 +1,5 @@
 """Kills at chosen writes, a full disk and changed settings: the rerun ends where an undisturbed
-run ends (byte-identical pairs and results).
+run ends (byte-identical pairs, results, logs and figures).
 
 Every case runs ``python -m pipelines.sevenscenes`` in a child process that dies at one chosen
 file operation (:mod:`tests.faults`), then reruns it undisturbed and compares with a reference
@@ -16,6 +16,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from gluestick_loc.datasets import synthetic
@@ -23,7 +24,8 @@ from gluestick_loc.datasets import synthetic
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.slow
 # Weight-free features, small caps: a few seconds per run.
-ARGS = ["features=weightfree", "extractor.max_num_keypoints=512", "retrieval.num_pairs=3", "figures.num_queries=0"]
+# Figures of the first three queries (the second fails: two figures a variant).
+ARGS = ["features=weightfree", "extractor.max_num_keypoints=512", "retrieval.num_pairs=3", "figures.num_queries=3"]
 CHANGED = ["extractor.max_num_keypoints=300", "extractor.max_n_lines=50"]  # finding 1's overrides
 VARIANTS = ("points_lines", "points_colmap")
 # What each stage writes (and the stages after it): removed from a reference copy to restart there.
@@ -48,11 +50,13 @@ def check_ok(proc: subprocess.CompletedProcess) -> None:
 
 
 def final_outputs(out: Path) -> dict[str, bytes]:
-    """The files a user reads: pairs and each variant's results, and the logs without timings."""
+    """The files a user reads: pairs and each variant's results and figures, and the logs
+    without timings."""
     scene = out / "room"
     files = {"pairs.txt": (scene / "pairs.txt").read_bytes()}
     for v in VARIANTS:
         files[f"{v}/results.txt"] = (scene / v / "results.txt").read_bytes()
+        files[f"{v}/figures"] = repr(sorted((p.name, p.read_bytes()) for p in (scene / v / "figures").glob("*"))).encode()
         logs = [json.loads(line) for line in (scene / v / "logs.jsonl").read_text().splitlines()]
         files[f"{v}/logs"] = json.dumps([{k: x for k, x in e.items() if not k.startswith("time_")} for e in logs]).encode()
     return files
@@ -239,3 +243,101 @@ def test_localize_main_runs_a_scene_from_files_like_the_pipeline(data, ref, tmp_
                                 room / "matches.h5", room / "lifted.h5", tmp_path / v, variant.method)
         assert (tmp_path / v / "results.txt").read_bytes() == (room / v / "results.txt").read_bytes()
         assert metrics["num_queries"] == 3
+
+
+# ------------------------------------------------------------------ inputs and outputs changed between runs
+
+
+@pytest.fixture(scope="module")
+def data2(tmp_path_factory) -> Path:
+    """Another dataset of the same layout and names: other images, depth and poses (seed 2)."""
+    root = tmp_path_factory.mktemp("crash_data2")
+    synthetic.generate("7scenes", "room", root, seed=2, num_db=8, num_query=3, scale=0.5)
+    return root
+
+
+@pytest.fixture(scope="module")
+def ref2(data2, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("crash_ref2") / "out"
+    check_ok(run_pipeline(data2, out))
+    return out
+
+
+def test_a_replaced_dataset_is_noticed_and_every_stage_redone(data2, ref, ref2, tmp_path):
+    """Issue 28 item 1: the old images' features, pairs, matches, lifting and poses were kept."""
+    out = tmp_path / "out"
+    shutil.copytree(ref, out)
+    rerun = run_pipeline(data2, out)
+    check_ok(rerun)
+    assert_same(out, ref2)
+    for what in ("images of", "database images of", "queries of"):
+        assert f"8 {what}" in rerun.stderr or f"11 {what}" in rerun.stderr or f"3 {what}" in rerun.stderr, what
+    assert "seq-" in rerun.stderr.split("recomputing them:")[1][:200]  # the changed images are named
+
+
+def _edit_h5(path: Path) -> None:
+    """Overwrite the first numeric dataset of the first entry in place (integers far out of range,
+    floats NaN, booleans flipped)."""
+    import h5py
+
+    with h5py.File(path, "r+") as h5:
+        names = []
+        h5.visititems(lambda n, obj: names.append(n) if isinstance(obj, h5py.Dataset) and obj.dtype.kind in "iufb"
+                      and obj.size else None)
+        ds = h5[names[0]]
+        ds[...] = ~ds[()] if ds.dtype.kind == "b" else 10**6 if ds.dtype.kind in "iu" else np.nan
+
+
+def _edit_log(path: Path) -> None:
+    text = path.read_text()
+    path.write_text(text.replace('"success": true', '"success": false', 1))
+
+
+@pytest.mark.parametrize("name,edit", [
+    ("pairs.txt", lambda p: p.write_bytes(b"")),  # issue 28 item 2: 'All 0 pairs already in matches.h5'
+    ("matches.h5", _edit_h5),  # item 3: indices out of range gave recall 0
+    ("lifted.h5", _edit_h5),
+    ("features.h5", _edit_h5),
+    ("points_lines/logs.jsonl", _edit_log),
+], ids=["pairs-emptied", "matches", "lifted", "features", "logs"])
+def test_a_derived_file_changed_after_it_was_written_is_named_and_redone(data, ref, tmp_path, name, edit):
+    out = tmp_path / "out"
+    shutil.copytree(ref, out)
+    edit(out / "room" / name)
+    rerun = run_pipeline(data, out)
+    check_ok(rerun)
+    assert f"{name} was changed after it was written" in rerun.stderr
+    assert_same(out, ref)
+
+
+def test_localize_refuses_match_indices_out_of_range_naming_file_and_pair(data, ref, tmp_path):
+    """Issue 28 item 3 from files: a matches file without a record whose indices exceed the
+    database image's keypoints is refused, not read as 'no match'."""
+    import h5py
+
+    from gluestick_loc.config import load_config, to_dict
+    from gluestick_loc.localization import localize
+    from gluestick_loc.localization.scene import sevenscenes_scene
+    from gluestick_loc.pipeline import variant_localize_conf
+
+    room = ref / "room"
+    matches = tmp_path / "matches.h5"
+    shutil.copyfile(room / "matches.h5", matches)
+    with h5py.File(matches, "r+") as h5:
+        for q in h5:
+            for db in h5[q]:
+                h5[q][db]["matches0"][...] = 10**6
+    conf = load_config("localization/sevenscenes", ARGS, kind="localization")
+    scene = sevenscenes_scene(data, "room", to_dict(conf.dataset), conf.evaluation.thresholds)
+    with pytest.raises(localize.CorruptInputError, match=r"matches\.h5: pair \(seq-.*matches0\[0\] = 1000000"):
+        localize.main(variant_localize_conf(conf, conf.variants.points_lines), scene, room / "pairs.txt",
+                      room / "features.h5", matches, room / "lifted.h5", tmp_path / "loc")
+
+
+def test_kill_before_the_first_log_append_keeps_every_figure(data, ref, tmp_path):
+    """Issue 28 item 5: figures were counted on disk, but the first was drawn before its query
+    was journaled: the rerun after that kill drew one figure of two."""
+    assert len(list((ref / "room" / "points_lines" / "figures").glob("*.png"))) == 2
+    out = start_from(ref, tmp_path / "out", "localize")
+    killed_then_rerun(data, out, ["--kind", "*/points_lines/logs.jsonl", "--at", "1", "--mode", "kill"])
+    assert_same(out, ref)
