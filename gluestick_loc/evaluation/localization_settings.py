@@ -105,6 +105,7 @@ def filter_matches(src: Path, dst: Path, cand: Candidate) -> None:
                 m["line_matching_scores0"] = np.where(low, 0, m["line_matching_scores0"]).astype(np.float32)
             apply(m, cand.support)
             out = fout.require_group(name)
+            out.attrs.update(dict(g.attrs))  # e.g. the entry's input digest
             for k, v in m.items():
                 out.create_dataset(k, data=v)
     tmp.replace(dst)
@@ -165,7 +166,8 @@ def pick(records: list[dict], candidates: Sequence[Candidate]) -> tuple[str, dic
     return chosen.name, means
 
 
-def markdown(records: list[dict], candidates: Sequence[Candidate], chosen: str, means: Mapping) -> str:
+def markdown(records: list[dict], candidates: Sequence[Candidate], chosen: str | None, means: Mapping) -> str:
+    """The recall table; ``chosen`` None: a comparison of settings (no pick is made or marked)."""
     scenes = list(dict.fromkeys(r["scene"] for r in records))
     head = "| candidate | " + " | ".join(scenes) + " | mean default | mean hard | mean |"
     lines = ["Recall of points + lines / points only (%) per validation scene.", "", head,
@@ -180,8 +182,9 @@ def markdown(records: list[dict], candidates: Sequence[Candidate], chosen: str, 
         mark = "**" if cand.name == chosen else ""
         lines.append(f"| {mark}{cand.name}{mark} | " + " | ".join(cells)
                      + f" | {m.get('default', float('nan')):.1f} | {m.get('hard', float('nan')):.1f} | {m['all']:.1f} |")
-    lines += ["", f"Picked: **{chosen}** (highest points + lines recall averaged over all validation scenes; "
-                  "ties to the stricter)."]
+    if chosen is not None:
+        lines += ["", f"Picked: **{chosen}** (highest points + lines recall averaged over all validation scenes; "
+                      "ties to the stricter)."]
     return "\n".join(lines) + "\n"
 
 
@@ -224,8 +227,8 @@ def main(argv: list[str] | None = None) -> int:
         "features": args.features, "seeds": args.seeds, "presets": args.presets, "scenes": args.scenes,
         "candidates": [{"name": c.name, "point_threshold": c.point_threshold, "line_threshold": c.line_threshold,
                         "support": c.support.to_dict()} for c in candidates],
-        "records": records, "means": means, "chosen": chosen})
-    md = markdown(records, candidates, chosen, means)
+        "records": records, "means": means, "chosen": chosen, "comparison": bool(args.candidates)})
+    md = markdown(records, candidates, None if args.candidates else chosen, means)
     atomic_write_text(args.out / "results.md", md)
     print(md)
     return 0
@@ -239,4 +242,4 @@ def markdown_from_json(data: Mapping[str, Any]) -> str:
     """:func:`markdown` of a ``results.json`` this module wrote (the docs' tables are made so)."""
     cands = [Candidate(c["name"], c["point_threshold"], c["line_threshold"], SupportConf.make(c["support"]))
              for c in data["candidates"]]
-    return markdown(data["records"], cands, data["chosen"], data["means"])
+    return markdown(data["records"], cands, None if data.get("comparison") else data["chosen"], data["means"])

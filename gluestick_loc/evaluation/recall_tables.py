@@ -80,10 +80,21 @@ def markdown(bundle: Mapping[str, Any]) -> str:
     return "\n".join(out) + "\n"
 
 
+def machine() -> str:
+    """The CPU model and core count, e.g. 'AMD EPYC 7B13, 2 cores' (the architecture where unknown)."""
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{model}, {os.cpu_count()} cores"
+
+
 def bundle_of(rows: list[dict], command: str) -> dict[str, Any]:
-    machine = f"{platform.machine()} {platform.processor() or ''}".strip()
-    return {"machine": f"{machine}, {os.cpu_count()} cores", "date": time.strftime("%Y-%m-%d"),
-            "command": command, "rows": rows}
+    return {"machine": machine(), "date": time.strftime("%Y-%m-%d"), "command": command, "rows": rows}
 
 
 @cli_errors
