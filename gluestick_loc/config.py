@@ -637,7 +637,7 @@ def load_config(name_or_path: str | os.PathLike | DictConfig | dict | None = Non
         features = plain.get("features") or DEFAULT_CONFIG
         layers.insert(0, (str(find_config(features)), _read(features, str(features))))
         n_feature_layers = 1
-    _refuse_other_use(kind, layers, n_feature_layers)
+    _refuse_other_use(kind, layers)
     cls = _schema_of(kind, layers)
     if cls is None:
         return OmegaConf.merge(OmegaConf.create(), *[c for _, c in layers])
@@ -661,7 +661,7 @@ def load_config(name_or_path: str | os.PathLike | DictConfig | dict | None = Non
     return conf
 
 
-def _refuse_other_use(kind: str | None, layers: list[tuple[str, DictConfig]], n_feature_layers: int) -> None:
+def _refuse_other_use(kind: str | None, layers: list[tuple[str, DictConfig]]) -> None:
     """A two-view command's overrides may not set ``localization_matcher``, nor any layer
     ``localization_matcher.verification``; each refusal names the key and the section it belongs to
     (a localization config's two-view keys: :func:`_refuse_two_view_values`)."""
@@ -670,8 +670,6 @@ def _refuse_other_use(kind: str | None, layers: list[tuple[str, DictConfig]], n_
             if source.startswith("override") and "localization_matcher" in layer:
                 raise ConfigError(f"localization_matcher ({source}) is a localization setting (pipelines.sevenscenes, "
                                   f"pipelines.inloc, pipelines.run); two-view matching reads matcher.*")
-    if kind != "localization":
-        return
     for source, layer in layers:
         own = layer.get("localization_matcher")
         if isinstance(own, DictConfig):
