@@ -170,7 +170,8 @@ def markdown(records: list[dict], candidates: Sequence[Candidate], chosen: str |
     """The recall table; ``chosen`` None: a comparison of settings (no pick is made or marked)."""
     scenes = list(dict.fromkeys(r["scene"] for r in records))
     head = "| candidate | " + " | ".join(scenes) + " | mean default | mean hard | mean |"
-    lines = ["Recall of points + lines / points only (%) per validation scene.", "", head,
+    what = "validation scene" if chosen is not None else "scene (a comparison: no setting is chosen here)"
+    lines = [f"Recall of points + lines / points only (%) per {what}.", "", head,
              "|" + "---|" * (len(scenes) + 4)]
     for cand in candidates:
         cells = []
@@ -181,7 +182,7 @@ def markdown(records: list[dict], candidates: Sequence[Candidate], chosen: str |
         m = means[cand.name]
         mark = "**" if cand.name == chosen else ""
         lines.append(f"| {mark}{cand.name}{mark} | " + " | ".join(cells)
-                     + f" | {m.get('default', float('nan')):.1f} | {m.get('hard', float('nan')):.1f} | {m['all']:.1f} |")
+                     + "".join(f" | {m[p]:.1f}" if p in m else " | -" for p in ("default", "hard")) + f" | {m['all']:.1f} |")
     if chosen is not None:
         lines += ["", f"Picked: **{chosen}** (highest points + lines recall averaged over all validation scenes; "
                       "ties to the stricter)."]
