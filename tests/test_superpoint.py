@@ -179,3 +179,15 @@ def test_max_pool_2x2_equals_max_pool2d(shape):
     assert got.shape == want.shape
     assert torch.equal(torch.nan_to_num(got, nan=7.0), torch.nan_to_num(want, nan=7.0))
     assert torch.isnan(got).equal(torch.isnan(want))
+
+
+def test_superpoint_weights_with_nan_are_refused_naming_the_tensor(tmp_path):
+    from gluestick_loc.models.superpoint import load_superpoint_state_dict
+
+    state = load_superpoint_state_dict(Path(__file__).parent / "data" / "superpoint_golden.pt")
+    key = sorted(k for k, v in state.items() if v.is_floating_point())[0]
+    state[key] = state[key].clone()
+    state[key].view(-1)[0] = float("nan")
+    torch.save(state, tmp_path / "nan.pth")
+    with pytest.raises(ValueError, match=rf"nan.pth: tensor '{key}' holds 1 NaN"):
+        load_superpoint_state_dict(tmp_path / "nan.pth")

@@ -129,6 +129,9 @@ def load_superpoint_state_dict(path: str | os.PathLike) -> dict[str, torch.Tenso
         raise ValueError(f"Cannot read SuperPoint weights from {path}: {err}") from err
     if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise ValueError(f"{path} is not a flat state dict of tensors (SuperPoint superpoint_v1.pth layout)")
+    from ..weights import check_finite  # a NaN tensor is refused naming it, as for the matchers
+
+    check_finite(state, path)
     return dict(state)
 
 
