@@ -9,6 +9,12 @@ A generated table sits between two markers naming its generator and its JSON::
     python -m gluestick_loc.evaluation.docs_tables docs/*.md            # rewrite the tables
     python -m gluestick_loc.evaluation.docs_tables --check docs/*.md    # exit 1 where one differs
 
+The speed table compares with the authors' code in one run of ``ab_reference.py`` (the A/B script
+kept beside the project, which prints its rows); its printout becomes the table's JSON with::
+
+    python -m gluestick_loc.evaluation.docs_tables --record-ab docs/data/ab_reference.json \
+        --command "ab_reference.py --rounds 5" < ab_output.txt
+
 Paths are relative to the working directory (the repository root). The generators are the
 ``markdown`` functions of the modules that wrote the JSON (:data:`GENERATORS`).
 """
@@ -16,7 +22,9 @@ Paths are relative to the working directory (the repository root). The generator
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
+import platform
 import re
 import sys
 from pathlib import Path
@@ -30,7 +38,80 @@ def _generators() -> dict[str, Callable[[dict], str]]:
     from . import localization_settings, recall_tables, support_sweep, tables
 
     return {"recall_tables": recall_tables.markdown, "localization_settings": localization_settings.markdown_from_json,
-            "support_sweep": support_sweep.markdown_from_json, "two_view": tables.two_view_markdown}
+            "support_sweep": support_sweep.markdown_from_json, "two_view": tables.two_view_markdown,
+            "ab_reference": ab_reference_markdown}
+
+
+_AB_MATCHER = re.compile(r"^\| (\d+)/(\d+) \| ([\d.]+) \| ([\d.]+) \| [^|]+ \| ([\d.]+|nan) \| [^|]+ \| ([\d.e+-]+) \| "
+                         r"(True|False) / (True|False) \|$")
+_AB_FRONTEND = re.compile(r"^\| front-end \| reference ([\d.]+) ms \| ours ([\d.]+) ms \|")
+_AB_NODES = re.compile(r"reference (\d+) nodes / (\d+) lines; ours (\d+) nodes / (\d+) lines")
+
+
+def _machine() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else what :mod:`platform` knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def record_ab(text: str, command: str, load: str = "", machine: str | None = None,
+              date: str | None = None) -> dict:
+    """The JSON of one ``ab_reference.py`` run from its printout ``text``.
+
+    Keeps the numbers of its matcher rows (nodes/lines, median ms of the reference and of ours,
+    bf16 ms or None, max |delta log-assignment|, whether the matches are equal) and of its
+    front-end row, with the machine, date, load and command the caption names. Raises
+    ``ValueError`` when the printout holds no row.
+    """
+    threads = re.search(r", (\d+) threads", text)
+    rows, frontend = [], None
+    for line in text.splitlines():
+        m = _AB_MATCHER.match(line.strip())
+        if m:
+            bf = None if m[5] == "nan" else float(m[5])
+            rows.append({"nodes": int(m[1]), "lines": int(m[2]), "reference_ms": float(m[3]),
+                         "ours_ms": float(m[4]), "ours_bf16_ms": bf, "max_dlog": float(m[6]),
+                         "equal": m[7] == "True", "equal_bf16": m[8] == "True" if bf is not None else None})
+        f = _AB_FRONTEND.match(line.strip())
+        if f:
+            frontend = {"reference_ms": float(f[1]), "ours_ms": float(f[2])}
+    nodes = _AB_NODES.search(text)
+    if frontend is not None and nodes:
+        frontend.update(reference_nodes=int(nodes[1]), reference_lines=int(nodes[2]),
+                        ours_nodes=int(nodes[3]), ours_lines=int(nodes[4]))
+    if not rows and frontend is None:
+        raise ValueError("No row of ab_reference.py found in its printout (expected '| N/L | ... |' lines)")
+    return {"machine": machine or _machine(), "date": date or datetime.date.today().isoformat(),
+            "command": command, "load": load, "threads": int(threads[1]) if threads else None,
+            "matcher": rows, "frontend": frontend,
+            "bf16_left_out": "bf16 left out" in text, "printout": text}
+
+
+def ab_reference_markdown(bundle: dict) -> str:
+    """Ratios of the authors' time to ours (>1: ours is faster) of one ``ab_reference.py`` run."""
+    threads = f"{bundle['threads']} threads, " if bundle.get("threads") else ""
+    load = f", load {bundle['load']}" if bundle.get("load") else ""
+    out = [f"Authors' code (cvg/GlueStick) time / ours, same weights and inputs, timed alternately in one run "
+           f"({threads}medians). {bundle['machine']}{load}, {bundle['date']}: `{bundle['command']}`.", "",
+           "| what | size | authors' / ours, fp32 | authors' / ours, bf16 | same outputs |", "|---|---|---|---|---|"]
+    for r in bundle["matcher"]:
+        bf = (f"{r['reference_ms'] / r['ours_bf16_ms']:.2f}x" if r.get("ours_bf16_ms") else
+              "- (no native bf16)" if bundle.get("bf16_left_out") else "-")
+        same = "matches equal" if r["equal"] else "matches differ"
+        out.append(f"| matcher (256-d, 9 blocks) | {r['nodes']} nodes / {r['lines']} lines per image "
+                   f"| {r['reference_ms'] / r['ours_ms']:.2f}x | {bf} | {same}, max log-assignment diff {r['max_dlog']:.1e} |")
+    f = bundle.get("frontend")
+    if f:
+        size = (f"640x480, {f['ours_nodes']} nodes / {f['ours_lines']} lines" if "ours_nodes" in f else "640x480")
+        same = ("same counts" if (f.get("ours_nodes"), f.get("ours_lines")) == (f.get("reference_nodes"), f.get("reference_lines"))
+                else "counts differ")
+        out.append(f"| front-end: SuperPoint + LSD + wireframe | {size} | {f['reference_ms'] / f['ours_ms']:.2f}x | - | {same} |")
+    return "\n".join(out) + "\n"
 
 
 BLOCK = re.compile(r"(<!-- table: (?P<gen>\w+) (?P<json>\S+) -->\n)(?P<body>.*?)(<!-- /table -->)", re.S)
@@ -54,9 +135,20 @@ def render(text: str, root: Path = Path(".")) -> str:
 @cli_errors
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("files", nargs="+", type=Path)
+    p.add_argument("files", nargs="*", type=Path)
     p.add_argument("--check", action="store_true", help="only compare; exit 1 where a table differs")
+    p.add_argument("--record-ab", type=Path, metavar="JSON",
+                   help="write the JSON of one ab_reference.py run, its printout read from stdin")
+    p.add_argument("--command", default="ab_reference.py", help="with --record-ab: the command that ran")
+    p.add_argument("--load", default="", help="with --record-ab: the load average around the run")
     a = p.parse_args(argv)
+    if a.record_ab:
+        bundle = record_ab(sys.stdin.read(), a.command, a.load)
+        atomic_write_text(a.record_ab, json.dumps(bundle, indent=1) + "\n")
+        print(ab_reference_markdown(bundle))
+        return 0
+    if not a.files:
+        p.error("name the Markdown files whose tables to make (or --record-ab)")
     stale = []
     for f in a.files:
         text = f.read_text()
