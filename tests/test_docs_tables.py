@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -43,10 +44,69 @@ def test_docs_blocks_are_regenerated_from_their_json(tmp_path):
         docs_tables.render("<!-- table: typed x.json -->\n<!-- /table -->")
 
 
+def _docs() -> list[Path]:
+    return [REPO / "README.md", *sorted((REPO / "docs").rglob("*.md"))]
+
+
 def test_the_committed_docs_tables_are_what_their_json_gives():
-    docs = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+    docs = _docs()
     blocks = [d for d in docs if "<!-- table:" in d.read_text()]
     assert blocks, "no generated tables in README.md or docs/"
     for d in blocks:
         text = d.read_text()
         assert docs_tables.render(text, REPO) == text, f"{d.name}: run python -m gluestick_loc.evaluation.docs_tables"
+
+
+def test_ab_reference_printout_becomes_a_table_of_ratios():
+    printout = ("torch 2.13.0+cpu, 2 threads\nbf16 left out: no native bf16\n"
+                "| nodes/lines | reference ms | ours fp32 ms | ratio | ours bf16 ms | ratio | max |d log-assign| fp32 | matches equal fp32 / bf16 |\n"
+                "|---|---|---|---|---|---|---|---|\n"
+                "| 1000/250 | 900 | 300 | 3.00x | nan | nanx | 9.5e-07 | True / True |\n"
+                "\nfront-end 640x480: reference 1529 nodes / 300 lines; ours 1529 nodes / 300 lines\n"
+                "| front-end | reference 800 ms | ours 400 ms | 2.00x |\n")
+    bundle = docs_tables.record_ab(printout, "ab_reference.py --rounds 5", load="0.5-1.0", machine="CPU X", date="2026-01-02")
+    assert bundle["matcher"][0]["reference_ms"] == 900 and bundle["frontend"]["ours_nodes"] == 1529
+    md = docs_tables.ab_reference_markdown(bundle)
+    assert "CPU X, load 0.5-1.0, 2026-01-02: `ab_reference.py --rounds 5`" in md
+    assert "| 1000 nodes / 250 lines per image | 3.00x | - (no native bf16) | matches equal" in md
+    assert "| 640x480, 1529 nodes / 300 lines | 2.00x | - | same counts |" in md
+    assert " ms" not in md.split("\n\n", 1)[1]  # only ratios are quoted
+    with pytest.raises(ValueError, match="No row of ab_reference.py"):
+        docs_tables.record_ab("torch 2.13.0+cpu, 2 threads\n", "cmd")
+
+
+def _anchors(md: str) -> set[str]:
+    """GitHub's anchors of a page's headings (lower case, punctuation dropped, spaces to '-')."""
+    out, seen = set(), {}
+    in_code = False
+    for line in md.splitlines():
+        if line.startswith("```"):
+            in_code = not in_code
+        m = None if in_code else re.match(r"^#{1,6} (.*)", line)
+        if m:
+            slug = re.sub(r"[^\w\- ]", "", m[1].strip().lower()).replace(" ", "-")
+            n = seen.get(slug, 0)
+            seen[slug] = n + 1
+            out.add(slug if n == 0 else f"{slug}-{n}")
+    return out
+
+
+def test_anchors_follow_github():
+    assert _anchors("# Results (synthetic scenes, seeds 0-2)\n## Speed\n## Speed\n") == {
+        "results-synthetic-scenes-seeds-0-2", "speed", "speed-1"}
+
+
+def test_every_link_of_the_docs_points_to_a_file_and_anchor_that_exist():
+    missing = []
+    for doc in _docs():
+        text = re.sub(r"```.*?```", "", doc.read_text(), flags=re.S)
+        for target in re.findall(r"\]\(([^)\s]+)\)", text):
+            if re.match(r"[a-z]+://|mailto:", target):
+                continue
+            path, _, anchor = target.partition("#")
+            dest = (doc.parent / path).resolve() if path else doc
+            if not dest.exists():
+                missing.append(f"{doc.relative_to(REPO)}: {target} (no file)")
+            elif anchor and dest.suffix == ".md" and anchor not in _anchors(dest.read_text()):
+                missing.append(f"{doc.relative_to(REPO)}: {target} (no heading)")
+    assert not missing, "broken links:\n" + "\n".join(missing)
