@@ -110,3 +110,17 @@ def test_every_link_of_the_docs_points_to_a_file_and_anchor_that_exist():
             elif anchor and dest.suffix == ".md" and anchor not in _anchors(dest.read_text()):
                 missing.append(f"{doc.relative_to(REPO)}: {target} (no heading)")
     assert not missing, "broken links:\n" + "\n".join(missing)
+
+
+def test_captions_give_the_machine_date_and_command_a_generator_left_out():
+    bundle = {"machine": "CPU X", "date": "2026-01-02", "command": "python -m m --x"}
+    assert docs_tables.caption(bundle, "table\n") == "Run: CPU X, 2026-01-02, `python -m m --x`.\n\ntable\n"
+    assert docs_tables.caption(bundle, "CPU X, 2026-01-02: `python -m m --x`.\n\ntable\n").startswith("CPU X")
+    assert docs_tables.caption({"date": "2026-01-02"}, "2026-01-02 table\n").startswith("Run: machine not recorded.")
+
+
+def test_every_generated_table_of_the_docs_names_its_date_and_command():
+    for doc in _docs():
+        for m in docs_tables.BLOCK.finditer(doc.read_text()):
+            head = m["body"].split("\n|", 1)[0]  # the caption lines above the table
+            assert re.search(r"\d{4}-\d\d-\d\d", head) and "`" in head, f"{doc.name}: {m['json']} has no date or command"

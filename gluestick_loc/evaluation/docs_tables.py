@@ -114,6 +114,20 @@ def ab_reference_markdown(bundle: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+def caption(bundle: dict, body: str) -> str:
+    """``body`` with a first line giving the machine, date and command of ``bundle`` that it lacks.
+
+    A generator that writes them itself (e.g. ``recall_tables``) gets nothing added; a JSON without
+    a ``machine`` says so instead of leaving it out.
+    """
+    machine = bundle.get("machine") or "machine not recorded"
+    parts = [machine if machine not in body else None,
+             bundle.get("date") if bundle.get("date") and bundle["date"] not in body else None,
+             f"`{bundle['command']}`" if bundle.get("command") and bundle["command"] not in body else None]
+    parts = [x for x in parts if x]
+    return (f"Run: {', '.join(parts)}.\n\n" if parts else "") + body
+
+
 BLOCK = re.compile(r"(<!-- table: (?P<gen>\w+) (?P<json>\S+) -->\n)(?P<body>.*?)(<!-- /table -->)", re.S)
 
 
@@ -127,7 +141,8 @@ def render(text: str, root: Path = Path(".")) -> str:
             raise ValueError(f"Unknown table generator {gen!r} in a docs marker; one of {sorted(gens)}")
         if not path.is_file():
             raise FileNotFoundError(f"Table data {path} (named in a docs marker) not found")
-        return m.group(1) + gens[gen](json.loads(path.read_text())) + m.group(5)
+        bundle = json.loads(path.read_text())
+        return m.group(1) + caption(bundle, gens[gen](bundle)) + m.group(5)
 
     return BLOCK.sub(one, text)
 
