@@ -38,7 +38,7 @@ soak: $(STAMP)
 
 # The tables of README.md and docs/ again from their committed JSON (docs/data/); a test checks them.
 docs: $(STAMP)
-	$(BIN)/python -m gluestick_loc.evaluation.docs_tables README.md docs/*.md
+	$(BIN)/python -m gluestick_loc.evaluation.docs_tables README.md docs/*.md docs/experiments/*.md
 
 clean:
 	rm -rf outputs .pytest_cache

@@ -124,3 +124,10 @@ def test_every_generated_table_of_the_docs_names_its_date_and_command():
         for m in docs_tables.BLOCK.finditer(doc.read_text()):
             head = m["body"].split("\n|", 1)[0]  # the caption lines above the table
             assert re.search(r"\d{4}-\d\d-\d\d", head) and "`" in head, f"{doc.name}: {m['json']} has no date or command"
+
+
+def test_readme_is_a_short_guide_and_the_model_card_short():
+    readme = (REPO / "README.md").read_text().splitlines()
+    card = (REPO / "docs" / "model_card.md").read_text().splitlines()
+    assert len(readme) <= 300, f"README.md has {len(readme)} lines (at most 300: move details to docs/)"
+    assert len(card) <= 150, f"docs/model_card.md has {len(card)} lines (at most 150: history goes to docs/experiments/)"
