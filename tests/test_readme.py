@@ -3,8 +3,10 @@
 The commands are read from the README's ``bash`` blocks (continued lines joined, comments cut).
 Each ``python -m MODULE ...`` must answer ``--help`` and know every ``--option`` the README gives
 it, each ``--config NAME`` must name a config that exists, and each ``make TARGET`` must be a
-target of the Makefile. The Python example of the two-view API runs as written, on the photo
-pair shipped in the package.
+target of the Makefile. The Python example of the two-view API and the commands of the first
+three stages (extract, pairs, match) run as written on the photo pair shipped in the package;
+the heavier commands (pipelines, Dask, shards) are tested elsewhere on tiny data and here only
+with ``--help``.
 """
 
 from __future__ import annotations
@@ -138,3 +140,37 @@ def test_the_readme_python_example_runs(tmp_path):
 
     saved = np.load(tmp_path / "matches.npz")
     assert int((saved["matches0"] >= 0).sum()) == int(m[1])
+
+
+def test_the_readme_stage_commands_run_on_the_shipped_photo_pair(tmp_path):
+    """extract -> pairs -> match exactly as the README gives them, on two 640 px photos."""
+    images = tmp_path / "images"
+    images.mkdir()
+    photos = REPO / "gluestick_loc" / "assets" / "train_images"
+    for name in ("gluestick_pair_img1.jpg", "gluestick_pair_img2.jpg"):
+        (images / name).write_bytes((photos / name).read_bytes())
+    (tmp_path / "queries.txt").write_text("gluestick_pair_img1.jpg\n")
+    (tmp_path / "db.txt").write_text("gluestick_pair_img2.jpg\n")
+    stages = {}
+    for c in readme_commands():
+        if c[:2] == ["python", "-m"] and c[2] in ("gluestick_loc.extract", "gluestick_loc.retrieval", "gluestick_loc.match"):
+            stages.setdefault(c[2], c)  # the first of each: the Stages section, before scale-out
+    assert list(stages) == ["gluestick_loc.extract", "gluestick_loc.retrieval", "gluestick_loc.match"]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    for c in stages.values():
+        argv = [sys.executable, *[{"DIR": str(images)}.get(t, t) for t in c[1:]]]
+        proc = subprocess.run(argv, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, f"README: `{shlex.join(c)}` failed:\n{proc.stderr[-2000:]}"
+    import h5py
+
+    from gluestick_loc.datasets.pairs import parse_pairs
+
+    assert [tuple(p) for p in parse_pairs(tmp_path / "outputs" / "pairs.txt")] == [
+        ("gluestick_pair_img1.jpg", "gluestick_pair_img2.jpg")]
+    with h5py.File(tmp_path / "outputs" / "features.h5", "r") as f:
+        assert sorted(f) == ["gluestick_pair_img1.jpg", "gluestick_pair_img2.jpg"]
+    from gluestick_loc.match import read_matches
+
+    with h5py.File(tmp_path / "outputs" / "matches.h5", "r") as f:
+        m = read_matches(f, "gluestick_pair_img1.jpg", "gluestick_pair_img2.jpg")
+    assert (m["matches0"] >= 0).sum() > 0 and (m["line_matches0"] >= 0).sum() > 0
