@@ -89,7 +89,10 @@ def record_ab(text: str, command: str, load: str = "", machine: str | None = Non
     return {"machine": machine or _machine(), "date": date or datetime.date.today().isoformat(),
             "command": command, "load": load, "threads": int(threads[1]) if threads else None,
             "matcher": rows, "frontend": frontend,
-            "bf16_left_out": "bf16 left out" in text, "printout": text}
+            "bf16_left_out": "bf16 left out" in text,
+            # the script's own lines (its rows and notes), without the warnings of the libraries it ran
+            "printout": "\n".join(ln for ln in text.splitlines()
+                                   if ln.startswith(("torch ", "bf16 left out", "|", "front-end")))}
 
 
 def ab_reference_markdown(bundle: dict) -> str:
