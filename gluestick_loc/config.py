@@ -307,10 +307,12 @@ def _pipeline_fields() -> list:
     from .localization.hybrid_ransac import DEFAULT_CONF as RANSAC_DEFAULTS
     from .lifting import LineLiftConfig
     from .localization.localize import LocalizeConfig
+    from .localization.pose_verification import PoseVerificationConfig
     from .retrieval import RetrievalConfig
 
     retrieval = schema("RetrievalConf", {**dataclasses.asdict(RetrievalConfig()), "num_pairs": 10})
-    localization = schema("LocalizationConf", LocalizeConfig(), nested={"ransac": RANSAC_DEFAULTS})
+    localization = schema("LocalizationConf", LocalizeConfig(),
+                          nested={"ransac": RANSAC_DEFAULTS, "pose_verification": PoseVerificationConfig})
     lifting = schema("LiftingConf", LineLiftConfig())
     return [
         ("features", Optional[str], field(default=DEFAULT_CONFIG)),  # the extractor + matcher config

@@ -59,7 +59,7 @@ import logging
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -70,7 +70,12 @@ from .. import executors, provenance
 from ..config import dataclass_from_conf
 from ..utils.fs import Journal, read_journal, write_jsonl
 from ..utils.geometry import Pose
-from .hybrid_ransac import estimate_pose
+from ..utils.io import read_image
+from . import pose_verification
+from .hybrid_ransac import estimate_pose, normalize_pixels, parse_camera
+from .hybrid_ransac import merge_conf as merge_ransac_conf
+from .pose_verification import PoseVerificationConfig
+from .scoring import ScoringData, line_errors, point_errors
 from .results import collect_hloc_logs, hloc_loc_entry_from_files, save_loc_entry
 
 logger = logging.getLogger(__name__)
@@ -98,12 +103,15 @@ class LocalizeConfig:
     # query's width (InLoc: hloc's 48 px at the iPhone's 4032 px is 12 px at 1008 px); None: the
     # thresholds are pixels of every query as it is.
     threshold_width: int | None = None
+    # choose among RANSAC hypotheses by rendering the database into each (:mod:`.pose_verification`)
+    pose_verification: dict = field(default_factory=dict)
 
     @classmethod
     def make(cls, conf: "LocalizeConfig | Mapping[str, Any] | None") -> "LocalizeConfig":
-        if isinstance(conf, Mapping) and "ransac" in conf:
-            conf = {**conf, "ransac": dict(conf["ransac"] or {})}
+        if isinstance(conf, Mapping):
+            conf = {**conf, **{k: dict(conf[k] or {}) for k in ("ransac", "pose_verification") if k in conf}}
         out = dataclass_from_conf(cls, conf, "localization")
+        out.verification()  # checked here, not at the first query
         if out.dedup not in DEDUP_MODES:
             raise ValueError(f"dedup must be one of {DEDUP_MODES}, got {out.dedup!r}")
         if not (out.use_points or out.use_lines):
@@ -118,6 +126,10 @@ class LocalizeConfig:
                 raise ValueError(f"localization.threshold_width scales ransac.{' and ransac.'.join(missing)}, "
                                  f"which the config does not set")
         return out
+
+    def verification(self) -> PoseVerificationConfig:
+        return dataclass_from_conf(PoseVerificationConfig, self.pose_verification,
+                                   "localization.pose_verification").check()
 
     def ransac_conf(self, camera: Mapping | None = None) -> dict:
         """RANSAC options with the solvers restricted to the enabled correspondence types and,
@@ -166,6 +178,13 @@ class Correspondences:
     @property
     def num_points(self) -> int:
         return len(self.points3D)
+
+    def subset(self, points: np.ndarray, lines: np.ndarray) -> "Correspondences":
+        """The correspondences selected by ``points`` / ``lines`` (bool masks or indices)."""
+        return Correspondences(
+            self.points2D[points], self.points3D[points], self.point_query_idx[points], self.point_db[points],
+            self.point_scores[points], self.lines2D[lines], self.lines3D[lines], self.line_query_idx[lines],
+            self.line_db[lines], self.line_scores[lines], self.db_names, self.db_counts)
 
     @property
     def num_lines(self) -> int:
@@ -258,12 +277,8 @@ def deduplicate(corr: Correspondences, mode: str = "best") -> Correspondences:
         return corr
     if mode != "best":
         raise ValueError(f"dedup must be one of {DEDUP_MODES}, got {mode!r}")
-    kp = _keep_best(corr.point_query_idx, corr.point_db, corr.point_scores)
-    kl = _keep_best(corr.line_query_idx, corr.line_db, corr.line_scores)
-    return Correspondences(
-        corr.points2D[kp], corr.points3D[kp], corr.point_query_idx[kp], corr.point_db[kp], corr.point_scores[kp],
-        corr.lines2D[kl], corr.lines3D[kl], corr.line_query_idx[kl], corr.line_db[kl], corr.line_scores[kl],
-        corr.db_names, corr.db_counts)
+    return corr.subset(_keep_best(corr.point_query_idx, corr.point_db, corr.point_scores),
+                       _keep_best(corr.line_query_idx, corr.line_db, corr.line_scores))
 
 
 def estimate(corr: Correspondences, camera: Mapping, conf: LocalizeConfig | Mapping | None = None
@@ -283,8 +298,64 @@ def estimate(corr: Correspondences, camera: Mapping, conf: LocalizeConfig | Mapp
     return (Pose.from_any(pose) if info.get("success") else None), info
 
 
+def _inliers_at(pose: Pose, corr: Correspondences, camera: Mapping, conf: LocalizeConfig
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Inlier masks of ``pose`` over the enabled types of ``corr`` at the RANSAC thresholds
+    (length 0 for a disabled type, as :func:`estimate`'s masks)."""
+    ransac = merge_ransac_conf(conf.ransac_conf(camera))
+    intr, dist = parse_camera(dict(camera))
+    n_p = corr.num_points if conf.use_points else 0
+    n_l = corr.num_lines if conf.use_lines else 0
+    data = ScoringData(normalize_pixels(corr.points2D[:n_p] + 0.5, intr, dist), corr.points3D[:n_p],
+                       normalize_pixels(corr.lines2D[:n_l] + 0.5, intr, dist), corr.lines3D[:n_l], intr[:2])
+    R, t = np.asarray(pose.R)[None], np.asarray(pose.t)[None]
+    pe, le = point_errors(R, t, data)[0], line_errors(R, t, data)[0]
+    return pe <= float(ransac["point_threshold"]) ** 2, le <= float(ransac["line_threshold"]) ** 2
+
+
+def estimate_verified(corr: Correspondences, camera: Mapping, conf: LocalizeConfig,
+                      views: Callable[[], Sequence[pose_verification.DenseView]],
+                      query: Callable[[], np.ndarray]) -> tuple[Pose | None, dict, dict]:
+    """:func:`estimate`, then pose verification among RANSAC's hypotheses
+    (:mod:`.pose_verification`): ``views()`` the retrieved images' dense views, ``query()`` the
+    normalised query, each called only when there is a choice. Returns (pose, info, record),
+    ``record`` = ``{"inliers": [per hypothesis], "scores": [...], "chosen": k}`` for the log; with
+    a single hypothesis the result is :func:`estimate`'s, bit for bit."""
+    pv = conf.verification()
+    n_p = corr.num_points if conf.use_points else 0
+    n_l = corr.num_lines if conf.use_lines else 0
+
+    runs: list[dict] = []
+
+    def on(points: np.ndarray, lines: np.ndarray):
+        sub = Correspondences.subset(corr, np.r_[points, np.zeros(corr.num_points - n_p, bool)],
+                                     np.r_[lines, np.zeros(corr.num_lines - n_l, bool)])
+        c = conf
+        if runs:  # a later hypothesis gets no more iterations than the first run took
+            cap = max(int(runs[0].get("iterations", 0)), int(merge_ransac_conf(conf.ransac)["min_iterations"]))
+            c = replace(conf, ransac={**conf.ransac, "max_iterations": cap})
+        pose, info = estimate(sub, camera, c)
+        runs.append(info)
+        return pose, info
+
+    cands = pose_verification.hypotheses(n_p, n_l, on, lambda pose: _inliers_at(pose, corr, camera, conf), pv)
+    if not cands:
+        pose, info = estimate(corr, camera, conf)  # the failure, as estimate reports it
+        return pose, info, {"inliers": [], "scores": [], "chosen": 0}
+    k, scores = pose_verification.choose(cands, views, query, camera, pv)
+    best = cands[k]
+    info = best.info
+    if k > 0:  # its RANSAC ran on a subset: the masks and counts over all correspondences
+        info = {**info, "inliers_points": best.inliers_points, "inliers_lines": best.inliers_lines,
+                "num_inliers_points": int(best.inliers_points.sum()),
+                "num_inliers_lines": int(best.inliers_lines.sum())}
+    record = {"inliers": [c.num_inliers for c in cands], "scores": [float(x) for x in scores], "chosen": k}
+    return best.pose, info, record
+
+
 def localize(query_name: str, query_feats: Mapping[str, np.ndarray], camera: Mapping,
-             db_items: Sequence[tuple[str, Mapping, Mapping]], conf: LocalizeConfig | Mapping | None = None
+             db_items: Sequence[tuple[str, Mapping, Mapping]], conf: LocalizeConfig | Mapping | None = None,
+             verify: tuple[Callable[[], Sequence], Callable[[], np.ndarray]] | None = None
              ) -> tuple[Pose | None, dict, Correspondences, dict]:
     """Localize one query (see the module doc).
 
@@ -297,12 +368,19 @@ def localize(query_name: str, query_feats: Mapping[str, np.ndarray], camera: Map
             successful ``qvec``/``tvec`` (world-to-camera).
         corr: the correspondences used.
         info: the RANSAC info (inlier masks over ``corr``).
+
+    ``verify``: ``(views, query)`` callables for pose verification (:func:`estimate_verified`,
+    when ``pose_verification.enabled``); the log then has ``pose_verification``.
     """
     conf = LocalizeConfig.make(conf)
     t0 = time.perf_counter()
     corr = gather(query_feats, db_items, conf)
     t1 = time.perf_counter()
-    pose, info = estimate(corr, camera, conf)
+    record = None
+    if verify is not None and conf.verification().enabled:
+        pose, info, record = estimate_verified(corr, camera, conf, *verify)
+    else:
+        pose, info = estimate(corr, camera, conf)
     t2 = time.perf_counter()
     log = {
         "name": query_name,
@@ -320,6 +398,8 @@ def localize(query_name: str, query_feats: Mapping[str, np.ndarray], camera: Map
         "time_gather_ms": 1e3 * (t1 - t0),
         "time_ransac_ms": 1e3 * (t2 - t1),
     }
+    if record is not None:
+        log["pose_verification"] = record
     if pose is not None:
         log["qvec"] = [float(v) for v in pose.q]
         log["tvec"] = [float(v) for v in pose.t]
@@ -382,10 +462,13 @@ def check_match_indices(m: Mapping[str, np.ndarray], query_feats: Mapping[str, n
 
 
 def localize_query(name: str, dbs: Sequence[str], camera_of: Callable[[str], Mapping], fh, mh, lh,
-                   lifted_cache: Mapping, conf: LocalizeConfig, method: str = "hybrid"):
+                   lifted_cache: Mapping, conf: LocalizeConfig, method: str = "hybrid",
+                   dense_views: Mapping[str, pose_verification.DenseView] | None = None, image_root: str = ""):
     """Localize query ``name`` against its retrieved ``dbs`` (best first) from open features /
     matches / lifted files. ``method``: ``hybrid`` (:func:`localize`) or ``pycolmap`` (the
-    points-only COLMAP baseline on the same correspondences).
+    points-only COLMAP baseline on the same correspondences). ``dense_views``: ``{db name:
+    DenseView}`` (loaded on access) for the hybrid method's pose verification, with the query
+    image read from ``image_root``; None: no verification.
 
     Returns (log entry, pose or None, correspondences or None, estimator info)."""
     from ..features import from_storage
@@ -414,7 +497,12 @@ def localize_query(name: str, dbs: Sequence[str], camera_of: Callable[[str], Map
         check_match_indices(m, q_feats, lifted_cache[db], f"{mh.filename}: pair ({name}, {db})")
         items.append((db, m, lifted_cache[db]))
     if method == "hybrid":
-        pose, entry, corr, info = localize(name, q_feats, camera, items, conf)
+        verify = None
+        if dense_views is not None:
+            pv = conf.verification()
+            verify = (lambda: [dense_views[db] for db, _, _ in items[: pv.num_db]],
+                      lambda: pose_verification.query_values(read_image(Path(image_root) / name), camera, pv))
+        pose, entry, corr, info = localize(name, q_feats, camera, items, conf, verify)
     else:
         t1 = time.perf_counter()
         corr = gather(q_feats, items, conf)
@@ -504,8 +592,9 @@ class LocalizeWork:
     camera_of: Callable[[str], Mapping]
     hloc_dir: str
     figure_queries: frozenset = frozenset()
-    image_root: str = ""  # where the query images of the figures are
+    image_root: str = ""  # where the query and database images are (figures, pose verification)
     fig_dir: str = ""
+    db_geometry: Callable[[str], Mapping] | None = None  # the scene's: pose verification's dense views
 
     def __call__(self, queries: Sequence[str]):
         from ..utils.h5 import open_h5, read_group
@@ -513,9 +602,14 @@ class LocalizeWork:
         retrieved = retrieved_of(self.pairs)
         with open_h5(self.features) as fh, open_h5(self.matches) as mh, open_h5(self.lifted) as lh:
             lifted_cache = _LRU(lambda n: read_group(lh, n, self.lifted))
+            views = None
+            if self.method == "hybrid" and self.db_geometry is not None and self.conf.verification().enabled:
+                views = _LRU(pose_verification.db_view_loader(self.image_root, self.db_geometry,
+                                                              self.conf.verification()), size=64)
             for q in queries:
                 entry, pose, corr, info = localize_query(q, retrieved.get(q, []), self.camera_of, fh, mh, lh,
-                                                         lifted_cache, self.conf, self.method)
+                                                         lifted_cache, self.conf, self.method, views,
+                                                         self.image_root)
                 if corr is not None:  # hloc's log entry, kept before the query is journaled
                     save_loc_entry(self.hloc_dir, q, hloc_loc_entry_from_files(q, corr, info, pose, fh, mh))
                 else:  # a query redone from other inputs leaves no entry of the old ones
@@ -651,7 +745,7 @@ def _localize_into(journal_path: Path, done: Mapping[str, dict], conf: LocalizeC
                 tmp.unlink()  # a figure a kill cut short (its query is redone)
             work = LocalizeWork(conf, method, str(pairs), str(features), str(matches), str(lifted), scene.query_camera,
                                 str(outdir / HLOC_LOC_DIR), figure_queries(scene.query_names, figures),
-                                str(scene.image_root), str(fig_dir))
+                                str(scene.image_root), str(fig_dir), scene.db_geometry)
             for q, entry in executors.imap(work, todo, ex, desc=f"localize {outdir.name}", unit="query",
                                            stats=stats):
                 entry = {**entry, "inputs": digests[q]}

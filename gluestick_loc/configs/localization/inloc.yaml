@@ -21,6 +21,9 @@ localization:
     line_threshold: 48.0
     min_inliers: 10        # a random pose gathers ~7 inliers by chance among outliers
     seed: 0
+  pose_verification:    # choose among RANSAC's hypotheses by rendering the database into each
+    enabled: true       # (gluestick_loc.localization.pose_verification; hybrid variants only)
+    num_hypotheses: 3
 variants:
   points_lines:
     label: points+lines (hybrid RANSAC)

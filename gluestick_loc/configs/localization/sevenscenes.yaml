@@ -24,6 +24,9 @@ localization:
     line_threshold: 5.0
     min_inliers: 10        # a random pose gathers ~7 inliers by chance among outliers
     seed: 0
+  pose_verification:    # choose among RANSAC's hypotheses by rendering the database into each
+    enabled: true       # (gluestick_loc.localization.pose_verification; hybrid variants only)
+    num_hypotheses: 3
 variants:               # method variants, one output folder each
   points_lines:
     label: points+lines (hybrid RANSAC)
