@@ -86,6 +86,44 @@ def test_compiled_loop_agrees_with_the_sequential_reference(num_points, num_line
     assert all(info["solver_counts"][s] > 0 for s in SOLVER_SPECS)
 
 
+BACKENDS = [{"backend": "compiled"}, {"backend": "python"}, {"backend": "python", "batch_size": 1}]
+
+
+@needs_core
+@pytest.mark.parametrize("broken,winner", [("points", "p3l"), ("lines", "p3p")])
+def test_every_loop_names_the_same_solver_that_won(broken, winner):
+    # Only one solver can draw an all-inlier sample when one type is pure noise: the compiled,
+    # batched and sequential loops must all name it, though they visit different samples.
+    rng = np.random.default_rng(40)
+    q = make_synthetic_query(rng, 150, 60, 0.0)
+    W, H = q.camera["width"], q.camera["height"]
+    if broken == "points":
+        q.points2D = rng.uniform([0, 0], [W, H], q.points2D.shape)
+    else:
+        q.lines2D = rng.uniform([0, 0], [W, H], q.lines2D.shape)
+    named = []
+    for conf in BACKENDS:
+        _, info = estimate_pose(*_args(q), conf)
+        assert info["success"], (conf, info["reason"])
+        named.append(info["solver"])
+    assert named == [winner] * len(BACKENDS)
+
+
+@needs_core
+@pytest.mark.parametrize("solver", list(SOLVER_SPECS))
+def test_a_lone_solver_is_the_one_named_by_both_loops(solver):
+    q = make_synthetic_query(np.random.default_rng(41), 200, 60, 0.4)
+    for conf in BACKENDS:
+        _, info = estimate_pose(*_args(q), {**conf, "solvers": [solver]})
+        assert info["success"] and info["solver"] == solver, conf
+
+
+def test_no_hypothesis_names_no_solver():
+    q = make_synthetic_query(np.random.default_rng(42), 5, 2, 0.0)
+    _, info = estimate_pose(*_args(q))
+    assert not info["success"] and info["solver"] == ""
+
+
 @needs_core
 def test_compiled_loop_same_seed_same_bits():
     q = make_synthetic_query(np.random.default_rng(30), 300, 60, 0.7)
@@ -143,11 +181,29 @@ def test_without_the_extension_auto_warns_once_and_compiled_is_refused(monkeypat
 
 
 @needs_core
+def test_an_extension_of_an_older_layout_is_not_used(monkeypatch, caplog):
+    # A checkout updated without rebuilding keeps the previous .so: its run() writes a shorter
+    # out buffer (no winning solver), so the Python loop runs instead, saying why.
+    monkeypatch.delattr(core, "OUT_SIZE")
+    compiled_loop._load.cache_clear()
+    try:
+        with caplog.at_level(logging.WARNING, logger=compiled_loop.__name__):
+            assert compiled_loop.load() is None
+        assert "older source; rebuild" in compiled_loop.unavailable_reason()
+        q = make_synthetic_query(np.random.default_rng(43), 100, 30, 0.2)
+        _, info = estimate_pose(*_args(q))
+        assert info["success"] and info["solver"] in SOLVER_SPECS
+    finally:
+        monkeypatch.undo()
+        compiled_loop._load.cache_clear()
+
+
+@needs_core
 def test_run_checks_its_buffers():
     q = make_synthetic_query(np.random.default_rng(35), 20, 5, 0.0)
     inputs, xn, ln = _inputs(q)
     P, L = compiled_loop.pack(inputs, xn, ln)
-    state, out = np.zeros(9, np.int64), np.empty(13)
+    state, out = np.zeros(9, np.int64), np.empty(compiled_loop.OUT_SIZE)
     fparams, iparams = np.zeros(14), np.array([1, 10, 10, 0, 1], np.int64)
     with pytest.raises(ValueError, match="points"):
         core.run(P[:5], 20, L, 5, fparams, iparams, state, out)

@@ -73,6 +73,9 @@ constexpr int PW = 8;
 // lines: homogeneous 2D line (3), world endpoint A (3), endpoint B (3), unit direction (3),
 //        normalised observed endpoints q1 (2), q2 (2)
 constexpr int LW = 16;
+// run()'s out: R (9), t (3), cost, index of the solver that drew the sample. Exported as
+// OUT_SIZE so that Python refuses a build of an older layout.
+constexpr int kOutSize = 14;
 
 // xoshiro256** (Blackman & Vigna), seeded by splitmix64 on the Python side.
 struct Rng {
@@ -337,7 +340,7 @@ PyObject* py_solve(PyObject*, PyObject* args) {
 //   fparams (14): fx, fy, tp2, tl2, wp, wl, ratio_p, ratio_l, best_cost, log_fail, log_prior[4]
 //   iparams (5): solver mask (bit s), min_iterations, max_iterations, joint stop, points first
 //   state (9, int64, updated): iterations, counts[4], rng[4]
-//   out (13, float64, written on status 0): R row-major (9), t (3), cost
+//   out (14, float64, written on status 0): R row-major (9), t (3), cost, solver index s
 // Status: 0 a sample beat best_cost (out holds its best hypothesis), 1 the stopping rule holds,
 // 2 max_iterations reached, 3 no enabled solver can draw an all-inlier sample.
 PyObject* py_run(PyObject*, PyObject* args) {
@@ -354,7 +357,7 @@ PyObject* py_run(PyObject*, PyObject* args) {
   if (PyErr_Occurred()) return nullptr;
   int64_t* st = b.get<int64_t>(so, 9, true, "state");
   if (PyErr_Occurred()) return nullptr;
-  double* out = b.get<double>(oo, 13, true, "out");
+  double* out = b.get<double>(oo, kOutSize, true, "out");
   if (PyErr_Occurred()) return nullptr;
 
   pr.fx = fp[0], pr.fy = fp[1], pr.tp2 = fp[2], pr.tl2 = fp[3], pr.wp = fp[4], pr.wl = fp[5];
@@ -434,6 +437,7 @@ PyObject* py_run(PyObject*, PyObject* args) {
     if (best >= 0) {
       std::memcpy(out, &hyps[12 * best], 12 * sizeof(double));
       out[12] = bound;
+      out[13] = (double)s;  // the solver whose sample won
       status = 0;
       break;
     }
@@ -488,4 +492,11 @@ PyModuleDef kModule = {PyModuleDef_HEAD_INIT, "_ransac_core",
 
 }  // namespace
 
-PyMODINIT_FUNC PyInit__ransac_core(void) { return PyModule_Create(&kModule); }
+PyMODINIT_FUNC PyInit__ransac_core(void) {
+  PyObject* m = PyModule_Create(&kModule);
+  if (m && PyModule_AddIntConstant(m, "OUT_SIZE", kOutSize) < 0) {
+    Py_DECREF(m);
+    return nullptr;
+  }
+  return m;
+}

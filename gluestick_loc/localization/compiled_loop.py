@@ -29,9 +29,12 @@ from .solvers import SOLVER_SPECS, SolverInputs, seed_c_rand, solve_minimal
 logger = logging.getLogger(__name__)
 
 BACKENDS = ("auto", "compiled", "python")
+_SOLVER_NAMES = tuple(SOLVER_SPECS)  # the extension's solver index -> name
 
 # Status codes of _ransac_core.run.
 FOUND, STOPPED, BUDGET_SPENT, NO_SOLVER = 0, 1, 2, 3
+# Length of run()'s out buffer: R (9), t (3), cost, index of the solver that drew the sample.
+OUT_SIZE = 14
 
 
 @lru_cache(maxsize=1)
@@ -42,6 +45,9 @@ def _load() -> tuple[ModuleType | None, str]:
         why = ""
     except ImportError as e:
         core, why = None, f"the extension is not built ({e}); `pip install` with a C++ compiler builds it"
+    if core is not None and getattr(core, "OUT_SIZE", None) != OUT_SIZE:
+        core, why = None, (f"the extension {core.__file__} was built from an older source; rebuild it "
+                           "(`python setup.py build_ext --inplace`, or `pip install` again)")
     if core is not None:
         try:
             core.bind(poselib._core.__file__)
@@ -116,7 +122,7 @@ class Loop:
         self.tail = [log_fail, *(log_priors.get(name, 0.0) for name in SOLVER_SPECS)]
         self.state = np.zeros(9, dtype=np.int64)  # iterations, counts (4), xoshiro state (4)
         self.state[5:] = rng_state(seed)
-        self.out = np.empty(13)
+        self.out = np.empty(OUT_SIZE)
 
     @property
     def iterations(self) -> int:
@@ -126,12 +132,15 @@ class Loop:
     def counts(self) -> dict[str, int]:
         return dict(zip(SOLVER_SPECS, self.state[1:5].tolist()))
 
-    def run(self, ratio_p: float, ratio_l: float, best_cost: float) -> tuple[bool, np.ndarray, np.ndarray]:
-        """Sample until a hypothesis beats ``best_cost`` (True, R (1,3,3), t (1,3)) or the loop
-        ends: stopping rule, iteration budget, or no solver able to draw (False, ...)."""
+    def run(self, ratio_p: float, ratio_l: float, best_cost: float) -> tuple[bool, np.ndarray, np.ndarray, str]:
+        """Sample until a hypothesis beats ``best_cost`` (True, R (1,3,3), t (1,3), the name of
+        the solver that drew it) or the loop ends: stopping rule, iteration budget, or no solver
+        able to draw (False, ..., '')."""
         fparams = np.array([*self.fixed, ratio_p, ratio_l, best_cost, *self.tail])
         status = self.core.run(self.P, len(self.P), self.L, len(self.L), fparams, self.iparams, self.state, self.out)
-        return status == FOUND, self.out[:9].reshape(1, 3, 3).copy(), self.out[9:12].reshape(1, 3).copy()
+        found = status == FOUND
+        solver = _SOLVER_NAMES[int(self.out[13])] if found else ""
+        return found, self.out[:9].reshape(1, 3, 3).copy(), self.out[9:12].reshape(1, 3).copy(), solver
 
 
 def solve(core: ModuleType, s: int, P: np.ndarray, L: np.ndarray, ip: np.ndarray, il: np.ndarray):

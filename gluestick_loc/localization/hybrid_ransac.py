@@ -269,6 +269,7 @@ def _failure(reason: str, n_p: int, n_l: int, t0: float, pose: Pose | None = Non
         "num_inliers_lines": 0,
         "iterations": 0,
         "solver_counts": {s: 0 for s in SOLVER_SPECS},
+        "solver": "",
         "score": math.inf,
         "runtime_ms": (time.perf_counter() - t0) * 1e3,
     }
@@ -300,7 +301,9 @@ def estimate_pose(
             found when it lacks support).
         info: ``success``, ``reason`` (empty on success), ``inliers_points`` bool (N,),
             ``inliers_lines`` bool (M,), ``num_inliers_points``, ``num_inliers_lines``,
-            ``iterations``, ``solver_counts`` {p3p, p2p1l, p1p2l, p3l}, ``score`` (truncated
+            ``iterations``, ``solver_counts`` {p3p, p2p1l, p1p2l, p3l}, ``solver`` (the minimal
+            solver whose sample seeded the returned pose, before local optimisation and
+            refinement; '' when no hypothesis was found), ``score`` (truncated
             MSAC cost of the returned pose, squared pixels, lower is better), ``runtime_ms``.
     Raises:
         ValueError: malformed shapes, options or camera (never for degenerate data, which gives
@@ -405,6 +408,7 @@ def estimate_pose(
     best_cost = msac_costs(np.full((1, n_p), np.inf), np.full((1, n_l), np.inf), msac)[0]
     best_R, best_t = None, None
     best_pe = best_le = None
+    best_solver = ""  # the minimal solver whose sample gave the best model
     required = {s: _required_iterations(p_good(s), log_fail) for s in solvers}
     min_iters, max_iters = int(cfg["min_iterations"]), int(cfg["max_iterations"])
     joint_stop = cfg["stopping"] == "joint"
@@ -446,13 +450,15 @@ def estimate_pose(
                 total += counts[name] * math.log1p(-p)
         return total
 
-    def consider(R: np.ndarray, t: np.ndarray) -> bool:
-        """Score hypotheses (H,3,3) (H,3); keep and refine the best if it beats the current one,
-        update the inlier ratios and the iterations each solver needs. True: stop sampling."""
-        nonlocal best_cost, best_R, best_t, best_pe, best_le, ratio_p, ratio_l, required
+    def consider(R: np.ndarray, t: np.ndarray, solver_of: str | np.ndarray) -> bool:
+        """Score hypotheses (H,3,3) (H,3) drawn by ``solver_of`` (a name, or (H,) names); keep
+        and refine the best if it beats the current one, update the inlier ratios and the
+        iterations each solver needs. True: stop sampling."""
+        nonlocal best_cost, best_R, best_t, best_pe, best_le, best_solver, ratio_p, ratio_l, required
         hit = best_hypothesis(R, t, data, msac, best_cost) if len(R) else None
         if hit is not None:
             j, best_cost, best_pe, best_le = hit
+            best_solver = solver_of if isinstance(solver_of, str) else str(solver_of[j])
             best_cost, best_R, best_t, best_pe, best_le = local_optimization(
                 best_cost, R[j], t[j], best_pe, best_le)
             ratio_p, ratio_l = inlier_ratios(best_pe, best_le)
@@ -468,10 +474,10 @@ def estimate_pose(
         loop = compiled_loop.Loop(core, inputs, xn, ln, (intrinsics[0], intrinsics[1]), msac, solvers, log_priors,
                                   log_fail, min_iters, max_iters, joint_stop, int(cfg["seed"]))
         while iterations < max_iters:
-            found, R, t = loop.run(ratio_p, ratio_l, best_cost)
+            found, R, t, drawn_by = loop.run(ratio_p, ratio_l, best_cost)
             iterations = loop.iterations
             counts.update(loop.counts)
-            if not found or consider(R, t):
+            if not found or consider(R, t, drawn_by):
                 break
     elif batch_size <= 1:  # the sequential reference loop: one sample, then its score, at a time
         while iterations < max_iters:
@@ -495,7 +501,7 @@ def estimate_pose(
             counts[s] += 1
             iterations += 1
 
-            if consider(*solve_minimal(s, inputs, ip, il)):
+            if consider(*solve_minimal(s, inputs, ip, il), s):
                 break
     else:  # batched: draw, solve and score up to batch_size samples per round
         while iterations < max_iters:
@@ -507,7 +513,7 @@ def estimate_pose(
                 k = min(k, min_iters - iterations)
             w = np.exp(log_w - log_w.max())
             chosen = rng.choice(len(solvers), size=k, p=w / w.sum())
-            R, t = [], []
+            R, t, drawn_by = [], [], []
             for si in np.unique(chosen):
                 s = solvers[si]
                 m = int((chosen == si).sum())
@@ -517,8 +523,9 @@ def estimate_pose(
                 counts[s] += m
                 R.append(Rs)
                 t.append(ts)
+                drawn_by.append(np.full(len(Rs), s))
             iterations += k
-            if consider(np.concatenate(R), np.concatenate(t)):
+            if consider(np.concatenate(R), np.concatenate(t), np.concatenate(drawn_by)):
                 break
 
     solver_counts = dict(counts)
@@ -555,6 +562,7 @@ def estimate_pose(
         "num_inliers_lines": n_in_l,
         "iterations": iterations,
         "solver_counts": solver_counts,
+        "solver": best_solver,
         "score": float(best_cost),
         "runtime_ms": 0.0,
     }

@@ -364,7 +364,8 @@ def localize(query_name: str, query_feats: Mapping[str, np.ndarray], camera: Map
         log: JSON-ready dict: ``name``, ``success``, ``reason``, ``num_db_retrieved``,
             ``num_db_used``, ``db_counts``, correspondences and inliers by type
             (``num_points``, ``num_lines``, ``num_inliers_points``, ``num_inliers_lines``),
-            ``solver_counts``, ``iterations``, ``time_gather_ms``, ``time_ransac_ms``, and when
+            ``solver_counts``, ``solver`` (the minimal solver whose sample won, see
+            ``estimate_pose``), ``iterations``, ``time_gather_ms``, ``time_ransac_ms``, and when
             successful ``qvec``/``tvec`` (world-to-camera).
         corr: the correspondences used.
         info: the RANSAC info (inlier masks over ``corr``).
@@ -394,6 +395,7 @@ def localize(query_name: str, query_feats: Mapping[str, np.ndarray], camera: Map
         "num_inliers_points": int(info.get("num_inliers_points", 0)),
         "num_inliers_lines": int(info.get("num_inliers_lines", 0)),
         "solver_counts": {k: int(v) for k, v in dict(info.get("solver_counts", {})).items()},
+        "solver": str(info.get("solver", "")),  # the minimal solver that found the pose
         "iterations": int(info.get("iterations", 0)),
         "time_gather_ms": 1e3 * (t1 - t0),
         "time_ransac_ms": 1e3 * (t2 - t1),
