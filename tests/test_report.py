@@ -7,8 +7,6 @@ import re
 import shutil
 import subprocess
 import sys
-import tempfile
-import time
 from pathlib import Path
 
 import cv2
@@ -17,11 +15,13 @@ import numpy as np
 import pytest
 
 from gluestick_loc import report
+from gluestick_loc.report import browser
 from gluestick_loc.config import load_config
 from gluestick_loc.datasets import synthetic
 from gluestick_loc.localization import lift_db
 from gluestick_loc.localization.localize import finish, retrieved_of
 from gluestick_loc.localization.scene import sevenscenes_scene
+from gluestick_loc.localization.solvers import SOLVER_SPECS
 from gluestick_loc.pipeline import run_scene
 from gluestick_loc.utils.fs import read_journal, write_jsonl
 
@@ -74,6 +74,7 @@ def test_report_shows_every_query_with_its_errors_inliers_and_figures(run, scene
         t, rot = metrics["per_query"][r["name"]]
         assert r["t_err"] == t and r["r_err"] == rot
         assert r["status"] == ("localized" if e["success"] else e["reason"])
+        assert r["solver"] == e["solver"] and (e["solver"] in SOLVER_SPECS or not e["success"])
         assert [x[0] for x in r["db"]] == list(e["db_counts"])
         figs = d["figures"]["points_lines"][r["name"]]
         # its reprojection (the run's PNG or drawn from its logs), else the photo
@@ -131,11 +132,23 @@ def test_scene_without_ground_truth_shows_estimates_only(run, scene, tmp_path):
     assert any("pose" in r for r in rows)  # the estimates are still drawn
 
 
-def test_run_of_an_older_version_without_scene_json(run, scene, tmp_path):
+def older_version(run: Path, tmp_path: Path) -> Path:
+    """A copy of the run as an older version wrote it: no scene.json, no winning solver logged."""
     out = copy_run(run, tmp_path)
     (out / "scene.json").unlink()
+    for v in ("points_lines", "points_colmap"):
+        entries = read_journal(out / v / "logs.jsonl")
+        write_jsonl(out / v / "logs.jsonl", [{k: x for k, x in e.items() if k != "solver"} for e in entries])
+    return out
+
+
+def test_run_of_an_older_version_without_scene_json(run, scene, tmp_path):
+    out = older_version(run, tmp_path)
     d = embedded(report.write_report(out))
     assert any(n.startswith("scene.json is missing (a run of an older version)") for n in d["notes"])
+    assert "points+lines (hybrid RANSAC): logs.jsonl does not name the solver that won for 4 queries (a run of an " \
+           "older version): their solver column shows —" in d["notes"]
+    assert all(r["solver"] is None for r in d["variants"]["points_lines"]["rows"])
     assert [r["name"] for r in d["variants"]["points_lines"]["rows"]] == scene.query_names
     assert d["db_cameras"] == {} and d["gt"] == {}
 
@@ -224,43 +237,25 @@ def test_figures_stop_at_their_budget_and_say_how_many_were_left_out(run, scene)
 # ------------------------------------------------------------------------------ in a browser
 
 
-def chromium() -> str:
-    exe = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+def open_in_chromium(html: Path, out: Path, fragment: str = "", screenshot: bool = True
+                     ) -> tuple[str, np.ndarray | None]:
+    """(DOM after the scripts ran, BGR screenshot 1400x1600 or None) of a page opened from disk."""
+    exe = browser.chromium_executable()
     if exe is None:
         pytest.skip("Chromium is not installed (Debian: apt-get install chromium): the report is not opened in a "
                     "browser")
-    return exe
-
-
-def open_in_chromium(html: Path, out: Path, fragment: str = "", screenshot: bool = True
-                     ) -> tuple[str, np.ndarray | None, float]:
-    """(DOM after the scripts ran, BGR screenshot 1400x1600 or None, seconds to load and run the
-    page) of a page opened from disk."""
-    exe = chromium()
-    url = html.resolve().as_uri() + fragment
-    flags = ["--headless=new", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
-             "--force-device-scale-factor=1", "--window-size=1400,1600", "--virtual-time-budget=15000",
-             "--no-first-run", "--disable-extensions"]
-    with tempfile.TemporaryDirectory() as profile:
-        t0 = time.perf_counter()
-        dom = subprocess.run([exe, *flags, f"--user-data-dir={profile}", "--dump-dom", url], capture_output=True,
-                             text=True, timeout=120).stdout
-        seconds = time.perf_counter() - t0
+    dom = browser.open_page(html, fragment, exe).dom
     if not screenshot:
-        return dom, None, seconds
-    with tempfile.TemporaryDirectory() as profile:
-        shot = out / "screenshot.png"
-        subprocess.run([exe, *flags, f"--user-data-dir={profile}", f"--screenshot={shot}", url], capture_output=True,
-                       timeout=120)
-        image = cv2.imread(str(shot))
+        return dom, None
+    image = cv2.imread(str(browser.screenshot(html, out / "screenshot.png", fragment, exe)))
     assert image is not None, f"Chromium wrote no screenshot of {html}"
-    return dom, image, seconds
+    return dom, image
 
 
 def test_demo_report_renders_in_chromium(run, scene, tmp_path):
     path = report.write_report(run)
     first = scene.query_names[0]
-    dom, shot, _ = open_in_chromium(path, tmp_path, "#q=" + first)
+    dom, shot = open_in_chromium(path, tmp_path, "#q=" + first)
     body = re.search(r"<body([^>]*)>", dom).group(1)
     errors = js_errors(dom)
     assert errors == "", errors
@@ -268,6 +263,10 @@ def test_demo_report_renders_in_chromium(run, scene, tmp_path):
     rows = re.findall(r'<tr data-q="([^"]*)"', table)
     assert sorted(rows) == sorted(scene.query_names)  # one row per query
     assert f"<b>{first}</b>" in dom and 'src="data:image/jpeg;base64,' in dom  # the selected query's figures
+    # the solver that won, named in every localized row of points+lines (the variant shown first)
+    localized = [cells for cls, cells in re.findall(r'<tr data-q="[^"]*" class="(ok|fail)[^"]*">(.*?)</tr>', table)
+                 if cls == "ok"]
+    assert localized and all(re.search(r'<td class="l">(p3p|p2p1l|p1p2l|p3l)</td>', c) for c in localized)
     # the 3D view is drawn (WebGL, as software rendering gives it here): the map's points and the
     # cameras (blue) in the part of the view without legend or buttons
     assert 'data-webgl="1"' in body, "Chromium gave the page no WebGL context"
@@ -287,12 +286,41 @@ def test_reports_of_incomplete_runs_render_without_errors(run, tmp_path):
     v = interrupted / "points_lines"
     write_jsonl(v / "logs.jsonl", read_journal(v / "logs.jsonl")[:1])
     (v / "metrics.json").unlink()
-    older = copy_run(run, tmp_path / "older")
-    (older / "scene.json").unlink()
+    older = older_version(run, tmp_path / "older")
     empty = tmp_path / "empty" / "stairs"
     empty.mkdir(parents=True)
     shutil.copy(run / "scene.json", empty)
     for folder in (interrupted, older, empty):
-        dom, _, _ = open_in_chromium(report.write_report(folder), tmp_path, screenshot=False)
+        dom, _ = open_in_chromium(report.write_report(folder), tmp_path, screenshot=False)
         assert js_errors(dom) == "", folder
         assert '<ul class="notes" id="notes"><li>' in dom  # what is missing is said at the top
+        if folder is older:  # its rows' solver cells: the dash of "not logged"
+            table = re.search(r'<table id="queries">.*?</table>', dom, re.S).group(0)
+            rows = re.findall(r'<tr data-q="[^"]*".*?</tr>', table, re.S)
+            assert len(rows) == 4 and all('<td class="l">—</td>' in r for r in rows)
+
+
+def test_benchmark_records_the_size_and_each_opening(run, tmp_path):
+    # what `python -m gluestick_loc.report.benchmark RUN` writes; the times are figures, not checked
+    if browser.chromium_executable() is None:
+        pytest.skip("Chromium is not installed (Debian: apt-get install chromium): nothing to measure")
+    out = copy_run(run, tmp_path)
+    proc = subprocess.run([sys.executable, "-m", "gluestick_loc.report.benchmark", str(out), "--repeats", "1",
+                           "--out", str(tmp_path / "bench.json")], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    rec = json.loads((tmp_path / "bench.json").read_text())
+    assert rec == json.loads(proc.stdout)
+    assert rec["size_mb"] == round((out / "report.html").stat().st_size / 1e6, 2) and rec["within_limit"]
+    assert rec["contents"]["rows"] == {"points_lines": 4, "points_colmap": 4}
+    assert rec["contents"]["rows_with_figures"] == 8
+    (opening,) = rec["opens"]
+    assert opening["ran_to_end"] and opening["js_errors"] == "" and opening["webgl"]
+    assert opening["wall_s"] > 0 and opening["cpu_s"] > 0 and "all rows" in opening["marks"]
+    assert rec["machine"]["cores"] >= 1 and rec["machine"]["chromium"].startswith(("Chromium", "Google Chrome"))
+
+
+def test_benchmark_of_a_folder_without_a_run_is_one_line(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "gluestick_loc.report.benchmark", str(tmp_path)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0
+    assert "is not a scene's output folder" in proc.stderr

@@ -480,7 +480,7 @@ def localize_query(name: str, dbs: Sequence[str], camera_of: Callable[[str], Map
 
     t0 = time.perf_counter()
     base = {"name": name, "success": False, "num_db_retrieved": len(dbs), "num_db_used": 0,
-            "num_points": 0, "num_lines": 0, "num_inliers_points": 0, "num_inliers_lines": 0}
+            "num_points": 0, "num_lines": 0, "num_inliers_points": 0, "num_inliers_lines": 0, "solver": ""}
     try:
         q_feats = from_storage(read_group(fh, name, fh.filename), f"{fh.filename}:{name}")
         camera = camera_of(name)
@@ -515,6 +515,7 @@ def localize_query(name: str, dbs: Sequence[str], camera_of: Callable[[str], Map
         entry = {**base, "success": pose is not None, "reason": info.get("reason", "") if pose is None else "",
                  "num_db_used": len(corr.db_names), "db_counts": corr.db_counts, "num_points": corr.num_points,
                  "num_inliers_points": int(info.get("num_inliers_points", 0)),
+                 "solver": "p3p" if pose is not None else "",  # COLMAP's RANSAC samples P3P only
                  "time_gather_ms": 1e3 * (t2 - t1), "time_ransac_ms": float(info.get("runtime_ms", 0.0))}
         if pose is not None:
             entry["qvec"], entry["tvec"] = [float(v) for v in pose.q], [float(v) for v in pose.t]

@@ -180,6 +180,10 @@ def load_variant(vdir: Path, queries: list[dict], label: str, min_matches: int) 
     for f in missing:
         notes.append(f"{f} is missing" + (" (the run stopped before it finished this variant): no errors or "
                                           "recalls" if f == "metrics.json" else ""))
+    unnamed = sum(r["in_log"] and r.get("solver") is None for r in rows)
+    if unnamed:
+        notes.append(f"logs.jsonl does not name the solver that won for {unnamed} queries (a run of an older "
+                     f"version): their solver column shows —")
     extra = sorted(set(logs) - {q["name"] for q in queries})
     if extra:
         notes.append(f"{len(extra)} queries of logs.jsonl are not queries of the scene, e.g. {extra[0]}; left out")

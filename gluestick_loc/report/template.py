@@ -62,7 +62,7 @@ const $ = id => document.getElementById(id);
 const fmt = (x, d) => (x === null || x === undefined) ? '' : (typeof x === 'number' ? x.toFixed(d) : String(x));
 const esc = s => String(s).replace(/[&<>"]/g, c => ({'&':'&amp;','<':'&lt;','>':'&gt;','"':'&quot;'}[c]));
 function f32(b64) { const s = atob(b64), u = new Uint8Array(s.length);
-  for (let i = 0; i < s.length; i++) u[i] = s.charCodeAt(i); return Array.from(new Float32Array(u.buffer)); }
+  for (let i = 0; i < s.length; i++) u[i] = s.charCodeAt(i); return new Float32Array(u.buffer); }
 function rot(q) { const [w, x, y, z] = q; return [
   [1-2*(y*y+z*z), 2*(x*y-w*z), 2*(x*z+w*y)], [2*(x*y+w*z), 1-2*(x*x+z*z), 2*(y*z-w*x)],
   [2*(x*z-w*y), 2*(y*z+w*x), 1-2*(x*x+y*y)]]; }
@@ -97,6 +97,9 @@ const V = Object.keys(D.variants);
       + keys.map(k => '<td>' + (k in r ? (100*r[k]).toFixed(1) + ' %' : '') + '</td>').join('')
       + '<td>' + fmt(s.mean_ransac_ms, 1) + '</td></tr>'; }
   $('recall').innerHTML = V.length ? h + '</table>' : '<p>No variant has results.</p>';
+})();
+mark('recall');
+function drawCurves() {
   const traces = [];
   V.forEach((v, i) => { const rows = D.variants[v].rows.filter(r => r.evaluated);
     const n = rows.length; if (!n) return;
@@ -113,9 +116,8 @@ const V = Object.keys(D.variants);
     shapes: th ? [{type: 'line', xref: 'x', yref: 'paper', x0: 100*th[0], x1: 100*th[0], y0: 0, y1: 1, line: {dash: 'dot', color: '#999'}},
                   {type: 'line', xref: 'x2', yref: 'paper', x0: th[1], x1: th[1], y0: 0, y1: 1, line: {dash: 'dot', color: '#999'}}] : []},
     {displaylogo: false});
-})();
+}
 
-mark('curves');
 // ---------------------------------------------------------------- 3D view
 const S = D.frustum_scale;
 const gtOf = r => D.gt[r.result];
@@ -147,10 +149,12 @@ function highlight(r) {
   return {type: 'scatter3d', mode: 'lines', name: 'selected query', ...xyz(pts), hoverinfo: 'skip',
           line: {width: 6, color: pts.map((_, i) => i < n ? '#e00' : '#0a0')}}; }
 let cur = V[0];
-Plotly.newPlot('view3d', [...base, ...queryTraces(cur), highlight(null)],
+// Axes without text: WebGL axis labels are vectorised on the CPU, the most expensive part of
+// the first frame (the hover still gives names; coordinates are world metres).
+const AX = {title: {text: ''}, showticklabels: false, showspikes: false};
+const draw3d = () => Plotly.newPlot('view3d', [...base, ...queryTraces(cur), highlight(null)],
   {margin: {t: 0, b: 0, l: 0, r: 0}, showlegend: true, legend: {x: 0, y: 1, font: {size: 11}},
-   scene: {aspectmode: 'data', xaxis: {title: 'x'}, yaxis: {title: 'y'}, zaxis: {title: 'z'}}}, {displaylogo: false});
-mark('3d');
+   scene: {aspectmode: 'data', xaxis: AX, yaxis: AX, zaxis: AX}}, {displaylogo: false});
 const vis = (idx, on) => Plotly.restyle('view3d', {visible: on ? true : 'legendonly'}, idx);
 $('t_points').onchange = e => vis([0], e.target.checked);
 $('t_lines').onchange = e => vis([1], e.target.checked);
@@ -163,10 +167,11 @@ const COLS = [['#', r => r.i, 'i'], ['query', r => r.name, 'l'], ['status', r =>
   ['R err (deg)', r => r.r_err == null ? (r.evaluated ? Infinity : null) : r.r_err, 'f2'],
   ['inl. points', r => r.inliers_points, 'i'], ['inl. lines', r => r.inliers_lines, 'i'],
   ['corr. points', r => r.corr_points, 'i'], ['corr. lines', r => r.corr_lines, 'i'],
-  ['solver', r => r.solver || null, 'l'], ['iterations', r => r.iterations, 'i'], ['RANSAC ms', r => r.ransac_ms, 'f1'],
+  ['solver', r => r.solver == null ? (r.in_log ? '—' : null) : (r.solver || 'none'), 'l'], ['iterations', r => r.iterations, 'i'], ['RANSAC ms', r => r.ransac_ms, 'f1'],
   ['db used', r => r.db ? r.db.filter(d => d[3]).length : null, 'i'],
   ['contributing database images', r => r.db ? r.db.filter(d => d[3]).map(d => d[0]).join(' ') : null, 'l']];
-let sortCol = 0, sortDir = 1, selected = null;
+let sortCol = 0, sortDir = 1, selected = null, tableGen = 0;
+const FIRST_ROWS = 100;
 function cell(v, k) { if (v === null || v === undefined) return ''; if (v === Infinity) return 'inf';
   return k[0] === 'f' ? v.toFixed(+k[1]) : esc(v); }
 function renderTable() {
@@ -177,16 +182,24 @@ function renderTable() {
     return (x < y ? -1 : 1) * sortDir; });
   $('queries').tHead.innerHTML = '<tr>' + COLS.map((c, j) => '<th class="' + (c[2].startsWith('l') ? 'l' : '') + '" data-j="' + j + '">'
     + esc(c[0]) + (j === sortCol ? (sortDir > 0 ? ' ▲' : ' ▼') : '') + '</th>').join('') + '</tr>';
-  const tb = $('queries').tBodies[0];
-  tb.innerHTML = rows.map(r => '<tr data-q="' + esc(r.name) + '" class="' + (r.success ? 'ok' : 'fail') + (r.name === selected ? ' sel' : '') + '">'
+  const tb = $('queries').tBodies[0], mine = ++tableGen;  // a newer rendering cancels this one's rest
+  const html = part => part.map(r => '<tr data-q="' + esc(r.name) + '" class="' + (r.success ? 'ok' : 'fail') + (r.name === selected ? ' sel' : '') + '">'
     + COLS.map(c => '<td class="' + (c[2].startsWith('l') ? c[2] : '') + '">' + cell(c[1](r), c[2]) + '</td>').join('') + '</tr>').join('');
   $('qcount').textContent = '(' + rows.length + ' rows; click a header to sort)';
-  for (const th of $('queries').tHead.rows[0].cells) th.onclick = () => { const j = +th.dataset.j;
-    sortDir = j === sortCol ? -sortDir : 1; sortCol = j; renderTable(); };
-  for (const tr of tb.rows) tr.onclick = () => select(tr.dataset.q); }
+  // The first rows now, the others at once in a later task: a long table does not hold up the
+  // plots and is laid out twice, not once per chunk. Resolves once every row is in.
+  tb.innerHTML = html(rows.slice(0, FIRST_ROWS));
+  return new Promise(done => setTimeout(() => {
+    if (mine === tableGen) { tb.insertAdjacentHTML('beforeend', html(rows.slice(FIRST_ROWS))); $('queries').offsetHeight; }
+    done(); }, 0)); }
+// one listener each for the header and the rows (no per-row handlers)
+$('queries').tHead.onclick = e => { const th = e.target.closest('th'); if (!th) return; const j = +th.dataset.j;
+  sortDir = j === sortCol ? -sortDir : 1; sortCol = j; renderTable(); };
+$('queries').tBodies[0].onclick = e => { const tr = e.target.closest('tr'); if (tr) select(tr.dataset.q); };
 function select(q) {
   selected = q; const r = D.variants[cur].rows.find(x => x.name === q);
-  for (const tr of $('queries').tBodies[0].rows) tr.classList.toggle('sel', tr.dataset.q === q);
+  for (const tr of $('queries').tBodies[0].querySelectorAll('tr.sel')) tr.classList.remove('sel');
+  const tr = $('queries').tBodies[0].querySelector('tr[data-q="' + CSS.escape(q) + '"]'); if (tr) tr.classList.add('sel');
   Plotly.deleteTraces('view3d', HL); Plotly.addTraces('view3d', highlight(r), HL);
   const f = ((D.figures || {})[cur] || {})[q] || {};
   let h = '<b>' + esc(q) + '</b> (' + esc(D.variants[cur].label) + ')<br>';
@@ -196,7 +209,8 @@ function select(q) {
   else h += '<br>error: not evaluated' + (gtOf(r) ? '' : ' (no ground truth)');
   if (r.in_log) { h += '<br>inliers: ' + fmt(r.inliers_points, 0) + ' points / ' + fmt(r.inliers_lines, 0) + ' lines of '
       + fmt(r.corr_points, 0) + ' / ' + fmt(r.corr_lines, 0) + ' correspondences; ' + fmt(r.iterations, 0) + ' RANSAC iterations in ' + fmt(r.ransac_ms, 1) + ' ms';
-    h += '<br>solver: ' + (r.solver ? esc(r.solver) : '<span class="small">not logged by this run</span>');
+    h += '<br>solver that won: ' + (r.solver ? esc(r.solver) : r.solver === '' ? 'none (no hypothesis)'
+      : '— <span class="small">(not logged by this older run)</span>');
     if (r.solver_counts) h += '<br><span class="small">samples per solver: ' + Object.entries(r.solver_counts).map(([k, n]) => esc(k) + ' ' + n).join(', ') + '</span>';
     h += '<br>retrieved (usable points / lines):<ul>' + (r.db || []).map(d => '<li' + (d[3] ? '' : ' class="small"') + '>' + esc(d[0]) + ': ' + d[1] + ' / ' + d[2]
       + (d[3] ? ' <b>used</b>' : '') + '</li>').join('') + '</ul>'; }
@@ -206,16 +220,25 @@ function select(q) {
 for (const v of V) { const o = document.createElement('option'); o.value = v; o.textContent = D.variants[v].label; $('variant').appendChild(o); }
 $('variant').onchange = e => { cur = e.target.value; Plotly.deleteTraces('view3d', [3, 4, 5, 6]);
   Plotly.addTraces('view3d', [...queryTraces(cur), highlight(null)], [3, 4, 5, 6]); renderTable(); if (selected) select(selected); };
-renderTable();
-mark('table');
-// '#q=<query name>' in the address selects that query (a link to it); the body's data records when
-// the page was drawn and where the 3D view is (the browser test reads them).
-const hq = decodeURIComponent((location.hash.match(/q=([^&]*)/) || [])[1] || '');
-if (hq && D.variants[cur] && D.variants[cur].rows.some(r => r.name === hq)) select(hq);
-const box = $('view3d').getBoundingClientRect();
-document.body.dataset.view3d = [box.left, box.top, box.width, box.height].map(Math.round).join(',');
-document.body.dataset.readyMs = performance.now().toFixed(0);
-document.body.dataset.marks = marks.join(', ');
+// The tables first (plain DOM), then the plots (plotly): the rows are there before the WebGL view.
+const allRows = renderTable();
+mark('first rows');
+drawCurves();
+mark('curves');
+draw3d();
+mark('3d');
+// '#q=<query name>' in the address selects that query (a link to it). Once every row is in, the
+// body's data records when the page was drawn (ms since navigation started), each part's time
+// and where the 3D view is (the browser test and the benchmark read them).
+allRows.then(() => {
+  mark('all rows');
+  const hq = decodeURIComponent((location.hash.match(/q=([^&]*)/) || [])[1] || '');
+  if (hq && D.variants[cur] && D.variants[cur].rows.some(r => r.name === hq)) select(hq);
+  const box = $('view3d').getBoundingClientRect();
+  document.body.dataset.view3d = [box.left, box.top, box.width, box.height].map(Math.round).join(',');
+  document.body.dataset.readyMs = performance.now().toFixed(0);
+  document.body.dataset.marks = marks.join(', ');
+});
 """
 
 INDEX = """<!DOCTYPE html><html><head><meta charset="utf-8"><title>Localization reports</title>
