@@ -3,8 +3,8 @@
 ``_ransac_core.run`` does what the sequential Python loop of
 :func:`~gluestick_loc.localization.hybrid_ransac.estimate_pose` does per iteration -- solver
 choice, sampling, one of PoseLib's minimal solvers, cheirality, truncated MSAC scoring -- and
-returns to Python only when a sample beats the best cost (local optimisation and the new inlier
-ratios stay in Python) or the loop ends. The solvers are PoseLib's own functions, looked up in
+returns to Python only when a sample beats the best cost (with the solver that drew it; local
+optimisation and the new inlier ratios stay in Python) or the loop ends. The solvers are PoseLib's own functions, looked up in
 the ``poselib`` extension module, so both loops solve with identical code; the random draws are
 the extension's own (xoshiro256**), so the two loops visit different samples.
 
