@@ -4,9 +4,10 @@
 :func:`~gluestick_loc.localization.hybrid_ransac.estimate_pose` does per iteration -- solver
 choice, sampling, one of PoseLib's minimal solvers, cheirality, truncated MSAC scoring -- and
 returns to Python only when a sample beats the best cost (with the solver that drew it; local
-optimisation and the new inlier ratios stay in Python) or the loop ends. The solvers are PoseLib's own functions, looked up in
-the ``poselib`` extension module, so both loops solve with identical code; the random draws are
-the extension's own (xoshiro256**), so the two loops visit different samples.
+optimisation and the new inlier ratios stay in Python) or the loop ends. The solvers are
+PoseLib's own functions, looked up in the ``poselib`` extension module, so both loops solve with
+identical code; the random draws are the extension's own (xoshiro256**), so the two loops visit
+different samples.
 
 The extension is built by ``pip install`` where a C++ compiler is present (``setup.py``,
 ``optional=True``). Where it is missing, or PoseLib's binary does not match what the extension

@@ -167,7 +167,8 @@ const COLS = [['#', r => r.i, 'i'], ['query', r => r.name, 'l'], ['status', r =>
   ['R err (deg)', r => r.r_err == null ? (r.evaluated ? Infinity : null) : r.r_err, 'f2'],
   ['inl. points', r => r.inliers_points, 'i'], ['inl. lines', r => r.inliers_lines, 'i'],
   ['corr. points', r => r.corr_points, 'i'], ['corr. lines', r => r.corr_lines, 'i'],
-  ['solver', r => r.solver == null ? (r.in_log ? '—' : null) : (r.solver || 'none'), 'l'], ['iterations', r => r.iterations, 'i'], ['RANSAC ms', r => r.ransac_ms, 'f1'],
+  ['solver', r => r.solver == null ? (r.in_log ? '—' : null) : (r.solver || 'none'), 'l'],  // —: not logged
+  ['iterations', r => r.iterations, 'i'], ['RANSAC ms', r => r.ransac_ms, 'f1'],
   ['db used', r => r.db ? r.db.filter(d => d[3]).length : null, 'i'],
   ['contributing database images', r => r.db ? r.db.filter(d => d[3]).map(d => d[0]).join(' ') : null, 'l']];
 let sortCol = 0, sortDir = 1, selected = null, tableGen = 0;
@@ -183,14 +184,18 @@ function renderTable() {
   $('queries').tHead.innerHTML = '<tr>' + COLS.map((c, j) => '<th class="' + (c[2].startsWith('l') ? 'l' : '') + '" data-j="' + j + '">'
     + esc(c[0]) + (j === sortCol ? (sortDir > 0 ? ' ▲' : ' ▼') : '') + '</th>').join('') + '</tr>';
   const tb = $('queries').tBodies[0], mine = ++tableGen;  // a newer rendering cancels this one's rest
-  const html = part => part.map(r => '<tr data-q="' + esc(r.name) + '" class="' + (r.success ? 'ok' : 'fail') + (r.name === selected ? ' sel' : '') + '">'
+  const html = part => part.map(r => '<tr data-q="' + esc(r.name) + '" class="' + (r.success ? 'ok' : 'fail')
+    + (r.name === selected ? ' sel' : '') + '">'
     + COLS.map(c => '<td class="' + (c[2].startsWith('l') ? c[2] : '') + '">' + cell(c[1](r), c[2]) + '</td>').join('') + '</tr>').join('');
   $('qcount').textContent = '(' + rows.length + ' rows; click a header to sort)';
   // The first rows now, the others at once in a later task: a long table does not hold up the
   // plots and is laid out twice, not once per chunk. Resolves once every row is in.
   tb.innerHTML = html(rows.slice(0, FIRST_ROWS));
   return new Promise(done => setTimeout(() => {
-    if (mine === tableGen) { tb.insertAdjacentHTML('beforeend', html(rows.slice(FIRST_ROWS))); $('queries').offsetHeight; }
+    if (mine === tableGen) {
+      tb.insertAdjacentHTML('beforeend', html(rows.slice(FIRST_ROWS)));
+      $('queries').offsetHeight;  // laid out now, before the page says it is drawn
+    }
     done(); }, 0)); }
 // one listener each for the header and the rows (no per-row handlers)
 $('queries').tHead.onclick = e => { const th = e.target.closest('th'); if (!th) return; const j = +th.dataset.j;
@@ -199,7 +204,8 @@ $('queries').tBodies[0].onclick = e => { const tr = e.target.closest('tr'); if (
 function select(q) {
   selected = q; const r = D.variants[cur].rows.find(x => x.name === q);
   for (const tr of $('queries').tBodies[0].querySelectorAll('tr.sel')) tr.classList.remove('sel');
-  const tr = $('queries').tBodies[0].querySelector('tr[data-q="' + CSS.escape(q) + '"]'); if (tr) tr.classList.add('sel');
+  const tr = $('queries').tBodies[0].querySelector('tr[data-q="' + CSS.escape(q) + '"]');
+  if (tr) tr.classList.add('sel');
   Plotly.deleteTraces('view3d', HL); Plotly.addTraces('view3d', highlight(r), HL);
   const f = ((D.figures || {})[cur] || {})[q] || {};
   let h = '<b>' + esc(q) + '</b> (' + esc(D.variants[cur].label) + ')<br>';
