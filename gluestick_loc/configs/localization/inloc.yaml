@@ -30,6 +30,11 @@ variants:
     method: hybrid
     use_points: true
     use_lines: true
+  points:
+    label: points only (hybrid RANSAC)
+    method: hybrid
+    use_points: true
+    use_lines: false
   points_colmap:
     label: points only (pycolmap)
     method: pycolmap
