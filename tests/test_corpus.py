@@ -44,9 +44,13 @@ Files: *
 Copyright: 2026 nobody
 License: CC0-1.0
 
-Files: textures/*
+Files: src/textures/*
 Copyright: 2026 somebody
 License: CC-BY-SA-3.0
+
+Files: data/wallpaper/contents/images/1280x960.jpg
+Copyright: 2026 someone else
+License: Expat
 """
 
 
@@ -76,6 +80,7 @@ def debs(tmp_path_factory) -> dict:
         "held_out_resized.jpg": jpg(cv2.resize(smooth_image(7, 480, 360), (400, 300), interpolation=cv2.INTER_AREA), 80),
         "wallpaper/contents/images/640x480.jpg": jpg(cv2.resize(smooth_image(8, 1280, 960), (640, 480))),
         "wallpaper/contents/images/1280x960.jpg": jpg(smooth_image(8, 1280, 960)),
+        "c_nm.png": cv2.imencode(".png", smooth_image(10))[1].tobytes(),  # a normal map, excluded by pattern
     }
     for name, data in files.items():
         (share / name).parent.mkdir(parents=True, exist_ok=True)
@@ -99,7 +104,8 @@ def debs(tmp_path_factory) -> dict:
 
 
 def build(debs: dict, out: Path) -> dict:
-    return corpus.build([PKG], out, debs["cache"], corpus.CorpusSettings(max_side=320), debs["reserved"])
+    settings = corpus.CorpusSettings(max_side=320, exclude={PKG: ["*_nm.*"]})
+    return corpus.build([PKG], out, debs["cache"], settings, debs["reserved"])
 
 
 def test_manifest_lists_kept_images_with_hash_package_and_licence(debs, tmp_path):
@@ -114,7 +120,7 @@ def test_manifest_lists_kept_images_with_hash_package_and_licence(debs, tmp_path
         assert e["package"] == PKG and e["version"] == "1.0-1"
         assert max(cv2.imread(str(f)).shape[:2]) <= 320 and max(e["width"], e["height"]) == 320
     lic = {e["path"].rsplit("/", 1)[-1]: e["licence"] for e in m["images"]}
-    assert lic["a.jpg"] == "CC0-1.0" and lic["wall.jpg"] == "CC-BY-SA-3.0"
+    assert (lic["a.jpg"], lic["wall.jpg"], lic["1280x960.jpg"]) == ("CC0-1.0", "CC-BY-SA-3.0", "Expat")
     assert m["packages"][PKG]["licence"] == "CC0-1.0"
     assert (tmp_path / "c" / m["packages"][PKG]["copyright"]).read_text() == COPYRIGHT
 
@@ -130,6 +136,7 @@ def test_refusals_are_listed_with_their_reason(debs, tmp_path):
     assert why["held_out.jpg"][0] == "reserved" and "photo6.jpg" in why["held_out.jpg"][1]
     assert why["held_out_resized.jpg"][0] == "reserved" and "near copy" in why["held_out_resized.jpg"][1]
     assert "640x480.jpg" not in why  # the smaller size of a multi-resolution folder is not even read
+    assert "c_nm.png" not in why and "c_nm.png" not in {e["path"].rsplit("/", 1)[-1] for e in m["images"]}
     c = m["counts"][PKG]
     assert (c["kept"], c["duplicate"], c["near-duplicate"], c["corrupt"], c["reserved"], c["small"], c["flat"]) == \
         (5, 1, 1, 2, 2, 1, 1)

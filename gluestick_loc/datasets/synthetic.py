@@ -67,6 +67,7 @@ from . import difficulty as difficulty_mod
 from . import colmap_points, inloc, render, sevenscenes
 from .difficulty import Difficulty
 from .render import Material, Scene, look_at
+from .textures import TextureSource
 from ..cli import cli_errors
 
 logger = logging.getLogger(__name__)
@@ -97,6 +98,7 @@ class SceneSpec:
     paths: object
     scan_positions: object
     difficulty: Difficulty = Difficulty()
+    textures: Optional[Dict[str, Any]] = None  # TextureSource.record of real-image textures; None: procedural
 
 
 def _mat(scene: Scene, image: np.ndarray, tile: bool) -> int:
@@ -280,14 +282,20 @@ def build_stairs(rng: np.random.Generator, repeated: bool = False) -> SceneSpec:
     return SceneSpec("stairs", s, paths, scan_positions)
 
 
-def build_scene(name: str, seed: int, diff: Difficulty | None = None) -> SceneSpec:
+def build_scene(name: str, seed: int, diff: Difficulty | None = None,
+                textures: "TextureSource | str | Path | None" = None) -> SceneSpec:
     """The named scene; textures and layout details are drawn from ``seed``. ``diff`` (None: the
-    default difficulty) repeats textures, lowers their contrast and moves the query paths."""
+    default difficulty) repeats textures, lowers their contrast and moves the query paths.
+    ``textures``: a :class:`~gluestick_loc.datasets.textures.TextureSource` or its folder, whose real
+    images replace the procedural textures (same geometry; None: procedural)."""
     if name not in SCENES:
         raise ValueError(f"Unknown synthetic scene {name!r}; choose from {SCENES}")
     diff = diff or Difficulty()
     rng = np.random.default_rng([seed, SCENES.index(name)])
     spec = (build_room if name == "room" else build_stairs)(rng, repeated=diff.repeated_textures)
+    if textures is not None:
+        source = textures if isinstance(textures, TextureSource) else TextureSource(textures)
+        spec.textures = source.record(source.retexture(spec.scene, [seed, SCENES.index(name), 1]))
     if diff.texture_contrast != 1.0:
         spec.scene.materials[:] = [Material.from_image(difficulty_mod.reduce_contrast(m.pyramid[0], diff.texture_contrast),
                                                        m.tile) for m in spec.scene.materials]
@@ -460,6 +468,7 @@ def generate_7scenes(spec: SceneSpec, root: Path, seed: int, num_db: int, num_qu
     _write_json(root / "synthetic.json", {
         "layout": "7scenes", "scene": spec.name, "seed": seed, "num_db": num_db, "num_query": num_query,
         "difficulty": spec.difficulty.to_dict(),
+        **({"textures": spec.textures} if spec.textures else {}),
         "camera": {"model": "PINHOLE", "width": w, "height": h, "params": [f, f, w / 2, h / 2]},
         "depth": "uint16 mm z-depth registered to colour; 0 = invalid, 65535 = beyond max_depth",
         "max_depth": MAX_DEPTH[spec.name],
@@ -573,6 +582,7 @@ def generate_inloc(spec: SceneSpec, root: Path, seed: int, num_db: int, num_quer
     _write_json(root / "synthetic.json", {
         "layout": "inloc", "scene": spec.name, "seed": seed, "num_db": num_db, "num_query": num_query,
         "difficulty": spec.difficulty.to_dict(),
+        **({"textures": spec.textures} if spec.textures else {}),
         "floor": floor, "cutout_camera": cut_cam, "query_camera": q_cam,
         "query_poses": "query_poses_gt.txt: name qw qx qy qz tx ty tz, world-to-camera",
         "cutouts": f"yaw 0..359 step {int(yaw_step)}, pitch {', '.join(map(str, pitches))}; XYZcut in the scan frame, "
@@ -606,7 +616,7 @@ def read_metadata(root: str | Path) -> dict:
 def generate(layout: str, scene: str, out_dir: str | Path, seed: int = 0, num_db: int | None = None,
              num_query: int = 20, *, scale: float = 1.0, cutout_yaw_step: int = 30,
              cutout_pitches: Sequence[int] = (0,), hloc: bool = True, preset: str | None = None,
-             difficulty: Mapping[str, Any] | None = None) -> Path:
+             difficulty: Mapping[str, Any] | None = None, textures: str | Path | None = None) -> Path:
     """Generate one synthetic dataset and return its root.
 
     Args:
@@ -624,6 +634,8 @@ def generate(layout: str, scene: str, out_dir: str | Path, seed: int = 0, num_db
         preset: a difficulty preset of :data:`gluestick_loc.datasets.difficulty.PRESETS`
             ("default" | "hard"; None: "default").
         difficulty: keys of :class:`~gluestick_loc.datasets.difficulty.Difficulty` over the preset's.
+        textures: a folder of real images (a corpus folder) for every surface's texture; None:
+            the procedural textures (see :mod:`gluestick_loc.datasets.textures`).
     """
     if layout not in LAYOUTS:
         raise ValueError(f"Unknown layout {layout!r}; choose from {LAYOUTS}")
@@ -631,7 +643,7 @@ def generate(layout: str, scene: str, out_dir: str | Path, seed: int = 0, num_db
     num_db = difficulty_mod.PRESETS[preset or "default"][1][layout] if num_db is None else num_db
     if num_db < 1 or num_query < 1:
         raise ValueError(f"num_db and num_query must be >= 1, got {num_db}, {num_query}")
-    spec = build_scene(scene, seed, diff)
+    spec = build_scene(scene, seed, diff, textures)
     out_dir = Path(out_dir)
     root = out_dir / scene if layout == "7scenes" else out_dir
     if root.is_dir() and any(root.iterdir()):
@@ -670,6 +682,7 @@ class GenerateConf:
     scale: Optional[float] = None
     preset: Optional[str] = None  # difficulty preset: default | hard
     difficulty: Optional[Dict[str, Any]] = None  # Difficulty keys over the preset's
+    textures: Optional[str] = None  # folder of real-image textures (a corpus folder); null: procedural
 
 
 def ensure_dataset(path: str | Path, dataset_type: str, generate_conf: Mapping[str, Any] | None = None,
@@ -688,7 +701,7 @@ def ensure_dataset(path: str | Path, dataset_type: str, generate_conf: Mapping[s
         gen = dict(generate_conf)
         layout = gen.get("layout") or ("7scenes" if dataset_type == "sevenscenes" else "inloc")
         scenes = list(gen.get("scenes") or [gen.get("scene") or "room"])
-        kw = {k: gen[k] for k in ("seed", "num_db", "num_query", "scale", "preset", "difficulty")
+        kw = {k: gen[k] for k in ("seed", "num_db", "num_query", "scale", "preset", "difficulty", "textures")
               if gen.get(k) is not None}
         for scene in scenes:
             target = path / scene if layout == "7scenes" else path
@@ -720,13 +733,17 @@ def main(argv: list[str] | None = None) -> None:
                              "trajectory, weak repeated textures, 24 database frames (InLoc: 36 cutouts)")
     parser.add_argument("--difficulty", nargs="*", default=[], metavar="KEY=VALUE",
                         help="Difficulty keys over the preset's, e.g. query_exposure=0.4 db_motion_blur=9")
+    parser.add_argument("--textures", type=Path, default=None,
+                        help="folder of real images (a corpus folder) to texture walls, floors and objects with "
+                             "(default: procedural textures)")
     parser.add_argument("--no-hloc", dest="hloc", action="store_false",
                         help="7-Scenes: skip hloc's COLMAP model, list_test.txt and rendered depth")
     args = parser.parse_args(argv)
     start = time.time()
     root = generate(args.layout, args.scene, args.out, args.seed, args.num_db, args.num_query,
                     scale=args.scale, cutout_yaw_step=args.cutout_yaw_step, cutout_pitches=args.cutout_pitches,
-                    hloc=args.hloc, preset=args.preset, difficulty=difficulty_mod.parse_overrides(args.difficulty))
+                    hloc=args.hloc, preset=args.preset, difficulty=difficulty_mod.parse_overrides(args.difficulty),
+                    textures=args.textures)
     print(f"Wrote {args.layout} scene {args.scene!r} to {root} in {time.time() - start:.1f} s")
 
 

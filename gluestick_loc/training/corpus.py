@@ -50,6 +50,7 @@ from . import corpus_sources as cs
 logger = logging.getLogger(__name__)
 
 FORMAT = 1
+SCAN_VERSION = 2  # bumped when a package's scan would come out differently (its old scans are redone)
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs" / "train"
 DEFAULT_RESERVED = CONFIG_DIR / "corpus_reserved.json"
 STATUS_KEPT = "kept"
@@ -63,7 +64,8 @@ class CorpusSettings:
     a source image is dropped as small; ``flat_std``: grey-level standard deviation below which an
     image is dropped as flat; ``hamming``: near-duplicate threshold (bits of 64);
     ``jpeg_quality``: of the written files; ``include``: per package, shell patterns on the paths
-    inside it (a package not named: every image)."""
+    inside it (a package not named: every image); ``exclude``: per package, patterns of paths
+    left out (normal, specular and glow maps of game textures are not photographs)."""
 
     max_side: int = 1024
     min_side: int = 256
@@ -71,12 +73,14 @@ class CorpusSettings:
     hamming: int = 6
     jpeg_quality: int = 95
     include: dict[str, list[str]] = field(default_factory=dict)
+    exclude: dict[str, list[str]] = field(default_factory=dict)
 
     def key(self, package: str, reserved_digest: str) -> str:
         """A digest of what a package's scan depends on."""
         d = asdict(self)
         d["include"] = sorted(self.include.get(package, []))
-        d.update(opencv=cv2.__version__, reserved=reserved_digest, format=FORMAT)
+        d["exclude"] = sorted(self.exclude.get(package, []))
+        d.update(opencv=cv2.__version__, reserved=reserved_digest, format=FORMAT, scan=SCAN_VERSION)
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -137,7 +141,8 @@ def scan_package(pkg: cs.Package, out: Path, settings: CorpusSettings, reserved:
     The scan lists every image of the package with a ``status``: ``candidate`` (written to
     ``out/images/<package>/``, subject to near-duplicate removal), or ``corrupt`` / ``small`` /
     ``flat`` / ``reserved`` with a ``reason``."""
-    members, licence = cs.read_images(pkg, settings.include.get(pkg.name, []), spool=spool)
+    members, licence = cs.read_images(pkg, settings.include.get(pkg.name, []), spool=spool,
+                                      exclude=settings.exclude.get(pkg.name, []))
     entries: list[dict[str, Any]] = []
     for m in members:
         e: dict[str, Any] = {"path": m.path}

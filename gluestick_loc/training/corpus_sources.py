@@ -65,13 +65,34 @@ class Licence:
     text: str = ""
 
     def of(self, path: str) -> str:
-        """The licence of the file ``path`` (the last stanza whose glob matches a tail of it)."""
+        """The licence of the file ``path``: that of the last stanza with a matching glob.
+
+        Globs name files of the source tree (``base/textures/x.png``) while ``path`` is where the
+        file is installed (``usr/share/games/ufoai/base/0textures.pk3!textures/x.png``): a glob
+        matches when a tail of ``path`` matches a tail of the glob holding a folder and a file name."""
+        if not hasattr(self, "_exact"):
+            self._exact: dict[str, list[tuple[int, str, str]]] = {}
+            self._wild: list[tuple[int, str, str]] = []
+            for k, (globs, lic) in enumerate(self.stanzas):
+                for g in globs:
+                    if g == "*":
+                        continue
+                    if any(c in g for c in "*?["):
+                        self._wild.append((k, g, lic))
+                    else:
+                        self._exact.setdefault(g.rsplit("/", 1)[-1], []).append((k, g, lic))
         parts = path.replace("!", "/").split("/")
         tails = ["/".join(parts[i:]) for i in range(len(parts))]
-        found = self.default
-        for globs, lic in self.stanzas:
-            if any(g != "*" and fnmatch.fnmatch(t, g) for g in globs for t in tails):
-                found = lic
+        best, found = -1, self.default
+        for k, g, lic in self._exact.get(parts[-1], []):
+            gp = g.split("/")
+            if k > best and any("/".join(gp[i:]) in tails for i in range(max(1, len(gp) - 1))):
+                best, found = k, lic
+        for k, g, lic in self._wild:
+            gp = g.split("/")
+            if k > best and any(fnmatch.fnmatch(t, "/".join(gp[i:])) for i in range(max(1, len(gp) - 1))
+                                for t in tails):
+                best, found = k, lic
         return found
 
 
@@ -170,16 +191,18 @@ def parse_copyright(text: str) -> Licence:
     return Licence(default, stanzas, text)
 
 
-def _matches(path: str, include: Sequence[str]) -> bool:
-    return not include or any(fnmatch.fnmatch(path, pat) for pat in include)
+def _matches(path: str, include: Sequence[str], exclude: Sequence[str] = ()) -> bool:
+    return ((not include or any(fnmatch.fnmatch(path, pat) for pat in include))
+            and not any(fnmatch.fnmatch(path, pat) for pat in exclude))
 
 
-def _archive_members(archive: str, fh, include: Sequence[str], exts: Sequence[str]) -> Iterator[Member]:
+def _archive_members(archive: str, fh, include: Sequence[str], exts: Sequence[str],
+                     exclude: Sequence[str] = ()) -> Iterator[Member]:
     try:
         with zipfile.ZipFile(fh) as zf:
             for info in sorted(zf.infolist(), key=lambda i: i.filename):
                 path = f"{archive}!{info.filename}"
-                if info.is_dir() or not info.filename.lower().endswith(tuple(exts)) or not _matches(path, include):
+                if info.is_dir() or not info.filename.lower().endswith(tuple(exts)) or not _matches(path, include, exclude):
                     continue
                 try:
                     yield Member(path, zf.read(info))
@@ -221,13 +244,14 @@ def _tar_stream(pkg: Package):
 
 
 def read_images(pkg: Package, include: Sequence[str] = (), exts: Sequence[str] = (".jpg", ".jpeg", ".png"),
-                spool: Path | None = None) -> tuple[list[Member], Licence]:
+                spool: Path | None = None, exclude: Sequence[str] = ()) -> tuple[list[Member], Licence]:
     """The image files of a package (sorted by path, one per multi-resolution folder) and its
     licence.
 
     Args:
         pkg: a fetched ``.deb`` or wheel.
         include: shell patterns on the path inside the package (empty: every image).
+        exclude: shell patterns of paths left out (e.g. normal maps, ``*_nm.*``).
         exts: file name endings that count as images (lower case).
         spool: folder for a temporary copy of an archive member (a ``.pk3`` of a few hundred MB).
     """
@@ -252,13 +276,13 @@ def read_images(pkg: Package, include: Sequence[str] = (), exts: Sequence[str] =
             low = path.lower()
             if re.fullmatch(r"usr/share/doc/[^/]+/copyright", path):
                 docs[path] = tar.extractfile(ti).read().decode("utf-8", "replace")
-            elif low.endswith(exts) and _matches(path, include):
+            elif low.endswith(exts) and _matches(path, include, exclude):
                 members.append(Member(path, tar.extractfile(ti).read()))
             elif low.endswith(ARCHIVE_EXTS):
                 with tempfile.TemporaryFile(dir=spool) as fh:
                     shutil.copyfileobj(tar.extractfile(ti), fh, 1 << 20)
                     fh.seek(0)
-                    members.extend(_archive_members(path, fh, include, exts))
+                    members.extend(_archive_members(path, fh, include, exts, exclude))
     except tarfile.TarError as err:
         raise BadInput(f"{pkg.file}: cannot read the package's files ({err})") from None
     finally:
