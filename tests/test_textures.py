@@ -96,3 +96,16 @@ def test_a_corpus_manifest_lists_the_textures(texture_dir):
     (texture_dir / "manifest.json").write_text(json.dumps({"images": [{"file": "green.png"}]}))
     spec = synthetic.build_scene("room", 3, textures=texture_dir)
     assert set(spec.textures["used"]) == {"green.png"}
+
+
+def test_the_textures_key_of_a_batch_entry_and_of_a_training_depth_pool(texture_dir, tmp_path):
+    from gluestick_loc.training.data import prepare_depth_scenes
+
+    gen = {"scene": "room", "seed": 3, "num_db": 2, "num_query": 1, "scale": 0.25, "textures": str(texture_dir)}
+    root = synthetic.ensure_dataset(tmp_path / "batch", "sevenscenes", gen)
+    assert synthetic.read_metadata(root / "room")["textures"]["folder"] == "textures"
+    conf = {"data_dir": str(tmp_path / "train"), "scenes": [{"name": "room", "seed": 3}], "num_frames": 6,
+            "scale": 0.25, "pairs_per_scene": 2, "textures": str(texture_dir)}
+    pairs = prepare_depth_scenes(conf)
+    assert pairs and pairs[0][0] == tmp_path / "train" / "room_seed3_tex-textures" / "room"
+    assert synthetic.read_metadata(pairs[0][0])["textures"]["images"] == 3

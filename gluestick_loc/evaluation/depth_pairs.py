@@ -46,13 +46,14 @@ def camera_matrix(camera: dict) -> np.ndarray:
 
 
 def prepare_dataset(data_dir: str | Path, scene: str = "room", seed: int = 0, num_frames: int = 36,
-                    scale: float = 1.0, preset: str | None = None) -> Path:
+                    scale: float = 1.0, preset: str | None = None, textures: str | Path | None = None) -> Path:
     """Generate (or reuse, when ``synthetic.json`` records the same settings) the synthetic scene.
 
     Frames go to the database split (two sequences around the room) plus a third of them to the
     query split, so overlaps range from near-duplicates to none. ``preset``: the difficulty
     preset (None: default; ``hard``: the query third darker and beside the database's path, the
-    database blurred). Returns the scene root. A scene generated with other settings, or left
+    database blurred). ``textures``: a folder of real images for the surfaces (None: procedural).
+    Returns the scene root. A scene generated with other settings, or left
     unfinished by a stopped run, is generated again.
     """
     from ..datasets import difficulty, synthetic
@@ -63,11 +64,12 @@ def prepare_dataset(data_dir: str | Path, scene: str = "room", seed: int = 0, nu
     m = synthetic.finished_metadata(root)  # None: absent, or left unfinished by a stopped run
     diff = difficulty.resolve(preset).to_dict()
     if m is not None and (m.get("seed"), m.get("num_db"), m.get("num_query"), m.get("camera", {}).get("width"),
-                          m.get("difficulty", difficulty.Difficulty().to_dict())) == (
-            seed, num_db, num_query, int(round(synthetic.SEVENSCENES_SIZE[0] * scale)), diff):
+                          m.get("difficulty", difficulty.Difficulty().to_dict()), (m.get("textures") or {}).get("folder")) == (
+            seed, num_db, num_query, int(round(synthetic.SEVENSCENES_SIZE[0] * scale)), diff,
+            Path(textures).name if textures else None):
         return root
     return synthetic.generate("7scenes", scene, data_dir, seed=seed, num_db=num_db, num_query=num_query,
-                              scale=scale, preset=preset)
+                              scale=scale, preset=preset, textures=textures)
 
 
 def load_frames(root: str | Path) -> tuple[list[str], dict, dict[str, np.ndarray]]:

@@ -71,6 +71,7 @@ class DepthScene:
     name: str = MISSING  # synthetic scene (room | stairs)
     seed: int = MISSING  # its generator seed
     preset: Optional[str] = None  # difficulty preset (gluestick_loc.datasets.difficulty); null: default
+    textures: Optional[str] = None  # folder of real-image textures (a corpus folder); null: the pool's
 
 
 @dataclass
@@ -100,6 +101,7 @@ class DepthPool:
     min_overlap: float = 0.1
     max_overlap: float = 0.9
     point_ignore_radius: Optional[float] = 5.0
+    textures: Optional[str] = None  # folder of real-image textures for its scenes; null: procedural
 
 
 @dataclass
@@ -395,7 +397,8 @@ def prepare_depth_scenes(conf: Mapping[str, Any]) -> list[tuple[Path, str, str, 
 
     conf: ``data_dir``; ``scenes`` list of ``{name, seed}``; ``num_frames``, ``scale``,
     ``pairs_per_scene``, ``min_overlap``, ``max_overlap``; ``generate`` (default True: generate
-    a missing scene; False: a missing scene is an error).
+    a missing scene; False: a missing scene is an error); ``textures`` (of the pool, or of one
+    scene: a folder of real images for the scene's surfaces, :mod:`gluestick_loc.datasets.textures`).
     """
     from ..datasets import synthetic
     from ..evaluation import depth_pairs
@@ -408,13 +411,16 @@ def prepare_depth_scenes(conf: Mapping[str, Any]) -> list[tuple[Path, str, str, 
     out = []
     for sc in conf["scenes"]:
         name, seed, preset = str(sc["name"]), int(sc["seed"]), sc.get("preset") or None
-        sub = data_dir / (f"{name}_seed{seed}" + (f"_{preset}" if preset else ""))
+        textures = sc.get("textures") or conf.get("textures") or None
+        sub = data_dir / (f"{name}_seed{seed}" + (f"_{preset}" if preset else "")
+                          + (f"_tex-{Path(textures).name}" if textures else ""))
         root = sub / name
         if not generate and synthetic.finished_metadata(root) is None:
             raise MissingDataError(f"RGB-D scene not found: {root} (no synthetic.json, or a generation "
                                    f"left unfinished; set depth.generate=true or point depth.data_dir to the data)")
         root = depth_pairs.prepare_dataset(sub, name, seed, int(conf.get("num_frames", DEPTH["num_frames"])),
-                                           float(conf.get("scale", DEPTH["scale"])), preset=preset)
+                                           float(conf.get("scale", DEPTH["scale"])), preset=preset,
+                                           textures=textures)
         pairs = depth_pairs.find_pairs(root, int(conf.get("pairs_per_scene", DEPTH["pairs_per_scene"])),
                                        float(conf.get("min_overlap", DEPTH["min_overlap"])),
                                        float(conf.get("max_overlap", DEPTH["max_overlap"])))
