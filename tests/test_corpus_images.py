@@ -63,3 +63,15 @@ def test_resize_bounds_the_longest_side_and_never_upscales():
     img = photo_like(2)
     assert ci.resize_bounded(img, 160).shape == (120, 160, 3)
     assert ci.resize_bounded(img, 1000) is img
+
+
+def test_the_transparent_sky_of_a_panorama_strip_is_cut_off():
+    strip = np.dstack([photo_like(3), np.full((240, 320), 255, np.uint8)])
+    strip[:100, :, 3] = 0  # sky
+    strip[100:104, 40:44, 3] = 0  # a few see-through pixels below the skyline
+    png = cv2.imencode(".png", strip)[1].tobytes()
+    img = ci.decode(png, ".png").bgr
+    assert img.shape == (140, 320, 3)
+    np.testing.assert_array_equal(img, strip[100:, :, :3])
+    grey16 = (photo_like(4)[..., 0].astype(np.uint16) * 257)
+    assert ci.decode(cv2.imencode(".png", grey16)[1].tobytes(), ".png").bgr.dtype == np.uint8

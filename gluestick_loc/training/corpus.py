@@ -50,7 +50,7 @@ from . import corpus_sources as cs
 logger = logging.getLogger(__name__)
 
 FORMAT = 1
-SCAN_VERSION = 2  # bumped when a package's scan would come out differently (its old scans are redone)
+SCAN_VERSION = 4  # bumped when a package's scan would come out differently (its old scans are redone)
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs" / "train"
 DEFAULT_RESERVED = CONFIG_DIR / "corpus_reserved.json"
 STATUS_KEPT = "kept"

@@ -45,7 +45,8 @@ def _truncated(data: bytes, ext: str) -> str | None:
 
 
 def decode(data: bytes, ext: str) -> Decoded:
-    """Decode JPEG/PNG bytes to 8-bit BGR (alpha dropped, grey expanded, 16 bit scaled down).
+    """Decode JPEG/PNG bytes to 8-bit BGR (grey expanded, 16 bit scaled down; of an image with
+    alpha, only its opaque part, see :func:`opaque_part`).
 
     Raises :class:`UndecodableImage` with the reason for a corrupt, truncated or empty file."""
     ext = ext.lower()
@@ -54,10 +55,31 @@ def decode(data: bytes, ext: str) -> Decoded:
     why = _truncated(data, ext)
     if why:
         raise UndecodableImage(why)
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None or img.size == 0:
         raise UndecodableImage("not decodable by OpenCV")
-    return Decoded(img)
+    if img.dtype != np.uint8:
+        img = (img.astype(np.float32) * (255.0 / np.iinfo(img.dtype).max)).round().astype(np.uint8) \
+            if np.issubdtype(img.dtype, np.integer) else np.clip(img * 255.0, 0, 255).astype(np.uint8)
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    elif img.shape[2] == 4:
+        img = opaque_part(img)
+    return Decoded(np.ascontiguousarray(img[..., :3]))
+
+
+def opaque_part(bgra: np.ndarray, min_opaque: float = 0.98) -> np.ndarray:
+    """The rows and columns of a (H, W, 4) image that are almost all opaque (alpha > 250), as
+    (h, w, 3): a panorama strip's transparent sky or a cut-out's background is no texture.
+    An image with no such row or column gives a (0, 0, 3) array (then dropped as small)."""
+    opaque = bgra[..., 3] > 250
+    rows = np.flatnonzero(opaque.mean(axis=1) >= min_opaque)
+    if len(rows) == 0:
+        return bgra[:0, :0, :3]
+    cols = np.flatnonzero(opaque[rows[0]:rows[-1] + 1].mean(axis=0) >= min_opaque)
+    if len(cols) == 0:
+        return bgra[:0, :0, :3]
+    return bgra[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1, :3]
 
 
 def resize_bounded(bgr: np.ndarray, max_side: int) -> np.ndarray:
