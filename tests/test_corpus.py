@@ -80,6 +80,7 @@ def debs(tmp_path_factory) -> dict:
         "held_out_resized.jpg": jpg(cv2.resize(smooth_image(7, 480, 360), (400, 300), interpolation=cv2.INTER_AREA), 80),
         "wallpaper/contents/images/640x480.jpg": jpg(cv2.resize(smooth_image(8, 1280, 960), (640, 480))),
         "wallpaper/contents/images/1280x960.jpg": jpg(smooth_image(8, 1280, 960)),
+        "png_named.jpg": cv2.imencode(".png", smooth_image(11))[1].tobytes(),  # read by its bytes, not its name
         "c_nm.png": cv2.imencode(".png", smooth_image(10))[1].tobytes(),  # a normal map, excluded by pattern
     }
     for name, data in files.items():
@@ -112,7 +113,8 @@ def test_manifest_lists_kept_images_with_hash_package_and_licence(debs, tmp_path
     m = build(debs, tmp_path / "c")
     base = "usr/share/corpus-test/"
     kept = {e["path"] for e in m["images"]}
-    assert kept == {base + p for p in ("a.jpg", "b.png", "c.jpg", "wallpaper/contents/images/1280x960.jpg")} | {
+    assert kept == {base + p for p in ("a.jpg", "b.png", "c.jpg", "png_named.jpg",
+                                                                   "wallpaper/contents/images/1280x960.jpg")} | {
         base + "textures.pk3!textures/wall.jpg"}
     for e in m["images"]:
         f = tmp_path / "c" / e["file"]
@@ -139,8 +141,8 @@ def test_refusals_are_listed_with_their_reason(debs, tmp_path):
     assert "c_nm.png" not in why and "c_nm.png" not in {e["path"].rsplit("/", 1)[-1] for e in m["images"]}
     c = m["counts"][PKG]
     assert (c["kept"], c["duplicate"], c["near-duplicate"], c["corrupt"], c["reserved"], c["small"], c["flat"]) == \
-        (5, 1, 1, 2, 2, 1, 1)
-    assert m["counts"]["total"]["images"] == 13
+        (6, 1, 1, 2, 2, 1, 1)
+    assert m["counts"]["total"]["images"] == 14
 
 
 def test_rerun_is_idempotent_and_repairs_an_interrupted_build(debs, tmp_path):

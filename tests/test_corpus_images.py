@@ -49,14 +49,14 @@ def test_greedy_removal_keeps_the_first_of_each_group():
 
 def test_corrupt_files_are_refused_with_the_reason():
     good = cv2.imencode(".jpg", photo_like(1))[1].tobytes()
-    assert ci.decode(good, ".jpg").size == (320, 240)
+    assert ci.decode(good).size == (320, 240)
     with pytest.raises(ci.UndecodableImage, match="truncated JPEG"):
-        ci.decode(good[: len(good) // 2], ".jpg")
+        ci.decode(good[: len(good) // 2])
     png = cv2.imencode(".png", photo_like(1))[1].tobytes()
     with pytest.raises(ci.UndecodableImage, match="truncated PNG"):
-        ci.decode(png[:-40], ".png")
+        ci.decode(png[:-40])
     with pytest.raises(ci.UndecodableImage, match="empty file"):
-        ci.decode(b"", ".png")
+        ci.decode(b"")
 
 
 def test_resize_bounds_the_longest_side_and_never_upscales():
@@ -70,8 +70,8 @@ def test_the_transparent_sky_of_a_panorama_strip_is_cut_off():
     strip[:100, :, 3] = 0  # sky
     strip[100:104, 40:44, 3] = 0  # a few see-through pixels below the skyline
     png = cv2.imencode(".png", strip)[1].tobytes()
-    img = ci.decode(png, ".png").bgr
+    img = ci.decode(png).bgr
     assert img.shape == (140, 320, 3)
     np.testing.assert_array_equal(img, strip[100:, :, :3])
     grey16 = (photo_like(4)[..., 0].astype(np.uint16) * 257)
-    assert ci.decode(cv2.imencode(".png", grey16)[1].tobytes(), ".png").bgr.dtype == np.uint8
+    assert ci.decode(cv2.imencode(".png", grey16)[1].tobytes()).bgr.dtype == np.uint8

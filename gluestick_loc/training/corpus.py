@@ -50,7 +50,7 @@ from . import corpus_sources as cs
 logger = logging.getLogger(__name__)
 
 FORMAT = 1
-SCAN_VERSION = 4  # bumped when a package's scan would come out differently (its old scans are redone)
+SCAN_VERSION = 5  # bumped when a package's scan would come out differently (its old scans are redone)
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs" / "train"
 DEFAULT_RESERVED = CONFIG_DIR / "corpus_reserved.json"
 STATUS_KEPT = "kept"
@@ -157,7 +157,7 @@ def scan_package(pkg: cs.Package, out: Path, settings: CorpusSettings, reserved:
             e.update(status="reserved", reason=f"reserved image {hit}")
             continue
         try:
-            img = ci.decode(m.data, Path(m.path).suffix).bgr
+            img = ci.decode(m.data).bgr
         except ci.UndecodableImage as err:
             e.update(status="corrupt", reason=str(err))
             logger.warning("%s: %s: skipped, %s", pkg.name, m.path, err)
@@ -280,6 +280,10 @@ def build(packages: Sequence[str], out: Path, cache: Path, settings: CorpusSetti
         if f.is_file() and f.relative_to(out).as_posix() not in keep:
             f.unlink()
     atomic_write_json(out / "manifest.json", manifest)
+    used = {_scan_path(out, p, settings.key(p.name, reserved.digest)) for p in pkgs}
+    for f in (out / ".scan").glob("*.json"):  # scans of other settings or versions
+        if f not in used:
+            f.unlink()
     return manifest
 
 

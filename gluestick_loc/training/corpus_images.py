@@ -34,25 +34,25 @@ class Decoded:
         return int(self.bgr.shape[1]), int(self.bgr.shape[0])
 
 
-def _truncated(data: bytes, ext: str) -> str | None:
-    """Why the encoded bytes look cut short, or None (OpenCV decodes a truncated JPEG silently)."""
+def _truncated(data: bytes) -> str | None:
+    """Why the encoded bytes look cut short, or None (OpenCV decodes a truncated JPEG silently).
+    The format is read from the bytes, not the file name (packages ship PNGs named ``.jpg``)."""
     tail = data.rstrip(b"\0")[-4096:]
-    if ext in (".jpg", ".jpeg") and b"\xff\xd9" not in tail:
+    if data[:2] == b"\xff\xd8" and b"\xff\xd9" not in tail:
         return "truncated JPEG (no end-of-image marker)"
-    if ext == ".png" and b"IEND" not in tail:
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and b"IEND" not in tail:
         return "truncated PNG (no IEND chunk)"
     return None
 
 
-def decode(data: bytes, ext: str) -> Decoded:
+def decode(data: bytes) -> Decoded:
     """Decode JPEG/PNG bytes to 8-bit BGR (grey expanded, 16 bit scaled down; of an image with
     alpha, only its opaque part, see :func:`opaque_part`).
 
     Raises :class:`UndecodableImage` with the reason for a corrupt, truncated or empty file."""
-    ext = ext.lower()
     if not data:
         raise UndecodableImage("empty file")
-    why = _truncated(data, ext)
+    why = _truncated(data)
     if why:
         raise UndecodableImage(why)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)

@@ -10,8 +10,9 @@ include:                         # shell patterns on the paths inside a package 
   mate-backgrounds: ["usr/share/backgrounds/mate/nature/*"]
   plasma-workspace-wallpapers: ["usr/share/wallpapers/*"]
   stellarium-data: ["usr/share/stellarium/landscapes/*"]
-exclude:                         # left out: normal, specular and glow maps are not photographs
+exclude:                         # left out: normal, specular, glow, fog and light maps are not photographs
   ufoai-textures: ["*_nm.*", "*_sm.*", "*_gm.*"]
+  stellarium-data: ["*fog*", "*illum*", "*-lgt.*"]
 cache: outputs/debcache          # where the .deb files are fetched (apt-get download)
 max_side: 1024                   # longest side of a written image (px)
 min_side: 256                    # smaller source images are dropped
