@@ -187,6 +187,13 @@ def test_a_package_that_cannot_be_had_stops_with_one_line(debs, tmp_path, capsys
     assert not (tmp_path / "c").exists()  # stopped before any work
 
 
+def test_the_shipped_config_names_photo_and_texture_packages():
+    packages, settings, cache = corpus.load_settings(corpus.DEFAULT_CONFIG)
+    assert {"mate-backgrounds", "ufoai-textures", "stellarium-data"} <= set(packages)
+    assert settings.include["mate-backgrounds"] == ["usr/share/backgrounds/mate/nature/*"]
+    assert "*_nm.*" in settings.exclude["ufoai-textures"] and cache == "outputs/debcache"
+
+
 def test_the_committed_reserved_list_holds_the_evaluation_images():
     data = json.loads(corpus.DEFAULT_RESERVED.read_text())
     shas = {e["sha256"] for e in data["images"]}

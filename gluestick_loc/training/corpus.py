@@ -2,10 +2,14 @@
 
 ::
 
-    python -m gluestick_loc.training.corpus build --config gluestick_loc/configs/train/corpus.yaml --out outputs/corpus
-    python -m gluestick_loc.training.corpus build --packages mate-backgrounds ufoai-textures --out DIR
+    python -m gluestick_loc.training.corpus build --out outputs/corpus     # the packages of assets/corpus.yaml
+    python -m gluestick_loc.training.corpus build --packages mate-backgrounds ufoai-textures --out DIR [--config YAML]
     python -m gluestick_loc.training.corpus verify DIR
     python -m gluestick_loc.training.corpus reserved --dirs tests/data gluestick_loc/assets --out FILE
+
+The shipped config (``gluestick_loc/assets/corpus.yaml``: packages, include / exclude patterns,
+sizes) and reserved list (``gluestick_loc/assets/corpus_reserved.json``) sit beside the shipped
+model, outside ``configs/`` (whose files are the pipelines' and training's configs).
 
 ``build`` fetches each package (``apt-get download`` into ``--cache``, or a ``.deb`` already there),
 reads its JPEG/PNG images (also inside zip / pk3 archives; one per multi-resolution wallpaper
@@ -51,8 +55,9 @@ logger = logging.getLogger(__name__)
 
 FORMAT = 1
 SCAN_VERSION = 5  # bumped when a package's scan would come out differently (its old scans are redone)
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs" / "train"
-DEFAULT_RESERVED = CONFIG_DIR / "corpus_reserved.json"
+ASSETS = Path(__file__).resolve().parent.parent / "assets"
+DEFAULT_CONFIG = ASSETS / "corpus.yaml"
+DEFAULT_RESERVED = ASSETS / "corpus_reserved.json"
 STATUS_KEPT = "kept"
 
 
@@ -348,7 +353,8 @@ def main(argv: list[str] | None = None) -> None:
     sub = parser.add_subparsers(dest="cmd", required=True)
     b = sub.add_parser("build", help="build or update a corpus folder")
     b.add_argument("--packages", nargs="+", default=None, help="Debian package names (default: the config's)")
-    b.add_argument("--config", type=Path, default=None, help="corpus YAML (packages and settings)")
+    b.add_argument("--config", type=Path, default=DEFAULT_CONFIG,
+                   help="corpus YAML: packages and settings (default: the shipped assets/corpus.yaml)")
     b.add_argument("--out", type=Path, required=True)
     b.add_argument("--cache", type=Path, default=None, help="folder of .deb files (default: <out>/../debcache)")
     b.add_argument("--reserved", type=Path, default=DEFAULT_RESERVED, help="reserved image list (JSON)")

@@ -1,5 +1,5 @@
 # The real-image training corpus (docs/corpus.md):
-#   python -m gluestick_loc.training.corpus build --config gluestick_loc/configs/train/corpus.yaml --out outputs/corpus
+#   python -m gluestick_loc.training.corpus build --out outputs/corpus   (this file is the default --config)
 # Debian bookworm packages; each image's licence is recorded in the manifest.
 packages:
   - mate-backgrounds             # nature photos (macro plants, water, wood)
