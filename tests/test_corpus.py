@@ -204,3 +204,14 @@ def test_the_committed_reserved_list_holds_the_evaluation_images():
     assert {s: sources.count(s) > 0 for s in ("opencv-doc", "scikit-image", "scikit-learn")} == \
         {"opencv-doc": True, "scikit-image": True, "scikit-learn": True}
     assert any(e["path"].startswith("usr/share/doc/opencv-doc/examples/data/") for e in data["images"])
+
+
+def test_a_corrupt_deb_in_the_cache_is_named(debs, tmp_path, capsys):
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    (cache / "broken-images_1.0_all.deb").write_bytes(b"!<arch>\nnot really")
+    with pytest.raises(SystemExit) as exc:
+        corpus.main(["build", "--packages", "broken-images", "--out", str(tmp_path / "c"), "--cache", str(cache),
+                     "--reserved", str(debs["reserved"])])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exc.value.code == 2 and len(err) == 1 and "broken-images_1.0_all.deb is not a readable .deb" in err[0]
