@@ -77,7 +77,8 @@ def debs(tmp_path_factory) -> dict:
         "tiny.jpg": jpg(cv2.resize(smooth_image(5), (80, 60), interpolation=cv2.INTER_AREA)),
         "flat.png": cv2.imencode(".png", np.full((300, 300, 3), 128, np.uint8))[1].tobytes(),
         "held_out.jpg": jpg(smooth_image(6)),  # reserved by sha256
-        "held_out_resized.jpg": jpg(cv2.resize(smooth_image(7, 480, 360), (400, 300), interpolation=cv2.INTER_AREA), 80),
+        "held_out_resized.jpg": jpg(cv2.resize(smooth_image(7, 480, 360), (400, 300), interpolation=cv2.INTER_AREA),
+                                    80),  # a smaller, re-encoded copy of a reserved photo
         "wallpaper/contents/images/640x480.jpg": jpg(cv2.resize(smooth_image(8, 1280, 960), (640, 480))),
         "wallpaper/contents/images/1280x960.jpg": jpg(smooth_image(8, 1280, 960)),
         "png_named.jpg": cv2.imencode(".png", smooth_image(11))[1].tobytes(),  # read by its bytes, not its name

@@ -64,7 +64,8 @@ def prepare_dataset(data_dir: str | Path, scene: str = "room", seed: int = 0, nu
     m = synthetic.finished_metadata(root)  # None: absent, or left unfinished by a stopped run
     diff = difficulty.resolve(preset).to_dict()
     if m is not None and (m.get("seed"), m.get("num_db"), m.get("num_query"), m.get("camera", {}).get("width"),
-                          m.get("difficulty", difficulty.Difficulty().to_dict()), (m.get("textures") or {}).get("folder")) == (
+                          m.get("difficulty", difficulty.Difficulty().to_dict()),
+            (m.get("textures") or {}).get("folder")) == (
             seed, num_db, num_query, int(round(synthetic.SEVENSCENES_SIZE[0] * scale)), diff,
             Path(textures).name if textures else None):
         return root

@@ -356,7 +356,8 @@ def main(argv: list[str] | None = None) -> None:
     b.add_argument("--config", type=Path, default=DEFAULT_CONFIG,
                    help="corpus YAML: packages and settings (default: the shipped assets/corpus.yaml)")
     b.add_argument("--out", type=Path, required=True)
-    b.add_argument("--cache", type=Path, default=None, help="folder of .deb files (default: the config's cache, else <out>/../debcache)")
+    b.add_argument("--cache", type=Path, default=None,
+                   help="folder of .deb files (default: the config's cache, else <out>/../debcache)")
     b.add_argument("--reserved", type=Path, default=DEFAULT_RESERVED, help="reserved image list (JSON)")
     v = sub.add_parser("verify", help="check a corpus folder against its manifest")
     v.add_argument("folder", type=Path)

@@ -202,7 +202,8 @@ def _archive_members(archive: str, fh, include: Sequence[str], exts: Sequence[st
         with zipfile.ZipFile(fh) as zf:
             for info in sorted(zf.infolist(), key=lambda i: i.filename):
                 path = f"{archive}!{info.filename}"
-                if info.is_dir() or not info.filename.lower().endswith(tuple(exts)) or not _matches(path, include, exclude):
+                wanted = info.filename.lower().endswith(tuple(exts)) and _matches(path, include, exclude)
+                if info.is_dir() or not wanted:
                     continue
                 try:
                     yield Member(path, zf.read(info))
