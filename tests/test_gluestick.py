@@ -354,10 +354,10 @@ def test_time_matcher_smoke():
 def test_bf16_mode_agrees_with_golden_matches(monkeypatch):
     # The numerics are checked on every CPU: where bf16 is not native (torch emulates it, slowly)
     # the model would refuse "bf16", so the check of the device is bypassed here.
-    import gluestick_loc.models.gluestick as gs
+    import gluestick_loc.models.precision as precision
 
-    if not gs.native_bf16("cpu")[0]:
-        monkeypatch.setattr(gs, "native_bf16", lambda device="cpu": (True, "forced by the test"))
+    if not precision.native_bf16("cpu")[0]:
+        monkeypatch.setattr(precision, "native_bf16", lambda device="cpu": (True, "forced by the test"))
     model = GlueStick({**SMALL_CONF, "weights": str(CKPT), "mixed_precision": "bf16"})
     for case in ("ordinary", "batch2"):
         ref = CASES[case]["outputs"]
@@ -413,15 +413,15 @@ def test_image_tensors_instead_of_sizes(small_model):
 # mixed_precision
 # ------------------------------------------------------------------------------------------
 def test_mixed_precision_auto_follows_the_cpu(caplog, monkeypatch):
-    import gluestick_loc.models.gluestick as gs
+    import gluestick_loc.models.precision as precision
 
-    native, why = gs.native_bf16("cpu")
-    with caplog.at_level("INFO", logger="gluestick_loc.models.gluestick"):
+    native, why = precision.native_bf16("cpu")
+    with caplog.at_level("INFO", logger="gluestick_loc.models.precision"):
         model = GlueStick({**SMALL_CONF, "mixed_precision": "auto"})
     assert model.compute_dtype == (torch.bfloat16 if native else torch.float32)
     assert f"mixed_precision auto: {'bf16' if native else 'fp32'} ({why})" in caplog.text
     # a CPU without native bf16: auto is fp32, an explicit bf16 is refused with one clear message
-    monkeypatch.setattr(gs, "native_bf16", lambda device="cpu": (False, "CPU has neither AMX nor AVX512-BF16"))
+    monkeypatch.setattr(precision, "native_bf16", lambda device="cpu": (False, "CPU has neither AMX nor AVX512-BF16"))
     assert GlueStick({**SMALL_CONF, "mixed_precision": "auto"}).compute_dtype == torch.float32
     with pytest.raises(ValueError, match="bf16 needs native bfloat16 .*neither AMX"):
         GlueStick({**SMALL_CONF, "mixed_precision": "bf16"})
@@ -517,7 +517,7 @@ def _dense_masked(raw, allowed, z, threshold):
 
 @pytest.mark.parametrize("density", [0.0, 0.003, 0.02, 0.2, 1.0])
 def test_masked_mutual_matches_equals_the_dense_masked_dual_softmax(density):
-    from gluestick_loc.models.gluestick import masked_mutual_matches
+    from gluestick_loc.models.rescoring import masked_mutual_matches
 
     rng = np.random.default_rng(int(density * 1000))
     M, N = 300, 260

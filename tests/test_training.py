@@ -26,7 +26,7 @@ from gluestick_loc.models.sift import SIFTWireframe
 from gluestick_loc.training import data as tdata
 from gluestick_loc.training.cache import build_cache, pack_pair, read_cache
 from gluestick_loc.training.loss import gluestick_loss, nll, nll_terms
-from gluestick_loc.models import gluestick as gluestick_module
+from gluestick_loc.models import precision as precision_module
 from gluestick_loc.training import trainer as trainer_module
 from gluestick_loc.training.trainer import ResumeError, Trainer, to_batch, to_padded_batch
 
@@ -468,7 +468,7 @@ def test_negative_pool_bad_input_fails_before_any_work(tmp_path):
 
 def test_training_with_negatives_and_bf16_autocast_then_resume_checks(tmp_path, monkeypatch):
     # the bf16 path is checked on every CPU: the native-bf16 check is bypassed (emulated is only slower)
-    monkeypatch.setattr(gluestick_module, "native_bf16", lambda device: (True, "bypassed"))
+    monkeypatch.setattr(precision_module, "native_bf16", lambda device: (True, "bypassed"))
     conf = tiny_conf(tmp_path, steps=10)
     conf["autocast"] = "bfloat16"
     conf["data"]["neg"] = {"kind": "negative", "sources": ["hom"], "num_pairs": 8, "weight": 0.5}
@@ -493,11 +493,11 @@ def test_training_with_negatives_and_bf16_autocast_then_resume_checks(tmp_path, 
 def test_autocast_bfloat16_is_refused_where_emulated_and_auto_takes_it_only_where_native(monkeypatch):
     cpu = torch.device("cpu")
     assert trainer_module.resolve_autocast(None, cpu) is False
-    monkeypatch.setattr(gluestick_module, "native_bf16", lambda device: (False, "CPU has neither AMX nor AVX512-BF16"))
+    monkeypatch.setattr(precision_module, "native_bf16", lambda device: (False, "CPU has neither AMX nor AVX512-BF16"))
     with pytest.raises(ValueError, match=r"autocast: bfloat16 needs native bfloat16.*neither AMX.*'auto'"):
         trainer_module.resolve_autocast("bfloat16", cpu)
     assert trainer_module.resolve_autocast("auto", cpu) is False
-    monkeypatch.setattr(gluestick_module, "native_bf16", lambda device: (True, "CPU has AMX"))
+    monkeypatch.setattr(precision_module, "native_bf16", lambda device: (True, "CPU has AMX"))
     assert trainer_module.resolve_autocast("auto", cpu) is True
     assert trainer_module.resolve_autocast("bfloat16", cpu) is True
 

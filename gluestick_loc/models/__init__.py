@@ -13,7 +13,7 @@ EXTRACTORS = {
     "sift_wireframe": ("gluestick_loc.models.sift", "SIFTWireframe"),
 }
 MATCHERS = {
-    "gluestick": ("gluestick_loc.models.gluestick", "GlueStickMatcher"),
+    "gluestick": ("gluestick_loc.models.matcher", "GlueStickMatcher"),
     "nn_endpoints": ("gluestick_loc.models.nn_endpoints", "NNEndpointsMatcher"),
 }
 

@@ -20,24 +20,29 @@ made contiguous by permuting weight rows; see ``AttentionalPropagation``), with 
 from the parameters on every call. ``GlueStick.fuse()`` is the explicit inference opt-in: it
 folds every BatchNorm into its conv (``torch.nn.utils.fusion``) and stores the derived weights
 once. Fused and unfused agree to float32 rounding (~1e-6 on log assignments).
+
+Beside this file: checkpoint I/O (``gluestick_io``), bf16 probing (``precision``), padded
+batches (``padding``), the numpy-facing matcher (``matcher.GlueStickMatcher``) and the sparse
+re-assignment of guided matching (``rescoring``). Their names stay importable from here.
 """
+
 
 from __future__ import annotations
 
 import copy
-import logging
 import math
-import pickle
 from pathlib import Path
 from typing import Any, Sequence
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
-logger = logging.getLogger(__name__)
+# checkpoint I/O, bf16 probing and rescoring live beside the network; their names stay importable here
+from .gluestick_io import check_state_dict, load_checkpoint
+from .precision import native_bf16, resolve_mixed_precision  # noqa: F401
+from .rescoring import masked_mutual_matches  # noqa: F401
 
 NUM_HEADS = 4  # hard-coded in the reference, not configurable
 BN_EPS = 1e-5
@@ -78,128 +83,6 @@ DEFAULT_CONF: dict[str, Any] = {
     # line matches: mutual and above this score; None = filter_threshold (the reference's one threshold)
     "line_filter_threshold": None,
 }
-
-
-def native_bf16(device: str | torch.device = "cpu") -> tuple[bool, str]:
-    """Whether ``device`` runs bfloat16 matrix products natively, and what says so.
-
-    CPU: AMX-BF16 or AVX512-BF16 (torch's CPU capability probes, else /proc/cpuinfo flags);
-    without them bf16 is emulated and slower than fp32. CUDA: ``torch.cuda.is_bf16_supported``.
-    """
-    device = torch.device(device)
-    if device.type == "cuda":
-        ok = torch.cuda.is_bf16_supported()
-        return ok, f"CUDA device {'supports' if ok else 'does not support'} bf16"
-    if device.type != "cpu":
-        return False, f"no bf16 probe for device type {device.type!r}"
-    try:
-        amx, avx = torch.cpu._is_amx_tile_supported(), torch.cpu._is_avx512_bf16_supported()
-    except AttributeError:  # older torch: the kernel's CPU flags
-        try:
-            flags = set(Path("/proc/cpuinfo").read_text().split())
-        except OSError:
-            flags = set()
-        amx, avx = "amx_bf16" in flags, "avx512_bf16" in flags
-    found = [name for name, ok in (("AMX", amx), ("AVX512-BF16", avx)) if ok]
-    return bool(found), ("CPU has " + " and ".join(found)) if found else "CPU has neither AMX nor AVX512-BF16"
-
-
-def resolve_mixed_precision(value: Any, device: str | torch.device = "cpu", key: str = "mixed_precision",
-                            bf16: str = "bf16") -> str | None:
-    """The conf's ``mixed_precision`` -> None (fp32) or "bf16" for ``device``; logs the choice
-    of "auto". Raises ValueError for an unknown value or "bf16" on a device without native bf16.
-    ``key`` and ``bf16`` name the option and its bf16 value in messages (the trainer's
-    ``autocast: bfloat16`` goes through here too)."""
-    if value not in (None, bf16, "auto"):
-        raise ValueError(f"{key} must be one of null, '{bf16}', 'auto'; got {value!r}")
-    if value is None:
-        return None
-    ok, why = native_bf16(device)
-    if value == bf16 and not ok:
-        raise ValueError(f"{key}: {bf16} needs native bfloat16 and this device has none ({why}); "
-                         f"use 'auto' ({bf16} only where native) or null (fp32)")
-    if value == "auto":
-        logger.info("%s auto: %s (%s)", key, "bf16" if ok else "fp32", why)
-    return "bf16" if ok else None
-
-
-# --------------------------------------------------------------------------------------------
-# Checkpoint loading
-# --------------------------------------------------------------------------------------------
-def load_checkpoint(path: str | Path, allow_pickle: bool = False) -> dict[str, Tensor]:
-    """Read a GlueStick checkpoint and return the matcher's state dict.
-
-    Accepts the two layouts the reference loader accepts:
-    * ``{'model': {..., 'matcher.<key>': tensor, ...}, ...}`` (training checkpoint, e.g.
-      ``checkpoint_GlueStick_MD.tar``): keep the entries whose key contains ``'matcher.'`` and
-      remove every ``'matcher.'`` and ``'module.'`` (DataParallel) from their keys;
-    * anything else: the loaded object itself is the state dict.
-
-    The file is read with ``weights_only=True``; ``allow_pickle=True`` permits full unpickling,
-    which can run arbitrary code: only for files you trust.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"GlueStick checkpoint not found: {path}")
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=not allow_pickle)
-    except pickle.UnpicklingError as err:
-        if allow_pickle:
-            raise ValueError(f"{path} is not a readable torch checkpoint: {err}") from err
-        raise ValueError(
-            f"{path} could not be loaded with torch.load(weights_only=True): it contains objects "
-            f"other than tensors and plain containers (e.g. a config or optimizer state), or it is "
-            f"not a torch file. If you trust this file, run the command with --allow-pickle (or call "
-            f"load_checkpoint(..., allow_pickle=True)) to unpickle it fully. Original error: {str(err)[:300]}"
-        ) from err
-    except (EOFError, RuntimeError, OSError) as err:  # empty, truncated or not a torch file
-        reason = "empty file" if path.stat().st_size == 0 else str(err).split(". ")[0]
-        raise ValueError(f"{path} is not a readable torch checkpoint (truncated or corrupt?): {reason}") from None
-    if isinstance(obj, dict) and "model" in obj:
-        model = obj["model"]
-        if not isinstance(model, dict):
-            raise ValueError(f"{path}: 'model' entry is a {type(model).__name__}, not a state dict")
-        state = {k.replace("matcher.", ""): v for k, v in model.items() if "matcher." in k}
-        state = {k.replace("module.", ""): v for k, v in state.items()}
-    elif isinstance(obj, dict):
-        state = obj
-    else:
-        raise ValueError(f"{path} holds a {type(obj).__name__}, not a state dict")
-    return state
-
-
-def check_state_dict(model: nn.Module, state: dict[str, Any], source: str = "state dict") -> None:
-    """Raise ValueError if ``state`` does not fit ``model`` exactly (keys and shapes)."""
-    expected = model.state_dict()
-    missing = [k for k in expected if k not in state]
-    unexpected = [k for k in state if k not in expected]
-    mismatched = [
-        f"{k}: checkpoint {tuple(v.shape)} vs model {tuple(expected[k].shape)}"
-        for k, v in state.items()
-        if k in expected and (not isinstance(v, Tensor) or v.shape != expected[k].shape)
-    ]
-    if not (missing or unexpected or mismatched):
-        return
-    lines = [f"{source} does not fit the configured GlueStick model."]
-    for title, items in (("missing keys", missing), ("unexpected keys", unexpected),
-                         ("shape mismatches", mismatched)):
-        if items:
-            more = f" (+{len(items) - 10} more)" if len(items) > 10 else ""
-            lines.append(f"  {len(items)} {title}: {', '.join(items[:10])}{more}")
-    hint = ""
-    if isinstance(state.get("final_proj.weight"), Tensor):
-        n_layers = len({k.split(".")[2] for k in state if k.startswith("gnn.layers.")})
-        hint = (f" The checkpoint looks like descriptor_dim={state['final_proj.weight'].shape[0]} "
-                f"with {n_layers} GNN layers.")
-    if any(k.startswith("input_proj.") for k in missing + unexpected):
-        hint += (" The checkpoint " + ("has" if "input_proj.weight" in state else "has no")
-                 + " input projection: set input_projection accordingly.")
-    lines.append(
-        "  Is the config right for these weights (descriptor_dim, input_dim, input_projection, "
-        "keypoint_encoder, GNN_layers)? Is this a GlueStick matcher checkpoint at all?" + hint
-    )
-    raise ValueError("\n".join(lines))
-
 
 # --------------------------------------------------------------------------------------------
 # Small helpers (reference semantics)
@@ -283,62 +166,6 @@ def mutual_matches(log_assignment: Tensor, threshold: float) -> tuple[Tensor, Te
     m0 = torch.where(valid0, m0, m0.new_tensor(-1))
     m1 = torch.where(valid1, m1, m1.new_tensor(-1))
     return m0, m1, scores0, scores1
-
-
-def _runs(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Sorted keys (K,) -> start of each run of equal keys, and each entry's run number."""
-    new = np.empty(len(keys), bool)
-    new[0] = True
-    np.not_equal(keys[1:], keys[:-1], out=new[1:])
-    return np.flatnonzero(new), np.cumsum(new) - 1
-
-
-def _log_normaliser(v: np.ndarray, starts: np.ndarray, run: np.ndarray, z: float) -> np.ndarray:
-    """log(exp(z) + sum of exp(v) over each run): the log-softmax denominator with the dustbin."""
-    mx = np.maximum(np.maximum.reduceat(v, starts), z)
-    return mx + np.log(np.add.reduceat(np.exp(v - mx[run]), starts) + np.exp(z - mx))
-
-
-def masked_mutual_matches(raw: np.ndarray, allowed: np.ndarray, bin_score: float, threshold: float
-                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``mutual_matches(log_double_softmax(raw with -inf where not allowed, bin_score), threshold)``
-    computed over the allowed entries only (guided matching allows a few per row).
-
-    raw (M, N) float, allowed (M, N) bool. Returns matches0 (M,), matches1 (N,) int64 (-1 = none)
-    and their scores (float32, 0 where unmatched). Same decisions as the dense form, exact ties
-    to the first index included; the log-softmaxes run in float64, so scores agree to float32
-    rounding (tested).
-    """
-    M, N = allowed.shape
-    m0, m1 = np.full(M, -1, np.int64), np.full(N, -1, np.int64)
-    s0, s1 = np.zeros(M, np.float32), np.zeros(N, np.float32)
-    i, j = np.nonzero(allowed)  # row-major: rows ascending, columns ascending within a row
-    if not len(i):
-        return m0, m1, s0, s1
-    v = np.asarray(raw)[i, j].astype(np.float64)
-    z = float(bin_score)
-    order = np.argsort(j, kind="stable")  # column-major, rows ascending within a column
-    row_starts, row_run = _runs(i)
-    col_starts, col_run_sorted = _runs(j[order])
-    col_run = np.empty_like(col_run_sorted)
-    col_run[order] = col_run_sorted
-    a = ((v - _log_normaliser(v, row_starts, row_run, z)[row_run])
-         + (v - _log_normaliser(v[order], col_starts, col_run_sorted, z)[col_run])) / 2
-    # Best column of each row and best row of each column, the first index on exact ties.
-    row_max = np.maximum.reduceat(a, row_starts)
-    best_j = np.minimum.reduceat(np.where(a == row_max[row_run], j, N), row_starts)
-    a_c = a[order]
-    col_max = np.maximum.reduceat(a_c, col_starts)
-    best_i_of = np.full(N, -1, np.int64)
-    best_i_of[j[order][col_starts]] = np.minimum.reduceat(
-        np.where(a_c == col_max[col_run_sorted], i[order], M), col_starts)
-    rows, score = i[row_starts], np.exp(row_max)
-    ok = (best_i_of[best_j] == rows) & (score > threshold)
-    rows, cols, score = rows[ok], best_j[ok], score[ok].astype(np.float32)
-    m0[rows], s0[rows] = cols, score
-    m1[cols], s1[cols] = rows, score
-    return m0, m1, s0, s1
-
 
 def line_scores_from_nodes(t: Tensor, junc0: Tensor, junc1: Tensor) -> Tensor:
     """Node similarities T [B, 2L0, 2L1], junction indices [B, 2L_i] -> raw line scores [B, L0, L1].
@@ -935,43 +762,6 @@ def _masked(matches: tuple[Tensor, Tensor, Tensor, Tensor], valid: tuple[Tensor,
             s0.masked_fill(~valid[0], 0.0), s1.masked_fill(~valid[1], 0.0))
 
 
-PAD_KEYS = ("keypoints", "keypoint_scores", "descriptors", "lines", "lines_junc_idx", "line_scores")
-
-
-def pad_pairs(batches: Sequence[dict[str, Tensor]]) -> dict[str, Tensor]:
-    """Pairs of different sizes -> one padded batch for ``GlueStick.forward``.
-
-    Each input is a batch of one pair with the keys of ``GlueStick`` (keypoints{i} [1,N_i,2],
-    keypoint_scores{i}, descriptors{i} [1,C,N_i], lines{i}, lines_junc_idx{i}, line_scores{i},
-    image_size{i} [1,2]). Image ``i`` is padded to the largest N_i / L_i of the batch with zeros
-    (keypoints at pixel (0, 0), padded lines joining node 0 to itself) and ``mask{i}`` /
-    ``line_mask{i}`` mark the real entries. In eval mode every pair's prediction equals its own
-    unpadded one up to float rounding; in training the BatchNorm statistics pool the real nodes
-    of the whole batch.
-    """
-    if not batches:
-        raise ValueError("pad_pairs needs at least one pair")
-    out: dict[str, Tensor] = {}
-    for i in (0, 1):
-        n = [d[f"keypoints{i}"].shape[1] for d in batches]
-        nl = [d[f"lines{i}"].shape[1] for d in batches]
-        for key in PAD_KEYS:
-            axis = 2 if key == "descriptors" else 1  # descriptors are [1, C, N]
-            size = max(nl) if key.startswith("line") else max(n)
-            parts = []
-            for d in batches:
-                t = d[f"{key}{i}"]
-                pad = [0, 0] * (t.dim() - 1 - axis) + [0, size - t.shape[axis]]
-                parts.append(F.pad(t, pad))
-            out[f"{key}{i}"] = torch.cat(parts)
-        ar, arl = torch.arange(max(n)), torch.arange(max(nl))
-        device = batches[0][f"keypoints{i}"].device
-        out[f"mask{i}"] = (ar[None] < torch.tensor(n)[:, None]).to(device)
-        out[f"line_mask{i}"] = (arl[None] < torch.tensor(nl)[:, None]).to(device)
-        out[f"image_size{i}"] = torch.cat([image_size_wh(d, i, d[f"keypoints{i}"]) for d in batches])
-    return out
-
-
 def merge_conf(defaults: dict[str, Any], conf: Any) -> dict[str, Any]:
     """Deep-merge a dict / OmegaConf ``conf`` over ``defaults``; unknown keys are an error."""
     if conf is None:
@@ -988,133 +778,15 @@ def merge_conf(defaults: dict[str, Any], conf: Any) -> dict[str, Any]:
     return out
 
 
-# --------------------------------------------------------------------------------------------
-# Matcher protocol wrapper (numpy FeatureDict in, MatchDict out)
-# --------------------------------------------------------------------------------------------
-class GlueStickMatcher:
-    """``GlueStickMatcher(conf)(feats0, feats1) -> MatchDict`` for one image pair (batch 1).
+def __getattr__(name: str) -> Any:
+    """Names that moved beside the network, still importable from here: ``GlueStickMatcher``
+    (``gluestick_loc.models.matcher``), ``pad_pairs`` and ``PAD_KEYS`` (``models.padding``)."""
+    if name == "GlueStickMatcher":
+        from .matcher import GlueStickMatcher
 
-    conf: every GlueStick key plus ``device`` ('cpu' | 'cuda' | 'auto') and
-    ``allow_random_weights`` (False: ``weights: None`` means "find the released checkpoint"
-    via ``gluestick_loc.weights``; True: keep the random init, for tests and training). Whether
-    a pair abstains is decided after it, from its point and line matches together
-    (``matcher.support``, :mod:`gluestick_loc.abstention`).
+        return GlueStickMatcher
+    if name in ("pad_pairs", "PAD_KEYS"):
+        from . import padding
 
-    FeatureDict fields used: keypoints (N,2), scores (N,), descriptors (D,N), image_size (W,H),
-    lines (L,2,2), line_scores (L,), lines_junc_idx (L,2) (the line fields may be absent: no lines).
-    Returns matches0/1, matching_scores0/1, line_matches0/1, line_matching_scores0/1 and
-    raw_line_scores (L0, L1). Unlike the network's early return, line_matching_scores1 always
-    has one entry per image-1 line.
-    """
-
-    default_conf: dict[str, Any] = {**DEFAULT_CONF, "device": "auto", "allow_random_weights": False}
-
-    def __init__(self, conf: dict[str, Any] | None = None):
-        conf = merge_conf(self.default_conf, conf)
-        device = conf.pop("device")
-        allow_random = conf.pop("allow_random_weights")
-        if conf["weights"] is not None or not allow_random:
-            from gluestick_loc.weights import resolve_weights
-
-            # an explicit path is checked too (relative ones also against the project root)
-            conf["weights"] = str(resolve_weights("gluestick_md", conf["weights"]))
-        if device == "auto":
-            device = "cuda" if torch.cuda.is_available() else "cpu"
-        self.conf = {**conf, "device": device, "allow_random_weights": allow_random}
-        self.device = torch.device(device)
-        # unfused: callers (training tools, tests) read this model's state dict; fuse() is opt-in
-        self.model = GlueStick(conf, device=self.device).eval().to(self.device)
-
-    def _to_batch(self, feats: dict[str, Any], i: int) -> dict[str, Tensor]:
-        for key in ("keypoints", "scores", "descriptors", "image_size"):
-            if key not in feats:
-                raise KeyError(f"FeatureDict of image {i} lacks {key!r}")
-        kpts = np.asarray(feats["keypoints"], np.float32).reshape(-1, 2)
-        n = len(kpts)
-        desc = np.asarray(feats["descriptors"], np.float32)
-        dim = self.model.conf["input_dim"]
-        if desc.shape != (dim, n):
-            raise ValueError(f"FeatureDict of image {i}: descriptors must be (D={dim}, N={n}), got {desc.shape}")
-        lines = np.asarray(feats.get("lines", np.zeros((0, 2, 2))), np.float32).reshape(-1, 2, 2)
-        n_lines = len(lines)
-        junc = np.asarray(feats.get("lines_junc_idx", np.zeros((0, 2))), np.int64).reshape(-1, 2)
-        line_scores = np.asarray(feats.get("line_scores", np.zeros(0)), np.float32).reshape(-1)
-        if len(junc) != n_lines or len(line_scores) != n_lines:
-            raise ValueError(f"FeatureDict of image {i}: lines {lines.shape}, lines_junc_idx "
-                             f"{junc.shape} and line_scores {line_scores.shape} disagree")
-        if n_lines and (junc.min() < 0 or junc.max() >= min(n, 2 * n_lines)):
-            raise ValueError(f"FeatureDict of image {i}: lines_junc_idx must index the first "
-                             f"min(N, 2L) = {min(n, 2 * n_lines)} nodes (junctions first)")
-        size = np.asarray(feats["image_size"], np.float32).reshape(2)
-
-        def t(a):
-            return torch.from_numpy(np.ascontiguousarray(a))[None].to(self.device)
-
-        return {
-            f"keypoints{i}": t(kpts),
-            f"keypoint_scores{i}": t(np.asarray(feats["scores"], np.float32).reshape(n)),
-            f"descriptors{i}": t(desc),
-            f"lines{i}": t(lines),
-            f"lines_junc_idx{i}": t(junc),
-            f"line_scores{i}": t(line_scores),
-            f"image_size{i}": t(size),  # (W, H): a tensor is read as a size
-        }
-
-    def _rescore(self, raw: np.ndarray, allowed: np.ndarray, bin_score: Tensor, threshold: float
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Dual-softmax with ``bin_score`` over the ``allowed`` entries of ``raw`` (M, N) only,
-        then mutual matches above ``threshold`` (``masked_mutual_matches``): matches0 (M,),
-        matches1 (N,) int64, scores (float32, 0 where unmatched)."""
-        return masked_mutual_matches(np.asarray(raw, np.float32), np.asarray(allowed, bool),
-                                     float(bin_score.detach().cpu()), threshold)
-
-    def rescore_lines(self, raw_line_scores: np.ndarray, allowed: np.ndarray, threshold: float | None = None
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The line assignment again, over the ``allowed`` (L0, L1) pairs only (guided matching).
-
-        raw_line_scores (L0, L1) from a prediction; the other pairs get -inf before the line
-        dual-softmax (same dustbin; ``threshold`` None: the line threshold), so a line whose
-        candidates were all removed goes to its dustbin. Returns line_matches0 (L0,),
-        line_matches1 (L1,) int64 and their scores (float32, 0 where unmatched).
-        """
-        thr = self.model.conf["line_filter_threshold"] if threshold is None else threshold
-        thr = self.model.conf["filter_threshold"] if thr is None else thr
-        return self._rescore(raw_line_scores, allowed, self.model.line_bin_score, thr)
-
-    def rescore_points(self, raw_point_scores: np.ndarray, allowed: np.ndarray, threshold: float | None = None
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``rescore_lines`` for the points: raw_point_scores (N0, N1) from ``__call__(...,
-        point_scores=True)``, the point dustbin, ``threshold`` None: ``filter_threshold``."""
-        thr = self.model.conf["filter_threshold"] if threshold is None else threshold
-        return self._rescore(raw_point_scores, allowed, self.model.bin_score, thr)
-
-    def __call__(self, feats0: dict[str, Any], feats1: dict[str, Any], point_scores: bool = False) -> dict[str, Any]:
-        """Match one pair; ``point_scores``: also return ``raw_point_scores`` (N0, N1) float32,
-        for guided point matching (``rescore_points``)."""
-        data = {**self._to_batch(feats0, 0), **self._to_batch(feats1, 1)}
-        with torch.inference_mode():
-            pred = self.model(data, point_scores=point_scores)
-        n_lines0, n_lines1 = data["lines0"].shape[1], data["lines1"].shape[1]
-
-        def np_(key, dtype):
-            return pred[key][0].cpu().numpy().astype(dtype)
-
-        out = {
-            "matches0": np_("matches0", "int64"),
-            "matches1": np_("matches1", "int64"),
-            "matching_scores0": np_("match_scores0", "float32"),
-            "matching_scores1": np_("match_scores1", "float32"),
-            "line_matches0": np_("line_matches0", "int64"),
-            "line_matches1": np_("line_matches1", "int64"),
-            "line_matching_scores0": np_("line_match_scores0", "float32"),
-            "line_matching_scores1": np_("line_match_scores1", "float32"),
-        }
-        if point_scores:
-            out["raw_point_scores"] = (np_("raw_point_scores", "float32") if "raw_point_scores" in pred
-                                       else np.zeros((len(out["matches0"]), len(out["matches1"])), np.float32))
-        if "raw_line_scores" in pred:
-            out["raw_line_scores"] = np_("raw_line_scores", "float32")
-        else:  # early return (an image without nodes): no lines can match
-            out["raw_line_scores"] = np.zeros((n_lines0, n_lines1), np.float32)
-            out["line_matching_scores1"] = np.zeros(n_lines1, np.float32)
-        return out
+        return getattr(padding, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
