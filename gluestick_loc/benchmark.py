@@ -1,6 +1,6 @@
 """Speed of the matcher network, the front-end and one localization query.
 
-    python -m gluestick_loc.benchmark [--repeats 5] [--threads 2] [--bf16] [--fused] [--json FILE]
+    python -m gluestick_loc.benchmark [--repeats 5] [--threads 2] [--bf16] [--json FILE]
         [--matcher-config sift_gluestick]
     python -m gluestick_loc.benchmark --localization [--outputs outputs] [--queries 5]
     python -m gluestick_loc.benchmark --frontend [--repeats 5]   (the front-ends against variants)
@@ -11,7 +11,7 @@ Prints median milliseconds and peak resident memory for
 * GlueStick, the full default model (256-d, 9 self + 9 cross layers, random weights: the run
   time does not depend on the values), at 512/128, 1000/250 and 2000/500 nodes/lines per image
   (nodes inside a 640x480 image, junction nodes first, every junction index < 2L);
-  ``--fused`` also times the model after ``GlueStick.fuse()``, ``--bf16`` the bfloat16 mode; ``--matcher-config NAME`` times the GlueStick of a config instead (e.g. the
+  ``--bf16`` also times the bfloat16 mode; ``--matcher-config NAME`` times the GlueStick of a config instead (e.g. the
   shipped 128-d, 4-block model of ``sift_gluestick``);
 * the SuperPoint + LSD + wireframe front-end on a deterministic 640x480 image (random
   SuperPoint weights: with them SuperPoint fills its keypoint budget, the slowest case);
@@ -93,17 +93,14 @@ def _reset_peak_rss() -> bool:
         return False
 
 
-def time_matcher(num_nodes: int, num_lines: int, repeats: int = 5, conf: dict | None = None,
-                 fused: bool = False) -> dict:
+def time_matcher(num_nodes: int, num_lines: int, repeats: int = 5, conf: dict | None = None) -> dict:
     """Median wall time of one forward pass of the default GlueStick model (random weights),
-    under ``torch.inference_mode``; ``fused``: after ``GlueStick.fuse()``. Returns
+    under ``torch.inference_mode``. Returns
     ``median_ms``, ``times_ms`` (every repeat, after one warm-up run), ``peak_mem_mb`` (None
     where /proc is missing), ``base_mem_mb`` and ``threads``.
     """
     torch.manual_seed(0)
     model = GlueStick(conf).eval()
-    if fused:
-        model.fuse()
     data = random_pair(num_nodes, num_lines, model.conf["input_dim"])
     with torch.inference_mode():
         model(data)  # warm-up: allocator, kernel selection
@@ -337,7 +334,6 @@ def main(argv=None) -> dict:
     p.add_argument("--frontend", action="store_true",
                    help="only the front-ends, against LSD run before the detector and LSD's own sub-sampling")
     p.add_argument("--bf16", action="store_true", help="also time mixed_precision=bf16")
-    p.add_argument("--fused", action="store_true", help="also time the model after GlueStick.fuse()")
     p.add_argument("--json", type=Path, help="write the results here")
     p.add_argument("--matcher-config", default=None,
                    help="time the GlueStick of this config instead of the full model (e.g. sift_gluestick; "
@@ -392,12 +388,11 @@ def main(argv=None) -> dict:
     torch.set_num_threads(a.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     results: dict = {"threads": torch.get_num_threads(), "matcher": [], "frontend": None}
-    modes = [("fp32", base, False)] + ([("bf16", {**base, "mixed_precision": "bf16"}, False)] if a.bf16 else []) \
-        + ([("fp32 fused", base, True)] if a.fused else [])
+    modes = [("fp32", base)] + ([("bf16", {**base, "mixed_precision": "bf16"})] if a.bf16 else [])
     print(f"| matcher ({title}) | mode | median ms | peak MB |\n|---|---|---|---|")
     for n, l in MATCHER_SIZES:
-        for mode, conf, fused in modes:
-            r = time_matcher(n, l, a.repeats, conf, fused=fused)
+        for mode, conf in modes:
+            r = time_matcher(n, l, a.repeats, conf)
             results["matcher"].append({"nodes": n, "lines": l, "mode": mode, **r})
             print(f"| {n} nodes / {l} lines | {mode} | {r['median_ms']:.0f} | {r['peak_mem_mb'] or float('nan'):.0f} |")
     fr = time_frontend(a.repeats, num_threads=a.threads)

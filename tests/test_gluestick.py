@@ -1,7 +1,6 @@
 """GlueStick matcher against the reference's golden outputs (tests/data/gluestick_small*.pt)."""
 
 import argparse
-import copy
 from pathlib import Path
 
 import numpy as np
@@ -48,22 +47,15 @@ def small_model() -> GlueStick:
     return GlueStick({**SMALL_CONF, "weights": str(CKPT)}).eval()
 
 
-@pytest.fixture(scope="module")
-def fused_model(small_model) -> GlueStick:
-    return copy.deepcopy(small_model).fuse()
-
-
-# one model definition, run three ways: unfused without and with autograd, and fused
-PATHS = {"inference": (torch.inference_mode, False), "autograd": (torch.enable_grad, False),
-         "fused": (torch.inference_mode, True)}
+# one model definition, run two ways: without and with autograd
+PATHS = {"inference": torch.inference_mode, "autograd": torch.enable_grad}
 
 
 @pytest.mark.parametrize("path", PATHS)
 @pytest.mark.parametrize("case", list(CASES))
-def test_golden_outputs(small_model, fused_model, case, path):
-    context, fused = PATHS[path]
-    with context():
-        out = (fused_model if fused else small_model)(CASES[case]["inputs"])
+def test_golden_outputs(small_model, case, path):
+    with PATHS[path]():
+        out = small_model(CASES[case]["inputs"])
     assert_matches_golden({k: v.detach() for k, v in out.items()}, CASES[case]["outputs"])
 
 
@@ -79,12 +71,11 @@ def test_edge_case_shapes(small_model):
     assert (out["line_matches0"] == -1).all()
 
 
-@pytest.mark.parametrize("fused", [False, True], ids=["unfused", "fused"])
 @pytest.mark.parametrize("case", ["ordinary", "batch2"])
-def test_intermediates(small_model, fused_model, case, fused):
+def test_intermediates(small_model, case):
     """Encoders, GNN and final projection on rows [B, N, D] against the reference's [B, D, N]."""
     inp, ref = CASES[case]["inputs"], CASES[case]["intermediates"]
-    m = fused_model if fused else small_model
+    m = small_model
     tol = {"atol": 1e-4, "rtol": 1e-4}
     kp, ln, enc, desc = {}, {}, {}, {}
     with torch.no_grad():
@@ -213,43 +204,6 @@ def test_a_separate_line_threshold_only_changes_the_line_matches(small_model):
 def test_unknown_conf_key():
     with pytest.raises(ValueError, match="descriptor_dims"):
         GlueStick({"descriptor_dims": 128})
-
-
-def test_fuse_keeps_the_function_full_model():
-    torch.manual_seed(0)
-    model = GlueStick().eval()
-    with torch.no_grad():  # sharper similarities, as for the golden weights, so that matches pass 0.2
-        model.final_proj.weight.mul_(6)
-        model.final_line_proj.weight.mul_(6)
-    data = random_pair(300, 60)
-    # image 1 = a copy of image 0, so that even random weights give matches
-    for key in ("keypoints", "keypoint_scores", "descriptors", "lines", "lines_junc_idx", "line_scores"):
-        data[f"{key}1"] = data[f"{key}0"].clone()
-    fused_model = copy.deepcopy(model).fuse()
-    assert fused_model.is_fused and not model.is_fused
-    with torch.inference_mode():
-        plain, fused = model(data), fused_model(data)
-    for key, ref in plain.items():
-        if ref.dtype == torch.int64:
-            assert torch.equal(fused[key], ref), key
-        else:
-            torch.testing.assert_close(fused[key], ref, **tolerance(key), msg=key)
-    assert (plain["matches0"] >= 0).sum() > 0 and (plain["line_matches0"] >= 0).sum() > 0
-    # fusing folded every BatchNorm into its conv (torch.nn.utils.fusion)
-    assert not any(isinstance(m, torch.nn.BatchNorm1d) for m in fused_model.modules())
-    assert sum(isinstance(m, torch.nn.BatchNorm1d) for m in model.modules()) == 2 * 4 + 18 + 9  # encoders, GNN, line layers
-
-
-def test_fused_model_is_inference_only(small_model):
-    fused = copy.deepcopy(small_model).fuse()
-    with pytest.raises(RuntimeError, match="inference-only"):
-        fused.train()
-    fused.eval()  # fine
-    assert not any("running_mean" in k for k in fused.state_dict())
-    assert not any(k.startswith("gnn.") and "fused_" in k for k in fused.state_dict())  # not persistent
-    with pytest.raises(RuntimeError, match="eval mode"):
-        GlueStick(SMALL_CONF).train().fuse()
-    assert fused.fuse() is fused  # idempotent
 
 
 def test_training_batch_norm_statistics_are_per_image():
@@ -446,12 +400,12 @@ def real_block(la: torch.Tensor, m: int, n: int) -> torch.Tensor:
     return torch.cat([rows[:, :n], rows[:, -1:]], 1)
 
 
-def test_a_padded_batch_gives_every_pair_its_golden_prediction(small_model, fused_model):
+def test_a_padded_batch_gives_every_pair_its_golden_prediction(small_model):
     pairs = [CASES["ordinary"], CASES["no_lines1"], *[{"inputs": p, "outputs": o} for p, o in zip(
         split_pairs(CASES["batch2"]["inputs"]), split_pairs(CASES["batch2"]["outputs"]))]]
     batch = pad_pairs([p["inputs"] for p in pairs])
     assert batch["mask0"].shape == (4, 41) and batch["line_mask1"].shape == (4, 12)
-    for model in (small_model, fused_model):
+    for model in (small_model,):
         with torch.inference_mode():
             out = model(batch)
         for j, pair in enumerate(pairs):

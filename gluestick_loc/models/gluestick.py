@@ -17,9 +17,8 @@ Conventions
 One definition, for training and inference. Each GNN layer runs the reference function in fewer
 GEMMs (q/k/v with the node half of the update MLP, the merge conv folded into the MLP, heads
 made contiguous by permuting weight rows; see ``AttentionalPropagation``), with weights derived
-from the parameters on every call. ``GlueStick.fuse()`` is the explicit inference opt-in: it
-folds every BatchNorm into its conv (``torch.nn.utils.fusion``) and stores the derived weights
-once. Fused and unfused agree to float32 rounding (~1e-6 on log assignments).
+from the parameters: on every call while autograd records, else reused while the parameters
+stay as they are (see ``DerivedWeights``).
 
 Beside this file: checkpoint I/O (``gluestick_io``), bf16 probing (``precision``), padded
 batches (``padding``), the numpy-facing matcher (``matcher.GlueStickMatcher``) and the sparse
@@ -37,7 +36,6 @@ from typing import Any, Sequence
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 # checkpoint I/O, bf16 probing and rescoring live beside the network; their names stay importable here
 from .gluestick_io import check_state_dict, load_checkpoint
@@ -194,7 +192,7 @@ _conv_rows = conv_rows  # the name earlier versions used
 
 def norm_rows(layer: nn.Module, x: Tensor, sizes: Sequence[int] | None = None,
               valid: Tensor | None = None) -> Tensor:
-    """A BatchNorm1d (or the Identity left by ``fuse``) on rows [B, M, C].
+    """A BatchNorm1d on rows [B, M, C].
 
     In training mode the batch statistics are taken per image, as in the reference (which runs
     every MLP once per image): ``sizes`` splits the M rows into images, normalised one after the
@@ -236,13 +234,6 @@ class MLP(nn.Sequential):
         for layer in self:
             x = conv_rows(layer, x) if isinstance(layer, nn.Conv1d) else norm_rows(layer, x, sizes, valid)
         return x
-
-    def fold_batch_norms(self) -> None:
-        """Eval BatchNorm folded into the conv before it (torch's fuse_conv_bn_eval); BN -> Identity."""
-        for i, layer in enumerate(self):
-            if isinstance(layer, nn.BatchNorm1d):
-                self[i - 1] = fuse_conv_bn_eval(self[i - 1], layer)
-                self[i] = nn.Identity()
 
 
 class KeypointEncoder(nn.Module):
@@ -306,16 +297,13 @@ class MultiHeadedAttention(nn.Module):
 class DerivedWeights(nn.Module):
     """A module whose forward runs on GEMM weights derived from its parameters (``derive``).
 
-    Unfused they are derived on every call while autograd records (training), and without
-    it (inference) once per state of the parameters: the last derivation is reused while no
+    They are derived on every call while autograd records (training), and without it
+    (inference) once per state of the parameters: the last derivation is reused while no
     parameter, buffer or train/eval flag of the module has changed (in-place updates bump a
-    tensor's version), so the weights are those ``derive`` gives, bit for bit. ``freeze`` (via
-    ``GlueStick.fuse``) stores them once as non-persistent buffers, which move with ``.to()`` and
-    stay out of the state dict.
+    tensor's version), so the weights are those ``derive`` gives, bit for bit.
     """
 
     KEYS: tuple[str, ...] = ()
-    frozen = False
 
     def derive(self) -> dict[str, Tensor]:
         raise NotImplementedError
@@ -330,8 +318,6 @@ class DerivedWeights(nn.Module):
                 tuple(m.training for m in self.modules()))
 
     def weights(self, dtype: torch.dtype) -> dict[str, Tensor]:
-        if self.frozen:
-            return {k: getattr(self, "fused_" + k).to(dtype) for k in self.KEYS}
         key = None if torch.is_grad_enabled() else self._state_key(dtype)
         if key is None:
             return {k: v.to(dtype) for k, v in self.derive().items()}
@@ -340,13 +326,6 @@ class DerivedWeights(nn.Module):
             cached = (key, {k: v.to(dtype) for k, v in self.derive().items()})
             self.__dict__["_derived"] = cached
         return cached[1]
-
-    def freeze(self, dtype: torch.dtype) -> None:
-        with torch.no_grad():
-            w = self.derive()
-        for k, v in w.items():
-            self.register_buffer("fused_" + k, v.detach().to(dtype).clone(), persistent=False)
-        self.frozen = True
 
 
 def eval_bn_fold(conv: nn.Conv1d, bn: nn.Module) -> tuple[Tensor, Tensor]:
@@ -569,7 +548,6 @@ class GlueStick(nn.Module):
         nn.init.orthogonal_(self.final_line_proj.weight, gain=1)
         self.bin_score = nn.Parameter(torch.tensor(1.0))
         self.line_bin_score = nn.Parameter(torch.tensor(1.0))
-        self._is_fused = False
         if conf["weights"] is not None:
             self.load_weights(conf["weights"])
         self.eval()
@@ -656,36 +634,6 @@ class GlueStick(nn.Module):
         the parameters' dtype."""
         return torch.bfloat16 if self.mixed_precision == "bf16" else self.bin_score.dtype
 
-    @property
-    def is_fused(self) -> bool:
-        return self._is_fused
-
-    def fuse(self) -> "GlueStick":
-        """Fuse the model for inference, in place; returns self (explicit opt-in, like ``compile``).
-
-        Folds every eval BatchNorm into the 1x1 conv before it (``torch.nn.utils.fusion
-        .fuse_conv_bn_eval``; the BatchNorm becomes an Identity) and stores each GNN layer's
-        derived GEMM weights once, in the compute dtype (see ``DerivedWeights``). Same function
-        up to float rounding. A fused model is inference-only: ``train()`` refuses, and its
-        state dict lacks the BatchNorm entries (save the unfused model to keep a checkpoint).
-        """
-        if self.training:
-            raise RuntimeError("GlueStick.fuse() needs eval mode: call .eval() first")
-        if self._is_fused:
-            return self
-        for m in self.modules():
-            if isinstance(m, MLP):
-                m.fold_batch_norms()
-        for m in self.modules():
-            if isinstance(m, DerivedWeights):
-                m.freeze(self.compute_dtype)
-        self._is_fused = True
-        return self
-
-    def train(self, mode: bool = True) -> "GlueStick":
-        if mode and getattr(self, "_is_fused", False):
-            raise RuntimeError("a fused GlueStick is inference-only; build an unfused one to train")
-        return super().train(mode)
     def _match(self, rows0: Tensor, rows1: Tensor, junc0: Tensor, junc1: Tensor,
                with_lines: bool, valid: tuple[Tensor, Tensor] | None = None,
                line_valid: tuple[Tensor, Tensor] | None = None) -> dict[str, Tensor]:

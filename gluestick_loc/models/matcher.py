@@ -48,7 +48,6 @@ class GlueStickMatcher:
             device = "cuda" if torch.cuda.is_available() else "cpu"
         self.conf = {**conf, "device": device, "allow_random_weights": allow_random}
         self.device = torch.device(device)
-        # unfused: callers (training tools, tests) read this model's state dict; fuse() is opt-in
         self.model = GlueStick(conf, device=self.device).eval().to(self.device)
 
     def _to_batch(self, feats: dict[str, Any], i: int) -> dict[str, Tensor]:
