@@ -471,7 +471,7 @@ def _dense_masked(raw, allowed, z, threshold):
 
 @pytest.mark.parametrize("density", [0.0, 0.003, 0.02, 0.2, 1.0])
 def test_masked_mutual_matches_equals_the_dense_masked_dual_softmax(density):
-    from gluestick_loc.models.rescoring import masked_mutual_matches
+    from gluestick_loc.models.assignment import masked_mutual_matches
 
     rng = np.random.default_rng(int(density * 1000))
     M, N = 300, 260

@@ -21,8 +21,8 @@ from the parameters: on every call while autograd records, else reused while the
 stay as they are (see ``DerivedWeights``).
 
 Beside this file: checkpoint I/O (``gluestick_io``), bf16 probing (``precision``), padded
-batches (``padding``), the numpy-facing matcher (``matcher.GlueStickMatcher``) and the sparse
-re-assignment of guided matching (``rescoring``). Their names stay importable from here.
+batches (``padding``), the numpy-facing matcher (``matcher.GlueStickMatcher``) and the
+dual-softmax assignment, dense and over allowed pairs only for guided matching (``assignment``). Their names stay importable from here.
 """
 
 
@@ -37,10 +37,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-# checkpoint I/O, bf16 probing and rescoring live beside the network; their names stay importable here
+# checkpoint I/O, bf16 probing and the assignment live beside the network; their names stay importable here
 from .gluestick_io import check_state_dict, load_checkpoint
 from .precision import native_bf16, resolve_mixed_precision  # noqa: F401
-from .rescoring import masked_mutual_matches  # noqa: F401
+from .assignment import _masked, log_double_softmax, masked_mutual_matches, mutual_matches  # noqa: F401
 
 NUM_HEADS = 4  # hard-coded in the reference, not configurable
 BN_EPS = 1e-5
@@ -127,43 +127,6 @@ def endpoint_inputs(lines: Tensor, line_scores: Tensor, num_lines: Tensor | None
         s = line_scores.gather(1, k)
     return torch.cat([lines.flatten(1, 2), offset, s[..., None]], 2).transpose(1, 2)
 
-
-def log_double_softmax(scores: Tensor, bin_score: Tensor) -> Tensor:
-    """[B, M, N] similarities, scalar dustbin -> [B, M+1, N+1] log assignment.
-
-    Inner block: mean of the row- and column-log-softmax (the log of the geometric mean of the
-    two softmaxes, no Sinkhorn); last column = row dustbin, last row = column dustbin, corner 0.
-    """
-    b, m, n = scores.shape
-    z = bin_score.to(scores)
-    rows = F.log_softmax(torch.cat([scores, z.expand(b, m, 1)], 2), 2)  # [B, M, N+1]
-    cols = F.log_softmax(torch.cat([scores, z.expand(b, 1, n)], 1), 1)  # [B, M+1, N]
-    out = scores.new_zeros(b, m + 1, n + 1)
-    out[:, :m, :n] = (rows[:, :, :n] + cols[:, :m, :]) / 2
-    out[:, :m, n] = rows[:, :, n]
-    out[:, m, :n] = cols[:, m, :]
-    return out
-
-
-def mutual_matches(log_assignment: Tensor, threshold: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Mutual nearest neighbours on the inner block of a [B, M+1, N+1] log assignment.
-
-    Returns matches0 [B, M], matches1 [B, N] (-1 = none), scores0 [B, M], scores1 [B, N].
-    Scores are exp(log-assignment) for mutual pairs, 0 otherwise (not zeroed by the threshold).
-    """
-    inner = log_assignment[:, :-1, :-1]
-    max0, max1 = inner.max(2), inner.max(1)  # first index wins on exact ties, as torch.max
-    m0, m1 = max0.indices, max1.indices
-    mutual0 = torch.arange(m0.shape[1], device=m0.device)[None] == m1.gather(1, m0)
-    mutual1 = torch.arange(m1.shape[1], device=m1.device)[None] == m0.gather(1, m1)
-    zero = inner.new_tensor(0)
-    scores0 = torch.where(mutual0, max0.values.exp(), zero)
-    scores1 = torch.where(mutual1, scores0.gather(1, m1), zero)
-    valid0 = mutual0 & (scores0 > threshold)
-    valid1 = mutual1 & valid0.gather(1, m1)
-    m0 = torch.where(valid0, m0, m0.new_tensor(-1))
-    m1 = torch.where(valid1, m1, m1.new_tensor(-1))
-    return m0, m1, scores0, scores1
 
 def line_scores_from_nodes(t: Tensor, junc0: Tensor, junc1: Tensor) -> Tensor:
     """Node similarities T [B, 2L0, 2L1], junction indices [B, 2L_i] -> raw line scores [B, L0, L1].
@@ -698,16 +661,6 @@ class GlueStick(nn.Module):
             "line_match_scores1": torch.zeros(b, n1, **flt),  # quirk: node count, not line count
             # no raw_line_scores in this branch (as the reference)
         }
-
-
-def _masked(matches: tuple[Tensor, Tensor, Tensor, Tensor], valid: tuple[Tensor, Tensor] | None
-            ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """``mutual_matches`` output with padded entries set to no match (-1) and score 0."""
-    if valid is None:
-        return matches
-    m0, m1, s0, s1 = matches
-    return (m0.masked_fill(~valid[0], -1), m1.masked_fill(~valid[1], -1),
-            s0.masked_fill(~valid[0], 0.0), s1.masked_fill(~valid[1], 0.0))
 
 
 def merge_conf(defaults: dict[str, Any], conf: Any) -> dict[str, Any]:

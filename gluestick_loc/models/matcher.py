@@ -2,7 +2,7 @@
 
 It resolves the weights (``gluestick_loc.weights``), converts one pair of FeatureDicts to a
 batch of one for ``GlueStick``, and returns numpy matches; ``rescore_lines`` /
-``rescore_points`` run the assignment again over allowed pairs only (``rescoring``).
+``rescore_points`` run the assignment again over allowed pairs only (``assignment``).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from .gluestick import DEFAULT_CONF, GlueStick, merge_conf
-from .rescoring import masked_mutual_matches
+from .assignment import masked_mutual_matches
 
 
 class GlueStickMatcher:
