@@ -30,7 +30,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest tests
 
 benchmark: $(STAMP)
-	$(BIN)/python -m gluestick_loc.benchmark
+	$(BIN)/python -m gluestick_loc.benchmarks.speed
 
 # Crash-safety soak (minutes): 50 kills at chosen file operations, each rerun compared bit for bit.
 soak: $(STAMP)

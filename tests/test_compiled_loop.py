@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from gluestick_loc.localization import compiled_loop
-from gluestick_loc.localization.benchmark import make_synthetic_query, rotation_error_deg, translation_error
+from gluestick_loc.datasets.synthetic_inputs import make_synthetic_query
+from gluestick_loc.utils.geometry import rotation_error_deg, translation_error
 from gluestick_loc.localization.hybrid_ransac import estimate_pose, normalize_pixels
 from gluestick_loc.localization.solvers import (
     SOLVER_SPECS,
@@ -221,7 +222,7 @@ def test_the_first_query_of_a_fresh_process_equals_a_later_one(tmp_path):
 
     code = (
         "import numpy as np, sys\n"
-        "from gluestick_loc.localization.benchmark import make_synthetic_query\n"
+        "from gluestick_loc.datasets.synthetic_inputs import make_synthetic_query\n"
         "from gluestick_loc.localization.hybrid_ransac import estimate_pose\n"
         "q = make_synthetic_query(np.random.default_rng(36), 60, 120, 0.6)\n"
         "pose, _ = estimate_pose(q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera,"

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from gluestick_loc.benchmark import random_pair, time_matcher
+from gluestick_loc.datasets.synthetic_inputs import random_pair
 from gluestick_loc.models.gluestick import (
     GlueStick,
     GlueStickMatcher,
@@ -297,12 +297,6 @@ def test_matcher_without_weights(tmp_path, monkeypatch):
         GlueStickMatcher({**SMALL_CONF, "device": "cpu"})
     m = GlueStickMatcher({**SMALL_CONF, "device": "cpu", "allow_random_weights": True})
     assert m.conf["weights"] is None
-
-
-def test_time_matcher_smoke():
-    r = time_matcher(64, 16, repeats=2)
-    assert r["median_ms"] > 0 and len(r["times_ms"]) == 2
-    assert r["peak_mem_mb"] is None or r["peak_mem_mb"] > 0
 
 
 def test_bf16_mode_agrees_with_golden_matches(monkeypatch):

@@ -4,11 +4,7 @@ import numpy as np
 import poselib
 import pytest
 
-from gluestick_loc.localization.benchmark import (
-    make_synthetic_query,
-    rotation_error_deg,
-    translation_error,
-)
+from gluestick_loc.datasets.synthetic_inputs import make_synthetic_query
 from gluestick_loc.localization.hybrid_ransac import (
     Pose,
     estimate_pose,
@@ -24,6 +20,7 @@ from gluestick_loc.localization.solvers import (
     poses_to_arrays,
     solve_minimal,
 )
+from gluestick_loc.utils.geometry import rotation_error_deg, translation_error
 
 EMPTY2, EMPTY3 = np.zeros((0, 2, 2)), np.zeros((0, 2, 3))
 

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from gluestick_loc.localization.benchmark import random_rotation
+from gluestick_loc.datasets.synthetic_inputs import random_rotation
 from gluestick_loc.localization.scoring import (
     best_hypothesis,
     MsacParams,

@@ -278,7 +278,7 @@ def test_demo_regenerates_a_scene_a_stopped_run_left_half_generated(tmp_path, mo
 def test_localization_benchmark_times_queries_against_a_built_database(mini7, run7):
     """benchmark --localization's core on a built scene: every step timed, the queries localized,
     the top-k pairs matched two at a time as the scene config says, or one at a time when asked."""
-    from gluestick_loc import benchmark
+    from gluestick_loc.benchmarks import speed as benchmark
 
     two = benchmark.time_localization(run7 / "room", mini7 / "room", num_queries=2)
     one = benchmark.time_localization(run7 / "room", mini7 / "room", num_queries=2, pair_threads=1)

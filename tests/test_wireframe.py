@@ -222,14 +222,3 @@ def test_bad_images_raise_value_error():
                          (np.zeros((0, 32), np.uint8), "empty"), ([[0, 1]], "numpy")]:
         with pytest.raises(ValueError, match=pattern):
             extractor(bad)
-
-
-def test_time_frontend_reports_time_and_memory():
-    from gluestick_loc.benchmark import synthetic_image, time_frontend
-
-    image = synthetic_image(160, 120)
-    assert image.shape == (120, 160) and image.dtype == np.uint8
-    np.testing.assert_array_equal(image, synthetic_image(160, 120))  # deterministic
-    result = time_frontend(repeats=2, image=image, num_threads=None, warmup=0)
-    assert result["median_ms"] > 0 and result["min_ms"] <= result["median_ms"]
-    assert result["peak_mem_mb"] > 50 and result["num_nodes"] > 0

@@ -51,6 +51,11 @@ def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
     return float(np.rad2deg(np.arctan2(s, np.trace(E) - 1)))
 
 
+def translation_error(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray) -> float:
+    """Camera-centre distance in metres."""
+    return float(np.linalg.norm(R_est.T @ t_est - R_gt.T @ t_gt))
+
+
 def invert_pose(T: np.ndarray) -> np.ndarray:
     """Inverse of a (4, 4) rigid transform, e.g. world_from_cam -> cam_from_world."""
     T = np.asarray(T, dtype=np.float64)

@@ -1,10 +1,11 @@
-"""The hybrid RANSAC benchmark command (gluestick_loc.localization.benchmark)."""
+"""The hybrid RANSAC benchmark command (gluestick_loc.benchmarks.ransac)."""
 
 import json
 
 import pytest
 
-from gluestick_loc.localization import benchmark, compiled_loop
+from gluestick_loc.benchmarks import ransac as benchmark
+from gluestick_loc.localization import compiled_loop
 
 
 def test_low_inlier_case_writes_both_methods_and_the_loop_used(tmp_path, capsys):

@@ -3,7 +3,7 @@ run left it unfinished or its settings differ."""
 
 import json
 
-from gluestick_loc import benchmark_scale
+from gluestick_loc.benchmarks import scale as benchmark_scale
 from gluestick_loc.datasets import synthetic
 
 

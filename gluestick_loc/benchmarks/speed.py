@@ -1,0 +1,360 @@
+"""Speed of the matcher network, the front-end and one localization query.
+
+    python -m gluestick_loc.benchmarks.speed [--repeats 5] [--threads 2] [--bf16] [--json FILE]
+        [--matcher-config sift_gluestick]
+    python -m gluestick_loc.benchmarks.speed --localization [--outputs outputs] [--queries 5]
+    python -m gluestick_loc.benchmarks.speed --frontend [--repeats 5]   (the front-ends against variants)
+    python -m gluestick_loc.benchmarks.speed --scale [--sizes 100 300 1000] ...   (gluestick_loc.benchmarks.scale)
+
+Prints median milliseconds and peak resident memory for
+
+* GlueStick, the full default model (256-d, 9 self + 9 cross layers, random weights: the run
+  time does not depend on the values), at 512/128, 1000/250 and 2000/500 nodes/lines per image
+  (nodes inside a 640x480 image, junction nodes first, every junction index < 2L);
+  ``--bf16`` also times the bfloat16 mode; ``--matcher-config NAME`` times the GlueStick of a config instead (e.g. the
+  shipped 128-d, 4-block model of ``sift_gluestick``);
+* the SuperPoint + LSD + wireframe front-end on a deterministic 640x480 image (random
+  SuperPoint weights: with them SuperPoint fills its keypoint budget, the slowest case);
+
+and torch's thread count. Peak memory is the process's peak resident set (VmHWM, reset before
+the timed runs where Linux allows it), so it includes the ~300 MB of torch itself.
+
+``--localization`` times single queries end to end against a built database: the synthetic
+stairs scene of ``python -m pipelines.demo`` (its ``{outputs}/demo/stairs/stairs`` folder:
+config.yaml, features.h5 of the database, lifted.h5, pairs.txt), with the demo's (default)
+configuration: extract the query image, match it with its top ``num_db`` retrieved database
+images, gather the 2D-3D correspondences, hybrid RANSAC. Each step's median over the queries.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from ..datasets.synthetic_inputs import random_pair, synthetic_image
+from ..models.gluestick import GlueStick
+from ..models.wireframe import SuperPointWireframe
+from ..cli import cli_errors
+from ..utils.fs import atomic_write_text
+
+MATCHER_SIZES = ((512, 128), (1000, 250), (2000, 500))
+
+FRONTEND_PHOTO = "gluestick_pair_img1.jpg"  # the facade photo shipped with the package
+
+
+def _rss_mb(field: str = "VmRSS") -> float | None:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
+
+
+def _reset_peak_rss() -> bool:
+    try:  # Linux: writing 5 resets the peak resident set size (VmHWM) of this process
+        Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
+
+
+def time_matcher(num_nodes: int, num_lines: int, repeats: int = 5, conf: dict | None = None) -> dict:
+    """Median wall time of one forward pass of the default GlueStick model (random weights),
+    under ``torch.inference_mode``. Returns
+    ``median_ms``, ``times_ms`` (every repeat, after one warm-up run), ``peak_mem_mb`` (None
+    where /proc is missing), ``base_mem_mb`` and ``threads``.
+    """
+    torch.manual_seed(0)
+    model = GlueStick(conf).eval()
+    data = random_pair(num_nodes, num_lines, model.conf["input_dim"])
+    with torch.inference_mode():
+        model(data)  # warm-up: allocator, kernel selection
+        base = _rss_mb("VmRSS")
+        peak_ok = _reset_peak_rss()
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            model(data)
+            times.append((time.perf_counter() - t0) * 1e3)
+    return {
+        "median_ms": statistics.median(times),
+        "times_ms": times,
+        "peak_mem_mb": _rss_mb("VmHWM") if peak_ok else None,
+        "base_mem_mb": base,
+        "threads": torch.get_num_threads(),
+    }
+
+
+def time_frontend(repeats: int = 5, image: np.ndarray | None = None, num_threads: int | None = 2,
+                  warmup: int = 1) -> dict[str, float]:
+    """Time SuperPointWireframe (random SuperPoint weights) on ``image`` (default: the
+    deterministic 640x480 synthetic_image()).
+
+    Returns median_ms (median wall time of one call over ``repeats`` calls after
+    ``warmup`` untimed calls), min_ms, and peak_mem_mb: the peak resident memory of the
+    process during the timed calls (VmHWM after resetting it; the whole-process peak
+    where the kernel does not allow the reset). ``num_threads`` sets torch's intra-op
+    threads for the run (restored afterwards); None leaves it unchanged.
+    """
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    image = synthetic_image() if image is None else image
+    previous_threads = torch.get_num_threads()
+    if num_threads is not None:
+        torch.set_num_threads(num_threads)
+    try:
+        extractor = SuperPointWireframe({"allow_random_weights": True})
+        for _ in range(warmup):
+            extractor(image)
+        _reset_peak_rss()
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            feats = extractor(image)
+            times.append(time.perf_counter() - start)
+        peak = _rss_mb("VmHWM")
+    finally:
+        torch.set_num_threads(previous_threads)
+    return {
+        "median_ms": float(np.median(times) * 1e3),
+        "min_ms": float(np.min(times) * 1e3),
+        "peak_mem_mb": float(peak) if peak is not None else float("nan"),
+        "num_nodes": int(len(feats["keypoints"])),
+        "num_lines": int(len(feats["lines"])),
+    }
+
+
+FRONTEND_VARIANTS = {  # name: (LSD through lsd_core's direct call, LSD overlapped with the detector)
+    "default": (True, True),
+    "sequential": (True, False),
+    "pytlsd": (False, True),
+}
+
+
+def time_frontend_variants(repeats: int = 5, num_threads: int = 2) -> list[dict]:
+    """The front-ends as shipped against two variants, alternating call by call in this one run:
+    ``sequential`` waits for the LSD lines before running the keypoint detector
+    (:data:`gluestick_loc.models.lsd.OVERLAP`), ``pytlsd`` lets ``pytlsd.lsd`` sub-sample the
+    image itself (``GLUESTICK_LOC_LSD_DIRECT=0``, its own LSD helper process).
+
+    Cases: SIFTWireframe (the default) at 640x480 and 1600x1200 (the shipped facade photo
+    resized) and SuperPointWireframe (random weights) at 640x480. Rows: extractor, size,
+    median ms per variant, the speed-up of the default over each, whether every variant gave
+    the default's features bit for bit, and the process's peak resident MB over the rows."""
+    from ..models import lsd
+    from ..models.sift import SIFTWireframe
+    from ..utils.io import read_image
+
+    photo = read_image(Path(__file__).resolve().parents[1] / "assets" / "train_images" / FRONTEND_PHOTO)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(num_threads)
+    helpers = {direct: lsd._LsdWorker({"GLUESTICK_LOC_LSD_DIRECT": "1" if direct else "0"}) for direct in (True, False)}
+    saved = lsd._worker
+    rows = []
+    try:
+        cases = [("SIFTWireframe", SIFTWireframe(), (640, 480)), ("SIFTWireframe", SIFTWireframe(), (1600, 1200)),
+                 ("SuperPointWireframe", SuperPointWireframe({"allow_random_weights": True}), (640, 480))]
+        for name, extractor, size in cases:
+            image = cv2.resize(photo, size, interpolation=cv2.INTER_AREA)
+            times: dict[str, list[float]] = {v: [] for v in FRONTEND_VARIANTS}
+            out: dict[str, dict] = {}
+            _reset_peak_rss()
+            for i in range(repeats + 1):
+                names = list(FRONTEND_VARIANTS)
+                for v in names[i % len(names):] + names[:i % len(names)]:  # rotate the order
+                    direct, lsd.OVERLAP = FRONTEND_VARIANTS[v]
+                    lsd._worker = helpers[direct]
+                    t0 = time.perf_counter()
+                    out[v] = extractor(image)
+                    if i:  # the first round warms up (and starts both helpers)
+                        times[v].append(time.perf_counter() - t0)
+            ref = out["default"]
+            same = all(np.array_equal(np.asarray(ref[k]), np.asarray(o[k])) for o in out.values() for k in ref)
+            ms = {v: 1e3 * statistics.median(t) for v, t in times.items()}
+            rows.append({"extractor": name, "size": list(size), "median_ms": ms,
+                         "speedup": {v: ms[v] / ms["default"] for v in ms if v != "default"},
+                         "same_features": bool(same), "peak_mem_mb": _rss_mb("VmHWM")})
+    finally:
+        lsd.OVERLAP = True
+        lsd._worker = saved
+        for helper in helpers.values():
+            helper.close()
+        torch.set_num_threads(previous)
+    return rows
+
+
+def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5, pair_threads: int | None = None
+                      ) -> dict:
+    """Time ``num_queries`` queries end to end against the database built in ``scene_out``.
+
+    scene_out: a scene folder of ``pipelines.sevenscenes`` (config.yaml, features.h5, lifted.h5,
+    pairs.txt); scene_data: its dataset folder (the query images, synthetic.json's camera).
+    The top-10 pairs are matched ``pair_threads`` at a time (default: the scene config's, as the
+    match stage does; see :func:`gluestick_loc.match.match_concurrently`).
+    Returns per-step median ms (extract, read_db, match, gather, ransac, total), the per-query
+    rows and the peak resident memory during the timed queries.
+    """
+    from omegaconf import OmegaConf
+
+    from ..datasets.pairs import pairs_by_query, parse_pairs
+    from ..features import from_storage
+    from ..localization.lift_db import read_lifted
+    from ..localization.localize import LocalizeConfig, estimate, gather
+    from ..match import PAIR_THREADS, match_concurrently
+    from ..models import build_extractor, build_matcher
+    from ..utils.h5 import open_h5, read_group
+    from ..utils.io import read_image
+
+    need = ["config.yaml", "features.h5", "lifted.h5", "pairs.txt"]
+    missing = [n for n in need if not (scene_out / n).is_file()]
+    if missing:
+        raise FileNotFoundError(f"{scene_out} lacks {missing}: build the demo database first "
+                                f"(python -m gluestick_loc.pipelines.demo --outputs <dir>)")
+    meta = scene_data / "synthetic.json"
+    if not meta.is_file():
+        raise FileNotFoundError(f"{meta} not found: --localization times the demo's synthetic scene")
+    camera = json.loads(meta.read_text())["camera"]
+    from ..datasets.sevenscenes import camera_from_config
+
+    camera = camera_from_config(camera)
+    conf = OmegaConf.load(scene_out / "config.yaml")
+    extractor, matcher = build_extractor(conf.extractor), build_matcher(conf.matcher)
+    lconf = LocalizeConfig.make(OmegaConf.to_container(conf.localization, resolve=True))
+    pair_threads = int(conf.get("pair_threads", PAIR_THREADS) if pair_threads is None else pair_threads)
+    retrieved = pairs_by_query(parse_pairs(scene_out / "pairs.txt"))
+    queries = sorted(retrieved)[:num_queries]
+    if not queries:
+        raise ValueError(f"{scene_out / 'pairs.txt'} has no pairs")
+    rows = []
+    with open_h5(scene_out / "features.h5") as fh, open_h5(scene_out / "lifted.h5") as lh:
+        def one(q: str) -> dict:
+            t = [time.perf_counter()]
+            feats = extractor(read_image(scene_data / q, grayscale=True))
+            t.append(time.perf_counter())
+            dbs = [d for d in retrieved[q][: lconf.num_db] if d in lh]
+            db = [(d, from_storage(read_group(fh, d, fh.filename), d), read_lifted(lh, d)) for d in dbs]
+            t.append(time.perf_counter())
+            preds = match_concurrently(matcher, [(feats, f) for _, f, _ in db], pair_threads)
+            items = [(d, pred, lifted) for pred, (d, _, lifted) in zip(preds, db)]
+            t.append(time.perf_counter())
+            corr = gather(feats, items, lconf)
+            t.append(time.perf_counter())
+            pose, info = estimate(corr, camera, lconf)
+            t.append(time.perf_counter())
+            ms = np.diff(t) * 1e3
+            return {"query": q, "num_db": len(dbs), "success": pose is not None,
+                    **dict(zip(("extract", "read_db", "match", "gather", "ransac"), ms.tolist())),
+                    "total": float(ms.sum())}
+
+        one(queries[0])  # warm-up: weights, allocator, helper processes
+        _reset_peak_rss()
+        rows = [one(q) for q in queries]
+        peak = _rss_mb("VmHWM")
+    steps = ("extract", "read_db", "match", "gather", "ransac", "total")
+    return {"median_ms": {k: float(np.median([r[k] for r in rows])) for k in steps}, "queries": rows,
+            "peak_mem_mb": peak, "threads": torch.get_num_threads(), "pair_threads": pair_threads,
+            "extractor": str(conf.extractor.name), "matcher": str(conf.matcher.name)}
+
+
+@cli_errors
+def main(argv=None) -> dict:
+    import sys
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if "--scale" in argv:  # the scale-out benchmark has its own options
+        from . import scale as benchmark_scale
+
+        return benchmark_scale.main(argv)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--localization", action="store_true",
+                   help="time single queries end to end against the demo's built stairs database")
+    p.add_argument("--outputs", type=Path, default=Path("outputs"), help="--localization: the demo's --outputs")
+    p.add_argument("--queries", type=int, default=5, help="--localization: number of queries timed")
+    p.add_argument("--pair-threads", type=int, default=None,
+                   help="--localization: pairs matched at once (default: the scene config's pair_threads)")
+    p.add_argument("--frontend", action="store_true",
+                   help="only the front-ends, against LSD run before the detector and LSD's own sub-sampling")
+    p.add_argument("--bf16", action="store_true", help="also time mixed_precision=bf16")
+    p.add_argument("--json", type=Path, help="write the results here")
+    p.add_argument("--matcher-config", default=None,
+                   help="time the GlueStick of this config instead of the full model (e.g. sift_gluestick; "
+                        "random weights of its size)")
+    a = p.parse_args(argv)
+    if a.threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {a.threads}")
+    if a.repeats < 1:
+        raise ValueError(f"--repeats must be >= 1, got {a.repeats}")
+    if a.frontend:
+        rows = time_frontend_variants(a.repeats, a.threads)
+        print(f"torch {torch.__version__}, {a.threads} threads; the variants alternate call by call in this run")
+        print("| extractor | image | default ms | LSD sequential ms | pytlsd sub-sampling ms | speed-up over each "
+              "| same features | peak MB |\n|---|---|---|---|---|---|---|---|")
+        for r in rows:
+            m, up = r["median_ms"], r["speedup"]
+            print(f"| {r['extractor']} | {r['size'][0]}x{r['size'][1]} | {m['default']:.0f} | {m['sequential']:.0f} | "
+                  f"{m['pytlsd']:.0f} | {up['sequential']:.2f}x / {up['pytlsd']:.2f}x | "
+                  f"{'yes' if r['same_features'] else 'NO'} | {r['peak_mem_mb'] or float('nan'):.0f} |")
+        if a.json:
+            atomic_write_text(a.json, json.dumps({"frontend": rows}, indent=2))
+        return {"frontend": rows}
+    if a.localization:
+        if a.queries < 1:
+            raise ValueError(f"--queries must be >= 1, got {a.queries}")
+        if a.pair_threads is not None and a.pair_threads < 1:
+            raise ValueError(f"--pair-threads must be >= 1, got {a.pair_threads}")
+        torch.set_num_threads(a.threads)
+        r = time_localization(a.outputs / "demo" / "stairs" / "stairs", a.outputs / "data" / "7scenes" / "stairs",
+                              a.queries, a.pair_threads)
+        m = r["median_ms"]
+        print(f"torch {torch.__version__}, {r['threads']} threads, pairs {r['pair_threads']} at a time; "
+              f"{r['extractor']} + {r['matcher']}, "
+              f"{len(r['queries'])} queries, {sum(q['success'] for q in r['queries'])} localized")
+        print("| step | median ms |\n|---|---|")
+        for k in ("extract", "read_db", "match", "gather", "ransac", "total"):
+            print(f"| {k} | {m[k]:.0f} |")
+        print(f"| peak MB (process) | {r['peak_mem_mb'] or float('nan'):.0f} |")
+        if a.json:
+            atomic_write_text(a.json, json.dumps(r, indent=2))
+        return r
+    base, title = {}, "full model"
+    if a.matcher_config:
+        from ..config import load_config, to_dict
+
+        m = to_dict(load_config(a.matcher_config).matcher)
+        if m.get("name") != "gluestick":
+            raise SystemExit(f"config {a.matcher_config!r} has no GlueStick matcher (matcher.name={m.get('name')!r})")
+        base = {k: v for k, v in m.items() if k in GlueStick.default_conf and k != "weights"}
+        base.pop("name", None)
+        title = f"{a.matcher_config}: {base.get('descriptor_dim')}-d, {len(base.get('GNN_layers', [])) // 2} blocks"
+    torch.set_num_threads(a.threads)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    results: dict = {"threads": torch.get_num_threads(), "matcher": [], "frontend": None}
+    modes = [("fp32", base)] + ([("bf16", {**base, "mixed_precision": "bf16"})] if a.bf16 else [])
+    print(f"| matcher ({title}) | mode | median ms | peak MB |\n|---|---|---|---|")
+    for n, l in MATCHER_SIZES:
+        for mode, conf in modes:
+            r = time_matcher(n, l, a.repeats, conf)
+            results["matcher"].append({"nodes": n, "lines": l, "mode": mode, **r})
+            print(f"| {n} nodes / {l} lines | {mode} | {r['median_ms']:.0f} | {r['peak_mem_mb'] or float('nan'):.0f} |")
+    fr = time_frontend(a.repeats, num_threads=a.threads)
+    results["frontend"] = fr
+    print(f"| front-end 640x480 ({fr['num_nodes']} nodes, {fr['num_lines']} lines) | fp32 | "
+          f"{fr['median_ms']:.0f} | {fr['peak_mem_mb']:.0f} |")
+    if a.json:
+        atomic_write_text(a.json, json.dumps(results, indent=2))
+    return results
+
+
+if __name__ == "__main__":
+    main()
