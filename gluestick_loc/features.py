@@ -69,7 +69,7 @@ def from_storage(group: dict[str, np.ndarray], name: str = "features") -> dict:
     feats = {k: np.asarray(group[k]) for k in FEATURE_KEYS if k in group}
     missing = [k for k in FEATURE_KEYS if k not in feats]
     if missing:
-        raise KeyError(f"{name} lacks {missing}: was it written by gluestick_loc.extract?")
+        raise KeyError(f"{name} lacks {missing}: was it written by gluestick_loc.stages.extract?")
     feats["num_junctions"] = int(feats["num_junctions"])
     validate(feats, name)
     return feats

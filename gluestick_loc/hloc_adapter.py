@@ -3,7 +3,7 @@
 Two ways, both writing hloc's matches layout plus the line datasets:
 
 1. :func:`match_features`, with the signature of hloc's ``match_features.main``: it runs
-   :mod:`gluestick_loc.match` on the same files (features from ``gluestick_loc.extract``)::
+   :mod:`gluestick_loc.stages.match` on the same files (features from ``gluestick_loc.stages.extract``)::
 
        from gluestick_loc import hloc_adapter
        conf = {"output": "matches-gluestick_loc", "model": {"name": "gluestick_loc", "config": "sift_gluestick"}}
@@ -38,7 +38,7 @@ again with lines. More in ``docs/hloc.md``.
 Readers: :func:`get_line_matches` is hloc's ``get_matches`` for lines; hloc's ``get_matches``
 and ``get_keypoints`` read the point matches as they are. Pairs matched with a rotated image
 (``rotations: 4``) are stored so that hloc's ``get_matches`` refuses them (see
-:mod:`gluestick_loc.match`).
+:mod:`gluestick_loc.stages.match`).
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ import torch
 from .api import match_rotations
 from .config import DEFAULT_CONFIG, load_config
 from .features import FEATURE_KEYS, to_storage
-from .match import (PAIR_THREADS, STORED_KEYS, ForeignFeaturesError, foreign_features_message, match_concurrently,
+from .stages.match import (PAIR_THREADS, STORED_KEYS, ForeignFeaturesError, foreign_features_message, match_concurrently,
                     read_matches, to_stored)
 from .models import build_extractor, build_matcher
 from .utils.h5 import names_to_pair, names_to_pair_old, open_h5
@@ -96,14 +96,14 @@ def _hloc_paths(conf: dict, pairs: Path, features, export_dir, matches, features
 def match_features(conf: dict, pairs: Path, features: Path | str, export_dir: Path | None = None,
                    matches: Path | None = None, features_ref: Path | None = None, overwrite: bool = False,
                    image_dir: Path | None = None) -> Path:
-    """hloc's ``match_features.main``, run by :mod:`gluestick_loc.match`: points *and* lines.
+    """hloc's ``match_features.main``, run by :mod:`gluestick_loc.stages.match`: points *and* lines.
 
     ``conf["model"]`` names the gluestick_loc config (``config``, default the shipped one) and
     ``overrides`` (``key=value`` strings); ``image_dir`` is needed for ``rotations=4``. Returns
     the matches path. Pairs already matched with lines are skipped; pairs that hold points only
     (written by hloc) are matched again.
     """
-    from . import match as match_stage
+    from .stages import match as match_stage
 
     model = dict(conf.get("model", {}))
     features_q, matches = _hloc_paths(conf, pairs, features, export_dir, matches, features_ref)
@@ -117,14 +117,14 @@ def get_line_matches(path: Path, name0: str, name1: str) -> tuple[np.ndarray, np
     """Line matches of a pair as hloc's ``get_matches`` gives point matches: (K, 2) int indices
     (name0's line, name1's line) into the ``lines`` of the features file, and (K,) scores.
 
-    Raises :class:`gluestick_loc.match.PointsOnlyMatchesError` for a pair written by hloc's own
+    Raises :class:`gluestick_loc.stages.match.PointsOnlyMatchesError` for a pair written by hloc's own
     writer (points only) and KeyError for a pair that is not in the file.
     """
     with open_h5(path) as h5:
         m = read_matches(h5, name0, name1)
     if "keypoints0" in m or "keypoints1" in m:
         raise ValueError(f"Matches file {path}: pair ({name0}, {name1}) was matched with a rotated image; its "
-                         "indices refer to the nodes stored with the pair: use gluestick_loc.match.read_matches.")
+                         "indices refer to the nodes stored with the pair: use gluestick_loc.stages.match.read_matches.")
     idx = np.flatnonzero(m["line_matches0"] >= 0)
     return np.stack([idx, m["line_matches0"][idx]], -1), m["line_matching_scores0"][idx]
 
@@ -157,7 +157,7 @@ def _stop_hloc_writers() -> dict:
 
 def hloc_writer(inp, match_path, hloc_writer_fn=None) -> None:
     """Write one prediction of hloc's loop. Ours (with ``line_matches0``): every stored key, as
-    :mod:`gluestick_loc.match` writes them; any other matcher's: hloc's own writer."""
+    :mod:`gluestick_loc.stages.match` writes them; any other matcher's: hloc's own writer."""
     pair, pred = inp
     if "line_matches0" not in pred:
         return hloc_writer_fn(inp, match_path)
@@ -190,7 +190,7 @@ def _warn_points_only(match_path, pairs_path, overwrite: bool = False) -> int:
     if overwrite or match_path is None or pairs_path is None or not Path(str(match_path)).is_file():
         return 0
     from .datasets.pairs import parse_pairs
-    from .match import group_state
+    from .stages.match import group_state
 
     with open_h5(match_path) as h5:
         keys = [find_pair_or_none(h5, a, b) for a, b in parse_pairs(pairs_path)]
@@ -212,7 +212,7 @@ class HlocMatcherMixin:
 
     hloc calls the matcher one pair at a time. As our match stage does, the plug-in matches
     ``pair_threads`` pairs at once (default: the config's, 2) with torch's threads split among
-    them (:func:`gluestick_loc.match.match_concurrently`): when hloc asks for pair i, it matches
+    them (:func:`gluestick_loc.stages.match.match_concurrently`): when hloc asks for pair i, it matches
     i and the next pairs of hloc's list (their features read from hloc's features files) and
     answers the next calls from those results. Rotation search runs one pair at a time.
     """
@@ -335,7 +335,7 @@ class HlocMatcherMixin:
             out[key] = torch.from_numpy(np.asarray(pred[key], dtype=np.int64))[None]
         for key in ("matching_scores0", "matching_scores1", "line_matching_scores0", "line_matching_scores1"):
             out[key] = torch.from_numpy(np.asarray(pred[key], dtype=np.float32))[None]
-        if k:  # indices into the rotated image's nodes: stored with them (see gluestick_loc.match)
+        if k:  # indices into the rotated image's nodes: stored with them (see gluestick_loc.stages.match)
             out["rotation1"] = torch.tensor([k])
             out["rotated_keypoints1"] = torch.from_numpy(np.asarray(feats1["keypoints"], np.float32))[None]
             out["rotated_lines1"] = torch.from_numpy(np.asarray(feats1["lines"], np.float32))[None]

@@ -1,17 +1,17 @@
 """One scene from images to poses: the stages in order, each resumable and redone when its
 provenance changed (:mod:`gluestick_loc.provenance`). The dataset adapters (``pipelines.sevenscenes``,
-``pipelines.inloc``) build a :class:`~gluestick_loc.localization.scene.Scene` and call
+``pipelines.inloc``) build a :class:`~gluestick_loc.datasets.scene.Scene` and call
 :func:`run_scene`::
 
     conf = load_config("localization/sevenscenes", overrides, kind="localization")
     metrics = run_scene(sevenscenes_scene(root, "chess", ...), conf, "outputs/chess")
 
-1. ``extract``  database + query features -> ``features.h5`` (:mod:`gluestick_loc.extract`)
+1. ``extract``  database + query features -> ``features.h5`` (:mod:`gluestick_loc.stages.extract`)
 2. ``pairs``    the given retrieval pairs (checked: pairs naming images that do not exist are
-                dropped with a message) or weight-free retrieval (:mod:`gluestick_loc.retrieval`)
+                dropped with a message) or weight-free retrieval (:mod:`gluestick_loc.stages.pairs`)
                 -> ``pairs.txt``
-3. ``match``    -> ``matches.h5`` (:mod:`gluestick_loc.match`)
-4. ``lift``     database features to 3D -> ``lifted.h5`` (:mod:`gluestick_loc.localization.lift_db`)
+3. ``match``    -> ``matches.h5`` (:mod:`gluestick_loc.stages.match`)
+4. ``lift``     database features to 3D -> ``lifted.h5`` (:mod:`gluestick_loc.stages.lift`)
 5. ``localize`` per method variant -> ``<variant>/`` (:mod:`gluestick_loc.localization.localize`):
                 logs.jsonl, results.txt (hloc format), metrics.json, figures/.
 
@@ -33,11 +33,13 @@ from typing import Mapping, Sequence
 
 from omegaconf import DictConfig, OmegaConf
 
-from . import executors, extract, match, report
+from . import executors, report
 from .config import to_dict
-from .localization import lift_db, localize
+from .localization import localize
 from .localization.localize import LocalizeConfig
-from .localization.scene import Scene, scene_pairs
+from .datasets.scene import Scene
+from .stages import extract, lift, match
+from .stages.pairs import scene_pairs
 from .utils.fs import atomic_write_json, atomic_write_text
 from .utils.h5 import list_parts, parts_dir_of
 
@@ -118,7 +120,7 @@ def run_scene(task: Scene, conf: DictConfig, out: Path, pairs_path: Path | None 
         return {}
     merged("match", matches)
     lift_conf = conf.get("lift_db") or {}
-    stats = timed("lift", lift_db.main, features, out / "lifted.h5", task.db_names, task.db_geometry,
+    stats = timed("lift", lift.main, features, out / "lifted.h5", task.db_names, task.db_geometry,
                   to_dict(conf.get("lifting")) or None, line_fill_px=int(lift_conf.get("line_fill_px", 0) or 0),
                   geometry_id=task.geometry_id, executor=executor, geometry_files=task.geometry_files)
     if stats is not None:  # None: a shard of the lift step

@@ -20,7 +20,8 @@ import cv2
 import numpy as np
 import pytest
 
-from gluestick_loc import extract, match, match_pair, weights
+from gluestick_loc import match_pair, weights
+from gluestick_loc.stages import extract, match
 from gluestick_loc.config import PACKAGE_DIR
 from gluestick_loc.pipelines import inloc as inloc_pipeline
 from gluestick_loc.pipelines import run as batch
@@ -334,9 +335,9 @@ def test_enospc_on_a_plain_write_names_the_open_file(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("args, named", [
-    (["-m", "gluestick_loc.extract", "--images", "{d}/only_text", "--export", "{d}/out/x.h5", "--config", "weightfree"],
+    (["-m", "gluestick_loc.stages.extract", "--images", "{d}/only_text", "--export", "{d}/out/x.h5", "--config", "weightfree"],
      "text.jpg"),
-    (["-m", "gluestick_loc.match", "--pairs", "{d}/pairs_latin1.txt", "--features", "{d}/features.h5",
+    (["-m", "gluestick_loc.stages.match", "--pairs", "{d}/pairs_latin1.txt", "--features", "{d}/features.h5",
       "--export", "{d}/out/x.h5"], "pairs_latin1.txt"),
 ], ids=["extract", "match"])
 def test_real_command_line_prints_no_traceback(scratch, args, named):

@@ -87,7 +87,7 @@ def test_localization_matches_with_its_own_matcher_settings_and_never_verifies()
     assert loc.matcher.filter_threshold == own.filter_threshold
     assert {k: float(v) for k, v in loc.matcher.support.items()} == {**two_view.matcher.support, **own.support}
     assert loc.matcher.weights == two_view.matcher.weights  # the network is shared
-    # the same matcher for a stage run outside the pipelines (gluestick_loc.match --use localization)
+    # the same matcher for a stage run outside the pipelines (gluestick_loc.stages.match --use localization)
     assert for_localization(load_config("sift_gluestick")).matcher == loc.matcher
 
 

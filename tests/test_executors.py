@@ -18,9 +18,10 @@ import h5py
 import numpy as np
 import pytest
 
-from gluestick_loc import executors, extract, match
+from gluestick_loc import executors
+from gluestick_loc.stages import extract, match
 from gluestick_loc.config import load_config
-from gluestick_loc.localization import lift_db
+from gluestick_loc.stages import lift as lift_db
 from gluestick_loc.executors import ExecutorConfig, SchedulerError, select_shard
 from gluestick_loc.utils.h5 import H5Store, ShardError, list_entries
 from gluestick_loc.utils.lock import LockedError
@@ -279,7 +280,7 @@ def _without_timings(path: Path) -> list[dict]:
 def room(tmp_path_factory):
     """A small synthetic 7-Scenes room and its undisturbed local pipeline run."""
     from gluestick_loc.datasets import synthetic
-    from gluestick_loc.localization.scene import sevenscenes_scene
+    from gluestick_loc.datasets.scene import sevenscenes_scene
     from gluestick_loc import pipeline
     from gluestick_loc.config import load_config, to_dict
 
@@ -382,7 +383,7 @@ def test_inloc_localization_on_dask_equals_the_local_run(cluster, tmp_path):
     from gluestick_loc.config import load_config, to_dict
     from gluestick_loc.datasets import synthetic
     from gluestick_loc.localization import localize
-    from gluestick_loc.localization.scene import inloc_scene
+    from gluestick_loc.datasets.scene import inloc_scene
 
     root = synthetic.generate("inloc", "room", tmp_path / "inloc", seed=0, num_db=12, num_query=3, scale=0.5)
     conf = load_config("localization/inloc", ["features=weightfree", "extractor.max_num_keypoints=512",

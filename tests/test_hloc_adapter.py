@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 import torch
 
-from gluestick_loc import hloc_adapter, match
+from gluestick_loc import hloc_adapter
+from gluestick_loc.stages import match
 from gluestick_loc.features import to_storage
 from gluestick_loc.hloc_adapter import HlocMatcherMixin
 from gluestick_loc.models.nn_endpoints import NNEndpointsMatcher
@@ -215,7 +216,7 @@ def test_plugin_names_features_without_lines_and_the_process_exits(tmp_path):
         pytest.fail("hloc's writer threads were left waiting: the process did not exit")
     assert proc.returncode != 0
     last = proc.stderr.strip().splitlines()[-1]
-    assert last.startswith("gluestick_loc.match.ForeignFeaturesError: Features file ")
+    assert last.startswith("gluestick_loc.stages.match.ForeignFeaturesError: Features file ")
     assert "feats-sift.h5: image 'q/a.png' has no lines" in last and "float16 keypoints" in last
 
 
@@ -245,7 +246,7 @@ def test_plugin_refuses_rotations_without_the_image_folder(tmp_path):
 def test_plugin_matches_a_rotated_pair_as_the_match_stage_does(tmp_path, monkeypatch):
     import cv2
 
-    from gluestick_loc import extract
+    from gluestick_loc.stages import extract
     from gluestick_loc.config import PACKAGE_DIR, load_config
 
     images = tmp_path / "images"

@@ -17,7 +17,8 @@ import pytest
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("hloc") is None,
                                 reason="hloc is not installed (not on PyPI)")
 
-from gluestick_loc import extract, hloc_adapter, match  # noqa: E402
+from gluestick_loc import hloc_adapter  # noqa: E402
+from gluestick_loc.stages import extract, match  # noqa: E402
 from gluestick_loc.config import PACKAGE_DIR, load_config  # noqa: E402
 from gluestick_loc.utils.h5 import names_to_pair  # noqa: E402
 

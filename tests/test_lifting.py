@@ -374,7 +374,7 @@ def test_a_line_on_a_depth_edge_is_lifted_on_the_foreground_surface():
 
 
 def test_lift_db_applies_the_edge_rule_to_rendered_depth_only():
-    from gluestick_loc.localization.lift_db import LINE_KEY, lift_image
+    from gluestick_loc.stages.lift import LINE_KEY, lift_image
 
     depth = np.full((H, W), 2.0)
     depth[:, W // 2:] = 3.0

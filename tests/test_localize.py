@@ -8,7 +8,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from gluestick_loc.evaluation.localization import pose_error
-from gluestick_loc.localization import baseline, lift_db
+from gluestick_loc.localization import baseline
+from gluestick_loc.stages import lift as lift_db
 from gluestick_loc.localization.localize import LocalizeConfig, deduplicate, gather, localize
 from gluestick_loc.utils.geometry import Pose
 from gluestick_loc.utils.h5 import H5Store, open_h5

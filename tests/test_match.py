@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from gluestick_loc import match
+from gluestick_loc.stages import match
 from gluestick_loc.config import load_config
 from gluestick_loc.features import to_storage
 from gluestick_loc.models import build_matcher
@@ -94,7 +94,7 @@ def test_match_stage_matches_points_only_pairs_again_with_lines(features, tmp_pa
     assert (m["matches0"] >= 0).mean() > 0.9 and (m["line_matches0"] >= 0).all()
     # a second run has nothing left to do
     caplog.clear()
-    with caplog.at_level(logging.INFO, logger="gluestick_loc.match"):
+    with caplog.at_level(logging.INFO, logger="gluestick_loc.stages.match"):
         match.main(conf, pairs_file(tmp_path, [(NAMES[0], NAMES[1]), (NAMES[0], NAMES[2])]), features, out)
     assert "already in" in caplog.text and "point matches only" not in caplog.text
 
@@ -109,7 +109,7 @@ def test_points_only_pairs_of_a_part_file_are_matched_again_with_lines(features,
     match.main(conf, pairs_file(tmp_path, [(NAMES[0], NAMES[2])]), features, out)
     write_like_hloc(out, NAMES[1], NAMES[0], np.full(40, -1), np.zeros(40))
     provenance.record(out, match.provenance_of(conf, features))  # as if this run had written it
-    with caplog.at_level(logging.WARNING, logger="gluestick_loc.match"):
+    with caplog.at_level(logging.WARNING, logger="gluestick_loc.stages.match"):
         match.main(conf, pairs_file(tmp_path, [(NAMES[0], NAMES[1]), (NAMES[0], NAMES[2])]), features, out)
     assert "1 of the 2 pairs" in caplog.text and "point matches only" in caplog.text
     with h5py.File(out, "r") as h5:
@@ -131,7 +131,7 @@ def test_match_stage_refuses_hloc_features_without_lines_before_any_work(tmp_pat
             grp.create_dataset("image_size", data=np.array([640, 480]))
     out = tmp_path / "matches.h5"
     with pytest.raises(match.ForeignFeaturesError, match=r"feats-sift.h5: image 'seq-01/frame-000000.color.png' "
-                                                         r"has no lines .*float16 keypoints.*gluestick_loc.extract"):
+                                                         r"has no lines .*float16 keypoints.*gluestick_loc.stages.extract"):
         match.main(load_config("weightfree"), pairs_file(tmp_path, [tuple(NAMES[:2])]), path, out)
     assert not out.exists() and not out.with_name(out.name + ".parts").exists()
 
@@ -167,7 +167,7 @@ def test_old_rotation_layout_is_matched_again(features, tmp_path, caplog):
               "rotation1": np.int64(1), "keypoints1": f1["keypoints"], "lines1": f1["lines"]}
     with H5Store(out) as store:
         store.write(names_to_pair(*NAMES[:2]), legacy)
-    with H5Store(out) as store, caplog.at_level(logging.WARNING, logger="gluestick_loc.match"):
+    with H5Store(out) as store, caplog.at_level(logging.WARNING, logger="gluestick_loc.stages.match"):
         pairs, done = match.stored_pairs([(NAMES[1], NAMES[0]), (NAMES[0], NAMES[2])], store, out)
     assert pairs == [tuple(NAMES[:2]), (NAMES[0], NAMES[2])] and not done  # in the stored order
     assert "old rotation layout" in caplog.text

@@ -17,7 +17,7 @@ import scipy.io
 from gluestick_loc.datasets import inloc, synthetic
 from gluestick_loc.datasets.pairs import parse_pairs, write_pairs
 from gluestick_loc.localization.results import read_hloc_logs, read_results
-from gluestick_loc.localization.scene import cutout_pose
+from gluestick_loc.datasets.scene import cutout_pose
 from gluestick_loc.pipelines import inloc as inloc_pipeline
 from gluestick_loc.pipelines import run as batch
 from gluestick_loc.pipelines import sevenscenes

@@ -9,7 +9,7 @@ import h5py
 import numpy as np
 import pytest
 
-from gluestick_loc import extract, match
+from gluestick_loc.stages import extract, match
 from gluestick_loc.config import load_config
 from gluestick_loc.utils.h5 import list_entries, names_to_pair
 
@@ -189,9 +189,11 @@ def test_code_digest_follows_code_not_comments_or_docstrings(tmp_path):
 
 
 def test_each_stage_records_the_digest_of_its_own_code():
-    from gluestick_loc import extract, match, provenance, retrieval
+    from gluestick_loc import provenance
+    from gluestick_loc.stages import extract, match, pairs as retrieval
     from gluestick_loc.config import load_config
-    from gluestick_loc.localization import lift_db, localize
+    from gluestick_loc.localization import localize
+    from gluestick_loc.stages import lift as lift_db
 
     rec = extract.provenance_of(load_config("weightfree")).versions
     assert rec["gluestick_loc_code"] == provenance.code_digest(extract.CODE)

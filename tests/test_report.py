@@ -18,9 +18,9 @@ from gluestick_loc import report
 from gluestick_loc.report import browser
 from gluestick_loc.config import load_config
 from gluestick_loc.datasets import synthetic
-from gluestick_loc.localization import lift_db
+from gluestick_loc.stages import lift as lift_db
 from gluestick_loc.localization.localize import finish, retrieved_of
-from gluestick_loc.localization.scene import sevenscenes_scene
+from gluestick_loc.datasets.scene import sevenscenes_scene
 from gluestick_loc.localization.solvers import SOLVER_SPECS
 from gluestick_loc.pipeline import run_scene
 from gluestick_loc.utils.fs import read_journal, write_jsonl

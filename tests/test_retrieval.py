@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from gluestick_loc import retrieval
+from gluestick_loc.stages import pairs as retrieval
 from gluestick_loc.datasets.pairs import parse_pairs
 from gluestick_loc.utils.io import read_image
 

@@ -12,7 +12,7 @@ import h5py
 import numpy as np
 import pytest
 
-from gluestick_loc import extract, match
+from gluestick_loc.stages import extract, match
 from gluestick_loc.config import DEFAULT_CONFIG, load_config
 from gluestick_loc.utils.h5 import list_entries, names_to_pair
 
@@ -102,7 +102,7 @@ def _kill_when_part_written(cmd, out: Path, timeout=120):
 @pytest.mark.slow
 def test_extract_and_match_survive_sigkill(images, features, tmp_path):
     out = tmp_path / "features.h5"
-    cmd = [sys.executable, "-m", "gluestick_loc.extract", "--images", str(images), "--export", str(out), *CONF]
+    cmd = [sys.executable, "-m", "gluestick_loc.stages.extract", "--images", str(images), "--export", str(out), *CONF]
     assert _kill_when_part_written(cmd, out) == -signal.SIGKILL
     assert not out.exists()  # nothing half-written at the final name
     subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True)
@@ -117,7 +117,7 @@ def test_extract_and_match_survive_sigkill(images, features, tmp_path):
     pairs_file = tmp_path / "pairs.txt"
     pairs_file.write_text("".join(f"{a} {b}\n" for a, b in all_pairs(names)[:60]))
     mout = tmp_path / "matches.h5"
-    mcmd = [sys.executable, "-m", "gluestick_loc.match", "--pairs", str(pairs_file), "--features", str(out),
+    mcmd = [sys.executable, "-m", "gluestick_loc.stages.match", "--pairs", str(pairs_file), "--features", str(out),
             "--export", str(mout)]
     assert _kill_when_part_written(mcmd, mout) == -signal.SIGKILL
     subprocess.run(mcmd, cwd=ROOT, check=True, capture_output=True)
@@ -160,3 +160,33 @@ def test_match_stage_rotation_option_recovers_a_rotated_copy(tmp_path, data_dir)
     assert np.median(err) < 1.0
     with pytest.raises(ValueError, match="image_dir"):
         match.main(conf, pairs, feats, tmp_path / "m2.h5")
+
+
+@pytest.mark.parametrize("old,new", [("gluestick_loc.extract", "gluestick_loc.stages.extract"),
+                                     ("gluestick_loc.match", "gluestick_loc.stages.match"),
+                                     ("gluestick_loc.retrieval", "gluestick_loc.stages.pairs"),
+                                     ("gluestick_loc.localization.lift_db", "gluestick_loc.stages.lift"),
+                                     ("gluestick_loc.localization.scene", "gluestick_loc.datasets.scene")])
+def test_the_old_module_paths_forward_to_the_stages(old, new):
+    import importlib
+    import warnings
+
+    sys.modules.pop(old, None)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        module = importlib.import_module(old)
+    assert any(issubclass(w.category, DeprecationWarning) and new in str(w.message) for w in caught)
+    name = {"gluestick_loc.stages.lift": "main", "gluestick_loc.datasets.scene": "Scene"}.get(new, "cli")
+    assert getattr(module, name) is getattr(importlib.import_module(new), name)
+    if old.endswith("scene"):  # split in two: the pairs of a scene are the pairs stage's
+        assert module.scene_pairs is importlib.import_module("gluestick_loc.stages.pairs").scene_pairs
+    with pytest.raises(AttributeError, match="moved to"):
+        module.no_such_name
+
+
+def test_the_old_stage_command_still_runs_the_stage(tmp_path):
+    """``python -m gluestick_loc.extract`` (the old entry point) is the extract stage's command."""
+    run = subprocess.run([sys.executable, "-m", "gluestick_loc.extract", "--images", str(tmp_path / "none"),
+                          "--export", str(tmp_path / "f.h5")], capture_output=True, text=True, cwd=ROOT)
+    assert run.returncode == 2 and "moved to gluestick_loc.stages.extract" in run.stderr
+    assert str(tmp_path / "none") in run.stderr and "Traceback" not in run.stderr

@@ -38,9 +38,9 @@ from .. import executors
 from ..config import load_config, to_dict
 from ..datasets import inloc, synthetic
 from ..datasets.pairs import write_pairs
-from ..extract import ExtractWork
-from ..localization.lift_db import LiftWork
-from ..match import MatchWork, pair_key
+from ..stages.extract import ExtractWork
+from ..stages.lift import LiftWork
+from ..stages.match import MatchWork, pair_key
 from ..utils.fs import atomic_write_json, atomic_write_text
 from ..utils.h5 import H5Store
 
@@ -109,7 +109,7 @@ def _localize(root: Path, work_dir: Path, pairs: list[tuple[str, str]], ex: exec
     import shutil
 
     from ..localization import localize
-    from ..localization.scene import inloc_scene
+    from ..datasets.scene import inloc_scene
 
     pairs_path = write_pairs(work_dir / "pairs.txt", pairs)
     lconf = load_config("localization/inloc", kind="localization").localization
@@ -153,7 +153,7 @@ def run_size(n: int, workers: int, args, conf) -> dict:
 
 def incremental(n: int, args, conf) -> dict:
     """Full extraction of all but 1 % of the cutouts, then the remaining 1 % added (local)."""
-    from .. import extract
+    from ..stages import extract
 
     root = dataset(args.out / "data" / f"inloc-{n}", n, args.queries, args.cutout_scale)
     names = inloc.list_cutouts(root)

@@ -199,7 +199,7 @@ def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5, p
     scene_out: a scene folder of ``pipelines.sevenscenes`` (config.yaml, features.h5, lifted.h5,
     pairs.txt); scene_data: its dataset folder (the query images, synthetic.json's camera).
     The top-10 pairs are matched ``pair_threads`` at a time (default: the scene config's, as the
-    match stage does; see :func:`gluestick_loc.match.match_concurrently`).
+    match stage does; see :func:`gluestick_loc.stages.match.match_concurrently`).
     Returns per-step median ms (extract, read_db, match, gather, ransac, total), the per-query
     rows and the peak resident memory during the timed queries.
     """
@@ -207,9 +207,9 @@ def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5, p
 
     from ..datasets.pairs import pairs_by_query, parse_pairs
     from ..features import from_storage
-    from ..localization.lift_db import read_lifted
+    from ..stages.lift import read_lifted
     from ..localization.localize import LocalizeConfig, estimate, gather
-    from ..match import PAIR_THREADS, match_concurrently
+    from ..stages.match import PAIR_THREADS, match_concurrently
     from ..models import build_extractor, build_matcher
     from ..utils.h5 import open_h5, read_group
     from ..utils.io import read_image

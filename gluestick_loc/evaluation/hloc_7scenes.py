@@ -10,8 +10,8 @@ gluestick_loc. Reads what the generator writes next to the scene folders
 ``localize_sfm.main`` and the 7-Scenes evaluation ``Cambridge.utils.evaluate``):
 
 * ``hloc_sift``: hloc's SIFT (``extract_features.confs["sift"]``, colour frames) + ``NN-ratio``;
-* ``ours``: the features.h5 / matches.h5 written by ``gluestick_loc.extract`` and
-  ``gluestick_loc.match`` (``--config``, default ``sift_gluestick``), points only: hloc's
+* ``ours``: the features.h5 / matches.h5 written by ``gluestick_loc.stages.extract`` and
+  ``gluestick_loc.stages.match`` (``--config``, default ``sift_gluestick``), points only: hloc's
   triangulation and ``localize_sfm`` read the keypoints and ``matches0``;
 
 each localized against the triangulated model (``sparse``) and the depth-corrected one
@@ -168,11 +168,11 @@ def run(dataset: Path, scene: str, pairs: Path, outputs: Path, config: str = "si
         d = outputs / "ours"
         d.mkdir(exist_ok=True)
         cfg = ["--config", config]
-        _ours(["gluestick_loc.extract", "--images", str(images), "--glob", "**/*.color.png",
+        _ours(["gluestick_loc.stages.extract", "--images", str(images), "--glob", "**/*.color.png",
                "--export", str(d / "features.h5"), *cfg])
-        _ours(["gluestick_loc.match", "--pairs", str(db_pairs), "--features", str(d / "features.h5"),
+        _ours(["gluestick_loc.stages.match", "--pairs", str(db_pairs), "--features", str(d / "features.h5"),
                "--export", str(d / "matches-db.h5"), *cfg])
-        _ours(["gluestick_loc.match", "--pairs", str(pairs), "--features", str(d / "features.h5"),
+        _ours(["gluestick_loc.stages.match", "--pairs", str(pairs), "--features", str(d / "features.h5"),
                "--export", str(d / "matches-query.h5"), *cfg])
         inputs["ours"] = (d / "features.h5", d / "matches-db.h5", d / "matches-query.h5", time.time() - t0)
 

@@ -38,7 +38,7 @@ from ..config import load_config, to_dict
 from ..datasets import synthetic
 from ..localization import localize
 from .localization import threshold_key
-from ..localization.scene import inloc_scene, sevenscenes_scene
+from ..datasets.scene import inloc_scene, sevenscenes_scene
 from ..pipeline import run_scene, variant_localize_conf
 from ..utils.fs import atomic_write_json, atomic_write_text
 from ..utils.h5 import list_entries

@@ -80,7 +80,7 @@ from .results import collect_hloc_logs, hloc_loc_entry_from_files, save_loc_entr
 
 logger = logging.getLogger(__name__)
 # The code whose edits change this stage's outputs (provenance.code_digest).
-CODE = ("localization", "utils.geometry", "features", "match", "datasets.pairs")
+CODE = ("localization", "utils.geometry", "features", "stages.match", "datasets.pairs")
 METHODS = ("hybrid", "pycolmap")
 HLOC_LOC_DIR = "hloc_loc"  # per-query hloc log entries, collected into results.txt_logs.pkl
 
@@ -474,7 +474,7 @@ def localize_query(name: str, dbs: Sequence[str], camera_of: Callable[[str], Map
 
     Returns (log entry, pose or None, correspondences or None, estimator info)."""
     from ..features import from_storage
-    from ..match import read_matches
+    from ..stages.match import read_matches
     from ..utils.h5 import read_group
     from . import baseline
 
@@ -646,7 +646,7 @@ def main(conf: LocalizeConfig | Mapping | None, scene, pairs: str | Path, featur
          figures: Mapping | None = None, overwrite: bool = False,
          executor: "executors.ExecutorConfig | Mapping | None" = None,
          stats: "executors.RunStats | None" = None) -> dict | None:
-    """Localize every query of ``scene`` (a :class:`~gluestick_loc.localization.scene.Scene`)
+    """Localize every query of ``scene`` (a :class:`~gluestick_loc.datasets.scene.Scene`)
     from files into ``outdir`` (see the module doc). Returns the metrics (None for a shard).
 
     ``conf``: :class:`LocalizeConfig` options; ``method``: ``hybrid`` or ``pycolmap``;

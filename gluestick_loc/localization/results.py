@@ -114,7 +114,7 @@ def hloc_loc_entry(corr, info: Mapping, pose, matches: Mapping[str, Mapping[str,
     ``corr``: the query's :class:`~gluestick_loc.localization.localize.Correspondences`;
     ``info``: the estimator's info (``inliers_points`` / ``inliers_lines`` boolean masks over
     ``corr``; missing or mis-sized masks count as no inliers); ``pose``: world-to-camera or None;
-    ``matches[db]``: what :func:`gluestick_loc.match.read_matches` gave for (query, db);
+    ``matches[db]``: what :func:`gluestick_loc.stages.match.read_matches` gave for (query, db);
     ``db_keypoints[db]``: (N_db, 2) keypoints of the db image in the features file (a
     rotation-searched pair's own ``keypoints1`` take precedence).
 
@@ -188,7 +188,7 @@ def read_hloc_logs(results: str | Path) -> dict:
 def hloc_loc_entry_from_files(query: str, corr, info: Mapping, pose, features_h5, matches_h5) -> dict:
     """:func:`hloc_loc_entry` of a query, reading its matches with the databases it used and
     their keypoints from the open features / matches files."""
-    from ..match import read_matches
+    from ..stages.match import read_matches
 
     names = list(corr.db_names)
     matches = {db: read_matches(matches_h5, query, db) for db in names}

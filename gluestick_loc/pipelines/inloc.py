@@ -19,7 +19,7 @@ SIMPLE_PINHOLE, f = 4032 * 28 / 36 px scaled to the image size, c = image centre
 48 / 48 px at the iPhone's 4032 px width, as hloc's, scaled to each query's width
 (``localization.threshold_width``): 12 px for the synthetic layout's 1008 px queries. ``results.txt`` names queries by their basename (``IMG_0801.JPG``), as hloc.
 A failed query gets the pose of its top-1 cutout, recovered by PnP between the cutout's pixels
-and its XYZcut (:func:`gluestick_loc.localization.scene.cutout_pose`).
+and its XYZcut (:func:`gluestick_loc.datasets.scene.cutout_pose`).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from typing import Sequence
 from gluestick_loc import executors, report
 from gluestick_loc.cli import add_common_flags, cli_errors
 from gluestick_loc.config import to_dict
-from gluestick_loc.localization.scene import inloc_scene
+from gluestick_loc.datasets.scene import inloc_scene
 from gluestick_loc.localization.summary import write_summary
 from gluestick_loc.pipeline import STAGES, run_scene
 

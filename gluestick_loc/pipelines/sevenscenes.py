@@ -17,7 +17,7 @@ links them).
 
 Real 7-Scenes options (``configs/localization/sevenscenes.yaml``, ``dataset.*``): ``depth_dir``,
 ``sfm_model``, ``test_list`` and ``camera``; see
-:func:`gluestick_loc.localization.scene.sevenscenes_scene`.
+:func:`gluestick_loc.datasets.scene.sevenscenes_scene`.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from typing import Sequence
 from gluestick_loc import executors, report
 from gluestick_loc.cli import add_common_flags, cli_errors
 from gluestick_loc.config import to_dict
-from gluestick_loc.localization.scene import list_sevenscenes, sevenscenes_scene
+from gluestick_loc.datasets.scene import list_sevenscenes, sevenscenes_scene
 from gluestick_loc.localization.summary import write_summary
 from gluestick_loc.pipeline import STAGES, run_scene
 

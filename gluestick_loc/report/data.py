@@ -41,7 +41,7 @@ def _pose7(pose) -> list[float]:
 
 
 def write_scene_info(scene, out: str | Path) -> Path:
-    """``{out}/scene.json`` of a :class:`~gluestick_loc.localization.scene.Scene` (atomic).
+    """``{out}/scene.json`` of a :class:`~gluestick_loc.datasets.scene.Scene` (atomic).
 
     Database cameras: the pose of ``scene.db_pose`` (7-Scenes: a pose file per image), or only
     the centre from ``scene.db_center`` when the scene has one (InLoc: the scan position, as a

@@ -143,7 +143,7 @@ def reprojection(vdir: Path, row: Mapping, entry: Mapping | None, image_root: Pa
 def match_figure(scene_dir: Path, row: Mapping, db: str | None, image_root: Path | None, mh, fh
                  ) -> tuple[np.ndarray | None, str]:
     """(BGR figure of the query's matches with ``db``, or None; a caption)."""
-    from ..match import read_matches
+    from ..stages.match import read_matches
     from ..viz.matches import draw_matches
 
     if db is None:

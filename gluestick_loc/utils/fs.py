@@ -179,3 +179,19 @@ class Journal:
 def write_jsonl(path: str | os.PathLike, entries: Iterable[dict]) -> Path:
     """Replace ``path`` atomically with one JSON line per entry."""
     return atomic_write_text(path, "".join(json.dumps(e) + "\n" for e in entries))
+
+
+def check_contained(name: str, root: str | Path, source: str = "image list") -> str:
+    """``name`` if it names a file below ``root``: relative, without ``..``, not leaving the root
+    through a symbolic link; else ValueError naming it and ``source``."""
+    if not name or Path(name).is_absolute() or name.startswith(("/", "\\")) or ".." in Path(name).parts \
+            or ".." in name.split("\\"):
+        raise ValueError(f"{source}: image name {name!r} is not a path below the image root {root} "
+                         "(absolute paths and '..' are refused)")
+    root = Path(root)
+    try:
+        (root / name).resolve().relative_to(root.resolve())
+    except ValueError:
+        raise ValueError(f"{source}: image name {name!r} leads outside the image root {root} "
+                         "(through a symbolic link)") from None
+    return name
