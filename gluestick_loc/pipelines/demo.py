@@ -1,6 +1,7 @@
 """``make demo``: the toolkit's main jobs on embedded data, with zero downloads.
 
-1. Two-view matching of the bundled facade pair (weight-free configuration):
+1. Two-view matching of the bundled facade pair (the default configuration, ``sift_gluestick``:
+   SIFT + wireframe and the shipped GlueStick weights):
    ``outputs/demo/pair/matches.png``.
 2. Localization on the synthetic 'stairs' scene in 7-Scenes layout (generated once into
    ``outputs/data/7scenes``), points only vs points + lines; the comparison table is printed

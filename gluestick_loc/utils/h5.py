@@ -446,7 +446,3 @@ def find_pair(h5: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
             if key in h5:
                 return key, rev
     raise KeyError(f"Pair ({name0}, {name1}) is not in {h5.filename}")
-
-
-def iter_unique(items: Iterable[str]) -> list[str]:
-    return list(dict.fromkeys(items))
