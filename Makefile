@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test benchmark soak docs clean
+.PHONY: install demo test test-fast benchmark soak docs clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -28,6 +28,11 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest tests
+
+# The inner loop (about a minute on 2 cores): every test file, without the tests tests/slow.txt
+# lists (end-to-end runs, kills, renders). CI runs the full `make test`.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest tests -m "not slow" -q
 
 benchmark: $(STAMP)
 	$(BIN)/python -m gluestick_loc.benchmarks.speed

@@ -22,7 +22,6 @@ import pytest
 from gluestick_loc.datasets import synthetic
 
 ROOT = Path(__file__).resolve().parent.parent
-pytestmark = pytest.mark.slow
 # Weight-free features, small caps: a few seconds per run.
 # Figures of the first three queries (the second fails: two figures a variant).
 ARGS = ["features=weightfree", "extractor.max_num_keypoints=512", "retrieval.num_pairs=3", "figures.num_queries=3"]

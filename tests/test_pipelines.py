@@ -22,7 +22,6 @@ from gluestick_loc.pipelines import inloc as inloc_pipeline
 from gluestick_loc.pipelines import run as batch
 from gluestick_loc.pipelines import sevenscenes
 
-pytestmark = pytest.mark.slow
 FAST = ["retrieval.num_pairs=4", "figures.num_queries=1"]
 
 

@@ -25,7 +25,6 @@ from gluestick_loc.localization.solvers import SOLVER_SPECS
 from gluestick_loc.pipeline import run_scene
 from gluestick_loc.utils.fs import read_journal, write_jsonl
 
-pytestmark = pytest.mark.slow
 OVERRIDES = ["retrieval.num_pairs=4", "localization.num_db=4", "figures.num_queries=1"]
 
 
