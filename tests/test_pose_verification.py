@@ -11,7 +11,7 @@ from gluestick_loc.config import ConfigError
 from gluestick_loc.datasets import synthetic
 from gluestick_loc.localization import pose_verification as pv
 from gluestick_loc.localization.localize import LocalizeConfig, estimate, estimate_verified
-from gluestick_loc.localization.scene import sevenscenes_scene
+from gluestick_loc.datasets.scene import sevenscenes_scene
 from gluestick_loc.utils.geometry import Pose
 from gluestick_loc.utils.io import read_image
 

@@ -153,9 +153,9 @@ def test_the_readme_stage_commands_run_on_the_shipped_photo_pair(tmp_path):
     (tmp_path / "db.txt").write_text("gluestick_pair_img2.jpg\n")
     stages = {}
     for c in readme_commands():
-        if c[:2] == ["python", "-m"] and c[2] in ("gluestick_loc.extract", "gluestick_loc.retrieval", "gluestick_loc.match"):
+        if c[:2] == ["python", "-m"] and c[2] in ("gluestick_loc.stages.extract", "gluestick_loc.stages.pairs", "gluestick_loc.stages.match"):
             stages.setdefault(c[2], c)  # the first of each: the Stages section, before scale-out
-    assert list(stages) == ["gluestick_loc.extract", "gluestick_loc.retrieval", "gluestick_loc.match"]
+    assert list(stages) == ["gluestick_loc.stages.extract", "gluestick_loc.stages.pairs", "gluestick_loc.stages.match"]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     for c in stages.values():
         argv = [sys.executable, *[{"DIR": str(images)}.get(t, t) for t in c[1:]]]
@@ -169,7 +169,7 @@ def test_the_readme_stage_commands_run_on_the_shipped_photo_pair(tmp_path):
         ("gluestick_pair_img1.jpg", "gluestick_pair_img2.jpg")]
     with h5py.File(tmp_path / "outputs" / "features.h5", "r") as f:
         assert sorted(f) == ["gluestick_pair_img1.jpg", "gluestick_pair_img2.jpg"]
-    from gluestick_loc.match import read_matches
+    from gluestick_loc.stages.match import read_matches
 
     with h5py.File(tmp_path / "outputs" / "matches.h5", "r") as f:
         m = read_matches(f, "gluestick_pair_img1.jpg", "gluestick_pair_img2.jpg")

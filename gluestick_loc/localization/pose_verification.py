@@ -96,7 +96,7 @@ class DenseView:
 
 def dense_view(image: np.ndarray, geometry: Mapping[str, Any], step: int, window: int) -> DenseView:
     """Sample a database image every ``step`` pixels with its geometry (see
-    :mod:`~gluestick_loc.localization.lift_db`): ``{"depth" (H, W) metres, "K" (3, 3) COLMAP
+    :mod:`~gluestick_loc.stages.lift`): ``{"depth" (H, W) metres, "K" (3, 3) COLMAP
     convention, "world_from_cam" (4, 4)}`` or ``{"xyz" (H, W, 3), "T" (4, 4) world_from_xyz or
     None}``. ``image`` (H, W) grey. Samples without geometry (depth <= 0, NaN) are dropped."""
     H, W = image.shape[:2]
