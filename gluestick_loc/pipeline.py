@@ -12,7 +12,7 @@ provenance changed (:mod:`gluestick_loc.provenance`). The dataset adapters (``pi
                 -> ``pairs.txt``
 3. ``match``    -> ``matches.h5`` (:mod:`gluestick_loc.stages.match`)
 4. ``lift``     database features to 3D -> ``lifted.h5`` (:mod:`gluestick_loc.stages.lift`)
-5. ``localize`` per method variant -> ``<variant>/`` (:mod:`gluestick_loc.localization.localize`):
+5. ``localize`` per method variant -> ``<variant>/`` (:mod:`gluestick_loc.stages.localize`):
                 logs.jsonl, results.txt (hloc format), metrics.json, figures/.
 
 Before the stages, ``scene.json`` records the scene's queries, cameras, ground truth and database
@@ -35,10 +35,9 @@ from omegaconf import DictConfig, OmegaConf
 
 from . import executors, report
 from .config import to_dict
-from .localization import localize
 from .localization.localize import LocalizeConfig
 from .datasets.scene import Scene
-from .stages import extract, lift, match
+from .stages import extract, lift, localize, match
 from .stages.pairs import scene_pairs
 from .utils.fs import atomic_write_json, atomic_write_text
 from .utils.h5 import list_parts, parts_dir_of

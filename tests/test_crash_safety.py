@@ -229,7 +229,7 @@ def test_localize_main_runs_a_scene_from_files_like_the_pipeline(data, ref, tmp_
     """hloc's localize_sfm shape: the library function alone, on the pipeline's files, gives the
     pipeline's results bit for bit (in this process, after other queries ran: no hidden state)."""
     from gluestick_loc.config import load_config, to_dict
-    from gluestick_loc.localization import localize
+    from gluestick_loc.stages import localize
     from gluestick_loc.datasets.scene import sevenscenes_scene
     from gluestick_loc.pipeline import variant_localize_conf
 
@@ -315,7 +315,7 @@ def test_localize_refuses_match_indices_out_of_range_naming_file_and_pair(data, 
     import h5py
 
     from gluestick_loc.config import load_config, to_dict
-    from gluestick_loc.localization import localize
+    from gluestick_loc.stages import localize
     from gluestick_loc.datasets.scene import sevenscenes_scene
     from gluestick_loc.pipeline import variant_localize_conf
 

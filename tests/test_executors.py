@@ -294,7 +294,7 @@ def room(tmp_path_factory):
 
 
 def _localize(room, outdir: Path, executor=None):
-    from gluestick_loc.localization import localize
+    from gluestick_loc.stages import localize
     from gluestick_loc.pipeline import variant_localize_conf
 
     _, conf, scene, ref = room
@@ -382,7 +382,7 @@ def test_inloc_localization_on_dask_equals_the_local_run(cluster, tmp_path):
     from gluestick_loc import pipeline
     from gluestick_loc.config import load_config, to_dict
     from gluestick_loc.datasets import synthetic
-    from gluestick_loc.localization import localize
+    from gluestick_loc.stages import localize
     from gluestick_loc.datasets.scene import inloc_scene
 
     root = synthetic.generate("inloc", "room", tmp_path / "inloc", seed=0, num_db=12, num_query=3, scale=0.5)

@@ -192,7 +192,7 @@ def test_each_stage_records_the_digest_of_its_own_code():
     from gluestick_loc import provenance
     from gluestick_loc.stages import extract, match, pairs as retrieval
     from gluestick_loc.config import load_config
-    from gluestick_loc.localization import localize
+    from gluestick_loc.stages import localize
     from gluestick_loc.stages import lift as lift_db
 
     rec = extract.provenance_of(load_config("weightfree")).versions

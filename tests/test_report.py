@@ -19,7 +19,7 @@ from gluestick_loc.report import browser
 from gluestick_loc.config import load_config
 from gluestick_loc.datasets import synthetic
 from gluestick_loc.stages import lift as lift_db
-from gluestick_loc.localization.localize import finish, retrieved_of
+from gluestick_loc.stages.localize import finish, retrieved_of
 from gluestick_loc.datasets.scene import sevenscenes_scene
 from gluestick_loc.localization.solvers import SOLVER_SPECS
 from gluestick_loc.pipeline import run_scene

@@ -190,3 +190,15 @@ def test_the_old_stage_command_still_runs_the_stage(tmp_path):
                           "--export", str(tmp_path / "f.h5")], capture_output=True, text=True, cwd=ROOT)
     assert run.returncode == 2 and "moved to gluestick_loc.stages.extract" in run.stderr
     assert str(tmp_path / "none") in run.stderr and "Traceback" not in run.stderr
+
+
+def test_the_stage_names_left_in_localization_localize_forward_to_the_localize_stage():
+    from gluestick_loc.localization import localize as one_query
+    from gluestick_loc.stages import localize as stage
+
+    for name in ("main", "finish", "retrieved_of", "CorruptInputError", "LocalizeWork"):
+        with pytest.warns(DeprecationWarning, match=f"stages.localize.{name}"):
+            assert getattr(one_query, name) is getattr(stage, name)
+    assert stage.LocalizeConfig is one_query.LocalizeConfig  # one query stays in localization/
+    with pytest.raises(AttributeError):
+        one_query.no_such_name

@@ -108,7 +108,7 @@ def _localize(root: Path, work_dir: Path, pairs: list[tuple[str, str]], ex: exec
     """The localization stage (hybrid RANSAC, the InLoc config's options) on a fresh output."""
     import shutil
 
-    from ..localization import localize
+    from ..stages import localize
     from ..datasets.scene import inloc_scene
 
     pairs_path = write_pairs(work_dir / "pairs.txt", pairs)

@@ -36,7 +36,7 @@ from ..abstention import SupportConf, apply
 from ..cli import cli_errors
 from ..config import load_config, to_dict
 from ..datasets import synthetic
-from ..localization import localize
+from ..stages import localize
 from .localization import threshold_key
 from ..datasets.scene import inloc_scene, sevenscenes_scene
 from ..pipeline import run_scene, variant_localize_conf

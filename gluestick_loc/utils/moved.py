@@ -32,3 +32,11 @@ def forward(old: str, *new: str) -> Callable[[str], Any]:
         raise AttributeError(f"module {old!r} has no attribute {name!r} (it moved to {', '.join(new)})")
 
     return __getattr__
+
+
+def moved_name(old: str, new: str, name: str) -> Any:
+    """``name`` of module ``new``, looked up through module ``old`` where it used to be (a module
+    ``__getattr__`` of a module that kept the rest): warns (``DeprecationWarning``), then forwards."""
+    warnings.warn(f"{old}.{name} moved to {new}.{name}; the old name forwards to it for now",
+                  DeprecationWarning, stacklevel=3)
+    return getattr(importlib.import_module(new), name)
