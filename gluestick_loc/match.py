@@ -30,19 +30,21 @@ import logging
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field, make_dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
+from typing import Any, Callable, Dict, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 import torch
+from omegaconf import DictConfig
 
 from . import executors, provenance
-from .config import DEFAULT_CONFIG, USES, for_localization, load_config, to_dict
+from .config import DEFAULT_CONFIG, ConfigError, Layers, load_config, merged, register_kind, schema, to_dict
 from .datasets.pairs import parse_pairs, unique_pairs
 from .features import FEATURE_KEYS, from_storage
 from .api import match_rotations
-from .models import build_extractor, build_matcher
+from .matcher_use import USES, check_support, for_localization
+from .models import build_extractor, build_matcher, variant_schema
 from .utils.h5 import (H5Store, find_pair, list_entries, names_to_pair, names_to_pair_old, open_h5, read_digests,
                        read_group)
 from .utils.io import read_image
@@ -377,6 +379,53 @@ def read_matches(matches_h5, name0: str, name1: str, lines: bool = True) -> dict
     for k in keys:  # hloc's writer stores int16 indices and float16 scores
         out[k] = out[k].astype(np.int64 if "matches" in k else np.float32, copy=False)
     return out
+
+
+# ---------------------------------------------------------------------------------- config (kind "features")
+
+
+def variant_names(layers: Layers, kind: str) -> dict[str, str]:
+    """``extractor.name`` and ``matcher.name`` as the layers set them; a missing one is a ConfigError."""
+    conf, names = merged(layers), {}
+    for part in ("extractor", "matcher"):
+        section = conf.get(part)
+        names[part] = section.get("name") if isinstance(section, DictConfig) else None
+        if names[part] is None:
+            given = ", ".join(src for src, _ in layers) or "no config"
+            raise ConfigError(f"{part}.name is missing: {given} names no {part} (a {kind} config needs "
+                              f"`{part}: {{name: ...}}`{'; extract reads only the extractor section' if part == 'matcher' else ''})")
+    return names
+
+
+def features_fields(layers: Layers, kind: str = "features") -> list:
+    """FeaturesConf: what the extract and match stages read (``extractor`` / ``matcher``: the
+    schemas of the variants the layers name)."""
+    names = variant_names(layers, kind)
+    extractor, matcher = variant_schema("extractor", names["extractor"]), variant_schema("matcher", names["matcher"])
+    executor = schema("ExecutorConf", executors.ExecutorConfig())
+    return [
+        ("extractor", extractor, field(default_factory=extractor)),
+        ("matcher", matcher, field(default_factory=matcher)),
+        # the matcher keys localization sets over ``matcher`` (matcher_use.PER_USE); checked against its schema
+        ("localization_matcher", Dict[str, Any], field(default_factory=dict)),
+        ("rotations", int, field(default=1)),  # 1, or 4: also match image 1 turned by 90/180/270 degrees
+        ("pair_threads", int, field(default=PAIR_THREADS)),  # pairs matched at once in one process
+        ("executor", executor, field(default_factory=executor)),  # gluestick_loc.executors.ExecutorConfig
+    ]
+
+
+def check_features_conf(conf: DictConfig, layers: Layers) -> None:
+    """What the features schema's types cannot say: the matcher's support ranges, ``rotations`` and
+    ``pair_threads``."""
+    check_support(conf.matcher, "matcher", layers)
+    if conf.rotations not in (1, 4):
+        raise ConfigError(f"rotations must be 1 or 4, got {conf.rotations}")
+    if conf.pair_threads < 1:
+        raise ConfigError(f"pair_threads must be >= 1, got {conf.pair_threads}")
+
+
+register_kind("features", lambda layers: make_dataclass("FeaturesConf", features_fields(layers)), check_features_conf)
+
 
 
 def parse_args(argv=None):

@@ -26,22 +26,144 @@ Every stage's units run where the config's ``executor`` section says (:mod:`glue
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
+from dataclasses import dataclass, field, make_dataclass
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 from omegaconf import DictConfig, OmegaConf
 
 from . import executors, extract, match, report
-from .config import to_dict
+from .config import DEFAULT_CONFIG, ConfigError, Layers, merge_checked, register_kind, schema, to_dict
+from .lifting import LineLiftConfig
 from .localization import lift_db, localize
-from .localization.localize import LocalizeConfig
+from .localization.hybrid_ransac import DEFAULT_CONF as RANSAC_DEFAULTS
+from .localization.hybrid_ransac import merge_conf as merge_ransac_conf
+from .localization.localize import DEDUP_MODES, LocalizeConfig
+from .localization.pose_verification import PoseVerificationConfig
 from .localization.scene import Scene, scene_pairs
+from .matcher_use import localization_matcher, refuse_two_view_values
+from .retrieval import RetrievalConfig
 from .utils.fs import atomic_write_json, atomic_write_text
 from .utils.h5 import list_parts, parts_dir_of
 
 logger = logging.getLogger(__name__)
+
+
+# ---------------------------------------------------------------------------------- config (kind "localization")
+
+
+@dataclass
+class LiftDbConf:
+    line_fill_px: int = 0  # lines only: fill depth holes this close to valid depth with the foreground depth
+
+
+@dataclass
+class DatasetConf:  # read by pipelines/sevenscenes.py and pipelines/inloc.py (null: the layout's default)
+    scenes: Optional[List[str]] = None
+    camera: Optional[Dict[str, Any]] = None
+    depth_dir: Optional[str] = None
+    sfm_model: Optional[str] = None
+    test_list: Optional[str] = None
+
+
+@dataclass
+class VariantConf:  # one method variant of a localization pipeline; null: the localization setting
+    label: Optional[str] = None
+    method: str = "hybrid"  # hybrid | pycolmap
+    use_points: Optional[bool] = None
+    use_lines: Optional[bool] = None
+    dedup: Optional[str] = None
+    num_db: Optional[int] = None
+    min_matches: Optional[int] = None
+    ransac: Dict[str, Any] = field(default_factory=dict)
+
+
+VARIANT_METHODS = ("hybrid", "pycolmap")
+
+
+@dataclass
+class EvaluationConf:
+    thresholds: List[List[float]] = field(default_factory=list)  # ((metres, degrees), ...)
+
+
+@dataclass
+class FiguresConf:
+    num_queries: int = 0  # reprojection figures of the first N localized queries per variant
+    queries: List[str] = field(default_factory=list)  # and of these query names
+
+
+def pipeline_fields() -> list:
+    """PipelineConf: the localization pipelines' keys on top of FeaturesConf."""
+    retrieval = schema("RetrievalConf", {**dataclasses.asdict(RetrievalConfig()), "num_pairs": 10})
+    localization = schema("LocalizationConf", LocalizeConfig(),
+                          nested={"ransac": RANSAC_DEFAULTS, "pose_verification": PoseVerificationConfig})
+    lifting = schema("LiftingConf", LineLiftConfig())
+    return [
+        ("features", Optional[str], field(default=DEFAULT_CONFIG)),  # the extractor + matcher config
+        ("dataset", DatasetConf, field(default_factory=DatasetConf)),
+        ("retrieval", retrieval, field(default_factory=retrieval)),
+        ("lifting", lifting, field(default_factory=lifting)),
+        ("lift_db", LiftDbConf, field(default_factory=LiftDbConf)),
+        ("localization", localization, field(default_factory=localization)),
+        ("variants", Dict[str, Dict[str, Any]], field(default_factory=dict)),  # checked: VariantConf
+        ("evaluation", EvaluationConf, field(default_factory=EvaluationConf)),
+        ("figures", FiguresConf, field(default_factory=FiguresConf)),
+    ]
+
+
+
+def check_variants(variants: DictConfig | None, source: str) -> None:
+    """Each variant against VariantConf (the config keeps only the keys a variant sets)."""
+    ransac = schema("VariantRansacConf", RANSAC_DEFAULTS)
+    for name, given in (variants or {}).items():
+        v = OmegaConf.structured(VariantConf)
+        OmegaConf.set_struct(v, True)
+        OmegaConf.set_struct(v.ransac, False)  # any keys here; checked against the RANSAC schema below
+        v = merge_checked(v, given, f"variants.{name}.", [f.name for f in dataclasses.fields(VariantConf)], source)
+        r = OmegaConf.structured(ransac)
+        OmegaConf.set_struct(r, True)
+        merge_checked(r, v.ransac, f"variants.{name}.ransac.", sorted(RANSAC_DEFAULTS), source)
+        if v.method not in VARIANT_METHODS:
+            raise ConfigError(f"variants.{name}.method: unknown method {v.method!r}; one of {VARIANT_METHODS}")
+        if v.dedup is not None and v.dedup not in DEDUP_MODES:
+            raise ConfigError(f"variants.{name}.dedup: {v.dedup!r} is not one of {DEDUP_MODES}")
+
+
+def _check_ransac_values(conf: DictConfig) -> None:
+    """The RANSAC options every variant will run with (``localization.ransac`` and the variant's
+    own), checked as ``estimate_pose`` checks them, so that a wrong solver name or stopping rule
+    stops the run before extraction instead of at the first query."""
+    base = to_dict(conf.localization.get("ransac") or {})
+    checks = [("localization.ransac", base)]
+    for name, v in (conf.get("variants") or {}).items():
+        if v.get("ransac"):
+            checks.append((f"variants.{name}.ransac", {**base, **to_dict(v.ransac)}))
+    for where, options in checks:
+        try:
+            merge_ransac_conf(options)
+        except ValueError as err:
+            raise ConfigError(f"{where}: {err}") from None
+
+
+def check_localization_conf(conf: DictConfig, layers: Layers) -> DictConfig:
+    """The values a type cannot check (variants, RANSAC options, ``dedup``, the features keys), then
+    the matcher localization matches with (``localization_matcher`` over ``matcher``, unverified).
+    ``layers[0]`` is the features config the localization config names (``load_config`` puts it first)."""
+    check_variants(conf.variants, "config")
+    _check_ransac_values(conf)
+    if conf.localization.dedup not in DEDUP_MODES:
+        raise ConfigError(f"localization.dedup: {conf.localization.dedup!r} is not one of {DEDUP_MODES}")
+    match.check_features_conf(conf, layers)
+    conf = localization_matcher(conf, layers)
+    refuse_two_view_values(conf, layers[:1], layers[1:])
+    return conf
+
+
+register_kind("localization", lambda layers: make_dataclass(
+    "PipelineConf", match.features_fields(layers, "localization") + pipeline_fields()), check_localization_conf)
 
 
 def variant_localize_conf(conf: DictConfig, variant: Mapping) -> LocalizeConfig:

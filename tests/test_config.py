@@ -3,8 +3,9 @@
 import pytest
 from omegaconf import OmegaConf
 
-from gluestick_loc.config import (CONFIG_DIR, ConfigError, find_config, for_localization, kind_of, known_configs,
+from gluestick_loc.config import (CONFIG_DIR, ConfigError, find_config, kind_of, known_configs,
                                   load_config, to_dict)
+from gluestick_loc.matcher_use import for_localization
 
 
 def test_every_shipped_config_loads_and_is_struct():

@@ -34,7 +34,8 @@ from typing import Any, Dict, Optional, Sequence
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from ..config import ConfigError, load_config, resolve_path, to_dict
+from ..config import ConfigError, Layers, check_choices, check_section, load_config, register_kind, resolve_path, to_dict
+from ..datasets.synthetic import SCENES
 from ..utils.fs import atomic_write_text
 from . import depth_pairs, homography, rotation, unrelated
 from .matching import LENGTH_BINS, OVERLAP_BINS, strip_curves
@@ -101,6 +102,16 @@ class MatchingEvalConf:
     rotation: RotationEvalConf = field(default_factory=RotationEvalConf)
     unrelated: UnrelatedEvalConf = field(default_factory=UnrelatedEvalConf)
     quick: Dict[str, Any] = field(default_factory=dict)  # smoke-test sizes over the above (same keys)
+
+
+def check_matching_eval_conf(conf: DictConfig, layers: Layers) -> None:
+    """The ``quick`` block (partial blocks with the config's own keys) and the scene names."""
+    quick = check_section(conf.quick, MatchingEvalConf, "quick.", layers)
+    check_choices(conf, {"depth.scene": SCENES, "rotation.scene": SCENES}, layers)
+    check_choices(quick, {"depth.scene": SCENES, "rotation.scene": SCENES}, layers, "quick.")
+
+
+register_kind("matching_eval", lambda layers: MatchingEvalConf, check_matching_eval_conf)
 
 
 def load_eval_config(path: str | Path | None = None, quick: bool = False, sets: Sequence[str] = ()) -> DictConfig:

@@ -11,12 +11,11 @@ estimation_options, refinement_options)`` returns None or a dict with ``cam_from
 from __future__ import annotations
 
 import time
-from typing import Mapping
+from typing import Any, Mapping
 
 import numpy as np
 import pycolmap
 
-from .localize import Correspondences
 from ..utils.geometry import Pose
 
 
@@ -67,7 +66,9 @@ def estimate_points_only(points2D: np.ndarray, points3D: np.ndarray, camera: Map
     return Pose(T[:3, :3].copy(), T[:3, 3].copy()), info
 
 
-def estimate(corr: Correspondences, camera: Mapping, max_error: float = 5.0, min_inliers: int = 6,
+def estimate(corr: Any, camera: Mapping, max_error: float = 5.0, min_inliers: int = 6,
              seed: int = 0) -> tuple[Pose | None, dict]:
-    """:func:`estimate_points_only` on the point part of gathered correspondences."""
+    """:func:`estimate_points_only` on the point part of gathered correspondences (``corr``: a
+    :class:`~gluestick_loc.localization.localize.Correspondences`; read: ``points2D`` (N, 2) in
+    hloc pixels, ``points3D`` (N, 3) world). Not imported: localize calls this module."""
     return estimate_points_only(corr.points2D + 0.5, corr.points3D, camera, max_error, min_inliers, seed)

@@ -30,6 +30,27 @@ def _build(registry: dict, kind: str, conf):
     return getattr(importlib.import_module(module), cls)(conf)
 
 
+def variant_schema(kind: str, name) -> type:
+    """The config schema of the ``kind`` ("extractor" | "matcher") named ``name``: its class's
+    ``default_conf`` and ``name``; every matcher also has the ``verification`` and ``support``
+    sections (geometric verification and abstention follow any matcher, see :func:`build_matcher`).
+    An unknown name is a ConfigError naming the choices."""
+    from ..config import ConfigError, schema
+
+    registry = {"extractor": EXTRACTORS, "matcher": MATCHERS}[kind]
+    if name not in registry:
+        raise ConfigError(f"{kind}.name: unknown {kind} {name!r}; choose one of {sorted(registry)}")
+    module, cls = registry[name]
+    defaults = {**getattr(importlib.import_module(module), cls).default_conf, "name": name}
+    if kind == "matcher":
+        from ..abstention import SupportConf
+        from ..verification import DEFAULT_CONF as VERIFICATION
+
+        defaults["verification"] = VERIFICATION
+        defaults["support"] = SupportConf().to_dict()
+    return schema(f"{kind}_{name}", defaults)
+
+
 def build_extractor(conf):
     """``conf.name`` in EXTRACTORS; the other keys go to the extractor."""
     return _build(EXTRACTORS, "extractor", conf)

@@ -20,19 +20,70 @@ from __future__ import annotations
 import argparse
 import logging
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Dict, List, Optional
 
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 from gluestick_loc import report
 from gluestick_loc.cli import cli_errors
-from gluestick_loc.config import load_config, to_dict
-from gluestick_loc.datasets.synthetic import ensure_dataset
+from gluestick_loc.config import ConfigError, Layers, check_choices, check_section, load_config, register_kind, to_dict
+from gluestick_loc.datasets.synthetic import LAYOUTS, SCENES, GenerateConf, ensure_dataset
+from gluestick_loc.pipeline import check_variants
 from gluestick_loc.localization.summary import write_summary
 
 from . import common, inloc, sevenscenes
 
 logger = logging.getLogger("pipelines.run")
+
+
+# ---------------------------------------------------------------------------------- config (kind "batch")
+
+
+@dataclass
+class BatchDatasetConf:
+    name: Optional[str] = None
+    type: str = "sevenscenes"  # sevenscenes | inloc
+    path: str = "???"
+    generate: Optional[Dict[str, Any]] = None
+    scenes: Optional[List[str]] = None
+    config: Optional[str] = None
+    pairs: Optional[str] = None
+    gt: Optional[str] = None
+    overrides: List[str] = field(default_factory=list)
+
+
+@dataclass
+class BatchConf:
+    outputs: Optional[str] = None
+    variants: Dict[str, Dict[str, Any]] = field(default_factory=dict)  # checked: VariantConf; {}: each config's
+    datasets: List[BatchDatasetConf] = field(default_factory=list)
+
+
+def _check_datasets(conf: DictConfig, layers: Layers) -> None:
+    """At least one dataset entry; each entry's ``generate`` section (``GenerateConf`` of datasets/synthetic.py)."""
+    if not conf.datasets:
+        raise ConfigError(f"The batch config ({', '.join(src for src, _ in layers) or 'defaults'}) lists no "
+                          "datasets: nothing to run. Add a `datasets:` list (see configs/batch.yaml).")
+    for i, entry in enumerate(conf.datasets):
+        if entry.generate is None:
+            continue
+        gen = check_section(entry.generate, GenerateConf, f"datasets[{i}].generate.", layers)
+        check_choices(gen, {"layout": (None, *LAYOUTS), "scene": (None, *SCENES)}, layers, f"datasets[{i}].generate.")
+        unknown = [s for s in gen.scenes or [] if s not in SCENES]
+        if unknown:
+            raise ConfigError(f"datasets[{i}].generate.scenes: unknown synthetic scenes {unknown}; choose from {SCENES}")
+
+
+
+def check_batch_conf(conf: DictConfig, layers: Layers) -> None:
+    """The dataset entries, then the variants (as a localization config's)."""
+    _check_datasets(conf, layers)
+    check_variants(conf.variants, "config")
+
+
+register_kind("batch", lambda layers: BatchConf, check_batch_conf)
 
 
 def run_batch(batch_conf, outputs: Path | None = None) -> dict:

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Sequence
 
 from ..cli import cli_errors
-from ..viz.curves import draw_curves
+from ..viz.curves import draw_curves, val_table
 
 
 def read_metrics(path: str | Path) -> list[dict]:
@@ -39,21 +39,6 @@ def join_runs(run_dirs: Sequence[str | Path]) -> list[dict]:
             out.append({**r, "gstep": r.get("step", 0) + offset, "run": k})
         offset += max((r.get("step", 0) for r in recs), default=0)
     return out
-
-
-def val_table(records: list[dict]) -> list[dict]:
-    """One row per validation: gstep, run and ``<pool>/<metric>`` values."""
-    rows = []
-    for r in records:
-        if r.get("type") != "val":
-            continue
-        row = {"gstep": r["gstep"], "run": r["run"], "time_s": r.get("time_s")}
-        for pool, m in r.items():
-            if isinstance(m, dict):
-                for k, v in m.items():
-                    row[f"{pool}/{k}"] = v
-        rows.append(row)
-    return rows
 
 
 @cli_errors

@@ -38,13 +38,11 @@ import json
 import math
 import os
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
-from omegaconf import MISSING
 from tqdm import tqdm
 
 from ..config import load_config, to_dict
@@ -56,6 +54,7 @@ from ..models.gluestick import (GlueStick, check_state_dict, load_checkpoint, me
 from ..models.sift import SIFTWireframe
 from . import data as tdata
 from .cache import build_cache, fingerprint, pack_pair, unpack_pair
+from .conf import CHOICES, DEFAULT_TRAIN, TrainingConf, ValConf  # noqa: F401  (also read from here)
 from .init import nn_init
 from .loss import gluestick_loss
 
@@ -376,59 +375,6 @@ def validation_score(metrics: Mapping[str, Mapping[str, float]], negative: Seque
 # ----------------------------------------------------------------------------------------------
 # Trainer
 # ----------------------------------------------------------------------------------------------
-
-
-DEFAULT_TRAIN = {
-    "steps": 1000,
-    "lr": 1e-4,
-    "lr_schedule": "constant",  # "constant" | "cosine": lr -> lr_min_factor * lr over `steps`
-    "lr_min_factor": 0.1,
-    "warmup_steps": 0,  # linear warm-up from 0 to lr over the first steps (Adam's first steps are lr-sized)
-    "clip_grad": 1.0,
-    "curriculum": None,  # [f0, r]: see the module docstring
-    "loss_balancing": None,
-    "swap_prob": 0.5,
-    "batch_size": 1,  # pairs per step, padded into one batch (GlueStick's padding masks); the loss is their mean
-    "log_every": 25,
-    "checkpoint_every": 100,
-    "max_minutes": None,  # stop (and save) after this wall-clock time; None: run all steps
-}
-
-
-# Keys whose value is one of a few (checked with the schema).
-CHOICES = {"init": ("random", "nn"), "autocast": (None, "bfloat16", "auto"), "train.lr_schedule": ("constant", "cosine")}
-
-
-@dataclass
-class ValConf:
-    every: int = 0  # validate every N steps (0: never)
-    pools: Dict[str, Dict[str, Any]] = field(default_factory=dict)  # checked: tdata.POOL_SCHEMAS
-
-
-@dataclass
-class TrainingConf:
-    """The keys of a training configuration (``configs/train/*.yaml``) and their defaults
-    (``???``: required). ``train.*`` is ``DEFAULT_TRAIN``. The config schema (kind ``train`` of
-    :func:`gluestick_loc.config.load_config`) is built from them; ``extractor`` (a
-    :class:`SIFTWireframe` conf), ``model`` (a :class:`GlueStick` conf) and the pools are checked
-    against their own defaults but keep only the keys they set (they identify caches and checkpoints).
-    """
-    seed: int = 0
-    device: str = "auto"  # auto: cuda when present, else cpu
-    threads: Optional[int] = None  # torch CPU threads (null: torch's default)
-    workers: int = 1  # feature-extraction processes
-    output_dir: str = MISSING
-    cache_dir: str = MISSING
-    max_nodes: int = 512  # keypoints + junctions per image (junctions always kept)
-    export_half: bool = False  # model.pt in float16
-    autocast: Optional[str] = None  # null | bfloat16 | auto (bfloat16 where the device runs it natively)
-    init: str = "random"  # random | nn
-    init_from: Optional[str] = None  # a checkpoint to start from
-    init_from_prefix: bool = False  # a shallower model takes the checkpoint's first blocks
-    extractor: Dict[str, Any] = field(default_factory=dict)
-    model: Dict[str, Any] = field(default_factory=dict)
-    data: Dict[str, Dict[str, Any]] = field(default_factory=dict)  # training pools (at least one): tdata.POOL_SCHEMAS
-    val: ValConf = field(default_factory=ValConf)
 
 
 def resolve_autocast(value: str | None, device: torch.device) -> bool:

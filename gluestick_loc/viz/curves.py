@@ -17,10 +17,19 @@ from .canvas import put_text, write_png
 from .plot import SERIES_COLORS, Axes, blank
 
 
-def _val_rows(records: list[dict]) -> list[dict]:
-    from ..training.report import val_table
-
-    return val_table(records)
+def val_table(records: list[dict]) -> list[dict]:
+    """One row per validation record (``type: val``): gstep, run, time_s and ``<pool>/<metric>`` values."""
+    rows = []
+    for r in records:
+        if r.get("type") != "val":
+            continue
+        row = {"gstep": r["gstep"], "run": r["run"], "time_s": r.get("time_s")}
+        for pool, m in r.items():
+            if isinstance(m, dict):
+                for k, v in m.items():
+                    row[f"{pool}/{k}"] = v
+        rows.append(row)
+    return rows
 
 
 def _panel(canvas, box, title, series, baselines, x_max, y_range=None) -> Axes:
@@ -53,7 +62,7 @@ def _panel(canvas, box, title, series, baselines, x_max, y_range=None) -> Axes:
 def draw_curves(records: list[dict], path: str | Path | None = None, run_ends: Sequence[int] = ()) -> np.ndarray:
     """A BGR uint8 figure of the curves of ``join_runs`` records; written to ``path`` if given."""
     train = [r for r in records if r.get("type") == "train" and r.get("loss") is not None]
-    vals = _val_rows(records)
+    vals = val_table(records)
     base = next((r for r in records if r.get("type") == "baseline"), {})
     pools = sorted({k.split("/")[0] for row in vals for k in row if "/" in k})
     pools = [p for p in pools if p.startswith("depth")] + [p for p in pools if not p.startswith("depth")]
