@@ -64,6 +64,8 @@ FORBIDDEN_KEYS = {
 RENAMED_KEYS = {
     "matcher.min_point_matches": "matcher.support.min_support (joint point-line support; "
                                  "matcher.support.line_weight=0 counts points only, as the old key did)",
+    "autocast": "mixed_precision (null | bf16 | auto, the matcher's key and values; autocast: bfloat16 is "
+                "mixed_precision: bf16)",
 }
 # Matcher keys whose value depends on the use: two-view pair matching (``matcher``: Matcher,
 # match_pair, the hloc plug-in, the matching evaluation) or localization (``localization_matcher``,

@@ -248,8 +248,8 @@ def test_values_of_a_few_choices_are_checked_with_the_schema():
         load_config("matching_eval", ["depth.scene=kitchen"], kind="matching_eval")
     with pytest.raises(ConfigError, match="quick.rotation.scene.*'room' or 'stairs'"):
         load_config("matching_eval", ["quick.rotation.scene=hall"], kind="matching_eval")
-    with pytest.raises(ConfigError, match=r"autocast \(override 'autocast=bf16'\) must be None or 'bfloat16' or 'auto'"):
-        load_config("train/sift_small", ["autocast=bf16"], kind="train")
+    with pytest.raises(ConfigError, match=r"mixed_precision \(override 'mixed_precision=bfloat16'\) must be None or 'bf16' or 'auto'"):
+        load_config("train/sift_small", ["mixed_precision=bfloat16"], kind="train")
     with pytest.raises(ConfigError, match="train.lr_schedule.*'constant' or 'cosine', got 'step'"):
         load_config("train/sift_small", ["train.lr_schedule=step"], kind="train")
 
@@ -303,3 +303,10 @@ def test_inloc_config_follows_hloc_on_real_query_sizes_and_keeps_the_synthetic_o
     assert lconf.ransac_conf({"width": 4032})["point_threshold"] == 48.0
     synthetic_px = lconf.ransac_conf({"width": 1008})
     assert synthetic_px["point_threshold"] == synthetic_px["line_threshold"] == 12.0
+
+
+def test_mixed_precision_has_one_name_and_the_old_training_key_names_it():
+    assert load_config("train/sift_small", ["mixed_precision=auto"], kind="train").mixed_precision == "auto"
+    assert load_config("sift_gluestick", ["matcher.mixed_precision=auto"]).matcher.mixed_precision == "auto"
+    with pytest.raises(ConfigError, match=r"'autocast' \(override 'autocast=bfloat16'\) was replaced by mixed_precision"):
+        load_config("train/sift_small", ["autocast=bfloat16"], kind="train")

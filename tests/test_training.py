@@ -466,11 +466,11 @@ def test_negative_pool_bad_input_fails_before_any_work(tmp_path):
     assert not (tmp_path / "cache").exists()  # nothing was extracted
 
 
-def test_training_with_negatives_and_bf16_autocast_then_resume_checks(tmp_path, monkeypatch):
+def test_training_with_negatives_and_bf16_mixed_precision_then_resume_checks(tmp_path, monkeypatch):
     # the bf16 path is checked on every CPU: the native-bf16 check is bypassed (emulated is only slower)
     monkeypatch.setattr(gluestick_module, "native_bf16", lambda device: (True, "bypassed"))
     conf = tiny_conf(tmp_path, steps=10)
-    conf["autocast"] = "bfloat16"
+    conf["mixed_precision"] = "bf16"
     conf["data"]["neg"] = {"kind": "negative", "sources": ["hom"], "num_pairs": 8, "weight": 0.5}
     conf["val"]["pools"]["hom_src"] = {**conf["val"]["pools"]["hom_val"], "score": False, "seed": 13}
     conf["val"]["pools"]["neg_val"] = {"kind": "negative", "sources": ["hom_val", "hom_src"], "num_pairs": 2,
@@ -486,20 +486,20 @@ def test_training_with_negatives_and_bf16_autocast_then_resume_checks(tmp_path, 
     other_frontend = {**conf, "extractor": {**conf["extractor"], "max_num_keypoints": 64}}
     with pytest.raises(ResumeError, match="front-end"):
         Trainer(other_frontend, progress=False)
-    with pytest.raises(ValueError, match="autocast"):
-        Trainer({**conf, "output_dir": str(tmp_path / "other"), "autocast": "float16"}, progress=False)
+    with pytest.raises(ValueError, match="mixed_precision"):
+        Trainer({**conf, "output_dir": str(tmp_path / "other"), "mixed_precision": "float16"}, progress=False)
 
 
-def test_autocast_bfloat16_is_refused_where_emulated_and_auto_takes_it_only_where_native(monkeypatch):
+def test_mixed_precision_bf16_is_refused_where_emulated_and_auto_takes_it_only_where_native(monkeypatch):
     cpu = torch.device("cpu")
-    assert trainer_module.resolve_autocast(None, cpu) is False
+    assert trainer_module.use_bf16(None, cpu) is False
     monkeypatch.setattr(gluestick_module, "native_bf16", lambda device: (False, "CPU has neither AMX nor AVX512-BF16"))
-    with pytest.raises(ValueError, match=r"autocast: bfloat16 needs native bfloat16.*neither AMX.*'auto'"):
-        trainer_module.resolve_autocast("bfloat16", cpu)
-    assert trainer_module.resolve_autocast("auto", cpu) is False
+    with pytest.raises(ValueError, match=r"mixed_precision: bf16 needs native bfloat16.*neither AMX.*'auto'"):
+        trainer_module.use_bf16("bf16", cpu)
+    assert trainer_module.use_bf16("auto", cpu) is False
     monkeypatch.setattr(gluestick_module, "native_bf16", lambda device: (True, "CPU has AMX"))
-    assert trainer_module.resolve_autocast("auto", cpu) is True
-    assert trainer_module.resolve_autocast("bfloat16", cpu) is True
+    assert trainer_module.use_bf16("auto", cpu) is True
+    assert trainer_module.use_bf16("bf16", cpu) is True
 
 
 def test_validation_score_counts_fabricated_matches_on_negative_pools():

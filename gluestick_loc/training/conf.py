@@ -38,7 +38,7 @@ DEFAULT_TRAIN = {
 
 
 # Keys whose value is one of a few (checked with the schema).
-CHOICES = {"init": ("random", "nn"), "autocast": (None, "bfloat16", "auto"), "train.lr_schedule": ("constant", "cosine")}
+CHOICES = {"init": ("random", "nn"), "mixed_precision": (None, "bf16", "auto"), "train.lr_schedule": ("constant", "cosine")}
 
 
 @dataclass
@@ -59,7 +59,9 @@ class TrainingConf:
     cache_dir: str = MISSING
     max_nodes: int = 512  # keypoints + junctions per image (junctions always kept)
     export_half: bool = False  # model.pt in float16
-    autocast: Optional[str] = None  # null | bfloat16 | auto (bfloat16 where the device runs it natively)
+    # null | bf16 | auto (bf16 where the device runs it natively): the GNN under a bfloat16 autocast,
+    # the same key and values as the matcher's (models.gluestick.resolve_mixed_precision)
+    mixed_precision: Optional[str] = None
     init: str = "random"  # random | nn
     init_from: Optional[str] = None  # a checkpoint to start from
     init_from_prefix: bool = False  # a shallower model takes the checkpoint's first blocks

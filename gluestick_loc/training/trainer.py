@@ -377,11 +377,11 @@ def validation_score(metrics: Mapping[str, Mapping[str, float]], negative: Seque
 # ----------------------------------------------------------------------------------------------
 
 
-def resolve_autocast(value: str | None, device: torch.device) -> bool:
-    """Whether the network runs under a bfloat16 autocast: ``bfloat16`` asks for it and is refused
-    on a device that would emulate it (slower than float32: a CPU without AMX or AVX512-BF16),
-    ``auto`` takes it only where native, ``null`` never (see ``native_bf16``)."""
-    return resolve_mixed_precision(value, device, key="autocast", bf16="bfloat16") == "bf16"
+def use_bf16(value: str | None, device: torch.device) -> bool:
+    """Whether the network trains under a bfloat16 autocast (``mixed_precision``): ``bf16`` asks for
+    it and is refused on a device that would emulate it (slower than float32: a CPU without AMX or
+    AVX512-BF16), ``auto`` takes it only where native, ``null`` never (see ``native_bf16``)."""
+    return resolve_mixed_precision(value, device) == "bf16"
 
 
 class Trainer:
@@ -409,7 +409,7 @@ class Trainer:
             for name, pool in section.items():
                 check_pool_conf(name, pool, section)
         self.negative_val = [n for n, p in val_pools.items() if p.get("kind") == "negative"]
-        self.autocast = resolve_autocast(conf["autocast"], self.device)
+        self.autocast = use_bf16(conf["mixed_precision"], self.device)
         init = conf["init_from"]
         if init and self.resume_state is None and not Path(init).is_file():
             raise FileNotFoundError(f"init_from checkpoint not found: {init}")
