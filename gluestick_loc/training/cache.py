@@ -27,7 +27,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from ..utils.h5 import CorruptH5Error, H5Store, list_entries, open_h5, parts_dir_of
+from ..utils.h5 import CorruptH5Error, H5Store, open_h5, parts_dir_of
 
 FEATURE_KEYS = ("keypoints", "scores", "descriptors", "lines", "line_scores", "lines_junc_idx", "image_size")
 LABEL_KEYS = ("gt_matches0", "gt_matches1", "gt_line_matches0", "gt_line_matches1")
@@ -169,9 +169,3 @@ def build_cache(path: str | Path, num: int, make_fn: Callable[[], Callable[[int]
     elif store.parts_dir.is_dir():
         store.close()  # merge the parts a killed run left behind
     return read_cache(path, names)
-
-
-def cache_names(path: str | Path) -> list[str]:
-    """Entry names of a finished cache file."""
-    with open_h5(path) as h5:
-        return list_entries(h5)

@@ -128,7 +128,6 @@ def nn_init(model: GlueStick, pairs: Sequence[tuple[Mapping, Mapping, Mapping]])
             proj.bias.zero_()
         model.bin_score.fill_(pt * pc)
         model.line_bin_score.fill_(lt * lc)
-    model._fused = None
     return {"point_t": pt, "point_c": pc, "line_t": lt, "line_c": lc}
 
 

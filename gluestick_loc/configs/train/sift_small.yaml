@@ -57,7 +57,6 @@ val:
       kind: homography
       images: tests/data/sacre_coeur
       select: [5, 10]          # as trained; these are the matching evaluation's held-out photos
-                               # (sift_negatives.yaml validates on the facade pair instead)
       procedural_fraction: 0.0
       num_pairs: 20
       crop_size: [384, 288]
