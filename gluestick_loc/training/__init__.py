@@ -4,10 +4,11 @@
   IGNORE excluded).
 * :mod:`.data`: homography pairs of increasing difficulty from photos and procedural images
   (random crops, photometric augmentation) and RGB-D pairs of the synthetic scenes with GT from
-  :mod:`gluestick_loc.gt`; the keys of each kind of pool and their defaults (``POOL_SCHEMAS``).
+  :mod:`gluestick_loc.gt`; the keys of each kind of pool and their defaults (``POOL_SCHEMAS``), the data checks.
 * :mod:`.cache`: the HDF5 feature cache of a pool of pairs.
-* :mod:`.trainer`: the loop (Adam, clipping, curriculum, validation, atomic checkpoints, resume),
-  the keys of a training configuration (``TrainingConf``, ``DEFAULT_TRAIN``: config kind ``train``).
+* :mod:`.conf`: the keys of a training configuration (``TrainingConf``, ``DEFAULT_TRAIN``: config
+  kind ``train``) and their checks.
+* :mod:`.trainer`: the loop (Adam, clipping, curriculum, validation, atomic checkpoints, resume).
 * :mod:`.report`: curves from ``metrics.jsonl`` as numbers and a PNG (drawn by :mod:`gluestick_loc.viz.curves`).
 
 Entry point: ``python -m pipelines.train --config configs/train/homography.yaml``.

@@ -177,56 +177,6 @@ class _DepthFn:
         return fn
 
 
-def pool_places(pool: Mapping[str, Any]) -> set[str]:
-    """The places a pool's images come from, known without extraction: photo places, RGB-D
-    scenes, and when the pool draws procedural images ``procedural<i>`` for up to two of them
-    (every procedural image is a place of its own; two are enough to pair)."""
-    if pool.get("kind") == "depth":
-        return {f"{sc['name']}_seed{int(sc['seed'])}" for sc in pool.get("scenes") or []}
-    photos = tdata.pool_photos(pool)
-    places = {tdata.photo_place(p) for p in photos}
-    if float(pool.get("procedural_fraction", tdata.HOMOGRAPHY["procedural_fraction"])) > 0 or not photos:
-        places |= {f"procedural{i}" for i in range(min(2, int(pool.get("num_pairs", 0))))}
-    return places
-
-
-def check_pool_conf(name: str, pool: Mapping[str, Any], section: Mapping[str, Any] | None = None) -> None:
-    """Fail early (before any extraction or training) on a missing data folder.
-
-    ``section``: the pools of the same section (``data`` or ``val.pools``), which a negative
-    pool's ``sources`` must name.
-    """
-    kind = pool.get("kind")
-    if kind == "negative":
-        sources = list(pool.get("sources") or [])
-        if not sources:
-            raise tdata.MissingDataError(f"negative pool {name!r} has zero images: 'sources' names no pool "
-                                         f"(list the pools whose images it pairs)")
-        section = section or {}
-        bad = [s for s in sources if s not in section or section[s].get("kind") == "negative"]
-        if bad:
-            raise tdata.MissingDataError(f"negative pool {name!r}: sources {bad} are not homography or depth "
-                                         f"pools of the same section (known: {sorted(section)})")
-        places = set().union(*(pool_places(section[s]) for s in sources))
-        if int(pool.get("num_pairs", 0)) <= 0:
-            raise ValueError(f"negative pool {name!r}: num_pairs must be > 0")
-        if len(places) < 2:
-            raise tdata.MissingDataError(f"negative pool {name!r}: its sources show {len(places)} place(s) "
-                                         f"{sorted(places)}; negative pairs need images of two different places")
-        return
-    if kind == "homography":
-        if pool.get("images"):
-            tdata.list_images(pool["images"])
-        elif float(pool.get("procedural_fraction", tdata.HOMOGRAPHY["procedural_fraction"])) < 1.0:
-            raise tdata.MissingDataError(f"pool {name!r}: no 'images' folder and procedural_fraction < 1")
-    elif kind == "depth":
-        if not pool.get("generate", tdata.DEPTH["generate"]) and not Path(pool["data_dir"]).is_dir():
-            raise tdata.MissingDataError(f"pool {name!r}: RGB-D data folder not found: {pool['data_dir']} "
-                                         f"(set generate: true to generate the synthetic scenes)")
-    else:
-        raise ValueError(f"pool {name!r}: kind must be one of {tdata.POOL_KINDS}, got {kind!r}")
-
-
 def _pool_seed(pool: Mapping[str, Any], conf: Mapping[str, Any]) -> int:
     """A pool's own ``seed``, else the configuration's."""
     seed = pool.get("seed")
@@ -407,7 +357,7 @@ class Trainer:
         val_pools = conf["val"]["pools"]
         for section in (conf["data"], val_pools):
             for name, pool in section.items():
-                check_pool_conf(name, pool, section)
+                tdata.check_pool_data(name, pool, section)
         self.negative_val = [n for n, p in val_pools.items() if p.get("kind") == "negative"]
         self.autocast = use_bf16(conf["mixed_precision"], self.device)
         init = conf["init_from"]
