@@ -460,20 +460,60 @@ def to_dict(conf: DictConfig | dict | None) -> dict:
     return dict(conf)
 
 
-def dataclass_from_conf(cls, conf, what: str):
-    """An options dataclass from None (defaults), an instance, or a mapping of its fields.
+# ---------------------------------------------------------------------------------- options
 
-    Unknown keys raise a ConfigError naming ``what`` and the valid keys.
-    """
-    from dataclasses import fields
+_BASES: Dict[Any, DictConfig] = {}  # the structured config of each defaults, built once
 
-    if conf is None:
-        return cls()
-    if isinstance(conf, cls):
-        return conf
-    conf = to_dict(conf) if isinstance(conf, DictConfig) else dict(conf)
-    names = {f.name for f in fields(cls)}
-    unknown = set(conf) - names
+
+def _base(defaults: Mapping[str, Any] | type, what: str) -> DictConfig:
+    key = defaults if isinstance(defaults, type) else (what, repr(sorted(defaults.items(), key=str)))
+    if key not in _BASES:
+        cls = defaults if isinstance(defaults, type) else schema("_".join(what.split()) or "options", defaults)
+        base = OmegaConf.structured(cls)
+        OmegaConf.set_struct(base, True)
+        _open_dicts(base)
+        _BASES[key] = base
+    return _BASES[key]
+
+
+def _plain(value: Any) -> Any:
+    """numpy scalars as Python numbers, containers element-wise (what OmegaConf takes)."""
+    if hasattr(value, "item") and getattr(value, "shape", None) == ():
+        return value.item()
+    if isinstance(value, Mapping):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def merge_options(defaults: Mapping[str, Any] | type, given: Any, what: str, ignore: Sequence[str] = ()):
+    """The one way a module's options are merged and checked: ``given`` (None, a dict, a DictConfig,
+    or an instance of the dataclass ``defaults``) over ``defaults`` (a dict of defaults, e.g. a
+    model's ``default_conf``: its schema is :func:`schema`'s; or an options dataclass), through
+    their structured config in struct mode, as the config files are. Returns a plain dict (an
+    instance of the dataclass). ``ignore``: top-level keys dropped from ``given`` (e.g. a model's
+    registry ``name``). Raises ConfigError: ``Unknown <what> ['key']; valid: [...]`` for unknown
+    keys (all of them), ``<what> 'key': ...`` for a value of the wrong type."""
+    if isinstance(defaults, type) and isinstance(given, defaults):
+        return given
+    if isinstance(given, DictConfig):
+        given = OmegaConf.to_container(given, resolve=True)
+    elif dataclasses.is_dataclass(given) and not isinstance(given, type):
+        given = dataclasses.asdict(given)
+    if given is not None and not isinstance(given, Mapping):
+        raise ConfigError(f"{what} must be a mapping of keys, got {type(given).__name__}")
+    given = {k: _plain(v) for k, v in (given or {}).items() if k not in ignore}
+    base = _base(defaults, what)
+    unknown = sorted(str(k) for k in given if k not in base)
     if unknown:
-        raise ConfigError(f"Unknown {what} options {sorted(unknown)}; valid: {sorted(names)}")
-    return cls(**conf)
+        raise ConfigError(f"Unknown {what} {unknown}; valid: {sorted(str(k) for k in base)}")
+    try:
+        merged = OmegaConf.merge(base, given)
+    except OmegaConfBaseException as err:
+        key = getattr(err, "full_key", None) or getattr(err, "key", None) or "?"
+        where, valid = _valid_keys(base, key)
+        if "not in" in str(err) or "Key '" in str(err) and "not" in str(err):
+            raise ConfigError(f"Unknown {what} ['{key}']; valid keys of {where}: {valid}") from None
+        raise ConfigError(f"{what} '{key}': {shorten(str(err).splitlines()[0], 300)}") from None
+    return OmegaConf.to_object(merged) if isinstance(defaults, type) else OmegaConf.to_container(merged)

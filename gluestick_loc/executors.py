@@ -77,9 +77,9 @@ class ExecutorConfig:
 
     @classmethod
     def make(cls, conf: "ExecutorConfig | Mapping[str, Any] | None" = None, **overrides) -> "ExecutorConfig":
-        from .config import dataclass_from_conf
+        from .config import merge_options
 
-        base = dataclass_from_conf(cls, conf, "executor")
+        base = merge_options(cls, conf, "executor options")
         out = cls(**{**asdict(base), **{k: v for k, v in overrides.items() if v is not None}})
         if out.scheduler:
             out.kind = "dask"

@@ -25,7 +25,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .config import dataclass_from_conf
+from .config import merge_options
 
 K_CONVENTIONS = ("colmap", "hloc")
 
@@ -273,7 +273,7 @@ class LineLiftConfig:
 
     @classmethod
     def make(cls, conf: "LineLiftConfig | Mapping[str, Any] | None") -> "LineLiftConfig":
-        return dataclass_from_conf(cls, conf, "line lifting")
+        return merge_options(cls, conf, "line lifting options")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -40,7 +40,7 @@ from .config import DEFAULT_CONFIG, ConfigError, Layers, merge_checked, register
 from .lifting import LineLiftConfig
 from .localization import lift_db, localize
 from .localization.hybrid_ransac import DEFAULT_CONF as RANSAC_DEFAULTS
-from .localization.hybrid_ransac import merge_conf as merge_ransac_conf
+from .localization.hybrid_ransac import check_conf as check_ransac_conf
 from .localization.localize import DEDUP_MODES, LocalizeConfig
 from .localization.pose_verification import PoseVerificationConfig
 from .localization.scene import Scene, scene_pairs
@@ -143,7 +143,7 @@ def _check_ransac_values(conf: DictConfig) -> None:
             checks.append((f"variants.{name}.ransac", {**base, **to_dict(v.ransac)}))
     for where, options in checks:
         try:
-            merge_ransac_conf(options)
+            check_ransac_conf(options)
         except ValueError as err:
             raise ConfigError(f"{where}: {err}") from None
 

@@ -58,7 +58,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .utils.options import merge_options
+from .config import merge_options
 
 DEFAULT_CONF: dict[str, Any] = {
     "model": None,  # None: off | "fundamental"

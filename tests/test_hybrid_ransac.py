@@ -132,7 +132,7 @@ def test_invalid_inputs_raise_clear_errors():
         estimate_pose(q.points2D[:-1], q.points3D, q.lines2D, q.lines3D, q.camera)
     with pytest.raises(ValueError, match="unknown solvers"):
         estimate_pose(q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera, {"solvers": ["p4p"]})
-    with pytest.raises(ValueError, match="unknown hybrid RANSAC options"):
+    with pytest.raises(ValueError, match="Unknown hybrid RANSAC options"):
         estimate_pose(q.points2D, q.points3D, q.lines2D, q.lines3D, q.camera, {"treshold": 3})
 
 

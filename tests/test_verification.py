@@ -131,7 +131,7 @@ def test_too_few_matches_abstain_and_off_changes_nothing():
 
 
 def test_bad_settings_name_the_key():
-    with pytest.raises(ValueError, match="unknown verification keys \\['max_eror'\\]"):
+    with pytest.raises(ValueError, match="Unknown verification keys \\['max_eror'\\]"):
         check_conf({"max_eror": 2})
     with pytest.raises(ValueError, match="verification.model must be one of"):
         check_conf({"model": "homografy"})

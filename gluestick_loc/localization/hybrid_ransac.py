@@ -50,7 +50,7 @@ import time
 import numpy as np
 
 from ..utils.geometry import Pose
-from ..utils.options import merge_options
+from ..config import merge_options
 
 from . import compiled_loop
 from .refine import RefineParams, pinhole_camera_dict, refine_pose, num_constraints
@@ -209,8 +209,9 @@ def structure_rank(P: np.ndarray) -> int:
     return int(np.sum(s > 1e-7 * s[0]))
 
 
-def merge_conf(conf: dict | None) -> dict:
-    """:data:`DEFAULT_CONF` with ``conf``; ValueError naming an unknown key, solver or rule."""
+def check_conf(conf: dict | None) -> dict:
+    """:data:`DEFAULT_CONF` with ``conf`` (:func:`gluestick_loc.config.merge_options`), its values
+    checked; ValueError naming an unknown key, solver or rule."""
     merged = merge_options(DEFAULT_CONF, conf, "hybrid RANSAC options")
     solvers = list(merged["solvers"])
     bad = [s for s in solvers if s not in SOLVER_SPECS]
@@ -310,7 +311,7 @@ def estimate_pose(
             ``success=False`` and a ``reason``).
     """
     t0 = time.perf_counter()
-    cfg = merge_conf(conf)
+    cfg = check_conf(conf)
     # Loading the compiled loop runs its self-check, which draws from rand(): before the seeding.
     core = compiled_loop.load() if cfg["backend"] != "python" else None
     seed_c_rand(int(cfg["seed"]))  # PoseLib's line solvers draw from rand(): same seed, same bits

@@ -67,13 +67,13 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from .. import executors, provenance
-from ..config import dataclass_from_conf
+from ..config import merge_options
 from ..utils.fs import Journal, read_journal, write_jsonl
 from ..utils.geometry import Pose
 from ..utils.io import read_image
 from . import pose_verification
 from .hybrid_ransac import estimate_pose, normalize_pixels, parse_camera
-from .hybrid_ransac import merge_conf as merge_ransac_conf
+from .hybrid_ransac import check_conf as check_ransac_conf
 from .pose_verification import PoseVerificationConfig
 from .scoring import ScoringData, line_errors, point_errors
 from .results import collect_hloc_logs, hloc_loc_entry_from_files, save_loc_entry
@@ -102,15 +102,13 @@ class LocalizeConfig:
     # ransac.point_threshold / line_threshold are pixels of a query this wide and scale with the
     # query's width (InLoc: hloc's 48 px at the iPhone's 4032 px is 12 px at 1008 px); None: the
     # thresholds are pixels of every query as it is.
-    threshold_width: int | None = None
+    threshold_width: Any = None  # a positive int or None, checked by make() (the config schema types it Any too)
     # choose among RANSAC hypotheses by rendering the database into each (:mod:`.pose_verification`)
     pose_verification: dict = field(default_factory=dict)
 
     @classmethod
     def make(cls, conf: "LocalizeConfig | Mapping[str, Any] | None") -> "LocalizeConfig":
-        if isinstance(conf, Mapping):
-            conf = {**conf, **{k: dict(conf[k] or {}) for k in ("ransac", "pose_verification") if k in conf}}
-        out = dataclass_from_conf(cls, conf, "localization")
+        out = merge_options(cls, conf, "localization options")
         out.verification()  # checked here, not at the first query
         if out.dedup not in DEDUP_MODES:
             raise ValueError(f"dedup must be one of {DEDUP_MODES}, got {out.dedup!r}")
@@ -128,8 +126,8 @@ class LocalizeConfig:
         return out
 
     def verification(self) -> PoseVerificationConfig:
-        return dataclass_from_conf(PoseVerificationConfig, self.pose_verification,
-                                   "localization.pose_verification").check()
+        return merge_options(PoseVerificationConfig, self.pose_verification,
+                             "localization.pose_verification options").check()
 
     def ransac_conf(self, camera: Mapping | None = None) -> dict:
         """RANSAC options with the solvers restricted to the enabled correspondence types and,
@@ -302,7 +300,7 @@ def _inliers_at(pose: Pose, corr: Correspondences, camera: Mapping, conf: Locali
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Inlier masks of ``pose`` over the enabled types of ``corr`` at the RANSAC thresholds
     (length 0 for a disabled type, as :func:`estimate`'s masks)."""
-    ransac = merge_ransac_conf(conf.ransac_conf(camera))
+    ransac = check_ransac_conf(conf.ransac_conf(camera))
     intr, dist = parse_camera(dict(camera))
     n_p = corr.num_points if conf.use_points else 0
     n_l = corr.num_lines if conf.use_lines else 0
@@ -332,7 +330,7 @@ def estimate_verified(corr: Correspondences, camera: Mapping, conf: LocalizeConf
                                      np.r_[lines, np.zeros(corr.num_lines - n_l, bool)])
         c = conf
         if runs:  # a later hypothesis gets no more iterations than the first run took
-            cap = max(int(runs[0].get("iterations", 0)), int(merge_ransac_conf(conf.ransac)["min_iterations"]))
+            cap = max(int(runs[0].get("iterations", 0)), int(check_ransac_conf(conf.ransac)["min_iterations"]))
             c = replace(conf, ransac={**conf.ransac, "max_iterations": cap})
         pose, info = estimate(sub, camera, c)
         runs.append(info)

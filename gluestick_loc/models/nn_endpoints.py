@@ -23,6 +23,8 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
+from ..config import merge_options
+
 FeatureDict = Mapping[str, Any]
 MatchDict = dict[str, np.ndarray]
 
@@ -91,13 +93,7 @@ class NNEndpointsMatcher:
     }
 
     def __init__(self, conf: Mapping[str, Any] | None = None):
-        conf = dict(conf or {})
-        unknown = set(conf) - set(self.default_conf)
-        if unknown:
-            raise ValueError(
-                f"Unknown NNEndpointsMatcher conf keys {sorted(unknown)}; known: {sorted(self.default_conf)}"
-            )
-        self.conf = {**self.default_conf, **conf}
+        self.conf = merge_options(self.default_conf, conf, "NNEndpointsMatcher conf keys")
         if self.conf["temperature"] is None or self.conf["temperature"] <= 0:
             raise ValueError(f"temperature must be > 0, got {self.conf['temperature']}")
         r = self.conf["ratio_threshold"]

@@ -39,9 +39,10 @@ from typing import Any, Mapping
 import cv2
 import numpy as np
 
+from ..config import merge_options
 from ..utils.io import resize_max as _resize_max
 from .lsd import DEFAULT_SCALES, PendingLines, overlap_enabled, start_lsd_lines
-from .wireframe import (build_wireframe, check_image, merge_conf, merge_endpoints, normalise_line_scores,
+from .wireframe import (build_wireframe, check_image, merge_endpoints, normalise_line_scores,
                         rescale_features)
 
 DEFAULT_JUNCTION_SIZE = 5.0  # px, see the module docstring
@@ -108,7 +109,7 @@ class SIFTWireframe:
     }
 
     def __init__(self, conf: Mapping[str, Any] | Any | None = None):
-        self.conf = merge_conf(self.default_conf, conf)
+        self.conf = merge_options(self.default_conf, conf, "keys of the SIFTWireframe conf", ignore=("name",))
         c = self.conf
         self.sift = self._sift(0)
         # Describing only the strongest keypoints saves most of SIFT's descriptor time on large

@@ -19,6 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..config import merge_options
+
 DEFAULT_CONF: dict[str, Any] = {
     "has_detector": True,
     "has_descriptor": True,
@@ -151,11 +153,7 @@ class SuperPoint(nn.Module):
 
     def __init__(self, conf: Mapping[str, Any] | None = None, weights: str | os.PathLike | None = None):
         super().__init__()
-        conf = dict(conf or {})
-        unknown = set(conf) - set(DEFAULT_CONF) - _IGNORED_KEYS
-        if unknown:
-            raise ValueError(f"Unknown SuperPoint conf keys {sorted(unknown)}; known: {sorted(DEFAULT_CONF)}")
-        self.conf = {**DEFAULT_CONF, **{k: v for k, v in conf.items() if k in DEFAULT_CONF}}
+        self.conf = merge_options(DEFAULT_CONF, conf, "SuperPoint conf keys", ignore=_IGNORED_KEYS)
         if self.conf["force_num_keypoints"] and self.conf["max_num_keypoints"] <= 0:
             raise ValueError("force_num_keypoints needs max_num_keypoints > 0")
 

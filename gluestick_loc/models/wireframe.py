@@ -19,6 +19,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from ..config import merge_options
 from ..utils.io import resize_max as _resize_max
 from ..weights import resolve_weights
 from .lsd import DEFAULT_SCALES, start_lsd_lines
@@ -162,29 +163,6 @@ def rescale_features(feats: dict[str, Any], scale: np.ndarray, image_size: tuple
     return feats
 
 
-def merge_conf(default: Mapping[str, Any], conf: Any, where: str = "conf") -> dict[str, Any]:
-    """Recursively merge a (possibly OmegaConf) conf into defaults; unknown keys are errors."""
-    if conf is None:
-        conf = {}
-    if not isinstance(conf, Mapping):
-        try:  # OmegaConf DictConfig
-            from omegaconf import OmegaConf
-            conf = OmegaConf.to_container(conf, resolve=True)
-        except Exception as err:
-            raise ValueError(f"{where} must be a mapping, got {type(conf).__name__}") from err
-    out = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in default.items()}
-    for key, value in dict(conf).items():
-        if key == "name" and where == "conf":  # the registry name (gluestick_loc.models)
-            continue
-        if key not in default:
-            raise ValueError(f"Unknown key '{key}' in {where}; known: {sorted(default)}")
-        if isinstance(default[key], Mapping):
-            out[key] = merge_conf(default[key], value, f"{where}.{key}")
-        else:
-            out[key] = value
-    return out
-
-
 class SuperPointWireframe:
     """SuperPoint + LSD wireframe front-end, matching the GlueStick reference (run.py settings).
 
@@ -222,7 +200,7 @@ class SuperPointWireframe:
     }
 
     def __init__(self, conf: Mapping[str, Any] | Any | None = None):
-        self.conf = merge_conf(self.default_conf, conf)
+        self.conf = merge_options(self.default_conf, conf, "keys of the SuperPointWireframe conf", ignore=("name",))
         sp_conf = self.conf["sp"]
         if sp_conf["weights"] is not None and self.conf["weights"] is not None \
                 and os.fspath(sp_conf["weights"]) != os.fspath(self.conf["weights"]):
