@@ -166,15 +166,14 @@ register_kind("localization", lambda layers: make_dataclass(
     "PipelineConf", match.features_fields(layers, "localization") + pipeline_fields()), check_localization_conf)
 
 
+VARIANT_LOCALIZE_KEYS = ("use_points", "use_lines", "dedup", "num_db", "min_matches", "ransac")
+
+
 def variant_localize_conf(conf: DictConfig, variant: Mapping) -> LocalizeConfig:
-    """The ``localization`` options with a variant's overrides."""
-    base = to_dict(conf.localization)
-    for key in ("use_points", "use_lines", "dedup", "num_db", "min_matches"):
-        if key in variant:
-            base[key] = variant[key]
-    if "ransac" in variant:
-        base["ransac"] = {**base.get("ransac", {}), **dict(variant["ransac"])}
-    return LocalizeConfig.make(base)
+    """The ``localization`` options with the variant's own over them (the keys of a variant that
+    are localization keys; ``ransac`` key by key), merged as every config layer is."""
+    own = {k: variant[k] for k in VARIANT_LOCALIZE_KEYS if k in variant}
+    return LocalizeConfig.make(OmegaConf.merge(conf.localization, own))
 
 
 STAGES = ("extract", "pairs", "match", "lift", "localize")
