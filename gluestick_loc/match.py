@@ -274,12 +274,7 @@ def main(conf, pairs_path: str | Path, features_path: str | Path, export_path: s
     ex = executors.from_conf(conf, executor)
     if matcher is not None and ex.kind != "local":
         raise ValueError("A ready matcher object runs only with the local executor; pass settings instead")
-    rotations = int(conf.get("rotations", 1))
-    if rotations not in (1, 4):
-        raise ValueError(f"rotations must be 1 or 4, got {rotations}")
-    pair_threads = int(conf.get("pair_threads", PAIR_THREADS))
-    if pair_threads < 1:
-        raise ValueError(f"pair_threads must be >= 1, got {pair_threads}")
+    rotations, pair_threads = int(conf.rotations), int(conf.pair_threads)  # checked by load_config
     if rotations > 1 and image_dir is None:
         raise ValueError("Rotation-robust matching (rotations=4) re-extracts rotated images: pass image_dir")
     pairs = unique_pairs(parse_pairs(pairs_path))
