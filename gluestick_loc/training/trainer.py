@@ -45,11 +45,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..config import load_config, to_dict
+from ..config import load_config, merge_options, to_dict
 from ..utils.fs import atomic_write, atomic_write_text
 from ..evaluation.matching import MatchRecord, line_lengths
 from ..gt import IGNORE
-from ..models.gluestick import (GlueStick, check_state_dict, load_checkpoint, merge_conf, pad_pairs,
+from ..models.gluestick import (GlueStick, check_state_dict, load_checkpoint, pad_pairs,
                                 resolve_mixed_precision)
 from ..models.sift import SIFTWireframe
 from . import data as tdata
@@ -345,7 +345,7 @@ class Trainer:
         self.seed = int(conf["seed"])
         self.progress = progress
         self.out = Path(conf["output_dir"])
-        self.model_conf = merge_conf(GlueStick.default_conf, conf["model"])
+        self.model_conf = merge_options(GlueStick.default_conf, conf["model"], "GlueStick conf keys")
         self.model_conf["weights"] = None
         dev = conf["device"]
         self.device = torch.device("cuda" if dev == "auto" and torch.cuda.is_available() else
