@@ -135,11 +135,7 @@ def from_conf(conf, executor=None, **overrides) -> ExecutorConfig:
     """The executor settings of a stage: ``executor`` (argument) over ``conf.executor``."""
     if executor is None and conf is not None and hasattr(conf, "get"):
         executor = conf.get("executor")
-    if executor is not None and not isinstance(executor, ExecutorConfig):
-        from .config import to_dict
-
-        executor = to_dict(executor) if not isinstance(executor, dict) else executor
-    return ExecutorConfig.make(executor, **overrides)
+    return ExecutorConfig.make(executor, **overrides)  # a mapping or DictConfig: config.merge_options
 
 
 # ----------------------------------------------------------------------------- CLI

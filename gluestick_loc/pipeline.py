@@ -194,11 +194,12 @@ def run_scene(task: Scene, conf: DictConfig, out: Path, pairs_path: Path | None 
     if pairs_path is None and int(conf.retrieval.num_pairs) < 1:  # before any work, not after matching
         raise ValueError(f"retrieval.num_pairs must be at least 1 (got {conf.retrieval.num_pairs}): no pair, "
                          "nothing to match")
-    executors.connect(executors.from_conf(conf))  # a scheduler that does not answer: nothing written
+    executor = executors.from_conf(conf)  # where every stage's units run
+    executors.connect(executor)  # a scheduler that does not answer: nothing written
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "config.yaml", OmegaConf.to_yaml(conf))
-    if executors.from_conf(conf).shard is None:  # what the report needs of the scene (a shard leaves it to the merge)
+    if executor.shard is None:  # what the report needs of the scene (a shard leaves it to the merge)
         report.write_scene_info(task, out)
     all_variants = to_dict(conf.variants)
     names = list(variants) if variants else list(all_variants)
@@ -214,8 +215,7 @@ def run_scene(task: Scene, conf: DictConfig, out: Path, pairs_path: Path | None 
         timing[step] = round(time.time() - t, 2)
         return value
 
-    executor = to_dict(conf.get("executor")) or None
-    sharded = executors.from_conf(conf).shard is not None
+    sharded = executor.shard is not None
 
     def merged(stage: str, output: Path) -> None:
         """A shard's next stage needs this stage's output whole: its shards must have been merged."""
