@@ -310,3 +310,24 @@ def test_mixed_precision_has_one_name_and_the_old_training_key_names_it():
     assert load_config("sift_gluestick", ["matcher.mixed_precision=auto"]).matcher.mixed_precision == "auto"
     with pytest.raises(ConfigError, match=r"'autocast' \(override 'autocast=bfloat16'\) was replaced by mixed_precision"):
         load_config("train/sift_small", ["autocast=bfloat16"], kind="train")
+
+
+def test_merge_options_is_the_one_merger_of_module_defaults_and_option_dataclasses():
+    import numpy as np
+
+    from gluestick_loc.config import merge_options
+    from gluestick_loc.lifting import LineLiftConfig
+
+    defaults = {"threshold": 0.5, "steps": 3, "inner": {"size": 2, "names": ["a"]}}
+    merged = merge_options(defaults, {"threshold": np.float32(0.25), "inner": {"size": 4}}, "toy options")
+    assert merged == {"threshold": 0.25, "steps": 3, "inner": {"size": 4, "names": ["a"]}}
+    assert defaults["inner"]["size"] == 2  # the defaults are not touched
+    with pytest.raises(ConfigError, match=r"Unknown toy options \['stpes', 'x'\]; valid: \['inner', 'steps', 'threshold'\]"):
+        merge_options(defaults, {"stpes": 4, "x": 1}, "toy options")
+    with pytest.raises(ConfigError, match=r"Unknown toy options \['inner.colour'\]; valid keys of inner: \['names', 'size'\]"):
+        merge_options(defaults, {"inner": {"colour": 1}}, "toy options")
+    with pytest.raises(ConfigError, match="toy options 'steps'.*'many'"):
+        merge_options(defaults, {"steps": "many"}, "toy options")
+    lift = merge_options(LineLiftConfig, OmegaConf.create({"depth_edge_step": None}), "line lifting options")
+    assert isinstance(lift, LineLiftConfig) and lift.depth_edge_step is None
+    assert merge_options(LineLiftConfig, lift, "line lifting options") is lift
