@@ -36,6 +36,7 @@ A required key (``???`` in a schema) that no layer sets is an error naming it.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import importlib
 import os
@@ -463,10 +464,18 @@ def to_dict(conf: DictConfig | dict | None) -> dict:
 # ---------------------------------------------------------------------------------- options
 
 _BASES: Dict[Any, DictConfig] = {}  # the structured config of each defaults, built once
+# Recent merges (options given per call on a hot path, e.g. the RANSAC options of every query):
+# (defaults, given) as text -> the merged result, handed out as a copy.
+_MERGED: Dict[Tuple[Any, str], Any] = {}
+MERGE_CACHE_SIZE = 256
+
+
+def _defaults_key(defaults: Mapping[str, Any] | type, what: str) -> Any:
+    return defaults if isinstance(defaults, type) else (what, repr(sorted(defaults.items(), key=str)))
 
 
 def _base(defaults: Mapping[str, Any] | type, what: str) -> DictConfig:
-    key = defaults if isinstance(defaults, type) else (what, repr(sorted(defaults.items(), key=str)))
+    key = _defaults_key(defaults, what)
     if key not in _BASES:
         cls = defaults if isinstance(defaults, type) else schema("_".join(what.split()) or "options", defaults)
         base = OmegaConf.structured(cls)
@@ -504,6 +513,9 @@ def merge_options(defaults: Mapping[str, Any] | type, given: Any, what: str, ign
     if given is not None and not isinstance(given, Mapping):
         raise ConfigError(f"{what} must be a mapping of keys, got {type(given).__name__}")
     given = {k: _plain(v) for k, v in (given or {}).items() if k not in ignore}
+    memo = (_defaults_key(defaults, what), repr(sorted(given.items(), key=str)))
+    if memo in _MERGED:
+        return copy.deepcopy(_MERGED[memo])
     base = _base(defaults, what)
     unknown = sorted(str(k) for k in given if k not in base)
     if unknown:
@@ -516,4 +528,8 @@ def merge_options(defaults: Mapping[str, Any] | type, given: Any, what: str, ign
         if "not in" in str(err) or "Key '" in str(err) and "not" in str(err):
             raise ConfigError(f"Unknown {what} ['{key}']; valid keys of {where}: {valid}") from None
         raise ConfigError(f"{what} '{key}': {shorten(str(err).splitlines()[0], 300)}") from None
-    return OmegaConf.to_object(merged) if isinstance(defaults, type) else OmegaConf.to_container(merged)
+    out = OmegaConf.to_object(merged) if isinstance(defaults, type) else OmegaConf.to_container(merged)
+    if len(_MERGED) >= MERGE_CACHE_SIZE:
+        _MERGED.clear()
+    _MERGED[memo] = copy.deepcopy(out)
+    return out
