@@ -77,9 +77,9 @@ class ExecutorConfig:
 
     @classmethod
     def make(cls, conf: "ExecutorConfig | Mapping[str, Any] | None" = None, **overrides) -> "ExecutorConfig":
-        from .config import dataclass_from_conf
+        from .config import merge_options
 
-        base = dataclass_from_conf(cls, conf, "executor")
+        base = merge_options(cls, conf, "executor options")
         out = cls(**{**asdict(base), **{k: v for k, v in overrides.items() if v is not None}})
         if out.scheduler:
             out.kind = "dask"
@@ -135,11 +135,7 @@ def from_conf(conf, executor=None, **overrides) -> ExecutorConfig:
     """The executor settings of a stage: ``executor`` (argument) over ``conf.executor``."""
     if executor is None and conf is not None and hasattr(conf, "get"):
         executor = conf.get("executor")
-    if executor is not None and not isinstance(executor, ExecutorConfig):
-        from .config import to_dict
-
-        executor = to_dict(executor) if not isinstance(executor, dict) else executor
-    return ExecutorConfig.make(executor, **overrides)
+    return ExecutorConfig.make(executor, **overrides)  # a mapping or DictConfig: config.merge_options
 
 
 # ----------------------------------------------------------------------------- CLI

@@ -3,8 +3,9 @@
 import pytest
 from omegaconf import OmegaConf
 
-from gluestick_loc.config import (CONFIG_DIR, ConfigError, find_config, for_localization, kind_of, known_configs,
+from gluestick_loc.config import (CONFIG_DIR, ConfigError, find_config, kind_of, known_configs,
                                   load_config, to_dict)
+from gluestick_loc.matcher_use import for_localization
 
 
 def test_every_shipped_config_loads_and_is_struct():
@@ -247,8 +248,8 @@ def test_values_of_a_few_choices_are_checked_with_the_schema():
         load_config("matching_eval", ["depth.scene=kitchen"], kind="matching_eval")
     with pytest.raises(ConfigError, match="quick.rotation.scene.*'room' or 'stairs'"):
         load_config("matching_eval", ["quick.rotation.scene=hall"], kind="matching_eval")
-    with pytest.raises(ConfigError, match=r"autocast \(override 'autocast=bf16'\) must be None or 'bfloat16' or 'auto'"):
-        load_config("train/sift_small", ["autocast=bf16"], kind="train")
+    with pytest.raises(ConfigError, match=r"mixed_precision \(override 'mixed_precision=bfloat16'\) must be None or 'bf16' or 'auto'"):
+        load_config("train/sift_small", ["mixed_precision=bfloat16"], kind="train")
     with pytest.raises(ConfigError, match="train.lr_schedule.*'constant' or 'cosine', got 'step'"):
         load_config("train/sift_small", ["train.lr_schedule=step"], kind="train")
 
@@ -302,3 +303,31 @@ def test_inloc_config_follows_hloc_on_real_query_sizes_and_keeps_the_synthetic_o
     assert lconf.ransac_conf({"width": 4032})["point_threshold"] == 48.0
     synthetic_px = lconf.ransac_conf({"width": 1008})
     assert synthetic_px["point_threshold"] == synthetic_px["line_threshold"] == 12.0
+
+
+def test_mixed_precision_has_one_name_and_the_old_training_key_names_it():
+    assert load_config("train/sift_small", ["mixed_precision=auto"], kind="train").mixed_precision == "auto"
+    assert load_config("sift_gluestick", ["matcher.mixed_precision=auto"]).matcher.mixed_precision == "auto"
+    with pytest.raises(ConfigError, match=r"'autocast' \(override 'autocast=bfloat16'\) was replaced by mixed_precision"):
+        load_config("train/sift_small", ["autocast=bfloat16"], kind="train")
+
+
+def test_merge_options_is_the_one_merger_of_module_defaults_and_option_dataclasses():
+    import numpy as np
+
+    from gluestick_loc.config import merge_options
+    from gluestick_loc.lifting import LineLiftConfig
+
+    defaults = {"threshold": 0.5, "steps": 3, "inner": {"size": 2, "names": ["a"]}}
+    merged = merge_options(defaults, {"threshold": np.float32(0.25), "inner": {"size": 4}}, "toy options")
+    assert merged == {"threshold": 0.25, "steps": 3, "inner": {"size": 4, "names": ["a"]}}
+    assert defaults["inner"]["size"] == 2  # the defaults are not touched
+    with pytest.raises(ConfigError, match=r"Unknown toy options \['stpes', 'x'\]; valid: \['inner', 'steps', 'threshold'\]"):
+        merge_options(defaults, {"stpes": 4, "x": 1}, "toy options")
+    with pytest.raises(ConfigError, match=r"Unknown toy options \['inner.colour'\]; valid keys of inner: \['names', 'size'\]"):
+        merge_options(defaults, {"inner": {"colour": 1}}, "toy options")
+    with pytest.raises(ConfigError, match="toy options 'steps'.*'many'"):
+        merge_options(defaults, {"steps": "many"}, "toy options")
+    lift = merge_options(LineLiftConfig, OmegaConf.create({"depth_edge_step": None}), "line lifting options")
+    assert isinstance(lift, LineLiftConfig) and lift.depth_edge_step is None
+    assert merge_options(LineLiftConfig, lift, "line lifting options") is lift

@@ -10,7 +10,7 @@ import numpy as np
 
 from gluestick_loc.abstention import SupportConf, SupportedMatcher
 from gluestick_loc.evaluation import localization_settings as ls
-from gluestick_loc.models.gluestick import GlueStickMatcher
+from gluestick_loc.models.matcher import GlueStickMatcher
 from gluestick_loc.models.sift import SIFTWireframe
 
 REPO = Path(__file__).resolve().parents[1]

@@ -41,6 +41,7 @@ from torch import Tensor, nn
 from .gluestick_io import check_state_dict, load_checkpoint
 from .precision import native_bf16, resolve_mixed_precision  # noqa: F401
 from .assignment import _masked, log_double_softmax, masked_mutual_matches, mutual_matches  # noqa: F401
+from ..utils.moved import moved_name
 
 NUM_HEADS = 4  # hard-coded in the reference, not configurable
 BN_EPS = 1e-5
@@ -680,14 +681,11 @@ def merge_conf(defaults: dict[str, Any], conf: Any) -> dict[str, Any]:
 
 
 def __getattr__(name: str) -> Any:
-    """Names that moved beside the network, still importable from here: ``GlueStickMatcher``
-    (``gluestick_loc.models.matcher``), ``pad_pairs`` and ``PAD_KEYS`` (``models.padding``)."""
-    if name == "GlueStickMatcher":
-        from .matcher import GlueStickMatcher
-
-        return GlueStickMatcher
-    if name in ("pad_pairs", "PAD_KEYS"):
-        from . import padding
-
-        return getattr(padding, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    """Names that moved beside the network, still importable from here for a deprecation period:
+    ``GlueStickMatcher`` (``gluestick_loc.models.matcher``), ``pad_pairs`` and ``PAD_KEYS``
+    (``models.padding``). Looked up by name (:func:`~gluestick_loc.utils.moved.moved_name`): the
+    matcher imports this module, never the reverse."""
+    new = {"GlueStickMatcher": "matcher", "pad_pairs": "padding", "PAD_KEYS": "padding"}.get(name)
+    if new is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return moved_name(__name__, f"gluestick_loc.models.{new}", name)

@@ -38,24 +38,23 @@ import json
 import math
 import os
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
-from omegaconf import MISSING
 from tqdm import tqdm
 
-from ..config import load_config, to_dict
+from ..config import load_config, merge_options, to_dict
 from ..utils.fs import atomic_write, atomic_write_text
 from ..evaluation.matching import MatchRecord, line_lengths
 from ..gt import IGNORE
-from ..models.gluestick import (GlueStick, check_state_dict, load_checkpoint, merge_conf, pad_pairs,
-                                resolve_mixed_precision)
+from ..models.gluestick import GlueStick, check_state_dict, load_checkpoint, resolve_mixed_precision
+from ..models.padding import pad_pairs
 from ..models.sift import SIFTWireframe
 from . import data as tdata
 from .cache import build_cache, fingerprint, pack_pair, unpack_pair
+from .conf import CHOICES, DEFAULT_TRAIN, TrainingConf, ValConf  # noqa: F401  (also read from here)
 from .init import nn_init
 from .loss import gluestick_loss
 
@@ -176,56 +175,6 @@ class _DepthFn:
             f0, f1 = features(root, a, s["image0"]), features(root, b, s["image1"])
             return pack_pair(f0, f1, tdata.depth_labels(f0, f1, s, self.ignore_radius), {"overlap": o})
         return fn
-
-
-def pool_places(pool: Mapping[str, Any]) -> set[str]:
-    """The places a pool's images come from, known without extraction: photo places, RGB-D
-    scenes, and when the pool draws procedural images ``procedural<i>`` for up to two of them
-    (every procedural image is a place of its own; two are enough to pair)."""
-    if pool.get("kind") == "depth":
-        return {f"{sc['name']}_seed{int(sc['seed'])}" for sc in pool.get("scenes") or []}
-    photos = tdata.pool_photos(pool)
-    places = {tdata.photo_place(p) for p in photos}
-    if float(pool.get("procedural_fraction", tdata.HOMOGRAPHY["procedural_fraction"])) > 0 or not photos:
-        places |= {f"procedural{i}" for i in range(min(2, int(pool.get("num_pairs", 0))))}
-    return places
-
-
-def check_pool_conf(name: str, pool: Mapping[str, Any], section: Mapping[str, Any] | None = None) -> None:
-    """Fail early (before any extraction or training) on a missing data folder.
-
-    ``section``: the pools of the same section (``data`` or ``val.pools``), which a negative
-    pool's ``sources`` must name.
-    """
-    kind = pool.get("kind")
-    if kind == "negative":
-        sources = list(pool.get("sources") or [])
-        if not sources:
-            raise tdata.MissingDataError(f"negative pool {name!r} has zero images: 'sources' names no pool "
-                                         f"(list the pools whose images it pairs)")
-        section = section or {}
-        bad = [s for s in sources if s not in section or section[s].get("kind") == "negative"]
-        if bad:
-            raise tdata.MissingDataError(f"negative pool {name!r}: sources {bad} are not homography or depth "
-                                         f"pools of the same section (known: {sorted(section)})")
-        places = set().union(*(pool_places(section[s]) for s in sources))
-        if int(pool.get("num_pairs", 0)) <= 0:
-            raise ValueError(f"negative pool {name!r}: num_pairs must be > 0")
-        if len(places) < 2:
-            raise tdata.MissingDataError(f"negative pool {name!r}: its sources show {len(places)} place(s) "
-                                         f"{sorted(places)}; negative pairs need images of two different places")
-        return
-    if kind == "homography":
-        if pool.get("images"):
-            tdata.list_images(pool["images"])
-        elif float(pool.get("procedural_fraction", tdata.HOMOGRAPHY["procedural_fraction"])) < 1.0:
-            raise tdata.MissingDataError(f"pool {name!r}: no 'images' folder and procedural_fraction < 1")
-    elif kind == "depth":
-        if not pool.get("generate", tdata.DEPTH["generate"]) and not Path(pool["data_dir"]).is_dir():
-            raise tdata.MissingDataError(f"pool {name!r}: RGB-D data folder not found: {pool['data_dir']} "
-                                         f"(set generate: true to generate the synthetic scenes)")
-    else:
-        raise ValueError(f"pool {name!r}: kind must be one of {tdata.POOL_KINDS}, got {kind!r}")
 
 
 def _pool_seed(pool: Mapping[str, Any], conf: Mapping[str, Any]) -> int:
@@ -378,64 +327,11 @@ def validation_score(metrics: Mapping[str, Mapping[str, float]], negative: Seque
 # ----------------------------------------------------------------------------------------------
 
 
-DEFAULT_TRAIN = {
-    "steps": 1000,
-    "lr": 1e-4,
-    "lr_schedule": "constant",  # "constant" | "cosine": lr -> lr_min_factor * lr over `steps`
-    "lr_min_factor": 0.1,
-    "warmup_steps": 0,  # linear warm-up from 0 to lr over the first steps (Adam's first steps are lr-sized)
-    "clip_grad": 1.0,
-    "curriculum": None,  # [f0, r]: see the module docstring
-    "loss_balancing": None,
-    "swap_prob": 0.5,
-    "batch_size": 1,  # pairs per step, padded into one batch (GlueStick's padding masks); the loss is their mean
-    "log_every": 25,
-    "checkpoint_every": 100,
-    "max_minutes": None,  # stop (and save) after this wall-clock time; None: run all steps
-}
-
-
-# Keys whose value is one of a few (checked with the schema).
-CHOICES = {"init": ("random", "nn"), "autocast": (None, "bfloat16", "auto"), "train.lr_schedule": ("constant", "cosine")}
-
-
-@dataclass
-class ValConf:
-    every: int = 0  # validate every N steps (0: never)
-    pools: Dict[str, Dict[str, Any]] = field(default_factory=dict)  # checked: tdata.POOL_SCHEMAS
-
-
-@dataclass
-class TrainingConf:
-    """The keys of a training configuration (``configs/train/*.yaml``) and their defaults
-    (``???``: required). ``train.*`` is ``DEFAULT_TRAIN``. The config schema (kind ``train`` of
-    :func:`gluestick_loc.config.load_config`) is built from them; ``extractor`` (a
-    :class:`SIFTWireframe` conf), ``model`` (a :class:`GlueStick` conf) and the pools are checked
-    against their own defaults but keep only the keys they set (they identify caches and checkpoints).
-    """
-    seed: int = 0
-    device: str = "auto"  # auto: cuda when present, else cpu
-    threads: Optional[int] = None  # torch CPU threads (null: torch's default)
-    workers: int = 1  # feature-extraction processes
-    output_dir: str = MISSING
-    cache_dir: str = MISSING
-    max_nodes: int = 512  # keypoints + junctions per image (junctions always kept)
-    export_half: bool = False  # model.pt in float16
-    autocast: Optional[str] = None  # null | bfloat16 | auto (bfloat16 where the device runs it natively)
-    init: str = "random"  # random | nn
-    init_from: Optional[str] = None  # a checkpoint to start from
-    init_from_prefix: bool = False  # a shallower model takes the checkpoint's first blocks
-    extractor: Dict[str, Any] = field(default_factory=dict)
-    model: Dict[str, Any] = field(default_factory=dict)
-    data: Dict[str, Dict[str, Any]] = field(default_factory=dict)  # training pools (at least one): tdata.POOL_SCHEMAS
-    val: ValConf = field(default_factory=ValConf)
-
-
-def resolve_autocast(value: str | None, device: torch.device) -> bool:
-    """Whether the network runs under a bfloat16 autocast: ``bfloat16`` asks for it and is refused
-    on a device that would emulate it (slower than float32: a CPU without AMX or AVX512-BF16),
-    ``auto`` takes it only where native, ``null`` never (see ``native_bf16``)."""
-    return resolve_mixed_precision(value, device, key="autocast", bf16="bfloat16") == "bf16"
+def use_bf16(value: str | None, device: torch.device) -> bool:
+    """Whether the network trains under a bfloat16 autocast (``mixed_precision``): ``bf16`` asks for
+    it and is refused on a device that would emulate it (slower than float32: a CPU without AMX or
+    AVX512-BF16), ``auto`` takes it only where native, ``null`` never (see ``native_bf16``)."""
+    return resolve_mixed_precision(value, device) == "bf16"
 
 
 class Trainer:
@@ -449,7 +345,7 @@ class Trainer:
         self.seed = int(conf["seed"])
         self.progress = progress
         self.out = Path(conf["output_dir"])
-        self.model_conf = merge_conf(GlueStick.default_conf, conf["model"])
+        self.model_conf = merge_options(GlueStick.default_conf, conf["model"], "GlueStick conf keys")
         self.model_conf["weights"] = None
         dev = conf["device"]
         self.device = torch.device("cuda" if dev == "auto" and torch.cuda.is_available() else
@@ -461,9 +357,9 @@ class Trainer:
         val_pools = conf["val"]["pools"]
         for section in (conf["data"], val_pools):
             for name, pool in section.items():
-                check_pool_conf(name, pool, section)
+                tdata.check_pool_data(name, pool, section)
         self.negative_val = [n for n, p in val_pools.items() if p.get("kind") == "negative"]
-        self.autocast = resolve_autocast(conf["autocast"], self.device)
+        self.autocast = use_bf16(conf["mixed_precision"], self.device)
         init = conf["init_from"]
         if init and self.resume_state is None and not Path(init).is_file():
             raise FileNotFoundError(f"init_from checkpoint not found: {init}")
