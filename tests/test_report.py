@@ -37,7 +37,7 @@ def scene(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def run(scene, tmp_path_factory) -> Path:
-    """A finished run of both default variants (points+lines, points only)."""
+    """A finished run of the config's variants (points+lines, points only, pycolmap points only)."""
     out = tmp_path_factory.mktemp("out") / "stairs"
     run_scene(scene, load_config("localization/sevenscenes", OVERRIDES, kind="localization"), out)
     return out
@@ -60,7 +60,7 @@ def test_report_shows_every_query_with_its_errors_inliers_and_figures(run, scene
     path = report.write_report(run)
     d = embedded(path)
     assert path.stat().st_size < 20e6
-    assert list(d["variants"]) == ["points_lines", "points_colmap"]
+    assert list(d["variants"]) == ["points_lines", "points", "points_colmap"]  # the config's order
     metrics = json.loads((run / "points_lines" / "metrics.json").read_text())
     logs = {e["name"]: e for e in read_journal(run / "points_lines" / "logs.jsonl")}
     rows = d["variants"]["points_lines"]["rows"]
@@ -221,13 +221,15 @@ def test_figures_stop_at_their_budget_and_say_how_many_were_left_out(run, scene)
     variants = report.load_scene(run)["variants"]
     cams = json.loads((run / "scene.json").read_text())["cameras"]
     full, images, note = query_figures(run, variants, scene.image_root, cams, budget=10**8)
-    assert note == "" and sum(len(v) for v in full.values()) == 8
-    assert len(images) < 16  # the two variants share the photos of the failed queries and most match figures
+    rows = len(variants) * len(scene.query_names)  # every row of every variant gets its figures
+    assert note == "" and sum(len(v) for v in full.values()) == rows
+    assert len(images) < 2 * rows  # the variants share the photos of the failed queries and most match figures
     first = full["points_lines"][scene.query_names[0]]
     budget = len(images[first["reproj"]]) + len(images[first["match"]]) // 2  # room for a row and a half
     part, kept_images, note = query_figures(run, variants, scene.image_root, cams, budget=budget)
     kept = sum(len(v) for v in part.values())
-    assert 1 <= kept < 8 and note == f"figures of {8 - kept} of 8 query rows left out to stay within the report's size"
+    assert 1 <= kept < rows
+    assert note == f"figures of {rows - kept} of {rows} query rows left out to stay within the report's size"
     # they shrank to fit more rows, and stopped once the budget was spent (by at most the last row)
     assert max(map(len, kept_images)) < max(map(len, images))
     assert sum(map(len, kept_images)) < budget + max(map(len, kept_images)) * 2
@@ -310,8 +312,8 @@ def test_benchmark_records_the_size_and_each_opening(run, tmp_path):
     rec = json.loads((tmp_path / "bench.json").read_text())
     assert rec == json.loads(proc.stdout)
     assert rec["size_mb"] == round((out / "report.html").stat().st_size / 1e6, 2) and rec["within_limit"]
-    assert rec["contents"]["rows"] == {"points_lines": 4, "points_colmap": 4}
-    assert rec["contents"]["rows_with_figures"] == 8
+    assert rec["contents"]["rows"] == {"points_lines": 4, "points": 4, "points_colmap": 4}
+    assert rec["contents"]["rows_with_figures"] == 12
     (opening,) = rec["opens"]
     assert opening["ran_to_end"] and opening["js_errors"] == "" and opening["webgl"]
     assert opening["wall_s"] > 0 and opening["cpu_s"] > 0 and "all rows" in opening["marks"]
