@@ -8,15 +8,9 @@ import pytest
 import torch
 
 from gluestick_loc.datasets.synthetic_inputs import random_pair
-from gluestick_loc.models.gluestick import (
-    GlueStick,
-    GlueStickMatcher,
-    conv_rows,
-    endpoint_inputs,
-    load_checkpoint,
-    normalize_keypoints,
-    pad_pairs,
-)
+from gluestick_loc.models.gluestick import GlueStick, conv_rows, endpoint_inputs, load_checkpoint, normalize_keypoints
+from gluestick_loc.models.matcher import GlueStickMatcher
+from gluestick_loc.models.padding import pad_pairs
 
 DATA = Path(__file__).parent / "data"
 CKPT = DATA / "gluestick_small.pt"
@@ -520,3 +514,23 @@ def test_reused_derived_weights_are_exact_and_follow_every_change():
     model.eval()
     after = run(grad=False)
     assert same(after, run(grad=True)) and not same(after, changed)
+
+
+def test_names_that_moved_beside_the_network_still_import_from_it_with_a_warning():
+    from gluestick_loc.models import gluestick, matcher, padding
+
+    with pytest.warns(DeprecationWarning, match="models.matcher"):
+        assert gluestick.GlueStickMatcher is matcher.GlueStickMatcher
+    with pytest.warns(DeprecationWarning, match="models.padding"):
+        assert gluestick.pad_pairs is padding.pad_pairs
+    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
+        gluestick.nothing
+
+
+def test_conf_mistakes_name_the_key_and_allow_pickle_stays_for_python_callers():
+    from gluestick_loc.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"Unknown GlueStick conf keys \['filter_treshold'\]"):
+        GlueStick({"filter_treshold": 0.2})
+    assert GlueStick({"allow_pickle": True}).conf["allow_pickle"] is True
+    assert GlueStick().conf["allow_pickle"] is False

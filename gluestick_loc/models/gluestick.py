@@ -41,6 +41,7 @@ from torch import Tensor, nn
 from .gluestick_io import check_state_dict, load_checkpoint
 from .precision import native_bf16, resolve_mixed_precision  # noqa: F401
 from .assignment import _masked, log_double_softmax, masked_mutual_matches, mutual_matches  # noqa: F401
+from ..config import merge_options
 from ..utils.moved import moved_name
 
 NUM_HEADS = 4  # hard-coded in the reference, not configurable
@@ -665,18 +666,19 @@ class GlueStick(nn.Module):
 
 
 def merge_conf(defaults: dict[str, Any], conf: Any) -> dict[str, Any]:
-    """Deep-merge a dict / OmegaConf ``conf`` over ``defaults``; unknown keys are an error."""
-    if conf is None:
-        conf = {}
-    elif not isinstance(conf, dict):
+    """``conf`` (None, a dict or a DictConfig) over ``defaults``, through the project's one merger
+    (:func:`gluestick_loc.config.merge_options`: unknown keys and wrong types are a ConfigError
+    naming them). ``allow_pickle`` is for Python callers only (no config may set it), so it is taken
+    out before and put back after."""
+    if conf is not None and not isinstance(conf, dict):
         from omegaconf import OmegaConf
 
         conf = OmegaConf.to_container(conf, resolve=True)
-    out = copy.deepcopy(defaults)
-    for k, v in conf.items():
-        if k not in out:
-            raise ValueError(f"Unknown GlueStick conf key {k!r}; known keys: {sorted(out)}")
-        out[k] = merge_conf(out[k], v) if isinstance(out[k], dict) and v is not None else copy.deepcopy(v)
+    given = dict(conf or {})
+    allow_pickle = given.pop("allow_pickle", defaults.get("allow_pickle", False))
+    out = merge_options(defaults, given, "GlueStick conf keys")
+    if "allow_pickle" in defaults:
+        out["allow_pickle"] = allow_pickle
     return out
 
 
