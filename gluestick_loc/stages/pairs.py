@@ -36,6 +36,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .. import provenance
+from ..config import merge_options
 from ..datasets.pairs import parse_pairs, write_pairs
 from ..datasets.scene import Scene
 from ..utils.fs import atomic_write_text, check_contained
@@ -61,12 +62,9 @@ class RetrievalConfig:
             return cls()
         if isinstance(conf, cls):
             return conf
-        # Sequences (lists, OmegaConf ListConfig) become tuples so the config stays hashable.
-        conf = {k: v if isinstance(v, (str, int, float)) else tuple(v) for k, v in dict(conf).items()}
-        unknown = set(conf) - set(asdict(cls()))
-        if unknown:
-            raise ValueError(f"Unknown retrieval options {sorted(unknown)}; valid: {sorted(asdict(cls()))}")
-        return cls(**conf)
+        merged = merge_options(asdict(cls()), conf, "retrieval options")
+        # sequences become tuples again, so the config stays hashable
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in merged.items()})
 
 
 def _l2(v: np.ndarray) -> np.ndarray:
