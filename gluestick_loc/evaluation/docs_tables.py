@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import platform
 import re
 import sys
 from pathlib import Path
@@ -32,6 +31,7 @@ from typing import Callable
 
 from ..cli import cli_errors
 from ..utils.fs import atomic_write_text
+from ..utils.machine import cpu_model
 
 
 def _generators() -> dict[str, Callable[[dict], str]]:
@@ -46,17 +46,6 @@ _AB_MATCHER = re.compile(r"^\| (\d+)/(\d+) \| ([\d.]+) \| ([\d.]+) \| [^|]+ \| (
                          r"(True|False) / (True|False) \|$")
 _AB_FRONTEND = re.compile(r"^\| front-end \| reference ([\d.]+) ms \| ours ([\d.]+) ms \|")
 _AB_NODES = re.compile(r"reference (\d+) nodes / (\d+) lines; ours (\d+) nodes / (\d+) lines")
-
-
-def _machine() -> str:
-    """The CPU's model name (``/proc/cpuinfo``), else what :mod:`platform` knows."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def record_ab(text: str, command: str, load: str = "", machine: str | None = None,
@@ -86,7 +75,7 @@ def record_ab(text: str, command: str, load: str = "", machine: str | None = Non
                         ours_nodes=int(nodes[3]), ours_lines=int(nodes[4]))
     if not rows and frontend is None:
         raise ValueError("No row of ab_reference.py found in its printout (expected '| N/L | ... |' lines)")
-    return {"machine": machine or _machine(), "date": date or datetime.date.today().isoformat(),
+    return {"machine": machine or cpu_model(), "date": date or datetime.date.today().isoformat(),
             "command": command, "load": load, "threads": int(threads[1]) if threads else None,
             "matcher": rows, "frontend": frontend,
             "bf16_left_out": "bf16 left out" in text,

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import re
 import time
 from pathlib import Path
@@ -24,6 +23,7 @@ from typing import Any, Mapping, Sequence
 
 from ..cli import cli_errors
 from ..utils.fs import atomic_write_text
+from ..utils.machine import cpu_model
 
 VARIANT_ORDER = ("points_lines", "points", "lines", "points_colmap")
 SEED = re.compile(r"^(?P<base>.+)_s(?P<seed>\d+)$")
@@ -81,16 +81,8 @@ def markdown(bundle: Mapping[str, Any]) -> str:
 
 
 def machine() -> str:
-    """The CPU model and core count, e.g. 'AMD EPYC 7B13, 2 cores' (the architecture where unknown)."""
-    model = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{model}, {os.cpu_count()} cores"
+    """The CPU model and core count, e.g. 'AMD EPYC 7B13, 2 cores'."""
+    return f"{cpu_model()}, {os.cpu_count()} cores"
 
 
 def bundle_of(rows: list[dict], command: str) -> dict[str, Any]:

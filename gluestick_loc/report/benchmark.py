@@ -19,7 +19,6 @@ import argparse
 import datetime as dt
 import json
 import os
-import platform
 import re
 import resource
 import statistics
@@ -33,8 +32,9 @@ from ..utils.fs import atomic_write_text
 from . import MAX_MB, REPORT, write_report
 from .data import SCENE_INFO, is_scene_dir
 from . import browser
+from ..utils.machine import cpu_model
 
-OPEN_LIMIT_S = 5.0  # issue 30: a 1 000-query report opens in under 5 s
+OPEN_LIMIT_S = 5.0  # the target: a 1 000-query report opens in under 5 s
 
 
 def embedded(html_path: str | Path) -> dict:
@@ -57,20 +57,10 @@ def contents(d: dict) -> dict:
             "map_segments": [m.get("shown_lines"), m.get("num_lines")], "notes": d.get("notes", [])}
 
 
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def machine() -> dict:
     """Where the figures come from."""
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
-    return {"cpu": _cpu_model(), "cores": os.cpu_count(), "load_average": [round(x, 2) for x in load] if load else None,
+    return {"cpu": cpu_model(), "cores": os.cpu_count(), "load_average": [round(x, 2) for x in load] if load else None,
             "date_utc": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M"), "python": sys.version.split()[0],
             "chromium": browser.version()}
 
