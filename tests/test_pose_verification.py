@@ -185,3 +185,14 @@ def test_out_of_range_settings_are_refused_naming_the_key(key, value):
 def test_unknown_settings_are_refused_with_the_valid_keys():
     with pytest.raises(ConfigError, match="num_hypotheses"):
         LocalizeConfig.make({"pose_verification": {"hypotheses": 3}})
+
+
+def test_a_query_without_a_pose_reports_ransacs_failure_once(stairs):
+    q = stairs.query_names[0]
+    corr = correspondences_of(stairs, q, nearest_db(stairs, q))
+    few = corr.subset(np.arange(3), np.zeros(0, np.int64))  # too few for any pose
+    conf = LocalizeConfig.make({"use_lines": False})
+    pose, info, record = estimate_verified(few, stairs.query_camera(q), conf, lambda: [], lambda: np.zeros((1, 1)))
+    plain, info0 = estimate(few, stairs.query_camera(q), conf)
+    assert pose is None and plain is None and record == {"inliers": [], "scores": [], "chosen": 0}
+    assert info["reason"] == info0["reason"] != ""

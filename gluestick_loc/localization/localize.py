@@ -305,9 +305,8 @@ def estimate_verified(corr: Correspondences, camera: Mapping, conf: LocalizeConf
         return pose, info
 
     cands = pose_verification.hypotheses(n_p, n_l, on, lambda pose: _inliers_at(pose, corr, camera, conf), pv)
-    if not cands:
-        pose, info = estimate(corr, camera, conf)  # the failure, as estimate reports it
-        return pose, info, {"inliers": [], "scores": [], "chosen": 0}
+    if not cands:  # the first run, on everything, failed: its report, without running it again
+        return None, runs[0], {"inliers": [], "scores": [], "chosen": 0}
     k, scores = pose_verification.choose(cands, views, query, camera, pv)
     best = cands[k]
     info = best.info
