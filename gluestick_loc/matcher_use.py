@@ -17,7 +17,7 @@ from .models import variant_schema
 
 USES = ("two_view", "localization")
 # Matcher keys whose value depends on the use (``localization_matcher`` may set them).
-PER_USE = ("support", "filter_threshold", "line_filter_threshold", "line_threshold", "ratio_threshold")
+PER_USE = ("support", "filter_threshold", "line_filter_threshold", "line_threshold", "ratio_threshold", "adaptive")
 
 
 def for_localization(conf: DictConfig) -> DictConfig:

@@ -276,17 +276,50 @@ def test_demo_regenerates_a_scene_a_stopped_run_left_half_generated(tmp_path, mo
 
 def test_localization_benchmark_times_queries_against_a_built_database(mini7, run7):
     """benchmark --localization's core on a built scene: every step timed, the queries localized,
-    the top-k pairs matched two at a time as the scene config says, or one at a time when asked."""
+    the top-k pairs matched two at a time as the scene config says, or one at a time when asked;
+    with --compare-adaptive each query also with the adaptive matcher, its pairs' blocks reported."""
     from gluestick_loc.benchmarks import speed as benchmark
 
     two = benchmark.time_localization(run7 / "room", mini7 / "room", num_queries=2)
     one = benchmark.time_localization(run7 / "room", mini7 / "room", num_queries=2, pair_threads=1)
     assert (two["pair_threads"], one["pair_threads"]) == (2, 1)
     for r in (two, one):
-        assert set(r["median_ms"]) == {"extract", "read_db", "match", "gather", "ransac", "total"}
-        assert all(v > 0 for k, v in r["median_ms"].items() if k != "gather")
-        assert len(r["queries"]) == 2 and all(q["num_db"] == 4 for q in r["queries"])
+        (m,) = r["matchers"].values()
+        assert set(m["median_ms"]) == {"extract", "read_db", "match", "gather", "pose", "total"}
+        assert all(v > 0 for k, v in m["median_ms"].items() if k != "gather")
+        assert len(m["queries"]) == 2 and all(q["num_db"] == 4 for q in m["queries"])
         assert r["peak_mem_mb"] is None or r["peak_mem_mb"] > 0
     # the same matches either way, so the same queries localize
-    assert [q["success"] for q in two["queries"]] == [q["success"] for q in one["queries"]]
-    assert any(q["success"] for q in two["queries"])
+    runs = [next(iter(r["matchers"].values()))["queries"] for r in (two, one)]
+    assert [q["success"] for q in runs[0]] == [q["success"] for q in runs[1]]
+    assert any(q["success"] for q in runs[0])
+    both = benchmark.time_localization(run7 / "room", mini7 / "room", num_queries=2, compare_adaptive=True)
+    assert set(both["matchers"]) == {"adaptive", "non-adaptive", "speedup"}
+    pairs = [p for q in both["matchers"]["adaptive"]["queries"] for p in q["pairs"]]
+    assert len(pairs) == 8 and all(1 <= p["blocks"] <= 4 and len(p["nodes_per_block"]) == p["blocks"] for p in pairs)
+    assert all(q["pairs"] == [] for q in both["matchers"]["non-adaptive"]["queries"])
+    summary = benchmark.adaptive_summary(both["matchers"]["adaptive"]["queries"])
+    assert sum(summary["blocks_histogram"].values()) == 8
+
+
+def test_confidence_heads_train_on_a_run_and_the_evaluation_compares_them(run7, tmp_path):
+    """training.heads learns from a localization run's pairs (labels: the frozen matcher's own
+    outputs); evaluation.adaptive then matches the same pairs with and without adaptivity."""
+    import json
+
+    from gluestick_loc.evaluation import adaptive as evaluation
+    from gluestick_loc.models.adaptive import load_heads
+    from gluestick_loc.training import heads
+
+    out = tmp_path / "heads.pt"
+    report = heads.main(["--runs", str(run7 / "room"), "--val-runs", str(run7 / "room"), "--max-pairs", "6",
+                         "--steps", "30", "--out", str(out)])
+    assert report["train_pairs"] == 6 and len(report["val"]) == 3  # 4 blocks: heads after the first 3
+    assert json.loads(out.with_suffix(".json").read_text())["val_pairs"] == 6
+    assert len(load_heads(out, 128, 4, None).heads) == 3
+    result = evaluation.main(["--runs", str(run7 / "room"), "--max-pairs", "4", "--threads", "1", "--grid",
+                              f"heads=\"{out}\"", "prune_threshold=0.01,1.0", "--json", str(tmp_path / "a.json")])
+    never, everything = result["settings"]
+    assert result["reference"]["pairs"] == 4 and never["pairs"] == 4
+    assert never["cut_early"] == 0 and everything["cut_early"] == 4  # 1.0 prunes every node: no match
+    assert "| non-adaptive |" in evaluation.markdown(json.loads((tmp_path / "a.json").read_text()))

@@ -192,23 +192,35 @@ def time_frontend_variants(repeats: int = 5, num_threads: int = 2) -> list[dict]
     return rows
 
 
-def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5, pair_threads: int | None = None
-                      ) -> dict:
+def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5, pair_threads: int | None = None,
+                      compare_adaptive: bool = False) -> dict:
     """Time ``num_queries`` queries end to end against the database built in ``scene_out``.
 
     scene_out: a scene folder of ``pipelines.sevenscenes`` (config.yaml, features.h5, lifted.h5,
-    pairs.txt); scene_data: its dataset folder (the query images, synthetic.json's camera).
-    The top-10 pairs are matched ``pair_threads`` at a time (default: the scene config's, as the
-    match stage does; see :func:`gluestick_loc.stages.match.match_concurrently`).
-    Returns per-step median ms (extract, read_db, match, gather, ransac, total), the per-query
-    rows and the peak resident memory during the timed queries.
+    pairs.txt); scene_data: its dataset folder (the query images, synthetic.json's camera, the
+    database depth and poses for pose verification). The top-10 pairs are matched
+    ``pair_threads`` at a time (default: the scene config's, as the match stage does; see
+    :func:`gluestick_loc.stages.match.match_concurrently`); ``pose`` is the hybrid RANSAC with
+    pose verification where the config enables it (``estimate_verified``).
+
+    The matcher is the run's (``config.yaml``) with the ``adaptive`` settings of its features
+    config's localization matcher. ``compare_adaptive``: every query runs twice, adaptive and
+    non-adaptive, alternating which goes first, in the same process (the speed-up is then a
+    ratio of one run). Returns per matcher: per-step median ms (extract, read_db, match, gather,
+    pose, total), the per-query rows (with, adaptive, each pair's blocks, nodes per block and
+    whether it was cut early), and the peak resident memory during the timed queries.
     """
     from omegaconf import OmegaConf
 
+    from ..config import load_config, to_dict
     from ..datasets.pairs import pairs_by_query, parse_pairs
+    from ..datasets.scene import sevenscenes_scene
     from ..features import from_storage
+    from ..localization import pose_verification
+    from ..localization.localize import LocalizeConfig, estimate, estimate_verified, gather
+    from ..matcher_use import for_localization
+    from ..stages.localize import _LRU
     from ..stages.lift import read_lifted
-    from ..localization.localize import LocalizeConfig, estimate, gather
     from ..stages.match import PAIR_THREADS, match_concurrently
     from ..models import build_extractor, build_matcher
     from ..utils.h5 import open_h5, read_group
@@ -227,42 +239,111 @@ def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5, p
 
     camera = camera_from_config(camera)
     conf = OmegaConf.load(scene_out / "config.yaml")
-    extractor, matcher = build_extractor(conf.extractor), build_matcher(conf.matcher)
+    extractor = build_extractor(conf.extractor)
+    adaptive = to_dict(for_localization(load_config(str(conf.get("features") or "sift_gluestick"))).matcher).get("adaptive", {})
+    matcher_conf = {**to_dict(conf.matcher), "adaptive": adaptive}
+    if compare_adaptive:
+        matchers = {"adaptive": build_matcher({**matcher_conf, "adaptive": {**adaptive, "enabled": True}}),
+                    "non-adaptive": build_matcher({**matcher_conf, "adaptive": {**adaptive, "enabled": False}})}
+        if matchers["adaptive"].model.confidence_heads is None:
+            raise FileNotFoundError("--compare-adaptive: the matcher has no confidence heads (see the warning above)")
+    else:
+        matchers = {"adaptive" if adaptive.get("enabled") else "non-adaptive": build_matcher(matcher_conf)}
     lconf = LocalizeConfig.make(OmegaConf.to_container(conf.localization, resolve=True))
+    pv = lconf.verification()
+    views = None
+    if pv.enabled:
+        scene = sevenscenes_scene(scene_data.parent, scene_data.name)
+        views = _LRU(pose_verification.db_view_loader(scene.image_root, scene.db_geometry, pv), size=64)
     pair_threads = int(conf.get("pair_threads", PAIR_THREADS) if pair_threads is None else pair_threads)
     retrieved = pairs_by_query(parse_pairs(scene_out / "pairs.txt"))
     queries = sorted(retrieved)[:num_queries]
     if not queries:
         raise ValueError(f"{scene_out / 'pairs.txt'} has no pairs")
-    rows = []
+    rows: dict[str, list[dict]] = {k: [] for k in matchers}
     with open_h5(scene_out / "features.h5") as fh, open_h5(scene_out / "lifted.h5") as lh:
-        def one(q: str) -> dict:
+        def one(q: str, matcher) -> dict:
             t = [time.perf_counter()]
             feats = extractor(read_image(scene_data / q, grayscale=True))
             t.append(time.perf_counter())
             dbs = [d for d in retrieved[q][: lconf.num_db] if d in lh]
             db = [(d, from_storage(read_group(fh, d, fh.filename), d), read_lifted(lh, d)) for d in dbs]
             t.append(time.perf_counter())
-            preds = match_concurrently(matcher, [(feats, f) for _, f, _ in db], pair_threads)
+            preds = list(match_concurrently(matcher, [(feats, f) for _, f, _ in db], pair_threads))
             items = [(d, pred, lifted) for pred, (d, _, lifted) in zip(preds, db)]
             t.append(time.perf_counter())
             corr = gather(feats, items, lconf)
             t.append(time.perf_counter())
-            pose, info = estimate(corr, camera, lconf)
+            if views is not None:
+                pose, info, _ = estimate_verified(
+                    corr, camera, lconf, lambda: [views[d] for d in dbs[: pv.num_db]],
+                    lambda: pose_verification.query_values(read_image(scene_data / q), camera, pv))
+            else:
+                pose, info = estimate(corr, camera, lconf)
             t.append(time.perf_counter())
             ms = np.diff(t) * 1e3
+            pairs = [p.get("adaptive") for p in preds]
             return {"query": q, "num_db": len(dbs), "success": pose is not None,
-                    **dict(zip(("extract", "read_db", "match", "gather", "ransac"), ms.tolist())),
-                    "total": float(ms.sum())}
+                    **dict(zip(("extract", "read_db", "match", "gather", "pose"), ms.tolist())),
+                    "total": float(ms.sum()),
+                    "pairs": [dict(db=d, **a) for d, a in zip(dbs, pairs) if a is not None]}
 
-        one(queries[0])  # warm-up: weights, allocator, helper processes
+        for m in matchers.values():
+            one(queries[0], m)  # warm-up: weights, allocator, helper processes
         _reset_peak_rss()
-        rows = [one(q) for q in queries]
+        for i, q in enumerate(queries):
+            order = list(matchers) if i % 2 == 0 else list(matchers)[::-1]
+            for name in order:
+                rows[name].append(one(q, matchers[name]))
         peak = _rss_mb("VmHWM")
-    steps = ("extract", "read_db", "match", "gather", "ransac", "total")
-    return {"median_ms": {k: float(np.median([r[k] for r in rows])) for k in steps}, "queries": rows,
-            "peak_mem_mb": peak, "threads": torch.get_num_threads(), "pair_threads": pair_threads,
-            "extractor": str(conf.extractor.name), "matcher": str(conf.matcher.name)}
+    steps = ("extract", "read_db", "match", "gather", "pose", "total")
+    out = {name: {"median_ms": {k: float(np.median([r[k] for r in rs])) for k in steps}, "queries": rs}
+           for name, rs in rows.items()}
+    if compare_adaptive:
+        m_on, m_off = out["adaptive"]["median_ms"], out["non-adaptive"]["median_ms"]
+        out["speedup"] = {k: m_off[k] / m_on[k] for k in ("match", "total")}
+    return {"matchers": out, "peak_mem_mb": peak, "threads": torch.get_num_threads(), "pair_threads": pair_threads,
+            "pose_verification": bool(pv.enabled), "extractor": str(conf.extractor.name),
+            "matcher": str(conf.matcher.name), "adaptive": adaptive}
+
+
+def adaptive_summary(rows: list[dict]) -> dict:
+    """Over the queries' pairs: blocks-run histogram, mean nodes entering each block, pairs cut early."""
+    pairs = [p for r in rows for p in r.get("pairs", [])]
+    if not pairs:
+        return {}
+    hist: dict[str, int] = {}
+    for p in pairs:
+        hist[str(p["blocks"])] = hist.get(str(p["blocks"]), 0) + 1
+    depth = max(len(p["nodes_per_block"]) for p in pairs)
+    nodes = [float(np.mean([p["nodes_per_block"][k] for p in pairs if len(p["nodes_per_block"]) > k]))
+             for k in range(depth)]
+    return {"pairs": len(pairs), "blocks_histogram": dict(sorted(hist.items())), "mean_nodes_per_block": nodes,
+            "cut_early": sum(p["abstained"] for p in pairs)}
+
+
+def draw_exit_histogram(summary: dict, path: Path, num_blocks: int) -> Path:
+    """A PNG bar chart: pairs per number of blocks run (the last bar: cut early, as its own bar)."""
+    from ..viz.canvas import put_text, write_png
+    from ..viz.plot import blank
+
+    hist = summary.get("blocks_histogram", {})
+    labels = [str(b) for b in range(1, num_blocks + 1)]
+    counts = [hist.get(b, 0) for b in labels]
+    w, h, left, bottom, top = 520, 320, 60, 50, 40
+    canvas = blank(w, h)
+    peak = max(counts + [1])
+    bar = (w - left - 20) // len(labels)
+    for i, c in enumerate(counts):
+        x0 = left + i * bar + 8
+        y0 = h - bottom - int((h - bottom - top) * c / peak)
+        canvas[y0: h - bottom, x0: x0 + bar - 16] = (70, 120, 200)
+        put_text(canvas, str(c), (x0, max(y0 - 6, top - 4)))
+        put_text(canvas, labels[i], (x0 + (bar - 16) // 2 - 4, h - bottom + 18))
+    put_text(canvas, f"blocks run per pair ({summary.get('pairs', 0)} pairs, {summary.get('cut_early', 0)} cut early)",
+             (left - 40, 22), scale=0.5)
+    put_text(canvas, "blocks", (w // 2 - 20, h - 12))
+    return write_png(path, canvas)
 
 
 @cli_errors
@@ -283,6 +364,10 @@ def main(argv=None) -> dict:
     p.add_argument("--queries", type=int, default=5, help="--localization: number of queries timed")
     p.add_argument("--pair-threads", type=int, default=None,
                    help="--localization: pairs matched at once (default: the scene config's pair_threads)")
+    p.add_argument("--compare-adaptive", action="store_true",
+                   help="--localization: every query with the adaptive and the non-adaptive matcher, alternating")
+    p.add_argument("--figure", type=Path, default=None,
+                   help="--localization: PNG of the blocks-run histogram of the adaptive matcher")
     p.add_argument("--frontend", action="store_true",
                    help="only the front-ends, against LSD run before the detector and LSD's own sub-sampling")
     p.add_argument("--bf16", action="store_true", help="also time mixed_precision=bf16")
@@ -315,15 +400,39 @@ def main(argv=None) -> dict:
             raise ValueError(f"--pair-threads must be >= 1, got {a.pair_threads}")
         torch.set_num_threads(a.threads)
         r = time_localization(a.outputs / "demo" / "stairs" / "stairs", a.outputs / "data" / "7scenes" / "stairs",
-                              a.queries, a.pair_threads)
-        m = r["median_ms"]
+                              a.queries, a.pair_threads, a.compare_adaptive)
+        ms = r["matchers"]
+        names = [n for n in ms if n != "speedup"]
+        some = ms[names[0]]["queries"]
         print(f"torch {torch.__version__}, {r['threads']} threads, pairs {r['pair_threads']} at a time; "
-              f"{r['extractor']} + {r['matcher']}, "
-              f"{len(r['queries'])} queries, {sum(q['success'] for q in r['queries'])} localized")
-        print("| step | median ms |\n|---|---|")
-        for k in ("extract", "read_db", "match", "gather", "ransac", "total"):
-            print(f"| {k} | {m[k]:.0f} |")
-        print(f"| peak MB (process) | {r['peak_mem_mb'] or float('nan'):.0f} |")
+              f"{r['extractor']} + {r['matcher']}, {len(some)} queries, "
+              f"pose verification {'on' if r['pose_verification'] else 'off'}; "
+              + ", ".join(f"{n}: {sum(q['success'] for q in ms[n]['queries'])} localized" for n in names))
+        print("| step | " + " | ".join(f"{n} median ms" for n in names) + " |\n|---|" + "---|" * len(names))
+        for k in ("extract", "read_db", "match", "gather", "pose", "total"):
+            print(f"| {k} | " + " | ".join(f"{ms[n]['median_ms'][k]:.0f}" for n in names) + " |")
+        if "speedup" in ms:
+            print(f"adaptive against non-adaptive in this run: matching {ms['speedup']['match']:.2f}x, "
+                  f"end to end {ms['speedup']['total']:.2f}x")
+        print(f"peak MB (process): {r['peak_mem_mb'] or float('nan'):.0f}")
+        if "adaptive" in ms:
+            summary = adaptive_summary(ms["adaptive"]["queries"])
+            r["adaptive_summary"] = summary
+            print("| query | pairs | blocks run per pair | nodes per block (mean) | cut early | match ms |\n"
+                  "|---|---|---|---|---|---|")
+            for q in ms["adaptive"]["queries"]:
+                ps = q["pairs"]
+                nodes = [np.mean([p["nodes_per_block"][k] for p in ps if len(p["nodes_per_block"]) > k])
+                         for k in range(max((len(p["nodes_per_block"]) for p in ps), default=0))]
+                print(f"| {q['query']} | {len(ps)} | {' '.join(str(p['blocks']) for p in ps)} | "
+                      f"{' / '.join(f'{n:.0f}' for n in nodes)} | {sum(p['abstained'] for p in ps)} | {q['match']:.0f} |")
+            print(f"blocks run per pair: {summary.get('blocks_histogram')}; cut early {summary.get('cut_early')} "
+                  f"of {summary.get('pairs')} pairs")
+            if a.figure:
+                from ..models.gluestick import GlueStick  # noqa: F401  (the network's block count)
+                blocks = max((len(p["nodes_per_block"]) for q in ms["adaptive"]["queries"] for p in q["pairs"]), default=1)
+                blocks = max(blocks, max((int(b) for b in summary.get("blocks_histogram", {})), default=1))
+                print(f"Wrote {draw_exit_histogram(summary, a.figure, blocks)}")
         if a.json:
             atomic_write_text(a.json, json.dumps(r, indent=2))
         return r

@@ -35,9 +35,9 @@ from ..utils.machine import cpu_model
 
 
 def _generators() -> dict[str, Callable[[dict], str]]:
-    from . import localization_settings, recall_tables, support_sweep, tables
+    from . import adaptive, localization_settings, recall_tables, support_sweep, tables
 
-    return {"recall_tables": recall_tables.markdown, "localization_settings": localization_settings.markdown_from_json,
+    return {"adaptive": adaptive.markdown, "recall_tables": recall_tables.markdown, "localization_settings": localization_settings.markdown_from_json,
             "support_sweep": support_sweep.markdown_from_json, "two_view": tables.two_view_markdown,
             "ab_reference": ab_reference_markdown}
 

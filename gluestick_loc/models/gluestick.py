@@ -41,6 +41,7 @@ from torch import Tensor, nn
 from .gluestick_io import check_state_dict, load_checkpoint
 from .precision import native_bf16, resolve_mixed_precision  # noqa: F401
 from .assignment import _masked, log_double_softmax, masked_mutual_matches, mutual_matches  # noqa: F401
+from .adaptive import AdaptiveConf, default_heads_path, load_heads, no_match_prediction, run_blocks, scatter_prediction
 from ..config import merge_options
 from ..utils.moved import moved_name
 
@@ -82,6 +83,9 @@ DEFAULT_CONF: dict[str, Any] = {
     "input_projection": None,
     # line matches: mutual and above this score; None = filter_threshold (the reference's one threshold)
     "line_filter_threshold": None,
+    # adaptive depth / width and early abstention with confidence heads (models.adaptive); off: the
+    # network as above, bit for bit
+    "adaptive": AdaptiveConf().to_dict(),
 }
 
 # --------------------------------------------------------------------------------------------
@@ -428,38 +432,67 @@ class AttentionalGNN(nn.Module):
             [LineLayer(dim, line_attention) for _ in range(len(layer_types) // 2)])
         self.num_line_iterations = num_line_iterations
 
+    @property
+    def num_blocks(self) -> int:
+        """Blocks of one self and one cross layer (with the line layer after the self layer)."""
+        return len(self.layers) // 2
+
+    def line_encodings(self, line_enc: Tensor, dtype: torch.dtype) -> list[Tensor]:
+        """Endpoint encodings [B, E, D] -> each line layer's edge term W_enc e + b1 [B, E, 2D].
+        The encodings are the same for every line layer: one GEMM for all of them."""
+        lw = [ll.weights(dtype) for ll in self.line_layers]
+        return list(F.linear(line_enc.to(dtype), torch.cat([w["w_enc"] for w in lw]),
+                             torch.cat([w["b1"] for w in lw])).chunk(len(lw), -1))
+
+    @staticmethod
+    def line_context(x: Tensor, n0: int, junc0: Tensor, junc1: Tensor, enc: list[Tensor],
+                     endpoint_valid: Tensor | None = None) -> tuple:
+        """What every line layer needs: (enc, pair [B, E, 2], inv_count [B, E, 1], line sizes,
+        endpoint_valid); see ``LineLayer.forward``. x [B, N0+N1, D] gives the node count."""
+        b = x.shape[0]
+        junc = torch.cat([junc0, junc1 + n0], 1)  # [B, E] endpoint -> row of the joint node axis
+        pair = torch.stack([junc, junc.view(b, -1, 2).flip(-1).reshape(b, -1)], -1)  # [B, E, 2]
+        if endpoint_valid is None:
+            count = x.new_zeros(b, x.shape[1]).scatter_add_(1, junc, x.new_ones(junc.shape))
+            inv_count = count.gather(1, junc).reciprocal()[..., None]  # [B, E, 1]
+        else:
+            ev = endpoint_valid.to(x.dtype)
+            count = x.new_zeros(b, x.shape[1]).scatter_add_(1, junc, ev)
+            inv_count = (ev / count.gather(1, junc).clamp(min=1))[..., None]
+        return enc, pair, inv_count, (junc0.shape[1], junc1.shape[1]), endpoint_valid
+
+    def layer(self, i: int, x: Tensor, sizes: tuple[int, int], lines: tuple | None,
+              dtype: torch.dtype, valid: Tensor | None = None) -> Tensor:
+        """GNN layer ``i``, then the line layer after a self layer (``lines``: ``line_context``,
+        None: no line layers)."""
+        layer = self.layers[i]
+        x = layer(x, sizes, dtype, valid)
+        if layer.type == "self" and lines is not None:  # after every self layer
+            enc, pair, inv_count, line_sizes, endpoint_valid = lines
+            for _ in range(self.num_line_iterations):
+                x = self.line_layers[i // 2](x, enc[i // 2], pair, inv_count, line_sizes, dtype, endpoint_valid)
+        return x
+
     def forward(self, x: Tensor, sizes: tuple[int, int], line_enc: Tensor | None, junc0: Tensor,
                 junc1: Tensor, dtype: torch.dtype = torch.float32, valid: Tensor | None = None,
-                endpoint_valid: Tensor | None = None) -> Tensor:
+                endpoint_valid: Tensor | None = None, states: list[Tensor] | None = None) -> Tensor:
         """x [B, N0+N1, D] rows of both images -> [B, N0+N1, D].
 
         line_enc [B, 2L0+2L1, D] endpoint encodings (None: no line layers, as when an image has
         no lines); junc_i [B, 2L_i] node of every endpoint of image i. ``dtype``: the GEMMs' and
         attention's dtype (bf16 for mixed precision); the residual stream keeps x's dtype.
         A padded batch: ``valid`` [B, N0+N1] real nodes, ``endpoint_valid`` [B, 2L0+2L1] real
-        line endpoints (padded lines send no message).
+        line endpoints (padded lines send no message). ``states``: a list that receives x after
+        every block (a self and a cross layer), for training the confidence heads.
         """
+        lines = None
         if line_enc is not None:
-            b, n0 = x.shape[0], sizes[0]
-            junc = torch.cat([junc0, junc1 + n0], 1)  # [B, E] endpoint -> row of the joint node axis
-            pair = torch.stack([junc, junc.view(b, -1, 2).flip(-1).reshape(b, -1)], -1)  # [B, E, 2]
-            if endpoint_valid is None:
-                count = x.new_zeros(b, x.shape[1]).scatter_add_(1, junc, x.new_ones(junc.shape))
-                inv_count = count.gather(1, junc).reciprocal()[..., None]  # [B, E, 1]
-            else:
-                ev = endpoint_valid.to(x.dtype)
-                count = x.new_zeros(b, x.shape[1]).scatter_add_(1, junc, ev)
-                inv_count = (ev / count.gather(1, junc).clamp(min=1))[..., None]
-            line_sizes = (junc0.shape[1], junc1.shape[1])
-            # the edge encodings are the same for every line layer: one GEMM for all of them
-            lw = [ll.weights(dtype) for ll in self.line_layers]
-            enc = F.linear(line_enc.to(dtype), torch.cat([w["w_enc"] for w in lw]),
-                           torch.cat([w["b1"] for w in lw])).chunk(len(lw), -1)  # per layer [B, E, 2D]
-        for i, layer in enumerate(self.layers):
-            x = layer(x, sizes, dtype, valid)
-            if layer.type == "self" and line_enc is not None:  # after every self layer
-                for _ in range(self.num_line_iterations):
-                    x = self.line_layers[i // 2](x, enc[i // 2], pair, inv_count, line_sizes, dtype, endpoint_valid)
+            lines = self.line_context(x, sizes[0], junc0, junc1, self.line_encodings(line_enc, dtype),
+                                      endpoint_valid)
+        for i in range(len(self.layers)):
+            x = self.layer(i, x, sizes, lines, dtype, valid)
+            if states is not None and i % 2 == 1:
+                states.append(x)
         return x
 
 
@@ -515,7 +548,38 @@ class GlueStick(nn.Module):
         self.line_bin_score = nn.Parameter(torch.tensor(1.0))
         if conf["weights"] is not None:
             self.load_weights(conf["weights"])
+        self.adaptive = AdaptiveConf.make(conf["adaptive"])
+        # not a submodule: the state dict stays the reference's (heads live in their own file)
+        object.__setattr__(self, "confidence_heads", self._adaptive_heads() if self.adaptive.enabled else None)
         self.eval()
+
+    def _adaptive_heads(self):
+        """The confidence heads for ``adaptive.enabled``, or None (non-adaptive) with a warning
+        saying what is missing; a heads file for another model size raises (``load_heads``)."""
+        import logging
+
+        log = logging.getLogger(__name__)
+        types = [layer.type for layer in self.gnn.layers]
+        if types != ["self", "cross"] * (len(types) // 2) or len(types) < 4:
+            log.warning("adaptive: true needs alternating self/cross layers (2 blocks or more); running non-adaptive")
+            return None
+        path = self.adaptive.heads
+        if path is None and self.conf["weights"] is not None:
+            path = default_heads_path(self.conf["weights"])
+        if path is None or not Path(path).is_file():
+            where = f"at {path}" if path is not None else "(random weights, no adaptive.heads given)"
+            log.warning("adaptive: true, but there are no confidence heads %s: running non-adaptive "
+                        "(train heads for these weights: python -m gluestick_loc.training.heads, "
+                        "or set matcher.adaptive.heads)", where)
+            return None
+        return load_heads(path, self.conf["descriptor_dim"], self.gnn.num_blocks, self.conf["weights"])
+
+    def _apply(self, fn, *args, **kwargs):
+        super()._apply(fn, *args, **kwargs)
+        heads = self.__dict__.get("confidence_heads")
+        if heads is not None:
+            heads._apply(fn, *args, **kwargs)
+        return self
 
     def load_weights(self, path: str | Path) -> None:
         """Load a checkpoint (either on-disk layout) with strict key and shape checking."""
@@ -526,9 +590,12 @@ class GlueStick(nn.Module):
         self.load_state_dict(state, strict=True)
 
     # ---------------------------------------------------------------------------------------
-    def forward(self, data: dict[str, Tensor], point_scores: bool = False) -> dict[str, Tensor]:
+    def forward(self, data: dict[str, Tensor], point_scores: bool = False,
+                block_states: bool = False) -> dict[str, Tensor]:
         """``point_scores``: also return ``raw_point_scores`` [B, N0, N1], the similarities before
-        the point dual-softmax (not a reference output; for guided matching)."""
+        the point dual-softmax (not a reference output; for guided matching). ``block_states``:
+        also return ``block_states``, the node rows [B, N0+N1, D] after every block (non-adaptive
+        pass; for training the confidence heads)."""
         kpts0, kpts1 = data["keypoints0"], data["keypoints1"]
         b, n0, n1 = kpts0.shape[0], kpts0.shape[1], kpts1.shape[1]
         n_lines0, n_lines1 = data["lines0"].shape[1], data["lines1"].shape[1]
@@ -560,11 +627,44 @@ class GlueStick(nn.Module):
         x = desc + self.kenc((kpts0, kpts1), (data["keypoint_scores0"], data["keypoint_scores1"]), nodes)
         lenc = self.lenc((lines0, lines1), (data["line_scores0"], data["line_scores1"]), endpoints) \
             if with_lines else None
-        x = self.gnn(x, sizes, lenc, junc0, junc1, self.compute_dtype, nodes, endpoints)
-        pred = self._match(x[:, :n0], x[:, n0:], junc0, junc1, with_lines, valid, line_valid)
+        states: list[Tensor] | None = [] if block_states else None
+        if self.confidence_heads is not None and b == 1 and valid is None and not self.training and not block_states:
+            pred = self._adaptive(x, sizes, lenc, junc0, junc1, with_lines, (n_lines0, n_lines1))
+        else:
+            x = self.gnn(x, sizes, lenc, junc0, junc1, self.compute_dtype, nodes, endpoints, states)
+            pred = self._match(x[:, :n0], x[:, n0:], junc0, junc1, with_lines, valid, line_valid)
+            if states is not None:
+                pred["block_states"] = states
         if not point_scores:
             pred.pop("raw_point_scores")
         return pred
+
+    def _adaptive(self, x: Tensor, sizes: tuple[int, int], lenc: Tensor | None, junc0: Tensor, junc1: Tensor,
+                  with_lines: bool, n_lines: tuple[int, int]) -> dict[str, Tensor]:
+        """The blocks run adaptively (``models.adaptive``), then the assignment on what is left,
+        scattered back to the full-size outputs; ``pred["adaptive"]``: the pair's statistics."""
+        state, sub = run_blocks(self.gnn, self.confidence_heads, self.adaptive, self._assign_kept, x, sizes, lenc,
+                                junc0, junc1, self.compute_dtype)
+        if state.abstained:
+            pred = no_match_prediction(sizes, n_lines, x.device)
+        else:
+            if sub is None:  # ran every block: assign on the last block's states
+                m0 = state.sizes[0]
+                sub = self._assign_kept(state.x[:, :m0], state.x[:, m0:], state.junc[0], state.junc[1],
+                                        with_lines and state.junc[0].numel() > 0 and state.junc[1].numel() > 0)
+            pred = scatter_prediction(sub, state, sizes, n_lines)
+        if not with_lines:  # as the non-adaptive network: no dustbins, nothing matched
+            z = x.new_zeros(1, *n_lines)
+            pred.update(line_log_assignment=z, raw_line_scores=z)
+        pred["adaptive"] = state.stats()
+        return pred
+
+    def _assign_kept(self, rows0: Tensor, rows1: Tensor, junc0: Tensor, junc1: Tensor, with_lines: bool
+                     ) -> dict[str, Tensor]:
+        """``_match`` on the kept rows of the adaptive pass (junction nodes first, but not 2 L_i of them)."""
+        with_lines = with_lines and junc0.numel() > 0 and junc1.numel() > 0
+        line_rows = (int(junc0.max()) + 1, int(junc1.max()) + 1) if with_lines else None
+        return self._match(rows0, rows1, junc0, junc1, with_lines, line_rows=line_rows)
 
     @staticmethod
     def _masks(data: dict[str, Tensor], b: int, n: tuple[int, int], n_lines: tuple[int, int],
@@ -601,19 +701,23 @@ class GlueStick(nn.Module):
 
     def _match(self, rows0: Tensor, rows1: Tensor, junc0: Tensor, junc1: Tensor,
                with_lines: bool, valid: tuple[Tensor, Tensor] | None = None,
-               line_valid: tuple[Tensor, Tensor] | None = None) -> dict[str, Tensor]:
+               line_valid: tuple[Tensor, Tensor] | None = None,
+               line_rows: tuple[int, int] | None = None) -> dict[str, Tensor]:
         """Final GNN descriptors as rows [B, N_i, D] -> point and line assignments.
 
         Always float32, also inside a bf16 autocast region (training): the similarities feed the
         dual-softmax, whose logits (up to ~30) bf16 would round by ~0.1. ``valid`` /
-        ``line_valid``: the padding masks of a padded batch (see ``forward``).
+        ``line_valid``: the padding masks of a padded batch (see ``forward``). ``line_rows``: how
+        many leading rows hold the junction nodes (None: 2 L_i, the reference's layout).
         """
         with torch.autocast(rows0.device.type, enabled=False):
-            return self._match_fp32(rows0.float(), rows1.float(), junc0, junc1, with_lines, valid, line_valid)
+            return self._match_fp32(rows0.float(), rows1.float(), junc0, junc1, with_lines, valid, line_valid,
+                                    line_rows)
 
     def _match_fp32(self, rows0: Tensor, rows1: Tensor, junc0: Tensor, junc1: Tensor,
                     with_lines: bool, valid: tuple[Tensor, Tensor] | None = None,
-                    line_valid: tuple[Tensor, Tensor] | None = None) -> dict[str, Tensor]:
+                    line_valid: tuple[Tensor, Tensor] | None = None,
+                    line_rows: tuple[int, int] | None = None) -> dict[str, Tensor]:
         dim, thr = self.conf["descriptor_dim"], self.conf["filter_threshold"]
         b, n_lines0, n_lines1 = rows0.shape[0], junc0.shape[1] // 2, junc1.shape[1] // 2
         m0, m1 = conv_rows(self.final_proj, rows0), conv_rows(self.final_proj, rows1)
@@ -626,8 +730,9 @@ class GlueStick(nn.Module):
             _masked(mutual_matches(log_assignment, thr), valid)
         if with_lines:
             # a different projection, on the junction nodes only (rows 0 .. 2L_i - 1)
-            l0 = conv_rows(self.final_line_proj, rows0[:, : 2 * n_lines0])
-            l1 = conv_rows(self.final_line_proj, rows1[:, : 2 * n_lines1])
+            r0, r1 = (2 * n_lines0, 2 * n_lines1) if line_rows is None else line_rows
+            l0 = conv_rows(self.final_line_proj, rows0[:, :r0])
+            l1 = conv_rows(self.final_line_proj, rows1[:, :r1])
             t = l0 @ l1.transpose(1, 2) / dim**0.5  # [B, 2L0, 2L1] node similarities
             raw = line_scores_from_nodes(t, junc0, junc1)
             if line_valid is not None:

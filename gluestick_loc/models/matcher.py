@@ -137,6 +137,8 @@ class GlueStickMatcher:
         if point_scores:
             out["raw_point_scores"] = (np_("raw_point_scores", "float32") if "raw_point_scores" in pred
                                        else np.zeros((len(out["matches0"]), len(out["matches1"])), np.float32))
+        if "adaptive" in pred:  # blocks run, nodes per block, abstained early (models.adaptive)
+            out["adaptive"] = pred["adaptive"]
         if "raw_line_scores" in pred:
             out["raw_line_scores"] = np_("raw_line_scores", "float32")
         else:  # early return (an image without nodes): no lines can match
