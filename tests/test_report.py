@@ -264,6 +264,8 @@ def test_demo_report_renders_in_chromium(run, scene, tmp_path):
     rows = re.findall(r'<tr data-q="([^"]*)"', table)
     assert sorted(rows) == sorted(scene.query_names)  # one row per query
     assert f"<b>{first}</b>" in dom and 'src="data:image/jpeg;base64,' in dom  # the selected query's figures
+    # once parsed, the embedded data and plotly.js leave the document (the page keeps what it drew)
+    assert 'id="data"' not in dom and 'id="plotly-js"' not in dom and len(dom) < path.stat().st_size / 2
     # the solver that won, named in every localized row of points+lines (the variant shown first)
     localized = [cells for cls, cells in re.findall(r'<tr data-q="[^"]*" class="(ok|fail)[^"]*">(.*?)</tr>', table)
                  if cls == "ok"]

@@ -35,11 +35,12 @@ from ..utils.machine import cpu_model
 
 
 def _generators() -> dict[str, Callable[[dict], str]]:
+    from ..report import benchmark as report_benchmark
     from . import adaptive, localization_settings, recall_tables, support_sweep, tables
 
     return {"adaptive": adaptive.markdown, "recall_tables": recall_tables.markdown, "localization_settings": localization_settings.markdown_from_json,
             "support_sweep": support_sweep.markdown_from_json, "two_view": tables.two_view_markdown,
-            "ab_reference": ab_reference_markdown}
+            "ab_reference": ab_reference_markdown, "report_benchmark": report_benchmark.markdown}
 
 
 _AB_MATCHER = re.compile(r"^\| (\d+)/(\d+) \| ([\d.]+) \| ([\d.]+) \| [^|]+ \| ([\d.]+|nan) \| [^|]+ \| ([\d.e+-]+) \| "
@@ -113,6 +114,8 @@ def caption(bundle: dict, body: str) -> str:
     a ``machine`` says so instead of leaving it out.
     """
     machine = bundle.get("machine") or "machine not recorded"
+    if isinstance(machine, dict):  # a record of its own machine fields (e.g. the report benchmark's)
+        machine = machine.get("cpu") or "machine not recorded"
     parts = [machine if machine not in body else None,
              bundle.get("date") if bundle.get("date") and bundle["date"] not in body else None,
              f"`{bundle['command']}`" if bundle.get("command") and bundle["command"] not in body else None]

@@ -112,7 +112,7 @@ def page(scene_dir: str | Path, max_mb: float = MAX_MB, max_points: int = MAX_PO
     data = json.dumps(_clean(scene), allow_nan=False, default=_json_default).replace("</", "<\\/")
     title = html.escape(f"Localization report: {scene['name']}")
     return (f'<!DOCTYPE html><html><head><meta charset="utf-8"><title>{title}</title><style>{CSS}</style>'
-            f'{ERRORS}<script>{plotly_js}</script></head><body>{BODY}'
+            f'{ERRORS}<script id="plotly-js">{plotly_js}</script></head><body>{BODY}'
             f'<script id="data" type="application/json">{data}</script><script>{SCRIPT}</script></body></html>\n')
 
 

@@ -115,6 +115,25 @@ def measure(scene_dir: str | Path, repeats: int = 3, max_mb: float = MAX_MB, kee
     }
 
 
+def markdown(rec: dict) -> str:
+    """The table of one record, with its caption (``docs_tables`` generator "report_benchmark")."""
+    c, m = rec["contents"], rec["machine"]
+    load = ", ".join(f"{x:g}" for x in m["load_average"] or [])
+    rows = [f"Run: {m['cpu']}, {m['cores']} cores, load average {load}, {m['chromium']}, {m['date_utc']} UTC, "
+            f"`{rec['command']}`.", "",
+            "| opening | launch to dumped page, s | navigation to drawn (`ready_ms`), s | Chromium CPU, s | "
+            "JavaScript errors |", "|---|---|---|---|---|"]
+    for i, o in enumerate(rec["opens"], 1):
+        ready = "did not finish" if o["ready_ms"] is None else f"{o['ready_ms'] / 1e3:.2f}"
+        rows.append(f"| {i} | {o['wall_s']:.2f} | {ready} | {o['cpu_s']:.2f} | {o['js_errors'] or 'none'} |")
+    return ("\n".join(rows) + f"\n\n{rec['size_mb']:.1f} MB (limit {rec['limit_mb']:g}), "
+            f"{sum(c['rows'].values())} rows ({', '.join(f'{v} {k}' for k, v in c['rows'].items())}), "
+            f"{c['rows_with_figures']} with figures, {c['map_points'][0]} of {c['map_points'][1]} map points and "
+            f"{c['map_segments'][0]} of {c['map_segments'][1]} segments shown; an empty page takes "
+            f"{rec['chromium_start_s_median']:.2f} s (Chromium's start). Opens within {rec['open_limit_s']:g} s "
+            f"(median over the openings, launch to dumped page): {'yes' if rec['opens_in_time'] else 'no'}.\n")
+
+
 @cli_errors
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="python -m gluestick_loc.report.benchmark", description=__doc__,

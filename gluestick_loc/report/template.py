@@ -57,6 +57,10 @@ showErrors();  // those raised before the body existed
 const T0 = performance.now(), marks = [];
 const mark = what => marks.push(what + ' ' + (performance.now() - T0).toFixed(0));
 const D = JSON.parse(document.getElementById('data').textContent);
+// Once parsed and run, the embedded data and plotly.js leave the document: ~20 MB less text that
+// the page would otherwise keep (and that saving or serialising the page would copy).
+document.getElementById('data').remove();
+document.getElementById('plotly-js').remove();
 mark('data');
 const $ = id => document.getElementById(id);
 const fmt = (x, d) => (x === null || x === undefined) ? '' : (typeof x === 'number' ? x.toFixed(d) : String(x));
