@@ -12,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from omegaconf import OmegaConf
 import scipy.io
 
 from gluestick_loc.datasets import inloc, synthetic
@@ -116,10 +117,12 @@ def test_bad_input_is_reported_and_the_run_goes_on(mini7, run7, tmp_path, caplog
 
 
 def test_batch_runs_variants_and_writes_the_summary(mini7, run7, tmp_path):
-    """The batch reuses the 7-Scenes run's features and matches (same output folder)."""
+    """The batch reuses the 7-Scenes run's features and matches (same output folder). Its own
+    ``overrides`` go to every entry, before the entry's."""
     conf = tmp_path / "batch.yaml"
     conf.write_text(f"""
 outputs: {run7.parent}
+overrides: [{FAST[0]}, figures.num_queries=0]
 variants:
   points_lines: {{label: points+lines, method: hybrid}}
   points: {{label: points only, method: hybrid, use_lines: false}}
@@ -129,9 +132,11 @@ datasets:
     type: sevenscenes
     path: {mini7}
     scenes: [room]
-    overrides: [{", ".join(FAST)}]
+    overrides: [{FAST[1]}]
 """)
     batch.main(["--config", str(conf)])
+    saved = OmegaConf.load(run7 / "room" / "config.yaml")
+    assert saved.retrieval.num_pairs == 4 and saved.figures.num_queries == 1  # the entry's last
     summary = json.loads((run7.parent / "summary.json").read_text())
     assert [(r["task"], r["variant"]) for r in summary] == [
         (f"{run7.name}/room", v) for v in ("points_lines", "points", "lines")]
@@ -300,6 +305,10 @@ def test_localization_benchmark_times_queries_against_a_built_database(mini7, ru
     assert all(q["pairs"] == [] for q in both["matchers"]["non-adaptive"]["queries"])
     summary = benchmark.adaptive_summary(both["matchers"]["adaptive"]["queries"])
     assert sum(summary["blocks_histogram"].values()) == 8
+    # one padded batch of a query's pairs gives each pair its own matches (the benchmark compares)
+    batched = benchmark.time_batched_pairs(run7 / "room", mini7 / "room", num_queries=1, repeats=1)
+    assert batched["pairs"] == 4 and batched["identical_matches"] == 4 and batched["max_score_difference"] < 1e-4
+    assert set(batched["median_ms"]) == {"one by one", "2 at a time (threads)", "one padded batch"}
 
 
 def test_confidence_heads_train_on_a_run_and_the_evaluation_compares_them(run7, tmp_path):

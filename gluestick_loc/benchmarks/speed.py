@@ -3,6 +3,7 @@
     python -m gluestick_loc.benchmarks.speed [--repeats 5] [--threads 2] [--bf16] [--json FILE]
         [--matcher-config sift_gluestick]
     python -m gluestick_loc.benchmarks.speed --localization [--outputs outputs] [--queries 5]
+        [--compare-adaptive [--figure PNG]] [--batched-pairs]
     python -m gluestick_loc.benchmarks.speed --frontend [--repeats 5]   (the front-ends against variants)
     python -m gluestick_loc.benchmarks.speed --scale [--sizes 100 300 1000] ...   (gluestick_loc.benchmarks.scale)
 
@@ -307,6 +308,80 @@ def time_localization(scene_out: Path, scene_data: Path, num_queries: int = 5, p
             "matcher": str(conf.matcher.name), "adaptive": adaptive}
 
 
+def time_batched_pairs(scene_out: Path, scene_data: Path, num_queries: int = 5, repeats: int = 3) -> dict:
+    """The network on one query's retrieved pairs three ways, in one run: one pair after the other,
+    two pairs at a time in threads (the match stage's ``pair_threads: 2``), and all of them as one
+    padded batch (``pad_pairs``: masks in attention, line messages and the dual-softmax).
+
+    The query and database features are those of the demo database (``time_localization``'s
+    folders); only the network's forward pass is timed (no verification, no abstention). Returns
+    per way the median ms per query over ``repeats`` x ``num_queries``, and how far the batched
+    predictions are from the pair-by-pair ones: pairs with identical point and line matches, and the
+    largest difference of a match score.
+    """
+    from omegaconf import OmegaConf
+
+    from ..config import to_dict
+    from ..datasets.pairs import pairs_by_query, parse_pairs
+    from ..features import from_storage
+    from ..models import build_extractor
+    from ..models.matcher import GlueStickMatcher
+    from ..models.padding import pad_pairs
+    from ..stages.match import match_concurrently
+    from ..utils.h5 import open_h5, read_group
+    from ..utils.io import read_image
+
+    conf = OmegaConf.load(scene_out / "config.yaml")
+    mconf = {k: v for k, v in to_dict(conf.matcher).items() if k not in ("name", "verification", "support")}
+    if conf.matcher.name != "gluestick":
+        raise ValueError(f"--batched-pairs times GlueStick; {scene_out} matches with {conf.matcher.name!r}")
+    net = GlueStickMatcher({**mconf, "device": "cpu", "adaptive": {}})
+    model, extractor = net.model, build_extractor(conf.extractor)
+    num_db = int(conf.localization.num_db)
+    retrieved = pairs_by_query(parse_pairs(scene_out / "pairs.txt"))
+    queries = sorted(retrieved)[:num_queries]
+    times: dict[str, list[float]] = {"one by one": [], "2 at a time (threads)": [], "one padded batch": []}
+    same, pairs, worst = 0, 0, 0.0
+    with open_h5(scene_out / "features.h5") as fh, torch.inference_mode():
+        for q in queries:
+            f0 = net._to_batch(extractor(read_image(scene_data / q, grayscale=True)), 0)
+            datas = [{**f0, **net._to_batch(from_storage(read_group(fh, d, fh.filename), d), 1)}
+                     for d in retrieved[q][:num_db]]
+            padded = pad_pairs(datas)
+
+            def forward(d, _):  # inference mode is per thread
+                with torch.inference_mode():
+                    return model(d)
+
+            ways = {"one by one": lambda: [model(d) for d in datas],
+                    "2 at a time (threads)": lambda: list(match_concurrently(forward, [(d, None) for d in datas], 2)),
+                    "one padded batch": lambda: model(padded)}
+            for f in ways.values():
+                f()  # warm-up
+            for r in range(repeats):
+                for name in (list(ways) if r % 2 == 0 else list(ways)[::-1]):
+                    t0 = time.perf_counter()
+                    out = ways[name]()
+                    times[name].append((time.perf_counter() - t0) * 1e3)
+                    if name == "one by one":
+                        single = out
+                    elif name == "one padded batch":
+                        batch = out
+            for j, (d, p) in enumerate(zip(datas, single)):
+                n1, l1 = d["keypoints1"].shape[1], d["lines1"].shape[1]
+                eq = (torch.equal(batch["matches0"][j], p["matches0"][0])
+                      and torch.equal(batch["matches1"][j, :n1], p["matches1"][0])
+                      and torch.equal(batch["line_matches0"][j], p["line_matches0"][0])
+                      and torch.equal(batch["line_matches1"][j, :l1], p["line_matches1"][0]))
+                same += bool(eq)
+                pairs += 1
+                worst = max(worst, float((batch["match_scores0"][j] - p["match_scores0"][0]).abs().max()))
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    return {"median_ms": med, "speedup_over_one_by_one": {k: med["one by one"] / v for k, v in med.items()},
+            "pairs": pairs, "identical_matches": same, "max_score_difference": worst, "queries": len(queries),
+            "repeats": repeats, "threads": torch.get_num_threads()}
+
+
 def adaptive_summary(rows: list[dict]) -> dict:
     """Over the queries' pairs: blocks-run histogram, mean nodes entering each block, pairs cut early."""
     pairs = [p for r in rows for p in r.get("pairs", [])]
@@ -366,6 +441,9 @@ def main(argv=None) -> dict:
                    help="--localization: pairs matched at once (default: the scene config's pair_threads)")
     p.add_argument("--compare-adaptive", action="store_true",
                    help="--localization: every query with the adaptive and the non-adaptive matcher, alternating")
+    p.add_argument("--batched-pairs", action="store_true",
+                   help="--localization: the network on each query's pairs one by one, two at a time and as one "
+                        "padded batch")
     p.add_argument("--figure", type=Path, default=None,
                    help="--localization: PNG of the blocks-run histogram of the adaptive matcher")
     p.add_argument("--frontend", action="store_true",
@@ -399,6 +477,19 @@ def main(argv=None) -> dict:
         if a.pair_threads is not None and a.pair_threads < 1:
             raise ValueError(f"--pair-threads must be >= 1, got {a.pair_threads}")
         torch.set_num_threads(a.threads)
+        if a.batched_pairs:
+            r = time_batched_pairs(a.outputs / "demo" / "stairs" / "stairs", a.outputs / "data" / "7scenes" / "stairs",
+                                   a.queries, a.repeats)
+            print(f"torch {torch.__version__}, {r['threads']} threads; {r['queries']} queries x {r['repeats']} "
+                  f"repeats, the network only, the ways alternating in this run")
+            print("| pairs of one query | median ms | speed-up |\n|---|---|---|")
+            for k, v in r["median_ms"].items():
+                print(f"| {k} | {v:.0f} | {r['speedup_over_one_by_one'][k]:.2f}x |")
+            print(f"padded batch against one by one: {r['identical_matches']} of {r['pairs']} pairs with identical "
+                  f"point and line matches, largest match-score difference {r['max_score_difference']:.1e}")
+            if a.json:
+                atomic_write_text(a.json, json.dumps(r, indent=2))
+            return r
         r = time_localization(a.outputs / "demo" / "stairs" / "stairs", a.outputs / "data" / "7scenes" / "stairs",
                               a.queries, a.pair_threads, a.compare_adaptive)
         ms = r["matchers"]

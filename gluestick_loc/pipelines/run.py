@@ -4,7 +4,8 @@
 
 The batch config lists ``datasets`` (each: ``type`` sevenscenes | inloc, ``path``, optional
 ``generate`` to create a synthetic dataset there when it is absent, ``scenes``, ``pairs``,
-``gt``, ``config``, ``overrides``) and ``variants`` (method variants applied to every dataset,
+``gt``, ``config``, ``overrides``), ``overrides`` for every entry (before the entry's own, e.g.
+``'overrides=[localization_matcher.adaptive.enabled=true]'`` on the command line) and ``variants`` (method variants applied to every dataset,
 replacing the dataset config's own; e.g. points+lines, points-only, lines-only, the pycolmap
 baseline). A top-level ``executor`` section (``kind: dask``, ``workers``, ``scheduler``; see
 ``gluestick_loc.executors``) runs the units of every dataset's stages there. Synthetic datasets
@@ -57,6 +58,7 @@ class BatchDatasetConf:
 @dataclass
 class BatchConf:
     outputs: Optional[str] = None
+    overrides: List[str] = field(default_factory=list)  # every entry's, before the entry's own
     variants: Dict[str, Dict[str, Any]] = field(default_factory=dict)  # checked: VariantConf; {}: each config's
     datasets: List[BatchDatasetConf] = field(default_factory=list)
 
@@ -99,8 +101,8 @@ def run_batch(batch_conf, outputs: Path | None = None) -> dict:
             raise ValueError(f"Batch entry {entry.get('name') or entry.type}: unknown type {entry.type!r} "
                              "(sevenscenes or inloc)")
         default = sevenscenes.DEFAULT_CONFIG if entry.type == "sevenscenes" else inloc.DEFAULT_CONFIG
-        confs.append(common.load_pipeline_config(entry.get("config") or default, list(entry.get("overrides") or []),
-                                                 default))
+        given = [*(batch_conf.get("overrides") or []), *(entry.get("overrides") or [])]
+        confs.append(common.load_pipeline_config(entry.get("config") or default, given, default))
     for entry, conf in zip(batch_conf.datasets, confs):
         name = entry.get("name") or entry.type
         root = ensure_dataset(entry.path, entry.type, entry.get("generate"), name)
