@@ -23,6 +23,7 @@ import numpy as np
 import poselib
 
 from ..utils.fs import atomic_write_text
+from ..utils.machine import run_record
 from ..datasets.synthetic_inputs import CAMERA, SyntheticQuery, make_synthetic_query
 from ..utils.geometry import rotation_error_deg, translation_error
 
@@ -165,7 +166,26 @@ def main(argv: list[str] | None = None) -> None:
         print(to_markdown(result))
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(args.out, json.dumps(results, indent=2))
+        record = {**results, **run_record("gluestick_loc.benchmarks.ransac", argv)}
+        atomic_write_text(args.out, json.dumps(record, indent=2))
+
+
+def markdown(record: dict) -> str:
+    """One table of a ``--out`` record, a row per case and method (``docs_tables`` generator "ransac")."""
+    rows = ["| case | method | median ms / query | median rot. err. (deg) | median transl. err. (m) |",
+            "|---|---|---:|---:|---:|"]
+    for case, result in record.items():
+        if not isinstance(result, dict) or "setup" not in result:
+            continue
+        s = result["setup"]
+        what = (f"{case}: {s['num_points']} points + {s['num_lines']} lines, {s['outlier_ratio']:.0%} outliers, "
+                f"{s['trials']} trials")
+        for name, label in (("hybrid", f"hybrid RANSAC ({s['backend']} loop)"),
+                            ("poselib", "poselib.estimate_absolute_pose_pnpl")):
+            r = result["results"][name]
+            rows.append(f"| {what} | {label} | {r['median_ms']:.1f} | {r['median_rot_deg']:.4f} | "
+                        f"{r['median_trans_m']:.4f} |")
+    return "\n".join(rows) + "\n"
 
 
 if __name__ == "__main__":

@@ -44,6 +44,7 @@ from ..models.gluestick import GlueStick
 from ..models.wireframe import SuperPointWireframe
 from ..cli import cli_errors
 from ..utils.fs import atomic_write_text
+from ..utils.machine import run_record
 
 MATCHER_SIZES = ((512, 128), (1000, 250), (2000, 500))
 
@@ -421,6 +422,42 @@ def draw_exit_histogram(summary: dict, path: Path, num_blocks: int) -> Path:
     return write_png(path, canvas)
 
 
+def localization_markdown(record: dict) -> str:
+    """The per-step table of a ``--localization [--compare-adaptive]`` record, with the adaptive
+    matcher's blocks and nodes (``docs_tables`` generator "speed_localization")."""
+    ms = {k: v for k, v in record["matchers"].items() if k != "speedup"}
+    names = list(ms)
+    rows = ["| step | " + " | ".join(f"{n}, median ms" for n in names) + " |", "|---|" + "---:|" * len(names)]
+    for k in ("extract", "read_db", "match", "gather", "pose", "total"):
+        rows.append(f"| {k} | " + " | ".join(f"{ms[n]['median_ms'][k]:.0f}" for n in names) + " |")
+    text = "\n".join(rows) + "\n\n"
+    queries = len(ms[names[0]]["queries"])
+    text += (f"{queries} queries, {record['threads']} threads, pairs {record['pair_threads']} at a time, pose verification "
+             f"{'on' if record['pose_verification'] else 'off'}; localized: "
+             + ", ".join(f"{n} {sum(q['success'] for q in ms[n]['queries'])}" for n in names) + ".")
+    if "speedup" in record["matchers"]:
+        up = record["matchers"]["speedup"]
+        text += f" Adaptive over non-adaptive in this run: matching {up['match']:.2f}x, end to end {up['total']:.2f}x."
+    summary = record.get("adaptive_summary") or {}
+    if summary:
+        settings = {k: v for k, v in (record.get("adaptive") or {}).items() if k not in ("enabled", "heads")}
+        text += (f" Adaptive matcher ({', '.join(f'{k} {v:g}' for k, v in settings.items())}): blocks run per pair "
+                 f"{summary['blocks_histogram']} over {summary['pairs']} pairs, {summary['cut_early']} cut early; mean nodes "
+                 f"entering each block {' / '.join(f'{n:.0f}' for n in summary['mean_nodes_per_block'])}.")
+    return text + "\n"
+
+
+def batched_markdown(record: dict) -> str:
+    """The table of a ``--localization --batched-pairs`` record (``docs_tables`` generator "batched_pairs")."""
+    rows = ["| a query's pairs through the network | median ms per query | speed-up |", "|---|---:|---:|"]
+    for k, v in record["median_ms"].items():
+        rows.append(f"| {k} | {v:.0f} | {record['speedup_over_one_by_one'][k]:.2f}x |")
+    return ("\n".join(rows) + f"\n\n{record['queries']} queries x {record['repeats']} repeats, {record['threads']} threads, "
+            f"the ways alternating; one padded batch against one by one: {record['identical_matches']} of "
+            f"{record['pairs']} pairs with identical point and line matches, largest match-score difference "
+            f"{record['max_score_difference']:.1e}.\n")
+
+
 @cli_errors
 def main(argv=None) -> dict:
     import sys
@@ -488,7 +525,8 @@ def main(argv=None) -> dict:
             print(f"padded batch against one by one: {r['identical_matches']} of {r['pairs']} pairs with identical "
                   f"point and line matches, largest match-score difference {r['max_score_difference']:.1e}")
             if a.json:
-                atomic_write_text(a.json, json.dumps(r, indent=2))
+                atomic_write_text(a.json, json.dumps({**r, **run_record("gluestick_loc.benchmarks.speed", argv)},
+                                                     indent=2))
             return r
         r = time_localization(a.outputs / "demo" / "stairs" / "stairs", a.outputs / "data" / "7scenes" / "stairs",
                               a.queries, a.pair_threads, a.compare_adaptive)
@@ -525,7 +563,7 @@ def main(argv=None) -> dict:
                 blocks = max(blocks, max((int(b) for b in summary.get("blocks_histogram", {})), default=1))
                 print(f"Wrote {draw_exit_histogram(summary, a.figure, blocks)}")
         if a.json:
-            atomic_write_text(a.json, json.dumps(r, indent=2))
+            atomic_write_text(a.json, json.dumps({**r, **run_record("gluestick_loc.benchmarks.speed", argv)}, indent=2))
         return r
     base, title = {}, "full model"
     if a.matcher_config:

@@ -352,3 +352,46 @@ def no_match_prediction(n: tuple[int, int], n_lines: tuple[int, int], device: to
     return scatter_prediction(sub | {"log_assignment": torch.zeros(1, 0, 0), "line_log_assignment": torch.zeros(1, 0, 0),
                                      "raw_point_scores": torch.zeros(1, 0, 0), "raw_line_scores": torch.zeros(1, 0, 0)},
                               empty, n, n_lines)
+
+
+# ------------------------------------------------------------------------------ the model's side
+def heads_for(model: Any) -> ConfidenceHeads | None:
+    """The confidence heads of a ``GlueStick`` with ``adaptive.enabled``, or None (it runs
+    non-adaptive) with a warning saying what is missing; a heads file for another model size
+    raises (``load_heads``)."""
+    types = [layer.type for layer in model.gnn.layers]
+    if types != ["self", "cross"] * (len(types) // 2) or len(types) < 4:
+        logger.warning("adaptive: true needs alternating self/cross layers (2 blocks or more); running non-adaptive")
+        return None
+    path = model.adaptive.heads
+    if path is None and model.conf["weights"] is not None:
+        path = default_heads_path(model.conf["weights"])
+    if path is None or not Path(path).is_file():
+        where = f"at {path}" if path is not None else "(random weights, no adaptive.heads given)"
+        logger.warning("adaptive: true, but there are no confidence heads %s: running non-adaptive "
+                       "(train heads for these weights: python -m gluestick_loc.training.heads, "
+                       "or set matcher.adaptive.heads)", where)
+        return None
+    return load_heads(path, model.conf["descriptor_dim"], model.gnn.num_blocks, model.conf["weights"])
+
+
+def adaptive_forward(model: Any, x: Tensor, sizes: tuple[int, int], lenc: Tensor | None, junc0: Tensor,
+                     junc1: Tensor, with_lines: bool, n_lines: tuple[int, int]) -> dict[str, Tensor]:
+    """A ``GlueStick``'s blocks run adaptively on one unpadded pair (x [1, N0+N1, D] after the
+    encoders), then its assignment on what is left (``model._assign_kept``), scattered back to
+    the full-size outputs; ``pred["adaptive"]``: the pair's statistics (``AdaptiveState.stats``)."""
+    state, sub = run_blocks(model.gnn, model.confidence_heads, model.adaptive, model._assign_kept, x, sizes, lenc,
+                            junc0, junc1, model.compute_dtype)
+    if state.abstained:
+        pred = no_match_prediction(sizes, n_lines, x.device)
+    else:
+        if sub is None:  # ran every block: assign on the last block's states
+            m0 = state.sizes[0]
+            sub = model._assign_kept(state.x[:, :m0], state.x[:, m0:], state.junc[0], state.junc[1],
+                                     with_lines and state.junc[0].numel() > 0 and state.junc[1].numel() > 0)
+        pred = scatter_prediction(sub, state, sizes, n_lines)
+    if not with_lines:  # as the non-adaptive network: no dustbins, nothing matched
+        z = x.new_zeros(1, *n_lines)
+        pred.update(line_log_assignment=z, raw_line_scores=z)
+    pred["adaptive"] = state.stats()
+    return pred

@@ -116,3 +116,24 @@ def masked_mutual_matches(raw: np.ndarray, allowed: np.ndarray, bin_score: float
     m0[rows], s0[rows] = cols, score
     m1[cols], s1[cols] = rows, score
     return m0, m1, s0, s1
+
+
+def empty_prediction(b: int, n0: int, n1: int, n_lines0: int, n_lines1: int,
+                     device: torch.device) -> dict[str, Tensor]:
+    """GlueStick's prediction when one image of the pair has no nodes (the reference's early
+    return, quirks included): nothing matched, no dustbins."""
+    long = {"dtype": torch.int64, "device": device}
+    flt = {"dtype": torch.float32, "device": device}
+    return {
+        "log_assignment": torch.zeros(b, n0, n1, **flt),  # no dustbins
+        "matches0": torch.full((b, n0), -1, **long),
+        "matches1": torch.full((b, n1), -1, **long),
+        "match_scores0": torch.zeros(b, n0, **flt),
+        "match_scores1": torch.zeros(b, n1, **flt),
+        "line_log_assignment": torch.zeros(b, n_lines0, n_lines1, **flt),
+        "line_matches0": torch.full((b, n_lines0), -1, **long),
+        "line_matches1": torch.full((b, n_lines1), -1, **long),
+        "line_match_scores0": torch.zeros(b, n_lines0, **flt),
+        "line_match_scores1": torch.zeros(b, n1, **flt),  # quirk: node count, not line count
+        # no raw_line_scores in this branch (as the reference)
+    }

@@ -40,8 +40,9 @@ from torch import Tensor, nn
 # checkpoint I/O, bf16 probing and the assignment live beside the network; their names stay importable here
 from .gluestick_io import check_state_dict, load_checkpoint
 from .precision import native_bf16, resolve_mixed_precision  # noqa: F401
-from .assignment import _masked, log_double_softmax, masked_mutual_matches, mutual_matches  # noqa: F401
-from .adaptive import AdaptiveConf, default_heads_path, load_heads, no_match_prediction, run_blocks, scatter_prediction
+from .assignment import _masked, empty_prediction, log_double_softmax, masked_mutual_matches, mutual_matches  # noqa: F401
+from .adaptive import AdaptiveConf, adaptive_forward, heads_for
+from .padding import image_size_wh, padding_masks  # noqa: F401  (image_size_wh: also for callers)
 from ..config import merge_options
 from ..utils.moved import moved_name
 
@@ -91,19 +92,6 @@ DEFAULT_CONF: dict[str, Any] = {
 # --------------------------------------------------------------------------------------------
 # Small helpers (reference semantics)
 # --------------------------------------------------------------------------------------------
-def image_size_wh(data: dict[str, Any], i: int, ref: Tensor) -> Tensor:
-    """[B, 2] (w, h) size of image ``i`` from ``image_size{i}`` or ``image{i}`` (see module doc)."""
-    size = data.get(f"image_size{i}")
-    if size is None:
-        if f"image{i}" not in data:
-            raise KeyError(f"GlueStick needs 'image_size{i}' or 'image{i}'")
-        size = data[f"image{i}"].shape
-    if isinstance(size, (tuple, list)):  # a shape: (..., h, w); torch.Size is a tuple
-        h, w = size[-2:]
-        return ref.new_tensor([[w, h]]).expand(ref.shape[0], 2)
-    return size.to(ref).reshape(-1, 2)
-
-
 def normalize_keypoints(kpts: Tensor, size: Tensor) -> Tensor:
     """[B, N, 2] pixels -> centred at (w/2, h/2) and divided by 0.7 * max(w, h) (same for x, y)."""
     c = size / 2
@@ -510,7 +498,7 @@ class GlueStick(nn.Module):
     the outputs are -1 (matches), 0 (scores) or -inf (log assignments).
     Outputs: log_assignment [B,N0+1,N1+1], matches0/1, match_scores0/1, line_log_assignment
     [B,L0+1,L1+1], line_matches0/1, line_match_scores0/1, raw_line_scores [B,L0,L1]
-    (edge cases: see ``_empty_prediction`` and ``_match``); with ``forward(data,
+    (edge cases: see ``assignment.empty_prediction`` and ``_match``); with ``forward(data,
     point_scores=True)`` also raw_point_scores [B,N0,N1].
 
     ``device``: where the model will run, for ``mixed_precision`` (see ``resolve_mixed_precision``).
@@ -550,29 +538,8 @@ class GlueStick(nn.Module):
             self.load_weights(conf["weights"])
         self.adaptive = AdaptiveConf.make(conf["adaptive"])
         # not a submodule: the state dict stays the reference's (heads live in their own file)
-        object.__setattr__(self, "confidence_heads", self._adaptive_heads() if self.adaptive.enabled else None)
+        object.__setattr__(self, "confidence_heads", heads_for(self) if self.adaptive.enabled else None)
         self.eval()
-
-    def _adaptive_heads(self):
-        """The confidence heads for ``adaptive.enabled``, or None (non-adaptive) with a warning
-        saying what is missing; a heads file for another model size raises (``load_heads``)."""
-        import logging
-
-        log = logging.getLogger(__name__)
-        types = [layer.type for layer in self.gnn.layers]
-        if types != ["self", "cross"] * (len(types) // 2) or len(types) < 4:
-            log.warning("adaptive: true needs alternating self/cross layers (2 blocks or more); running non-adaptive")
-            return None
-        path = self.adaptive.heads
-        if path is None and self.conf["weights"] is not None:
-            path = default_heads_path(self.conf["weights"])
-        if path is None or not Path(path).is_file():
-            where = f"at {path}" if path is not None else "(random weights, no adaptive.heads given)"
-            log.warning("adaptive: true, but there are no confidence heads %s: running non-adaptive "
-                        "(train heads for these weights: python -m gluestick_loc.training.heads, "
-                        "or set matcher.adaptive.heads)", where)
-            return None
-        return load_heads(path, self.conf["descriptor_dim"], self.gnn.num_blocks, self.conf["weights"])
 
     def _apply(self, fn, *args, **kwargs):
         super()._apply(fn, *args, **kwargs)
@@ -600,14 +567,14 @@ class GlueStick(nn.Module):
         b, n0, n1 = kpts0.shape[0], kpts0.shape[1], kpts1.shape[1]
         n_lines0, n_lines1 = data["lines0"].shape[1], data["lines1"].shape[1]
         if n0 == 0 or n1 == 0:
-            return self._empty_prediction(b, n0, n1, n_lines0, n_lines1, kpts0.device)
+            return empty_prediction(b, n0, n1, n_lines0, n_lines1, kpts0.device)
         for i, (n, n_lines) in enumerate(((n0, n_lines0), (n1, n_lines1))):
             junc, top = data[f"lines_junc_idx{i}"], min(n, 2 * n_lines)
             if n_lines and (junc.min() < 0 or junc.max() >= top):
                 raise ValueError(f"lines_junc_idx{i} must lie in [0, min(num_nodes, 2 * num_lines)) = "
                                  f"[0, {top}): the junction nodes come first")
 
-        valid, line_valid = self._masks(data, b, (n0, n1), (n_lines0, n_lines1), kpts0.device)
+        valid, line_valid = padding_masks(data, b, (n0, n1), (n_lines0, n_lines1), kpts0.device)
         size0 = image_size_wh(data, 0, kpts0)
         size1 = image_size_wh(data, 1, kpts1)
         kpts0, kpts1 = normalize_keypoints(kpts0, size0), normalize_keypoints(kpts1, size1)
@@ -629,7 +596,7 @@ class GlueStick(nn.Module):
             if with_lines else None
         states: list[Tensor] | None = [] if block_states else None
         if self.confidence_heads is not None and b == 1 and valid is None and not self.training and not block_states:
-            pred = self._adaptive(x, sizes, lenc, junc0, junc1, with_lines, (n_lines0, n_lines1))
+            pred = adaptive_forward(self, x, sizes, lenc, junc0, junc1, with_lines, (n_lines0, n_lines1))
         else:
             x = self.gnn(x, sizes, lenc, junc0, junc1, self.compute_dtype, nodes, endpoints, states)
             pred = self._match(x[:, :n0], x[:, n0:], junc0, junc1, with_lines, valid, line_valid)
@@ -639,58 +606,12 @@ class GlueStick(nn.Module):
             pred.pop("raw_point_scores")
         return pred
 
-    def _adaptive(self, x: Tensor, sizes: tuple[int, int], lenc: Tensor | None, junc0: Tensor, junc1: Tensor,
-                  with_lines: bool, n_lines: tuple[int, int]) -> dict[str, Tensor]:
-        """The blocks run adaptively (``models.adaptive``), then the assignment on what is left,
-        scattered back to the full-size outputs; ``pred["adaptive"]``: the pair's statistics."""
-        state, sub = run_blocks(self.gnn, self.confidence_heads, self.adaptive, self._assign_kept, x, sizes, lenc,
-                                junc0, junc1, self.compute_dtype)
-        if state.abstained:
-            pred = no_match_prediction(sizes, n_lines, x.device)
-        else:
-            if sub is None:  # ran every block: assign on the last block's states
-                m0 = state.sizes[0]
-                sub = self._assign_kept(state.x[:, :m0], state.x[:, m0:], state.junc[0], state.junc[1],
-                                        with_lines and state.junc[0].numel() > 0 and state.junc[1].numel() > 0)
-            pred = scatter_prediction(sub, state, sizes, n_lines)
-        if not with_lines:  # as the non-adaptive network: no dustbins, nothing matched
-            z = x.new_zeros(1, *n_lines)
-            pred.update(line_log_assignment=z, raw_line_scores=z)
-        pred["adaptive"] = state.stats()
-        return pred
-
     def _assign_kept(self, rows0: Tensor, rows1: Tensor, junc0: Tensor, junc1: Tensor, with_lines: bool
                      ) -> dict[str, Tensor]:
         """``_match`` on the kept rows of the adaptive pass (junction nodes first, but not 2 L_i of them)."""
         with_lines = with_lines and junc0.numel() > 0 and junc1.numel() > 0
         line_rows = (int(junc0.max()) + 1, int(junc1.max()) + 1) if with_lines else None
         return self._match(rows0, rows1, junc0, junc1, with_lines, line_rows=line_rows)
-
-    @staticmethod
-    def _masks(data: dict[str, Tensor], b: int, n: tuple[int, int], n_lines: tuple[int, int],
-               device: torch.device) -> tuple[tuple[Tensor, Tensor] | None, tuple[Tensor, Tensor] | None]:
-        """The padding masks of a padded batch (``mask{i}``, ``line_mask{i}``; a missing one is all
-        True), or (None, None) for an unpadded batch. Every pair needs a real node in each image."""
-        keys = ("mask0", "mask1", "line_mask0", "line_mask1")
-        if not any(data.get(k) is not None for k in keys):
-            return None, None
-        shapes = ((b, n[0]), (b, n[1]), (b, n_lines[0]), (b, n_lines[1]))
-        masks = []
-        for k, shape in zip(keys, shapes):
-            m = data.get(k)
-            m = torch.ones(shape, dtype=torch.bool, device=device) if m is None else m.to(device, torch.bool)
-            if tuple(m.shape) != shape:
-                raise ValueError(f"GlueStick: {k} has shape {tuple(m.shape)}, expected {shape}")
-            masks.append(m)
-        # a pair with no line in one image has no line layers at all (as unbatched): no line of it is real
-        with_lines = masks[2].any(1, keepdim=True) & masks[3].any(1, keepdim=True)
-        masks[2], masks[3] = masks[2] & with_lines, masks[3] & with_lines
-        for i in (0, 1):
-            empty = torch.nonzero(~masks[i].any(1)).flatten().tolist()
-            if empty:
-                raise ValueError(f"GlueStick: pairs {empty} of the padded batch have no real node in image {i} "
-                                 f"(match them alone: an image without nodes gets the empty prediction)")
-        return (masks[0], masks[1]), (masks[2], masks[3])
 
     # ---------------------------------------------------------------------------------------
     @property
@@ -748,26 +669,6 @@ class GlueStick(nn.Module):
         pred.update(line_log_assignment=line_log_assignment, line_matches0=lm0, line_matches1=lm1,
                     line_match_scores0=ls0, line_match_scores1=ls1, raw_line_scores=raw)
         return pred
-
-    @staticmethod
-    def _empty_prediction(b: int, n0: int, n1: int, n_lines0: int, n_lines1: int,
-                          device: torch.device) -> dict[str, Tensor]:
-        """Early return when one image has no nodes (reference behaviour, quirks included)."""
-        long = {"dtype": torch.int64, "device": device}
-        flt = {"dtype": torch.float32, "device": device}
-        return {
-            "log_assignment": torch.zeros(b, n0, n1, **flt),  # no dustbins
-            "matches0": torch.full((b, n0), -1, **long),
-            "matches1": torch.full((b, n1), -1, **long),
-            "match_scores0": torch.zeros(b, n0, **flt),
-            "match_scores1": torch.zeros(b, n1, **flt),
-            "line_log_assignment": torch.zeros(b, n_lines0, n_lines1, **flt),
-            "line_matches0": torch.full((b, n_lines0), -1, **long),
-            "line_matches1": torch.full((b, n_lines1), -1, **long),
-            "line_match_scores0": torch.zeros(b, n_lines0, **flt),
-            "line_match_scores1": torch.zeros(b, n1, **flt),  # quirk: node count, not line count
-            # no raw_line_scores in this branch (as the reference)
-        }
 
 
 def merge_conf(defaults: dict[str, Any], conf: Any) -> dict[str, Any]:

@@ -1,17 +1,31 @@
-"""Padded batches for ``GlueStick.forward``: pairs of different sizes in one batch, with masks.
+"""Batches of pairs for ``GlueStick.forward``: each image's size, and pairs of different sizes
+in one padded batch with its masks.
 
-Used by training (several pairs per step); inference matches one pair at a time.
+Training pads several pairs per step; inference matches one pair at a time (a padded batch of a
+query's pairs is slower on the CPU: ``benchmarks.speed --localization --batched-pairs``).
 """
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .gluestick import image_size_wh
+
+def image_size_wh(data: dict[str, Any], i: int, ref: Tensor) -> Tensor:
+    """[B, 2] (w, h) size of image ``i`` of a batch: ``image_size{i}`` (a [B, 2] tensor, or a shape
+    (..., h, w)), else the shape of ``image{i}``. ``ref``: keypoints [B, N, 2] (dtype, device, B)."""
+    size = data.get(f"image_size{i}")
+    if size is None:
+        if f"image{i}" not in data:
+            raise KeyError(f"GlueStick needs 'image_size{i}' or 'image{i}'")
+        size = data[f"image{i}"].shape
+    if isinstance(size, (tuple, list)):  # a shape: (..., h, w); torch.Size is a tuple
+        h, w = size[-2:]
+        return ref.new_tensor([[w, h]]).expand(ref.shape[0], 2)
+    return size.to(ref).reshape(-1, 2)
 
 
 PAD_KEYS = ("keypoints", "keypoint_scores", "descriptors", "lines", "lines_junc_idx", "line_scores")
@@ -49,3 +63,29 @@ def pad_pairs(batches: Sequence[dict[str, Tensor]]) -> dict[str, Tensor]:
         out[f"line_mask{i}"] = (arl[None] < torch.tensor(nl)[:, None]).to(device)
         out[f"image_size{i}"] = torch.cat([image_size_wh(d, i, d[f"keypoints{i}"]) for d in batches])
     return out
+
+
+def padding_masks(data: dict[str, Tensor], b: int, n: tuple[int, int], n_lines: tuple[int, int],
+                  device: torch.device) -> tuple[tuple[Tensor, Tensor] | None, tuple[Tensor, Tensor] | None]:
+    """The padding masks of a padded batch (``mask{i}``, ``line_mask{i}``; a missing one is all
+    True), or (None, None) for an unpadded batch. Every pair needs a real node in each image."""
+    keys = ("mask0", "mask1", "line_mask0", "line_mask1")
+    if not any(data.get(k) is not None for k in keys):
+        return None, None
+    shapes = ((b, n[0]), (b, n[1]), (b, n_lines[0]), (b, n_lines[1]))
+    masks = []
+    for k, shape in zip(keys, shapes):
+        m = data.get(k)
+        m = torch.ones(shape, dtype=torch.bool, device=device) if m is None else m.to(device, torch.bool)
+        if tuple(m.shape) != shape:
+            raise ValueError(f"GlueStick: {k} has shape {tuple(m.shape)}, expected {shape}")
+        masks.append(m)
+    # a pair with no line in one image has no line layers at all (as unbatched): no line of it is real
+    with_lines = masks[2].any(1, keepdim=True) & masks[3].any(1, keepdim=True)
+    masks[2], masks[3] = masks[2] & with_lines, masks[3] & with_lines
+    for i in (0, 1):
+        empty = torch.nonzero(~masks[i].any(1)).flatten().tolist()
+        if empty:
+            raise ValueError(f"GlueStick: pairs {empty} of the padded batch have no real node in image {i} "
+                             f"(match them alone: an image without nodes gets the empty prediction)")
+    return (masks[0], masks[1]), (masks[2], masks[3])

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import datetime
+import os
 import platform
+import sys
 from pathlib import Path
 
 
@@ -15,3 +18,15 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
+
+def run_record(module: str, argv: list[str] | None = None) -> dict:
+    """Where and when a benchmark ran, for its JSON (the docs' table captions read these keys):
+    ``machine`` (CPU model), ``cores``, ``load_average`` (1, 5, 15 min, at the end of the run),
+    ``date`` (UTC) and ``command`` (``python -m module`` with ``argv``, default ``sys.argv[1:]``)."""
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    args = sys.argv[1:] if argv is None else list(argv)
+    return {"machine": cpu_model(), "cores": os.cpu_count(),
+            "load_average": [round(x, 2) for x in load] if load else None,
+            "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+            "command": " ".join(["python -m", module, *args])}
