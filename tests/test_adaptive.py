@@ -7,7 +7,7 @@ import torch
 
 from gluestick_loc.datasets.synthetic_inputs import random_pair
 from gluestick_loc.models.adaptive import (AdaptiveConf, ConfidenceHeads, AdaptiveState, load_heads, prune,
-                                           save_heads)
+                                           save_heads, scatter_prediction)
 from gluestick_loc.models.gluestick import GlueStick
 
 CONF = {"input_dim": 32, "descriptor_dim": 32, "keypoint_encoder": [8, 16], "GNN_layers": ["self", "cross"] * 3,
@@ -161,3 +161,22 @@ def test_bad_settings_are_refused_naming_the_key(key, value):
         AdaptiveConf.make({key: value})
     with pytest.raises(ValueError, match=r"Unknown adaptive key\(s\) \['exit_layers'\]"):
         AdaptiveConf.make({"exit_layers": 2})
+
+
+def test_a_pair_whose_lines_are_all_pruned_in_one_image_keeps_its_point_matches():
+    """Image 1 kept nodes but none of its lines (image 0 kept two): no line layers, no line match,
+    and the kept rows' point matches are scattered back to the original indices."""
+    torch.manual_seed(0)
+    model = GlueStick(CONF).eval()
+    x = torch.randn(1, 10, 32)
+    state = AdaptiveState(x=x, nodes=[torch.tensor([0, 1, 2, 3, 5, 7]), torch.tensor([0, 2, 3, 4])],
+                          lines=[torch.tensor([0, 1]), torch.zeros(0, dtype=torch.int64)],
+                          junc=[torch.tensor([[0, 1, 2, 3]]), torch.zeros(1, 0, dtype=torch.int64)])
+    with torch.inference_mode():
+        sub = model._assign_kept(x[:, :6], x[:, 6:], state.junc[0], state.junc[1], False)
+        pred = scatter_prediction(sub, state, (8, 5), (3, 2))
+    assert pred["line_matches0"].tolist() == [[-1, -1, -1]] and pred["line_matches1"].tolist() == [[-1, -1]]
+    m0 = pred["matches0"][0]
+    for i, j in enumerate(sub["matches0"][0].tolist()):  # kept row i -> node nodes0[i]
+        assert m0[state.nodes[0][i]] == (state.nodes[1][j] if j >= 0 else -1)
+    assert (m0[[4, 6]] == -1).all()  # pruned nodes are unmatched

@@ -176,8 +176,9 @@ def main(argv: list[str] | None = None) -> dict:
     print(table(result))
     if a.json:
         from ..utils.fs import atomic_write_json
+        from ..utils.machine import run_record
 
-        atomic_write_json(a.json, result)
+        atomic_write_json(a.json, {**result, **run_record("gluestick_loc.evaluation.adaptive", argv)})
     return result
 
 

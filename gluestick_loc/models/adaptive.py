@@ -315,7 +315,9 @@ def scatter_prediction(sub: dict[str, Tensor], state: AdaptiveState, n: tuple[in
             other = index[1 - i]
             m = sub[f"{kind}matches{i}"][0]
             full = torch.full((1, total[i]), -1, dtype=torch.int64, device=dev)
-            full[0, index[i]] = torch.where(m >= 0, other[m.clamp(min=0)], m)
+            if other.numel():  # kept index of the match in the other image -> its original index
+                m = torch.where(m >= 0, other[m.clamp(min=0)], m)
+            full[0, index[i]] = m  # (the other image kept nothing of this kind: all unmatched)
             out[f"{kind}matches{i}"] = full
             score = torch.zeros(1, total[i], device=dev)
             score[0, index[i]] = sub[f"{kind}match_scores{i}"][0]
