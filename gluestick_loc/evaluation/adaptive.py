@@ -127,7 +127,7 @@ def markdown(result: dict) -> str:
     return (table(result) + f"\n\n{result['reference']['pairs']} pairs of {len(result['runs'])} runs, "
             f"{result['threads']} threads; recall and extra over the {result['reference']['pairs_passing']} pairs "
             f"that pass the use's support ({result['support']['min_support']:g}); speed-up: total milliseconds of the "
-            f"non-adaptive network over the adaptive one in the same run.")
+            f"non-adaptive network over the adaptive one in the same run.\n")
 
 
 def table(result: dict) -> str:
