@@ -7,14 +7,17 @@ runs in well under a minute on two cores.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -459,7 +462,12 @@ def test_negative_pool_bad_input_fails_before_any_work(tmp_path):
     unknown = {**conf, "data": {**conf["data"], "neg": {"kind": "negative", "sources": ["nope"], "num_pairs": 4}}}
     with pytest.raises(tdata.MissingDataError, match="nope"):
         Trainer(unknown, progress=False)
-    one_place = {**conf, "data": {"hom": {**conf["data"]["hom"], "images": str(DATA / "sacre_coeur"),
+    place = tmp_path / "one_place"  # two photos of one place (crops of a procedural image; not reserved)
+    place.mkdir()
+    img = tdata.procedural_image(np.random.default_rng(0), (320, 240))
+    for i in (1, 2):
+        cv2.imwrite(str(place / f"hall_{i}.png"), img[:, 10 * i: 10 * i + 280])
+    one_place = {**conf, "data": {"hom": {**conf["data"]["hom"], "images": str(place),
                                           "procedural_fraction": 0.0},
                                   "neg": {"kind": "negative", "sources": ["hom"], "num_pairs": 4}}}
     with pytest.raises(tdata.MissingDataError, match="two different places"):
@@ -611,3 +619,24 @@ def test_sweep_scores_the_trained_model_and_the_heuristic(tmp_path):
     assert len(heuristic) == 1 and heuristic[0]["line_threshold"] == 0.2 and heuristic[0]["pool"] == "hom_val"
     with pytest.raises(FileNotFoundError):
         Trainer({**conf, "output_dir": str(tmp_path / "untrained")}, progress=False).sweep([0.1], [0.2])
+
+
+def test_a_configuration_reading_reserved_images_is_refused_before_any_work(tmp_path, caplog):
+    """Evaluation images (assets/corpus_reserved.json) never train or validate: the same bytes, or a
+    re-encoded, resized copy, in any pool's folder stops the trainer naming the pool key and the file."""
+    conf = tiny_conf(tmp_path, steps=5)
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    shutil.copy(DATA / "gluestick_pair" / "img1.jpg", photos / "facade_a.jpg")  # a held-out photo, as is
+    with pytest.raises(tdata.ReservedImageError, match=r"data\.hom\.images: .*facade_a\.jpg is project:tests/data/gluestick_pair/img1\.jpg"):
+        Trainer({**conf, "data": {"hom": {**conf["data"]["hom"], "images": str(photos)}}}, progress=False)
+    (photos / "facade_a.jpg").unlink()
+    copy = cv2.resize(cv2.imread(str(DATA / "sacre_coeur" / "44120379_8371960244.jpg")), None, fx=0.5, fy=0.5)
+    cv2.imwrite(str(photos / "x_1.jpg"), copy, [cv2.IMWRITE_JPEG_QUALITY, 80])  # held-out photo 6, re-encoded
+    val = {**conf["val"], "pools": {"hom_val": {**conf["val"]["pools"]["hom_val"], "images": str(photos)}}}
+    with pytest.raises(tdata.ReservedImageError, match=r"val\.pools\.hom_val\.images: .*x_1\.jpg is .*44120379_8371960244\.jpg \(near copy"):
+        Trainer({**conf, "val": val}, progress=False)
+    assert not (tmp_path / "cache").exists()  # nothing was extracted
+    with caplog.at_level(logging.WARNING):  # the shipped model's configurations say so and only warn
+        Trainer({**conf, "val": val, "reserved_images": "allow"}, progress=False)
+    assert "reserved_images: allow" in caplog.text and "x_1.jpg" in caplog.text

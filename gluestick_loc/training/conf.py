@@ -38,7 +38,8 @@ DEFAULT_TRAIN = {
 
 
 # Keys whose value is one of a few (checked with the schema).
-CHOICES = {"init": ("random", "nn"), "mixed_precision": (None, "bf16", "auto"), "train.lr_schedule": ("constant", "cosine")}
+CHOICES = {"init": ("random", "nn"), "mixed_precision": (None, "bf16", "auto"), "train.lr_schedule": ("constant", "cosine"),
+           "reserved_images": ("refuse", "allow")}
 
 
 @dataclass
@@ -65,6 +66,9 @@ class TrainingConf:
     init: str = "random"  # random | nn
     init_from: Optional[str] = None  # a checkpoint to start from
     init_from_prefix: bool = False  # a shallower model takes the checkpoint's first blocks
+    # refuse | allow: images reserved for evaluation (assets/corpus_reserved.json) in any pool;
+    # allow (a warning) only for the configurations of the shipped model, made before the corpus
+    reserved_images: str = "refuse"
     extractor: Dict[str, Any] = field(default_factory=dict)
     model: Dict[str, Any] = field(default_factory=dict)
     data: Dict[str, Dict[str, Any]] = field(default_factory=dict)  # training pools (at least one): tdata.POOL_SCHEMAS

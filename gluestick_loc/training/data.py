@@ -44,6 +44,7 @@ and :func:`gluestick_loc.gt.line_gt_depth` with the paper's thresholds.
 from __future__ import annotations
 
 import dataclasses
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, List, Mapping, Optional, Sequence
@@ -53,6 +54,8 @@ import numpy as np
 from omegaconf import MISSING
 
 from .. import gt as gtlib
+
+logger = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 KIND_IDS = {"homography": 1, "depth": 2, "negative": 3}
@@ -122,6 +125,10 @@ HOMOGRAPHY, DEPTH = POOL_DEFAULTS["homography"], POOL_DEFAULTS["depth"]
 
 class MissingDataError(FileNotFoundError):
     """A data folder named by a training configuration does not exist or holds no usable data."""
+
+
+class ReservedImageError(ValueError):
+    """A training configuration reads an image reserved for evaluation."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -576,3 +583,61 @@ def check_pool_data(name: str, pool: Mapping[str, Any], section: Mapping[str, An
         if not pool.get("generate", DEPTH["generate"]) and not Path(pool["data_dir"]).is_dir():
             raise MissingDataError(f"pool {name!r}: RGB-D data folder not found: {pool['data_dir']} "
                                    f"(set generate: true to generate the synthetic scenes)")
+
+
+def reserved_images_used(conf: Mapping[str, Any], threshold: int = 6) -> list[str]:
+    """The images reserved for evaluation (``gluestick_loc/assets/corpus_reserved.json``: OpenCV's
+    sample data, scikit-image's and scikit-learn's images, the project's own photos) that a
+    training configuration would read, one line each: ``<section>.<pool>.<key>: <file> is <reserved
+    image>``. Read: every homography pool's ``images`` (its ``select`` slice) and every depth pool's
+    and scene's ``textures`` folder, training and validation pools alike; an image is reserved by
+    its bytes (sha256) or as a near copy (64-bit DCT hash within ``threshold`` bits)."""
+    import hashlib
+
+    from ..config import resolve_path
+    from . import corpus_images as ci
+    from .corpus import DEFAULT_RESERVED, Reserved
+
+    reserved = Reserved.load(DEFAULT_RESERVED)
+    folders: list[tuple[str, list[Path]]] = []
+    for section, pools in (("data", conf.get("data") or {}), ("val.pools", (conf.get("val") or {}).get("pools") or {})):
+        for name, pool in pools.items():
+            if pool.get("kind") == "homography" and pool.get("images"):
+                folders.append((f"{section}.{name}.images", pool_photos(pool)))
+            if pool.get("kind") == "depth":
+                for where, tex in [(f"{section}.{name}.textures", pool.get("textures"))] + [
+                        (f"{section}.{name}.scenes[{i}].textures", sc.get("textures"))
+                        for i, sc in enumerate(pool.get("scenes") or [])]:
+                    if tex:
+                        root = resolve_path(tex)
+                        folders.append((where, sorted(p for p in root.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)))
+    hits, seen = [], set()
+    for where, paths in folders:
+        for path in paths:
+            if (where, path) in seen:
+                continue
+            seen.add((where, path))
+            data = path.read_bytes()
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+            h = ci.phash(img) if img is not None else None
+            hit = reserved.match(hashlib.sha256(data).hexdigest(), h, threshold)
+            if hit:
+                hits.append(f"{where}: {path} is {hit}")
+    return hits
+
+
+def refuse_reserved_images(conf: Mapping[str, Any]) -> None:
+    """Raise (before any work) when a training configuration reads an image reserved for
+    evaluation (:func:`reserved_images_used`), unless it says ``reserved_images: allow`` (the
+    configurations of the shipped model, trained before the corpus existed), which only warns."""
+    hits = reserved_images_used(conf)
+    if not hits:
+        return
+    listed = "; ".join(hits[:5]) + (f"; and {len(hits) - 5} more" if len(hits) > 5 else "")
+    if conf.get("reserved_images", "refuse") == "allow":
+        logger.warning("reserved_images: allow: this configuration trains or validates on %d image(s) reserved "
+                       "for evaluation (%s)", len(hits), listed)
+        return
+    raise ReservedImageError(f"The training configuration reads {len(hits)} image(s) reserved for independent "
+                             f"evaluation, never for training, validation or tuning: {listed}. Use the corpus "
+                             f"(python -m gluestick_loc.training.corpus build) or other images.")

@@ -358,6 +358,7 @@ class Trainer:
         for section in (conf["data"], val_pools):
             for name, pool in section.items():
                 tdata.check_pool_data(name, pool, section)
+        tdata.refuse_reserved_images(conf)  # evaluation images never train, validate or tune
         self.negative_val = [n for n, p in val_pools.items() if p.get("kind") == "negative"]
         self.autocast = use_bf16(conf["mixed_precision"], self.device)
         init = conf["init_from"]

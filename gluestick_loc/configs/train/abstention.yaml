@@ -5,6 +5,8 @@
 # that a reported table uses (0-2), is in these pools: the facade pair and the training photos
 # under homographies, the room and stairs of the validation seed 5, default and hard.
 seed: 0
+reserved_images: allow          # made before the corpus: it trains and validates on the project's photos,
+                                # which are reserved for evaluation now (a warning; new configs refuse them)
 device: auto
 threads: 1
 workers: 2

@@ -2,6 +2,8 @@
 #   python -m pipelines.train --config configs/train/finetune_depth.yaml [key=value ...]
 # Starts from the homography model; model settings must match it.
 seed: 0
+reserved_images: allow          # made before the corpus: it trains and validates on the project's photos,
+                                # which are reserved for evaluation now (a warning; new configs refuse them)
 device: auto
 threads: 1
 workers: 2

@@ -3,6 +3,8 @@
 # Paper Sec. 4: Adam 1e-4, homographies of increasing difficulty, capped keypoints / lines.
 # Sized for a few CPU cores (about 0.3-0.5 s per step on 2 cores); see docs/model_card.md.
 seed: 0
+reserved_images: allow          # made before the corpus: it trains and validates on the project's photos,
+                                # which are reserved for evaluation now (a warning; new configs refuse them)
 device: auto                 # cuda when present, else cpu
 threads: 1                   # torch CPU threads (1 is fastest on a shared CPU; null: torch default)
 workers: 2                   # feature-extraction processes

@@ -5,6 +5,8 @@
 # branches zeroed, final projections = calibrated scale * identity, dustbins calibrated on the
 # training pairs), so training only has to learn what context adds. See docs/model_card.md.
 seed: 0
+reserved_images: allow          # made before the corpus: it trains and validates on the project's photos,
+                                # which are reserved for evaluation now (a warning; new configs refuse them)
 device: auto
 threads: 1
 workers: 2
