@@ -47,18 +47,13 @@ class SupportConf:
 
     @classmethod
     def make(cls, conf: "SupportConf | Mapping[str, Any] | None") -> "SupportConf":
-        """From None (off), an instance or a mapping of its keys; an unknown key raises ValueError
-        naming it and the valid ones."""
+        """From None (off), an instance or a mapping of its keys, through the project's one merger
+        (``config.merge_options``: an unknown key or a wrong type is a ConfigError naming it)."""
         if conf is None:
             return cls()
-        if isinstance(conf, cls):
-            return conf
-        conf = dict(conf)
-        names = [f.name for f in fields(cls)]
-        unknown = sorted(set(conf) - set(names))
-        if unknown:
-            raise ValueError(f"Unknown support key(s) {unknown}; valid keys: {names}")
-        return cls(**{k: float(v) if isinstance(v, int) and not isinstance(v, bool) else v for k, v in conf.items()})
+        from .config import merge_options
+
+        return merge_options(cls, conf, "support keys")
 
     @property
     def active(self) -> bool:

@@ -155,11 +155,11 @@ def test_heads_of_other_weights_warn(tmp_path, caplog):
 
 
 @pytest.mark.parametrize("key,value", [("exit_confidence", 0.0), ("exit_share", 1.5), ("prune_threshold", -0.1),
-                                       ("abstain_below", -1.0), ("abstain_after", 0), ("enabled", "yes")])
+                                       ("abstain_below", -1.0), ("abstain_after", 0), ("enabled", "sometimes")])
 def test_bad_settings_are_refused_naming_the_key(key, value):
-    with pytest.raises(ValueError, match=f"adaptive.{key}"):
+    with pytest.raises(ValueError, match=rf"adaptive(\.| keys '){key}"):  # a range, or a type
         AdaptiveConf.make({key: value})
-    with pytest.raises(ValueError, match=r"Unknown adaptive key\(s\) \['exit_layers'\]"):
+    with pytest.raises(ValueError, match=r"Unknown adaptive keys \[.exit_layers.\]"):
         AdaptiveConf.make({"exit_layers": 2})
 
 

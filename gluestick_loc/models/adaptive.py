@@ -36,7 +36,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -80,20 +80,16 @@ class AdaptiveConf:
 
     @classmethod
     def make(cls, conf: "AdaptiveConf | Mapping[str, Any] | bool | None") -> "AdaptiveConf":
-        """From None / False (off), True (on, defaults), an instance or a mapping of its keys; an
-        unknown key raises ValueError naming it and the valid ones."""
+        """From None / False (off), True (on, defaults), an instance or a mapping of its keys, through
+        the project's one merger (``config.merge_options``: an unknown key or a wrong type is a
+        ConfigError naming it)."""
         if conf is None or conf is False:
             return cls()
         if conf is True:
             return cls(enabled=True)
-        if isinstance(conf, cls):
-            return conf
-        conf = dict(conf)
-        names = [f.name for f in fields(cls)]
-        unknown = sorted(set(conf) - set(names))
-        if unknown:
-            raise ValueError(f"Unknown adaptive key(s) {unknown}; valid keys: {names}")
-        return cls(**conf)
+        from ..config import merge_options
+
+        return merge_options(cls, conf, "adaptive keys")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
