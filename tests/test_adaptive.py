@@ -60,6 +60,32 @@ def test_heads_that_never_prune_nor_exit_give_the_same_bits(tmp_path, pair):
     assert pred["adaptive"] == {"blocks": 3, "nodes_per_block": [160, 160, 160], "abstained": False, "exited": False}
 
 
+def test_abstention_alone_runs_the_heads_once_and_keeps_the_networks_bits(tmp_path, pair):
+    """No depth, no width: the heads run after block ``abstain_after`` only, and a pair that is not
+    cut gets the non-adaptive network's outputs bit for bit (its confident heads change nothing)."""
+    torch.manual_seed(0)
+    plain = GlueStick(CONF)(pair)
+    model = adaptive_model(tmp_path, constant_heads(20.0, 20.0, 20.0), exit_confidence=None,
+                           prune_threshold=None, abstain_below=5.0, abstain_after=2)
+    calls = []
+    model.confidence_heads.register_forward_hook(lambda *a: calls.append(a[1][2]))  # the block index
+    with torch.inference_mode():
+        pred = model(pair)
+    assert calls == [1]  # after the second block, where abstention decides
+    for k in KEYS:
+        assert torch.equal(plain[k], pred[k]), k
+    assert pred["adaptive"] == {"blocks": 3, "nodes_per_block": [160, 160, 160], "abstained": False, "exited": False}
+
+
+def test_abstention_alone_cuts_a_weak_pair_after_its_block(tmp_path, pair):
+    model = adaptive_model(tmp_path, constant_heads(20.0, -20.0, -20.0), exit_confidence=None,
+                           prune_threshold=None, abstain_below=5.0, abstain_after=2)
+    with torch.inference_mode():
+        pred = model(pair)
+    assert pred["adaptive"] == {"blocks": 2, "nodes_per_block": [160, 160], "abstained": True, "exited": False}
+    assert (pred["matches0"] == -1).all() and (pred["line_matches0"] == -1).all()
+
+
 def test_confident_pair_exits_with_the_first_blocks_assignment(tmp_path, pair):
     model = adaptive_model(tmp_path, constant_heads(20.0, 20.0, 20.0))
     with torch.inference_mode():
@@ -161,6 +187,14 @@ def test_bad_settings_are_refused_naming_the_key(key, value):
         AdaptiveConf.make({key: value})
     with pytest.raises(ValueError, match=r"Unknown adaptive keys \[.exit_layers.\]"):
         AdaptiveConf.make({"exit_layers": 2})
+
+
+def test_depth_and_width_switch_off_with_null():
+    conf = AdaptiveConf.make({"exit_confidence": None, "prune_threshold": None, "abstain_below": 20.0})
+    assert not conf.exits and not conf.prunes
+    assert [conf.heads_after(b) for b in (1, 2, 3)] == [True, False, False]
+    assert AdaptiveConf.make({"exit_share": None}).exits is False
+    assert AdaptiveConf().heads_after(2)  # the defaults prune after every block
 
 
 def test_a_pair_whose_lines_are_all_pruned_in_one_image_keeps_its_point_matches():

@@ -25,6 +25,11 @@ From them, per block (``AdaptiveConf``):
   blocks, unless it is an endpoint of a kept line; a line whose two endpoints both have line
   probabilities below it leaves with them. Pruned nodes and lines are unmatched.
 
+``exit_confidence`` / ``exit_share`` and ``prune_threshold`` set to None switch depth and width
+off. With both off, the heads run once, after block ``abstain_after``, and only to decide early
+abstention: a pair that is not cut runs every block at full width and gets the network's
+assignment, bit for bit the non-adaptive output, so the only change is the pairs cut.
+
 The heads are trained with the matcher frozen (``gluestick_loc.training.heads``), so with
 ``enabled: false`` the network's outputs are exactly the non-adaptive ones; they are stored beside
 the matcher's weights (``<weights stem>_heads.pt``) with the model size and the digest of the
@@ -55,9 +60,9 @@ class AdaptiveConf:
 
     enabled: bool = False
     heads: str | None = None  # heads checkpoint; None: <weights stem>_heads.pt beside the weights
-    exit_confidence: float = 0.9  # a node is confident above this
-    exit_share: float = 0.95  # stop after a block when this share of the remaining nodes is confident
-    prune_threshold: float = 0.02  # point / line probability below which a node / line is pruned
+    exit_confidence: float | None = 0.9  # a node is confident above this (null: no early exit)
+    exit_share: float | None = 0.95  # stop after a block when this share of the remaining nodes is confident
+    prune_threshold: float | None = 0.02  # point / line probability below which a node / line is pruned (null: none)
     abstain_below: float = 0.0  # expected support after abstain_after blocks under which the pair stops (0: off)
     abstain_after: int = 1  # blocks run before the abstention decision
     line_weight: float = 0.5  # what a line counts in the expected support (as support.line_weight)
@@ -69,8 +74,10 @@ class AdaptiveConf:
             raise ValueError(f"adaptive.heads must be a path or null, got {self.heads!r}")
         for name in ("exit_confidence", "exit_share", "prune_threshold"):
             v = getattr(self, name)
+            if v is None:
+                continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 < v <= 1.0:
-                raise ValueError(f"adaptive.{name} must be in (0, 1], got {v!r}")
+                raise ValueError(f"adaptive.{name} must be in (0, 1] or null (off), got {v!r}")
         for name in ("abstain_below", "line_weight"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
@@ -93,6 +100,22 @@ class AdaptiveConf:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    @property
+    def exits(self) -> bool:
+        """Adaptive depth is on (``exit_confidence`` and ``exit_share`` both set)."""
+        return self.exit_confidence is not None and self.exit_share is not None
+
+    @property
+    def prunes(self) -> bool:
+        """Adaptive width is on (``prune_threshold`` set)."""
+        return self.prune_threshold is not None
+
+    def heads_after(self, block: int) -> bool:
+        """Whether the heads run after block ``block`` (1-based) of a pair: after every block
+        with adaptive depth or width, else only where early abstention decides. With neither
+        depth nor width, a pair that is not cut runs the network's blocks unchanged."""
+        return self.exits or self.prunes or (self.abstain_below > 0 and block == self.abstain_after)
 
 
 NUM_FEATURES = 4  # see assignment_features
@@ -214,6 +237,7 @@ class AdaptiveState:
     nodes_per_block: list[int] | None = None  # nodes that entered each block run
     abstained: bool = False
     exited: bool = False
+    pruned: bool = False  # adaptive width ran (the kept rows may be fewer than the pair's)
 
     @property
     def sizes(self) -> tuple[int, int]:
@@ -282,17 +306,20 @@ def run_blocks(gnn: Any, heads: ConfidenceHeads, conf: AdaptiveConf, assign: Cal
         for i in (2 * k, 2 * k + 1):
             state.x = gnn.layer(i, state.x, n, lines, dtype)
         state.blocks = k + 1
-        if k == num_blocks - 1:
-            break
+        if k == num_blocks - 1 or not conf.heads_after(k + 1):
+            continue
         sub = assign(state.x[:, :n[0]], state.x[:, n[0]:], state.junc[0], state.junc[1], enc is not None)
         p = torch.sigmoid(heads(state.x[0], assignment_features(sub, state.junc[0], state.junc[1], enc is not None), k))
         if conf.abstain_below > 0 and k + 1 == conf.abstain_after \
                 and expected_support(p, n[0], state.junc[0], conf.line_weight) < conf.abstain_below:
             state.abstained = True
             return state, None
-        if float((p[:, 0] > conf.exit_confidence).float().mean()) >= conf.exit_share:
+        if conf.exits and float((p[:, 0] > conf.exit_confidence).float().mean()) >= conf.exit_share:
             state.exited = True
             return state, sub
+        if not conf.prunes:
+            continue
+        state.pruned = True
         enc = prune(state, p, enc, conf.prune_threshold)
         if min(state.sizes) == 0:  # nothing of one image can match: the pair has no match
             state.abstained = True
@@ -383,6 +410,10 @@ def adaptive_forward(model: Any, x: Tensor, sizes: tuple[int, int], lenc: Tensor
     if state.abstained:
         pred = no_match_prediction(sizes, n_lines, x.device)
     else:
+        if sub is None and not state.pruned:  # every block at full width: the network's own output
+            pred = model._match(state.x[:, :sizes[0]], state.x[:, sizes[0]:], junc0, junc1, with_lines)
+            pred["adaptive"] = state.stats()
+            return pred
         if sub is None:  # ran every block: assign on the last block's states
             m0 = state.sizes[0]
             sub = model._assign_kept(state.x[:, :m0], state.x[:, m0:], state.junc[0], state.junc[1],
