@@ -9,6 +9,12 @@ dataset: {}
 retrieval:              # weight-free global descriptor, used when no --pairs is given
   num_pairs: 40
 lifting: {}             # gluestick_loc.lifting.LineLiftConfig overrides
+localization_matcher:   # over the features config's localization_matcher
+  # Early abstention alone (docs/adaptive.md): after the first block, a cutout whose expected support
+  # is below 20 stops with no match. Most of a query's 40 retrieved cutouts show another part of the
+  # building; the others run every block and get the network's matches bit for bit. 20: the largest
+  # threshold that cut no pair passing the support on any validation scene (seed 5, default and hard).
+  adaptive: {enabled: true, exit_confidence: null, prune_threshold: null, abstain_below: 20}
 localization:
   num_db: 40            # top-k retrieved cutouts per query (hloc: netvlad40)
   min_matches: 15       # hloc skips cutouts with fewer matches
