@@ -32,6 +32,16 @@ def test_recall_tables_group_seeds_and_settings(tmp_path):
         recall_tables.collect([("x", tmp_path / "missing")])
 
 
+def test_recall_tables_keep_the_groups_asked_for(tmp_path, capsys):
+    _summary(tmp_path / "a", [("inloc_stairs_s0", "points_lines", 0.3), ("7scenes_s0/room", "points_lines", 1.0)])
+    recall_tables.main(["--run", f"x={tmp_path / 'a'}", "--groups", "inloc_stairs", "--json", str(tmp_path / "t.json")])
+    rows = json.loads((tmp_path / "t.json").read_text())["rows"]
+    assert [r["group"] for r in rows] == ["inloc_stairs"]
+    with pytest.raises(SystemExit):
+        recall_tables.main(["--run", f"x={tmp_path / 'a'}", "--groups", "inloc_rooom"])
+    assert "--groups ['inloc_rooom']: no such batch entry" in capsys.readouterr().err
+
+
 def test_docs_blocks_are_regenerated_from_their_json(tmp_path):
     _summary(tmp_path / "a", [("7scenes_s0/room", "points_lines", 1.0)])
     data = tmp_path / "t.json"

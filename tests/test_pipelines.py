@@ -331,4 +331,5 @@ def test_confidence_heads_train_on_a_run_and_the_evaluation_compares_them(run7, 
     never, everything = result["settings"]
     assert result["reference"]["pairs"] == 4 and never["pairs"] == 4
     assert never["cut_early"] == 0 and everything["cut_early"] == 4  # 1.0 prunes every node: no match
+    assert everything["per_run"][str(run7 / "room")]["cut_early"] == 4
     assert "| non-adaptive |" in evaluation.markdown(json.loads((tmp_path / "a.json").read_text()))

@@ -79,7 +79,7 @@ def evaluate(matcher_conf: dict, support: dict, runs: list[Path], settings: list
                 stats = out.get("adaptive", {})
                 points = _agreement(ref["matches0"], out["matches0"])
                 lines = _agreement(ref["line_matches0"], out["line_matches0"])
-                rows[i].append({"run": run.name, "pair": f"{q} {d}", "ms": ms, "blocks": stats.get("blocks"),
+                rows[i].append({"run": str(run), "pair": f"{q} {d}", "ms": ms, "blocks": stats.get("blocks"),
                                 "nodes_per_block": stats.get("nodes_per_block"), "abstained": stats.get("abstained", False),
                                 "passes": bool(passes), "points": points, "lines": lines})
 
@@ -104,9 +104,27 @@ def evaluate(matcher_conf: dict, support: dict, runs: list[Path], settings: list
            "settings": [{"adaptive": s, **summary(r)} for s, r in zip(settings, rows[1:])],
            "threads": torch.get_num_threads()}
     ref_total = out["reference"]["ms_total"]
-    for s in out["settings"]:
+    for s, r in zip(out["settings"], rows[1:]):
         s["speedup"] = ref_total / s["ms_total"] if s["ms_total"] else None
+        s["per_run"] = per_run(rows[0], r)
     out["pairs"] = {"reference": rows[0], **{json.dumps(s, sort_keys=True): r for s, r in zip(settings, rows[1:])}}
+    return out
+
+
+def per_run(reference: list[dict], rows: list[dict]) -> dict[str, dict[str, Any]]:
+    """Per run of a setting's pair rows (aligned with the reference's): pairs, speed-up (total
+    milliseconds of the reference over the setting's), pairs cut early and cut but passing. What
+    early abstention saves depends on how many retrieved images show something else."""
+    out: dict[str, dict[str, Any]] = {}
+    for ref, row in zip(reference, rows):
+        r = out.setdefault(row["run"], {"pairs": 0, "ms_reference": 0.0, "ms": 0.0, "cut_early": 0, "cut_but_passes": 0})
+        r["pairs"] += 1
+        r["ms_reference"] += ref["ms"]
+        r["ms"] += row["ms"]
+        r["cut_early"] += bool(row["abstained"])
+        r["cut_but_passes"] += bool(row["abstained"] and row["passes"])
+    for r in out.values():
+        r["speedup"] = r["ms_reference"] / r["ms"] if r["ms"] else None
     return out
 
 
@@ -123,11 +141,36 @@ def parse_grid(items: list[str]) -> list[dict]:
 
 
 def markdown(result: dict) -> str:
-    """The table of a ``--json`` result with its caption (``docs_tables`` generator)."""
-    return (table(result) + f"\n\n{result['reference']['pairs']} pairs of {len(result['runs'])} runs, "
+    """The table of a ``--json`` result with its caption (``docs_tables`` generator), then, when the
+    result has them, the speed-up and the cut pairs of every setting per run."""
+    text = (table(result) + f"\n\n{result['reference']['pairs']} pairs of {len(result['runs'])} runs, "
             f"{result['threads']} threads; recall and extra over the {result['reference']['pairs_passing']} pairs "
             f"that pass the use's support ({result['support']['min_support']:g}); speed-up: total milliseconds of the "
             f"non-adaptive network over the adaptive one in the same run.\n")
+    if all("per_run" in s for s in result["settings"]) and len(result["runs"]) > 1:
+        text += "\n" + run_table(result) + "\n\nPer run: speed-up, pairs cut early / cut but passing, of its pairs.\n"
+    return text
+
+
+def run_table(result: dict) -> str:
+    names = [", ".join(f"{k}={v}" for k, v in s["adaptive"].items() if k in varied_keys(result)) or "defaults"
+             for s in result["settings"]]
+    lines = ["| run | pairs | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    for run in result["settings"][0]["per_run"]:
+        cells = []
+        for s in result["settings"]:
+            r = s["per_run"][run]
+            cells.append(f"{r['speedup']:.2f}x, {r['cut_early']} / {r['cut_but_passes']}")
+        lines.append(f"| {run} | {result['settings'][0]['per_run'][run]['pairs']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def varied_keys(result: dict) -> set[str]:
+    """The adaptive keys whose value differs between the settings (all keys with one setting)."""
+    keys = {k for s in result["settings"] for k in s["adaptive"]}
+    if len(result["settings"]) < 2:
+        return keys
+    return {k for k in keys if len({json.dumps(s["adaptive"].get(k)) for s in result["settings"]}) > 1}
 
 
 def table(result: dict) -> str:

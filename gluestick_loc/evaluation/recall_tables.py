@@ -2,7 +2,7 @@
 
     python -m gluestick_loc.evaluation.recall_tables --run shipped=outputs/batch --run shipped=outputs/batch_hard \
         [--run "two-view rules=outputs/batch_hard_twoview" ...] --json docs/data/localization_recall.json \
-        --md docs/localization_results.md [--command "..."]
+        --md docs/localization_results.md [--command "..."] [--groups inloc_stairs ...]
     python -m gluestick_loc.evaluation.recall_tables --from-json docs/data/localization_recall.json --md docs/localization_results.md
 
 ``--run LABEL=DIR`` takes a ``pipelines.run`` batch output (its ``summary.json``); batch entries
@@ -97,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, help="write the bundle here")
     p.add_argument("--md", type=Path, help="write the tables here (else print)")
     p.add_argument("--command", default="", help="the command(s) that made the runs, for the caption")
+    p.add_argument("--groups", nargs="+", default=None,
+                   help="keep only these batch entries (names without _s<seed>, e.g. inloc_stairs)")
     a = p.parse_args(argv)
     if a.from_json:
         bundle = json.loads(a.from_json.read_text())
@@ -109,7 +111,14 @@ def main(argv: list[str] | None = None) -> int:
             runs.append((label, Path(folder)))
         if not runs:
             raise ValueError("give --run LABEL=DIR at least once, or --from-json")
-        bundle = bundle_of(collect(runs), a.command)
+        rows = collect(runs)
+        if a.groups is not None:
+            unknown = sorted(set(a.groups) - {r["group"] for r in rows})
+            if unknown:
+                raise ValueError(f"--groups {unknown}: no such batch entry in the runs "
+                                 f"(they have {sorted({r['group'] for r in rows})})")
+            rows = [r for r in rows if r["group"] in a.groups]
+        bundle = bundle_of(rows, a.command)
         if a.json:
             atomic_write_text(a.json, json.dumps(bundle, indent=1) + "\n")
     md = markdown(bundle)
