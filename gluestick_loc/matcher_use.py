@@ -9,13 +9,19 @@ two-view key (:func:`refuse_two_view_values`); the message names the key to set 
 
 from __future__ import annotations
 
+import logging
+
 from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 
 from .abstention import SupportConf
 from .config import TWO_VIEW_ONLY, ConfigError, Layers, merge_checked, origin, to_dict
 from .models import variant_schema
 
+logger = logging.getLogger(__name__)
 USES = ("two_view", "localization")
+# Keys of one matcher only (GlueStick's confidence heads): a dataset config written for the default
+# matcher may set them, and another matcher runs without them; an override naming one is an error.
+MATCHER_SPECIFIC = ("adaptive",)
 # Matcher keys whose value depends on the use (``localization_matcher`` may set them).
 PER_USE = ("support", "filter_threshold", "line_filter_threshold", "line_threshold", "ratio_threshold", "adaptive")
 
@@ -72,6 +78,7 @@ def refuse_two_view_values(conf: DictConfig, feature_layers: Layers,
 def localization_matcher(conf: DictConfig, layers: Layers) -> DictConfig:
     """``matcher`` with ``localization_matcher`` merged over it and verification off: what the
     localization pipelines match with. Its keys are checked against the matcher's schema."""
+    drop_matcher_specific(conf, layers)
     own = conf.get("localization_matcher") or {}
     for key in own:
         if key not in conf.matcher:
@@ -84,6 +91,23 @@ def localization_matcher(conf: DictConfig, layers: Layers) -> DictConfig:
     with open_dict(conf):
         conf.matcher = checked
     return conf
+
+
+def drop_matcher_specific(conf: DictConfig, layers: Layers) -> None:
+    """Take out of ``conf.localization_matcher`` the MATCHER_SPECIFIC keys the matcher does not
+    have, when a config file set them (``localization/inloc``'s early abstention, with a features
+    config of another matcher); a log line says so. Set by an override, they stay and are refused."""
+    own = conf.get("localization_matcher")
+    if not isinstance(own, DictConfig):
+        return
+    for key in [k for k in MATCHER_SPECIFIC if k in own and k not in conf.matcher]:
+        source = origin(layers, f"localization_matcher.{key}")
+        if source.startswith("override"):
+            continue
+        logger.info("localization_matcher.%s (%s) is a setting of the GlueStick matcher; matcher %r runs without it",
+                    key, source, conf.matcher.name)
+        with open_dict(own):
+            del own[key]
 
 
 def check_support(matcher: DictConfig, section: str, layers: Layers) -> None:

@@ -35,6 +35,16 @@ def test_a_features_yaml_is_recognised_and_a_localization_yaml_is_not(tmp_path):
     assert common.load_pipeline_config(feats, [], "localization/inloc").features == str(feats)
 
 
+def test_inlocs_early_abstention_is_for_gluestick_and_another_matcher_runs_without_it():
+    conf = common.load_pipeline_config("localization/inloc", [], "localization/inloc")
+    assert conf.matcher.adaptive.enabled and conf.matcher.adaptive.abstain_below == 20
+    assert conf.matcher.adaptive.prune_threshold is None and conf.matcher.adaptive.exit_confidence is None
+    other = common.load_pipeline_config("weightfree", [], "localization/inloc")
+    assert other.matcher.name == "nn_endpoints" and "adaptive" not in other.matcher
+    with pytest.raises(ConfigError, match="localization_matcher.adaptive' \\(override"):
+        common.load_pipeline_config("weightfree", ["localization_matcher.adaptive.enabled=true"], "localization/inloc")
+
+
 def test_without_a_default_a_features_config_is_still_refused():
     with pytest.raises(ConfigError):
         common.load_pipeline_config("weightfree")
