@@ -311,6 +311,27 @@ def test_localization_benchmark_times_queries_against_a_built_database(mini7, ru
     assert set(batched["median_ms"]) == {"one by one", "2 at a time (threads)", "one padded batch"}
 
 
+def test_correspondences_are_judged_at_the_ground_truth_pose(mini7, run7, tmp_path):
+    """evaluation.correspondences scores a run's gathered correspondences at the true poses: every
+    query is in one class, and a localized query has at least min_inliers right ones."""
+    import json
+
+    from gluestick_loc.evaluation import correspondences
+
+    results = correspondences.main(["--run", str(run7 / "room"), "--sevenscenes", str(mini7), "--scene", "room",
+                                    "--json", str(tmp_path / "c.json")])
+    (room,) = results
+    assert room["queries"] == 4 and sum(room["classes"].values()) == 4
+    for row in room["rows"]:
+        assert row["right_points"] <= row["points"] and row["right_lines"] <= row["lines"]
+        assert sum(v[0] for v in row["per_db"].values()) == row["right_points"]
+        if row["class"] == "localized":
+            assert row["right_points"] + row["right_lines"] >= 10
+    assert json.loads((tmp_path / "c.json").read_text())["runs"][0]["classes"] == room["classes"]
+    with pytest.raises(SystemExit):  # a folder that is not a run: one line, exit 2
+        correspondences.main(["--run", str(tmp_path), "--sevenscenes", str(mini7), "--scene", "room"])
+
+
 def test_confidence_heads_train_on_a_run_and_the_evaluation_compares_them(run7, tmp_path):
     """training.heads learns from a localization run's pairs (labels: the frozen matcher's own
     outputs); evaluation.adaptive then matches the same pairs with and without adaptivity."""

@@ -37,9 +37,10 @@ from ..utils.machine import cpu_model
 def _generators() -> dict[str, Callable[[dict], str]]:
     from ..benchmarks import ransac, speed
     from ..report import benchmark as report_benchmark
-    from . import adaptive, localization_settings, recall_tables, support_sweep, tables
+    from . import adaptive, correspondences, localization_settings, recall_tables, support_sweep, tables
 
-    return {"adaptive": adaptive.markdown, "recall_tables": recall_tables.markdown, "localization_settings": localization_settings.markdown_from_json,
+    return {"adaptive": adaptive.markdown, "correspondences": correspondences.markdown,
+            "recall_tables": recall_tables.markdown, "localization_settings": localization_settings.markdown_from_json,
             "support_sweep": support_sweep.markdown_from_json, "two_view": tables.two_view_markdown,
             "ab_reference": ab_reference_markdown, "report_benchmark": report_benchmark.markdown,
             "ransac": ransac.markdown, "speed_localization": speed.localization_markdown,
