@@ -320,6 +320,13 @@ def test_bad_inputs_fail_before_any_work(tmp_path):
     assert [r["gstep"] for r in val_table(recs)] == [0, 5]
     img = draw_curves(recs, tmp_path / "curves.png")
     assert (tmp_path / "curves.png").is_file() and (img < 128).any()
+    # the same run twice, overlaid as runs on different data: one panel row per validation pool
+    from gluestick_loc.training import report
+
+    report.main(["--compare", f"a={tmp_path / 'run'}", f"b={tmp_path / 'run'}", "--out", str(tmp_path / "cmp.png")])
+    assert (tmp_path / "cmp.png").is_file()
+    with pytest.raises(SystemExit):
+        report.main(["--compare", "no-label", "--out", str(tmp_path / "x.png")])
     bigger = {**conf, "model": {**TINY_MODEL, "descriptor_dim": 64}}
     with pytest.raises(ResumeError, match="descriptor_dim"):
         Trainer(bigger, progress=False)

@@ -101,3 +101,32 @@ def draw_curves(records: list[dict], path: str | Path | None = None, run_ends: S
     if path is not None:
         write_png(path, canvas)
     return canvas
+
+
+COMPARED = (("line_ap", "line AP"), ("point_precision", "point precision"), ("point_recall", "point recall"))
+
+
+def draw_comparison(runs: dict[str, list[dict]], path: str | Path | None = None) -> np.ndarray:
+    """Runs trained on different data side by side: for every validation pool, line AP and point
+    precision / recall against the step, one colour per run (``{label: records of one run}``). A
+    pool a run does not validate on has no curve of that run."""
+    labels = list(runs)
+    vals = {label: val_table([{**r, "gstep": r.get("step", 0), "run": 0} for r in recs]) for label, recs in runs.items()}
+    pools = sorted({k.split("/")[0] for rows in vals.values() for row in rows for k in row if "/" in k})
+    pools = [p for p in pools if p.startswith("depth")] + [p for p in pools if not p.startswith("depth")]
+    x_max = max([row["gstep"] for rows in vals.values() for row in rows] + [1])
+    panels = len(pools) * len(COMPARED)
+    cols = len(COMPARED)
+    rows_n = max(1, len(pools))
+    pw, ph, mx, my = 360, 200, 60, 40
+    canvas = blank(mx + cols * (pw + mx), my + rows_n * (ph + my))
+    for i in range(panels):
+        pool, (key, name) = pools[i // cols], COMPARED[i % cols]
+        box = (mx + (i % cols) * (pw + mx), my + (i // cols) * (ph + my), pw, ph)
+        series = [(label, [row["gstep"] for row in vals[label]], [row.get(f"{pool}/{key}") for row in vals[label]],
+                   SERIES_COLORS[k % len(SERIES_COLORS)])
+                  for k, label in enumerate(labels) if any(f"{pool}/{key}" in row for row in vals[label])]
+        _panel(canvas, box, f"{pool}: {name}", series, [], x_max, (0.0, 1.0))
+    if path is not None:
+        write_png(path, canvas)
+    return canvas
