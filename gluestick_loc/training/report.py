@@ -1,7 +1,7 @@
 """Training curves from ``metrics.jsonl``: tables of numbers and a PNG (:mod:`gluestick_loc.viz.curves`).
 
     python -m gluestick_loc.training.report RUN_DIR [RUN_DIR ...] --out curves.png
-    python -m gluestick_loc.training.report --compare LABEL=RUN_DIR LABEL=RUN_DIR ... --out sources.png
+    python -m gluestick_loc.training.report --compare LABEL=RUN_DIR|METRICS_JSONL ... --out sources.png
 
 Several run folders (pre-training, then fine-tuning) are drawn one after the other on a common
 step axis (the second run's steps are offset by the first run's last step). Panels: training
@@ -61,7 +61,8 @@ def main(argv: list[str] | None = None) -> None:
             label, sep, folder = item.partition("=")
             if not sep or not label or not folder:
                 raise ValueError(f"--compare {item!r} must be LABEL=RUN_DIR")
-            runs[label] = read_metrics(Path(folder) / "metrics.jsonl")
+            path = Path(folder)  # a run folder or its metrics.jsonl (e.g. one kept in docs/data)
+            runs[label] = read_metrics(path if path.is_file() else path / "metrics.jsonl")
         draw_comparison(runs, args.out)
         return
     if not args.runs:
