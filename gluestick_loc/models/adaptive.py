@@ -395,7 +395,8 @@ def heads_for(model: Any) -> ConfidenceHeads | None:
         where = f"at {path}" if path is not None else "(random weights, no adaptive.heads given)"
         logger.warning("adaptive: true, but there are no confidence heads %s: running non-adaptive "
                        "(train heads for these weights: python -m gluestick_loc.training.heads, "
-                       "or set matcher.adaptive.heads)", where)
+                       "or set matcher.adaptive.heads; adaptive.enabled: false turns adaptivity off, "
+                       "e.g. localization_matcher.adaptive.enabled=false for configs/localization/inloc.yaml)", where)
         return None
     return load_heads(path, model.conf["descriptor_dim"], model.gnn.num_blocks, model.conf["weights"])
 
