@@ -153,15 +153,15 @@ def markdown(result: dict) -> str:
 
 
 def run_table(result: dict) -> str:
-    names = [", ".join(f"{k}={v}" for k, v in s["adaptive"].items() if k in varied_keys(result)) or "defaults"
+    """Per run (rows) and setting (columns, named by the keys that vary): speed-up, cut / cut but passing."""
+    varied = varied_keys(result)
+    names = [", ".join(f"{k}={v}" for k, v in s["adaptive"].items() if k in varied) or "defaults"
              for s in result["settings"]]
     lines = ["| run | pairs | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
-    for run in result["settings"][0]["per_run"]:
-        cells = []
-        for s in result["settings"]:
-            r = s["per_run"][run]
-            cells.append(f"{r['speedup']:.2f}x, {r['cut_early']} / {r['cut_but_passes']}")
-        lines.append(f"| {run} | {result['settings'][0]['per_run'][run]['pairs']} | " + " | ".join(cells) + " |")
+    for run, first in result["settings"][0]["per_run"].items():
+        cells = [f"{r['speedup']:.2f}x, {r['cut_early']} / {r['cut_but_passes']}"
+                 for r in (s["per_run"][run] for s in result["settings"])]
+        lines.append(f"| {run} | {first['pairs']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
