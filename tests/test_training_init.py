@@ -25,10 +25,11 @@ def pair():
     return f0, f1, tdata.homography_labels(f0, f1, s["H"])
 
 
-def test_the_initialised_network_is_the_nearest_neighbour_matcher(pair):
+@pytest.mark.parametrize("width", [128, 192], ids=["same width", "wider than the descriptors"])
+def test_the_initialised_network_is_the_nearest_neighbour_matcher(pair, width):
     f0, f1, lab = pair
     torch.manual_seed(0)
-    model = GlueStick(MODEL)
+    model = GlueStick({**MODEL, "descriptor_dim": width})  # 192: the descriptors enter as [d; 0]
     values = nn_init(model, [pair])
     assert 1 <= values["point_t"] <= 1000 and 1 <= values["line_t"] <= 1000
     d0, d1 = (torch.as_tensor(f["descriptors"]) for f in (f0, f1))
@@ -100,10 +101,13 @@ def test_calibration_lowers_the_loss_of_separable_similarities():
 
 def test_init_nn_configuration_errors_come_before_any_work(tmp_path):
     conf = {"output_dir": str(tmp_path / "run"), "cache_dir": str(tmp_path / "cache"), "init": "nn",
-            "model": {**MODEL, "descriptor_dim": 64},
+            "model": {**MODEL, "descriptor_dim": 64},  # narrower than RootSIFT
             "data": {"hom": {"kind": "homography", "images": None, "procedural_fraction": 1.0, "num_pairs": 2}}}
     with pytest.raises(ValueError, match="descriptor_dim == model.input_dim"):
         Trainer(conf, progress=False)
+    wider_unprojected = {**MODEL, "descriptor_dim": 192, "input_projection": False}
+    with pytest.raises(ValueError, match="input_projection: true"):
+        Trainer({**conf, "model": wider_unprojected}, progress=False)
     with pytest.raises(ValueError, match="'random' or 'nn'"):
         Trainer({**conf, "model": MODEL, "init": "identity"}, progress=False)
     assert not (tmp_path / "cache").exists()

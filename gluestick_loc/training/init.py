@@ -8,7 +8,8 @@ the network starts as the weight-free matcher and training only learns what cont
   GNN layer's update MLP and of each line layer's MLP gets zero weights and bias, so the node
   descriptors leave the GNN unchanged (``x + 0``). Their gradients are not zero (they depend on
   the hidden activations), so the branches start learning at the first step;
-* the input projection (``input_projection: true``) is ``sqrt(D) * I``: unit-norm descriptors
+* the input projection (``input_projection: true``) is ``sqrt(D) * I`` (``sqrt(D) * [I; 0]``, an
+  isometric embedding, when the network is wider than its input descriptors): unit-norm descriptors
   enter the residual stream with entries of order 1, the scale a randomly initialised network
   works at, so Adam's steps of ``lr`` stay small relative to the features (with entries of order
   ``1 / sqrt(D)`` the first steps of lr 1e-4 already wreck the matching);
@@ -20,8 +21,9 @@ the network starts as the weight-free matcher and training only learns what cont
   point is a function of these four numbers only.
 
 Only the initial values differ from a random init; the layout is the reference one plus the
-``input_proj`` convolution. Needs ``input_dim == descriptor_dim`` (the projection can then be a
-multiple of the identity); without an input projection the descriptors enter unscaled.
+``input_proj`` convolution. Needs ``input_dim <= descriptor_dim`` with an input projection (the
+descriptors then enter the first ``input_dim`` channels, the others start at zero), or
+``input_dim == descriptor_dim`` without one (the descriptors enter unscaled).
 """
 
 from __future__ import annotations
@@ -96,17 +98,20 @@ def nn_init(model: GlueStick, pairs: Sequence[tuple[Mapping, Mapping, Mapping]])
     """Initialise ``model`` in place as a calibrated nearest-neighbour matcher (module docstring).
 
     Args:
-        model: a GlueStick with ``input_dim == descriptor_dim``.
+        model: a GlueStick with ``input_dim <= descriptor_dim`` and an input projection, or
+            ``input_dim == descriptor_dim``.
         pairs: calibration pairs ``(features0, features1, labels)`` as :func:`cache.unpack_pair`
             returns them (descriptors [D, N], ``lines_junc_idx`` [L, 2], GT labels).
     Returns:
         the calibrated values ``{point_t, point_c, line_t, line_c}`` (similarity = t * cos,
         dustbin = t * c).
     """
-    dim = model.conf["descriptor_dim"]
-    if model.conf["input_dim"] != dim:
-        raise ValueError("init: nn needs descriptor_dim == input_dim (the descriptors must reach the "
-                         f"GNN unchanged); got input_dim={model.conf['input_dim']}, descriptor_dim={dim}")
+    dim, in_dim = model.conf["descriptor_dim"], model.conf["input_dim"]
+    projected = hasattr(model, "input_proj")
+    if in_dim > dim or (in_dim != dim and not projected):
+        raise ValueError("init: nn needs input_dim <= descriptor_dim with input_projection: true, or "
+                         "input_dim == descriptor_dim (the descriptors must reach the GNN unchanged); got "
+                         f"input_dim={in_dim}, descriptor_dim={dim}, input_projection={projected}")
     items = _cosines(pairs)
     if not items:
         raise ValueError("init: nn needs at least one calibration pair with keypoints in both images")
@@ -118,9 +123,9 @@ def nn_init(model: GlueStick, pairs: Sequence[tuple[Mapping, Mapping, Mapping]])
     eye = torch.eye(dim)[..., None]
     a = 1.0  # scale of the residual stream: x = a * d
     with torch.no_grad():
-        if hasattr(model, "input_proj"):
+        if projected:
             a = math.sqrt(dim)
-            model.input_proj.weight.copy_(a * eye)
+            model.input_proj.weight.copy_(a * eye[:, :in_dim])  # [D, input_dim, 1]: [I; 0]
             model.input_proj.bias.zero_()
         for proj, t in ((model.final_proj, pt), (model.final_line_proj, lt)):
             # (s a d0) . (s a d1) / sqrt(D) = t cos  =>  s = sqrt(t sqrt(D)) / a

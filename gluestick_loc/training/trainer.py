@@ -368,9 +368,11 @@ class Trainer:
         if self.init_kind == "nn":
             if init:
                 raise ValueError("init: nn and init_from exclude each other (init_from loads all the weights)")
-            if self.model_conf["input_dim"] != self.model_conf["descriptor_dim"]:
-                raise ValueError(f"init: nn needs model.descriptor_dim == model.input_dim, got "
-                                 f"{self.model_conf['descriptor_dim']} and {self.model_conf['input_dim']}")
+            d_in, d = self.model_conf["input_dim"], self.model_conf["descriptor_dim"]
+            if d_in > d or (d_in != d and not self.model_conf.get("input_projection")):
+                raise ValueError(f"init: nn needs model.descriptor_dim == model.input_dim, or a wider "
+                                 f"descriptor_dim with model.input_projection: true; got descriptor_dim {d}, "
+                                 f"input_dim {d_in}, input_projection {bool(self.model_conf.get('input_projection'))}")
 
     # -------------------------------------------------------------------------------------------
     def _read_resume(self) -> dict | None:
