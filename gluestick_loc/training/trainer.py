@@ -368,11 +368,10 @@ class Trainer:
         if self.init_kind == "nn":
             if init:
                 raise ValueError("init: nn and init_from exclude each other (init_from loads all the weights)")
-            d_in, d = self.model_conf["input_dim"], self.model_conf["descriptor_dim"]
-            if d_in > d or (d_in != d and not self.model_conf.get("input_projection")):
-                raise ValueError(f"init: nn needs model.descriptor_dim == model.input_dim, or a wider "
-                                 f"descriptor_dim with model.input_projection: true; got descriptor_dim {d}, "
-                                 f"input_dim {d_in}, input_projection {bool(self.model_conf.get('input_projection'))}")
+            d_in, d, proj = (self.model_conf.get(k) for k in ("input_dim", "descriptor_dim", "input_projection"))
+            if d_in > d or (d_in != d and not proj):
+                raise ValueError(f"init: nn needs model.descriptor_dim == model.input_dim, or a wider descriptor_dim with "
+                                 f"model.input_projection: true; got {d}, {d_in}, input_projection {bool(proj)}")
 
     # -------------------------------------------------------------------------------------------
     def _read_resume(self) -> dict | None:
