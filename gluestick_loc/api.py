@@ -4,6 +4,7 @@
 >>> m = Matcher()        # sift_gluestick; "weightfree", or "gluestick" when its weights are present
 >>> res = m("a.jpg", "b.jpg")
 >>> res.matched_points[0].shape, res.matched_lines[0].shape   # (K, 2), (M, 2, 2)
+>>> res.matched_keypoints[0].shape   # (K', 2): without the junction nodes, for fitting geometry
 """
 
 from __future__ import annotations
@@ -103,6 +104,22 @@ class TwoViewMatches:
     def matched_points(self) -> tuple[np.ndarray, np.ndarray]:
         pm = self.point_matches
         return self.features0["keypoints"][pm[:, 0]], self.features1["keypoints"][pm[:, 1]]
+
+    @property
+    def keypoint_matches(self) -> np.ndarray:
+        """(K', 2) the :attr:`point_matches` between detector keypoints: the wireframe's junction
+        nodes (the first ``num_junctions`` nodes of an image) left out. A junction is where LSD
+        stopped detecting an edge, about a pixel off along its line, against a fraction of a pixel
+        for a detector keypoint (docs/model_card.md), so geometry is better fitted on these and the
+        lines: on the validation photos' homographies AUC@3 rises by 0.02-0.04 (docs/matching_eval.md)."""
+        pm, j0, j1 = self.point_matches, self.features0.get("num_junctions", 0), self.features1.get("num_junctions", 0)
+        return pm[(pm[:, 0] >= int(j0)) & (pm[:, 1] >= int(j1))]
+
+    @property
+    def matched_keypoints(self) -> tuple[np.ndarray, np.ndarray]:
+        """Coordinates (K', 2) in both images of :attr:`keypoint_matches`."""
+        km = self.keypoint_matches
+        return self.features0["keypoints"][km[:, 0]], self.features1["keypoints"][km[:, 1]]
 
     @property
     def matched_lines(self) -> tuple[np.ndarray, np.ndarray]:

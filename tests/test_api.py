@@ -1,4 +1,4 @@
-"""gluestick_loc.Matcher: the colour order of array inputs."""
+"""gluestick_loc.Matcher: the colour order of array inputs, and the keypoint matches for geometry."""
 
 import cv2
 import numpy as np
@@ -53,3 +53,17 @@ def test_matcher_default_color_order_applies_to_every_call():
     m = Matcher("sift_gluestick", color_order="bgr")
     a, b = m(*bgr), m(*bgr, color_order="bgr")
     assert np.array_equal(a.point_matches, b.point_matches)
+
+
+def test_keypoint_matches_leave_out_the_junction_nodes(from_paths):
+    res = from_paths
+    pm, km = res.point_matches, res.keypoint_matches
+    j0, j1 = res.features0["num_junctions"], res.features1["num_junctions"]
+    # the first num_junctions nodes are the wireframe's junctions: every line endpoint is one of them
+    assert res.features0["lines_junc_idx"].max() < j0 and res.features1["lines_junc_idx"].max() < j1
+    junction = (pm[:, 0] < j0) | (pm[:, 1] < j1)
+    assert junction.sum() > 0 and (~junction).sum() > 0  # this pair matches both kinds
+    np.testing.assert_array_equal(km, pm[~junction])
+    a, b = res.matched_keypoints
+    np.testing.assert_array_equal(a, res.features0["keypoints"][km[:, 0]])
+    np.testing.assert_array_equal(b, res.features1["keypoints"][km[:, 1]])

@@ -114,6 +114,8 @@ def test_evaluate_pairs_real_photo_with_rotation_search_and_a_degenerate_pair():
     r = hg.evaluate_pairs(m, upright + degenerate)
     good, bad = r["per_pair"]
     assert good["corner_error"]["points"] < 3.0 and good["points"]["precision"] > 0.5
+    # the same fits without the junction nodes among the points (a junction still counts through its lines)
+    assert good["corner_error"]["keypoints"] < 3.0 and good["corner_error"]["keypoints+lines"] < 3.0
     assert good["lines"]["recall"] > 0.1
     assert bad["points"]["recall"] == 0.0 and bad["lines"]["recall"] == 0.0
     assert bad["corner_error"]["points"] == np.inf

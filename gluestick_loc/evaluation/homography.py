@@ -21,7 +21,9 @@ Coordinates are hloc pixels (pixel centres at integers) in both images; ``H_1_fr
 image-0 pixels to image-1 pixels (``cv2.warpPerspective`` uses the same convention).
 
 Estimation. Points only: OpenCV ``findHomography`` (RANSAC, 3 px) -- row ``points (OpenCV)`` --
-and the point+line RANSAC below fed with points only (row ``points``). Lines, and points + lines:
+and the point+line RANSAC below fed with points only (row ``points``); rows ``keypoints`` and
+``keypoints+lines`` leave the junction nodes out of the points
+(:attr:`~gluestick_loc.api.TwoViewMatches.keypoint_matches`; a junction still counts through its lines). Lines, and points + lines:
 :func:`ransac_homography`, a LO-free MSAC over a normalised DLT in which a point correspondence
 gives the two usual rows and a line correspondence gives two point-on-line rows (both endpoints
 of the image-0 segment must map onto the infinite image-1 line, ``l1^T H x0 = 0``), so any 4
@@ -50,7 +52,7 @@ from .matching import (MatchRecord, error_auc, line_lengths, matched_segments,
                        msac)
 
 AUC_THRESHOLDS = (3.0, 5.0, 10.0)
-VARIANTS = ("points", "lines", "points+lines", "points (OpenCV)")
+VARIANTS = ("points", "lines", "points+lines", "points (OpenCV)", "keypoints", "keypoints+lines")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -289,12 +291,15 @@ def corner_error(H_est: np.ndarray | None, H_gt: np.ndarray, size0_wh) -> float:
 def estimate_all_variants(res, threshold: float = 3.0, seed: int = 0) -> dict[str, np.ndarray | None]:
     """Homographies from a :class:`~gluestick_loc.api.TwoViewMatches` for every variant."""
     k0, k1 = res.matched_points
+    q0, q1 = res.matched_keypoints
     s0, s1 = matched_segments(res)
     return {
         "points": ransac_homography(k0, k1, None, None, threshold, seed=seed)[0],
         "lines": ransac_homography(np.zeros((0, 2)), np.zeros((0, 2)), s0, s1, threshold, seed=seed)[0],
         "points+lines": ransac_homography(k0, k1, s0, s1, threshold, seed=seed)[0],
         "points (OpenCV)": opencv_homography(k0, k1, threshold),
+        "keypoints": ransac_homography(q0, q1, None, None, threshold, seed=seed)[0],
+        "keypoints+lines": ransac_homography(q0, q1, s0, s1, threshold, seed=seed)[0],
     }
 
 
