@@ -110,8 +110,9 @@ class TwoViewMatches:
         """(K', 2) the :attr:`point_matches` between detector keypoints: the wireframe's junction
         nodes (the first ``num_junctions`` nodes of an image) left out. A junction is where LSD
         stopped detecting an edge, about a pixel off along its line, against a fraction of a pixel
-        for a detector keypoint (docs/model_card.md), so geometry is better fitted on these and the
-        lines: on the validation photos' homographies AUC@3 rises by 0.02-0.04 (docs/matching_eval.md)."""
+        for a detector keypoint (docs/model_card.md). A fit on these is more precise where matches
+        are plenty and less robust where they are scarce (docs/matching_eval.md, "Junctions in
+        geometry fitting")."""
         pm, j0, j1 = self.point_matches, self.features0.get("num_junctions", 0), self.features1.get("num_junctions", 0)
         return pm[(pm[:, 0] >= int(j0)) & (pm[:, 1] >= int(j1))]
 

@@ -173,8 +173,8 @@ def two_view_bundle(runs: list[tuple[str, str, Path]], command: str = "") -> dic
         if "homography" in res:
             h = res["homography"]["upright"]
             row["homography"] = {"auc": [h["variants"]["points"][f"auc@{t}"] for t in (3, 5, 10)],
-                                 **({"auc_keypoints": [h["variants"]["keypoints"][f"auc@{t}"] for t in (3, 5, 10)]}
-                                    if "keypoints" in h["variants"] else {}),
+                                 **{f"auc_{v}": [h["variants"][v][f"auc@{t}"] for t in (3, 5, 10)]
+                                    for v in ("keypoints", "keypoints+lines") if v in h["variants"]},
                                  "point_precision": h["points"]["precision"], "point_recall": h["points"]["recall"],
                                  "line_precision": h["lines"]["precision"], "line_recall": h["lines"]["recall"]}
         if "depth" in res:
@@ -185,22 +185,25 @@ def two_view_bundle(runs: list[tuple[str, str, Path]], command: str = "") -> dic
 
 
 def two_view_markdown(bundle: dict) -> str:
-    """One row per setting: unrelated pairs, upright homographies (held-out photos), RGB-D pairs."""
+    """One row per setting: unrelated pairs, upright homographies (held-out photos), RGB-D pairs.
+    Homography AUC at 3 / 5 / 10 px from the point matches, and (where the run has them) from the
+    matches between detector keypoints, alone and with the line matches (junctions left out)."""
     out = [f"{bundle['date']}: `{bundle['command']}`.", "",
            "| setting | unrelated: points / lines per pair (pairs >= 15 points) | homography AUC@3/5/10 (points) "
-           "| AUC@3/5/10 (keypoints) | photos: point P / R | photos: line P / R | RGB-D: line AP / point P |",
-           "|---|---|---|---|---|---|---|"]
+           "| AUC@3/5/10 (keypoints) | AUC@3/5/10 (keypoints + lines) | photos: point P / R | photos: line P / R "
+           "| RGB-D: line AP / point P |", "|---|---|---|---|---|---|---|---|"]
     for r in bundle["rows"]:
         u = (f"{r['unrelated']['points']:.1f} / {r['unrelated']['lines']:.1f} ({100 * r['unrelated_pairs_ge15']:.0f} %)"
              if "unrelated" in r else "-")
         h = r.get("homography")
         auc = " / ".join(f"{a:.3f}" for a in h["auc"]) if h else "-"
-        kp = " / ".join(f"{a:.3f}" for a in h["auc_keypoints"]) if h and "auc_keypoints" in h else "-"
+        kp, kl = (" / ".join(f"{a:.3f}" for a in h[f"auc_{v}"]) if h and f"auc_{v}" in h else "-"
+                  for v in ("keypoints", "keypoints+lines"))
         pp = f"{h['point_precision']:.3f} / {h['point_recall']:.3f}" if h else "-"
         lp = f"{h['line_precision']:.3f} / {h['line_recall']:.3f}" if h else "-"
         d = r.get("depth")
         dd = f"{d['line_ap']:.3f} / {d['point_precision']:.3f}" if d else "-"
-        out.append(f"| {r['setting']} | {u} | {auc} | {kp} | {pp} | {lp} | {dd} |")
+        out.append(f"| {r['setting']} | {u} | {auc} | {kp} | {kl} | {pp} | {lp} | {dd} |")
     return "\n".join(out) + "\n"
 
 
