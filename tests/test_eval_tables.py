@@ -35,3 +35,23 @@ def test_json_form_of_numpy_values_paths_and_non_finite_numbers():
     out = jsonable(x)
     assert out == {"1": [0, 1, 2], "p": "a/b", "f": 0.5, "inf": "inf", "b": True, "t": [4, "nan"]}
     json.dumps(out, allow_nan=False)  # strict JSON
+
+
+def test_two_view_bundle_keeps_the_keypoint_fits_and_its_machine(tmp_path):
+    from gluestick_loc.evaluation.tables import two_view_bundle, two_view_markdown
+
+    def homography(variants):
+        aucs = {v: {f"auc@{t}": a for t, a in zip((3, 5, 10), vals)} for v, vals in variants.items()}
+        prf = {"precision": 0.9, "recall": 0.5}
+        return {"upright": {"variants": aucs, "points": prf, "lines": prf}}
+
+    new = homography({"points": (0.8, 0.9, 0.95), "keypoints": (0.86, 0.92, 0.96), "keypoints+lines": (0.81, 0.89, 0.94)})
+    old = homography({"points": (0.7, 0.8, 0.9)})  # a results.json written before the keypoint fits
+    path = tmp_path / "results.json"
+    path.write_text(json.dumps({"results": {"a": {"homography": new}, "b": {"homography": old}}}))
+    bundle = two_view_bundle([("new", "a", path), ("old", "b", path)], "cmd")
+    assert bundle["machine"] and bundle["rows"][0]["homography"]["auc_keypoints"] == [0.86, 0.92, 0.96]
+    assert "auc_keypoints" not in bundle["rows"][1]["homography"]
+    rows = two_view_markdown(bundle).splitlines()[-2:]
+    assert "| new | - | 0.800 / 0.900 / 0.950 | 0.860 / 0.920 / 0.960 | 0.810 / 0.890 / 0.940 |" in rows[0]
+    assert "| old | - | 0.700 / 0.800 / 0.900 | - | - |" in rows[1]

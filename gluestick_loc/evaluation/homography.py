@@ -23,8 +23,8 @@ image-0 pixels to image-1 pixels (``cv2.warpPerspective`` uses the same conventi
 Estimation. Points only: OpenCV ``findHomography`` (RANSAC, 3 px) -- row ``points (OpenCV)`` --
 and the point+line RANSAC below fed with points only (row ``points``); rows ``keypoints`` and
 ``keypoints+lines`` leave the junction nodes out of the points
-(:attr:`~gluestick_loc.api.TwoViewMatches.keypoint_matches`; a junction still counts through its lines). Lines, and points + lines:
-:func:`ransac_homography`, a LO-free MSAC over a normalised DLT in which a point correspondence
+(:attr:`~gluestick_loc.api.TwoViewMatches.keypoint_matches`; a junction still counts through its
+lines). Lines, and points + lines: :func:`ransac_homography`, a LO-free MSAC over a normalised DLT in which a point correspondence
 gives the two usual rows and a line correspondence gives two point-on-line rows (both endpoints
 of the image-0 segment must map onto the infinite image-1 line, ``l1^T H x0 = 0``), so any 4
 features (points or lines) form a minimal sample. Residuals: forward transfer distance (points)

@@ -162,6 +162,8 @@ def two_view_bundle(runs: list[tuple[str, str, Path]], command: str = "") -> dic
     import json
     import time
 
+    from .recall_tables import machine
+
     rows = []
     for label, config, path in runs:
         res = json.loads(Path(path).read_text())["results"][config]
@@ -181,7 +183,7 @@ def two_view_bundle(runs: list[tuple[str, str, Path]], command: str = "") -> dic
             row["depth"] = {"line_ap": res["depth"]["lines"]["all"]["ap"],
                             "point_precision": res["depth"]["points"]["precision"]}
         rows.append(row)
-    return {"date": time.strftime("%Y-%m-%d"), "command": command, "rows": rows}
+    return {"machine": machine(), "date": time.strftime("%Y-%m-%d"), "command": command, "rows": rows}
 
 
 def two_view_markdown(bundle: dict) -> str:
